@@ -1,0 +1,216 @@
+"""The `fedrc` command line: a thin layer over the library.
+
+Exit status: 0 ok, 2 usage, 3 bad or inconsistent input (one `error:` line), 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from . import __version__
+from .errors import FedrcError, UsageError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    help="Hierarchical federated street-scene segmentation with FedRC weights.\n\n"
+    "Vehicles record MCAP logs; each city's edge runs `fedrc ingest` to train and aggregate "
+    "an edge checkpoint; the cloud runs `fedrc merge` to combine edges into the next global "
+    "checkpoint. Every command reads files and writes files.",
+)
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
+
+
+def emit(doc: Any, as_json: bool, human: str) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    else:
+        sys.stdout.write(human.rstrip("\n") + "\n")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"fedrc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+) -> None:
+    """fedrc: FedRC federated learning from vehicle logs to global checkpoints."""
+
+
+def _given(**params: float | None) -> dict[str, float | None]:
+    """Only the parameters the user set, so a strategy can refuse those it does not take."""
+    return {k: v for k, v in params.items() if v is not None}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise UsageError(f"--input-size must look like HxW (e.g. 256x512), got {text!r}") from exc
+    if h < 16 or w < 16 or h > 8192 or w > 8192:
+        raise UsageError("--input-size sides must be between 16 and 8192")
+    return h, w
+
+
+@app.command()
+def init(
+    out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write (G0).")],
+    model: Annotated[str, typer.Option(help="Model name; see `fedrc models`.")] = (
+        "deeplabv3plus-resnet50"
+    ),
+    label_space: Annotated[
+        str, typer.Option(help="Label space the model trains in (cityscapes-*, camvid11, carla).")
+    ] = "cityscapes-labelid",
+    strategy: Annotated[str, typer.Option(help="Algorithm; see `fedrc strategies`.")] = "fedrc",
+    weighting: Annotated[
+        Optional[str],
+        typer.Option(help="proportion | fedrc | uniform (default: the strategy's own)."),
+    ] = None,
+    mu: Annotated[Optional[float], typer.Option(help="FedProx mu (default 0.005).")] = None,
+    alpha: Annotated[Optional[float], typer.Option(help="FedDyn alpha (default 0.005).")] = None,
+    beta: Annotated[Optional[float], typer.Option(help="FedAvgM beta (default 0.9).")] = None,
+    input_size: Annotated[
+        str, typer.Option(help="Training input size HxW (images resized bilinearly).")
+    ] = "512x1024",
+    seed: Annotated[int, typer.Option(help="Seed of the initial weights.")] = 0,
+    backbone_weights: Annotated[
+        Optional[Path],
+        typer.Option(help="Local torchvision-format ResNet state dict (.safetensors or .pth)."),
+    ] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
+    from .init_global import init_global
+    from .strategies import make_strategy
+
+    strat = make_strategy(strategy, weighting, _given(mu=mu, alpha=alpha, beta=beta))
+    res = init_global(out, model, label_space, strat, parse_size(input_size), seed,
+                      backbone_weights, force)
+    h = res["header"]
+    emit(
+        {"path": res["path"], "sha256": res["sha256"], "round": 0, "model": h["model"],
+         "strategy": h["strategy"]},
+        as_json,
+        f"wrote {res['path']} (round 0, {h['model']['name']}, {h['model']['num_classes']} "
+        f"classes, strategy {h['strategy']['name']}/{h['strategy']['weighting']})\n"
+        f"sha256 {res['sha256']}",
+    )
+
+
+@app.command()
+def merge(
+    edges: Annotated[list[Path], typer.Argument(help="Edge checkpoints of one round.")],
+    out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write.")],
+    base: Annotated[
+        Optional[Path],
+        typer.Option(help="The global checkpoint the edges started from (needed by fedavgm, "
+                          "fednova, feddyn and scaffold, which update from it)."),
+    ] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Cloud aggregation: weight edge checkpoints (FedRC or the strategy's weighting) into
+    the next global checkpoint."""
+    from .merge import merge as do_merge
+
+    res = do_merge(list(edges), out, base, force)
+    h = res["header"]
+    lines = [f"wrote {res['path']} (round {h['round']}, strategy {h['strategy']['name']}, "
+             f"weighting {h['strategy']['weighting']})"]
+    lines.append(f"{'edge':<20} {'n':>7} {'mean':>9} {'var':>9} {'distance':>10} "
+                 f"{'weight':>8} {'proportion':>10}")
+    for c in h["children"]:
+        lines.append(f"{c['id']:<20} {c['n']:>7} {c['mean']:>9.4f} {c['var']:>9.4f} "
+                     f"{c['distance']:>10.3e} {c['weight']:>8.4f} {c['proportion']:>10.4f}")
+    s = h["stats"]
+    lines.append(f"cloud: n={s['n']} mean={s['mean']:.4f} var={s['var']:.4f}")
+    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"],
+          "stats": h["stats"], "children": h["children"]}, as_json, "\n".join(lines))
+
+
+@app.command()
+def inspect(
+    file: Annotated[Path, typer.Argument(help="A .fedrc checkpoint or an .mcap vehicle log.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Show a checkpoint's header, or a vehicle log's vehicle, topics, pairs and damage."""
+    from .inspect import inspect_file
+
+    doc, human = inspect_file(file)
+    emit(doc, as_json, human)
+
+
+@app.command()
+def models(as_json: JsonOpt = False) -> None:
+    """List the models with their parameter counts."""
+    from .models import MODELS, build_model, parameter_count
+
+    rows = []
+    for spec in MODELS.values():
+        rows.append({"name": spec.name, "backbone": spec.backbone,
+                     "parameters": parameter_count(build_model(spec.name, 19)),
+                     "summary": spec.summary})
+    human = "\n".join(f"{r['name']:<26} {r['parameters']:>11,} params  {r['summary']}"
+                      for r in rows) + "\n(parameter counts with 19 classes)"
+    emit({"models": rows}, as_json, human)
+
+
+@app.command()
+def strategies(as_json: JsonOpt = False) -> None:
+    """List the federated algorithms, their parameters and default weighting."""
+    from .strategies import SPECS
+
+    rows = [{"name": s.name, "summary": s.summary, "weighting": s.weighting,
+             "params": s.params} for s in SPECS.values()]
+    human = "\n".join(
+        f"{r['name']:<9} {r['summary']}  [weighting {r['weighting']}"
+        + "".join(f", {k}={v}" for k, v in r["params"].items()) + "]"
+        for r in rows
+    )
+    emit({"strategies": rows}, as_json, human)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: maps errors to exit statuses and one-line messages."""
+    try:
+        app(args=argv, prog_name="fedrc")  # standalone: usage errors print and exit 2
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except FedrcError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        sys.stderr.write("error: interrupted\n")
+        return 1
+    except OSError as exc:
+        sys.stderr.write(f"error: {exc.strerror or exc}: {exc.filename or ''}\n".replace(": \n", "\n"))
+        return 3
+    except Exception as exc:  # anything unexpected: one line, traceback on request
+        if os.environ.get("FEDRC_DEBUG"):
+            raise
+        sys.stderr.write(f"error: internal error ({type(exc).__name__}: {exc}); "
+                         "set FEDRC_DEBUG=1 for a traceback\n")
+        return 1
+    return 0
+
+
+def run() -> None:
+    sys.exit(main())

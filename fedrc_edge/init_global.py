@@ -1,0 +1,70 @@
+"""`fedrc init`: the round-0 global checkpoint a federation starts from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .checkpoint import FORMAT, STATE_PREFIX, VERSION, write_checkpoint
+from .labels import target_space
+from .models import build_model, load_backbone_weights
+from .provenance import file_input, provenance
+from .strategies import Strategy, is_buffer
+
+
+def init_global(
+    out: str | Path,
+    model: str,
+    label_space: str,
+    strategy: Strategy,
+    input_size: tuple[int, int],
+    seed: int = 0,
+    backbone_weights: str | Path | None = None,
+    force: bool = False,
+) -> dict[str, Any]:
+    space = target_space(label_space)
+    torch.manual_seed(seed)
+    net = build_model(model, space.num_classes)
+    inputs = []
+    if backbone_weights is not None:
+        load_backbone_weights(net, backbone_weights)
+        inputs.append(file_input("backbone-weights", backbone_weights))
+    tensors = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    tensors.update(initial_state(strategy, tensors))
+    header: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "kind": "global",
+        "id": "cloud",
+        "round": 0,
+        "model": {
+            "name": model,
+            "num_classes": space.num_classes,
+            "label_space": space.name,
+            "input_size": list(input_size),
+        },
+        "strategy": strategy.to_json(),
+        "stats": None,
+        "children": [],
+        "base": None,
+        "provenance": provenance(
+            {"model": model, "label_space": label_space, "input_size": list(input_size),
+             "strategy": strategy.to_json()},
+            inputs,
+            seed=seed,
+        ),
+    }
+    sha = write_checkpoint(out, header, tensors, force=force)
+    return {"path": str(out), "sha256": sha, "header": header}
+
+
+def initial_state(strategy: Strategy, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Cloud state a strategy carries from round 0 (zeros), under the reserved prefix."""
+    out = {}
+    for key in strategy.spec.node_state:
+        for name, t in tensors.items():
+            if t.is_floating_point() and not is_buffer(name):
+                out[f"{STATE_PREFIX}{key}.{name}"] = torch.zeros_like(t, dtype=torch.float32)
+    return out

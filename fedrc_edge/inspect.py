@@ -1,0 +1,66 @@
+"""`fedrc inspect`: what a .fedrc checkpoint or an MCAP vehicle log holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .atomic import sha256_file
+from .checkpoint import open_checkpoint
+from .errors import FedrcError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def inspect_file(path: Path) -> tuple[dict[str, Any], str]:
+    if not path.is_file():
+        raise FedrcError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        magic = fh.read(8)
+    if magic == MCAP_MAGIC:
+        from .vehicle_logs.inspect import inspect_log
+
+        return inspect_log(path)
+    return inspect_checkpoint(path)
+
+
+def inspect_checkpoint(path: Path) -> tuple[dict[str, Any], str]:
+    with open_checkpoint(path) as ck:
+        h = ck.header
+        model_tensors = ck.model_names
+        state_tensors = ck.state_names
+        params = sum(_numel(ck.file.by_name[n].shape) for n in model_tensors)
+    doc = {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size,
+           "tensors": len(model_tensors), "state_tensors": len(state_tensors),
+           "values": params, "header": h}
+    m, s = h["model"], h["strategy"]
+    lines = [
+        f"{path}: {h['kind']} checkpoint '{h['id']}', round {h['round']}",
+        f"  model     {m['name']} ({m['num_classes']} classes, {m['label_space']}, "
+        f"input {m['input_size'][0]}x{m['input_size'][1]}), {len(model_tensors)} tensors, "
+        f"{params:,} values",
+        "  strategy  " + ", ".join(f"{k}={v}" for k, v in s.items()),
+    ]
+    if state_tensors:
+        lines.append(f"  state     {len(state_tensors)} tensors")
+    if h["stats"]:
+        st = h["stats"]
+        lines.append(f"  stats     n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
+    lines.append("  base      " + (f"round {h['base']['round']} sha256 {h['base']['sha256']}"
+                                   if h["base"] else "none"))
+    for c in h["children"]:
+        lines.append(f"  {c['kind']:<8}  {c['id']:<16} n={c['n']:<6} mean={c['mean']:.4f} "
+                     f"var={c['var']:.4f} D_B={c['distance']:.3e} weight={c['weight']:.4f} "
+                     f"proportion={c['proportion']:.4f}")
+    p = h["provenance"]
+    lines.append(f"  written   {p['created_at']} by {p['tool']} {p['version']} "
+                 f"(torch {p['torch']}, {p['device']})")
+    lines.append(f"  command   {p['command']}")
+    return doc, "\n".join(lines)
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n

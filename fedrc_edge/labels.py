@@ -1,0 +1,108 @@
+"""Label spaces: how raw mask values map to the class ids a model trains on.
+
+Each space maps every 8-bit mask value to a train id (0..C-1) or 255 (ignore), and says
+which raw values belong to it at all, so that stray values can be reported per file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FedrcError
+
+IGNORE = 255
+
+CITYSCAPES_CLASSES = (
+    "road", "sidewalk", "building", "wall", "fence", "pole", "traffic light", "traffic sign",
+    "vegetation", "terrain", "sky", "person", "rider", "car", "truck", "bus", "train",
+    "motorcycle", "bicycle",
+)
+CAMVID_CLASSES = (
+    "sky", "building", "pole", "road", "pavement", "tree", "sign symbol", "fence", "car",
+    "pedestrian", "bicyclist",
+)
+
+# Cityscapes labelId -> trainId, from cityscapesScripts' helpers/labels.py (ids 0..33).
+CITYSCAPES_LABELID_TO_TRAINID = (
+    255, 255, 255, 255, 255, 255, 255, 0, 1, 255, 255, 2, 3, 4, 255, 255, 255, 5, 255, 6,
+    7, 8, 9, 10, 11, 12, 13, 14, 15, 255, 255, 16, 17, 18,
+)
+
+# CARLA >= 0.9.14 semantic tags (they follow Cityscapes) -> Cityscapes trainId.
+# RoadLine (24) counts as road, as lane markings do in Cityscapes.
+CARLA_TAG_TO_TRAINID = {
+    1: 0, 2: 1, 3: 2, 4: 3, 5: 4, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9, 11: 10, 12: 11, 13: 12,
+    14: 13, 15: 14, 16: 15, 17: 16, 18: 17, 19: 18, 24: 0,
+}
+CARLA_TAGS = 29  # 0 Unlabeled .. 28 GuardRail
+
+
+@dataclass(frozen=True)
+class LabelSpace:
+    """A mask label space. ``target`` names the train-id space its values map into."""
+
+    name: str
+    target: str
+    classes: tuple[str, ...]
+    lut: np.ndarray  # uint8[256]: raw value -> train id or 255
+    valid: np.ndarray  # bool[256]: raw values that belong to this space
+    red_channel: bool = False  # raw CARLA frames carry the tag in the red channel
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    def map(self, mask: np.ndarray) -> tuple[np.ndarray, int]:
+        """(train-id mask, number of pixels whose raw value is outside this space)."""
+        hist = np.bincount(mask.reshape(-1), minlength=256)
+        outside = int(hist[~self.valid].sum())
+        return self.lut[mask], outside
+
+
+def _space(name: str, target: str, classes: tuple[str, ...], table: dict[int, int],
+           valid: range, red: bool = False) -> LabelSpace:
+    lut = np.full(256, IGNORE, dtype=np.uint8)
+    for raw, train in table.items():
+        lut[raw] = train
+    ok = np.zeros(256, dtype=bool)
+    ok[list(valid)] = True
+    return LabelSpace(name, target, classes, lut, ok, red)
+
+
+SPACES: dict[str, LabelSpace] = {
+    s.name: s
+    for s in (
+        _space("cityscapes-labelid", "cityscapes-trainid", CITYSCAPES_CLASSES,
+               dict(enumerate(CITYSCAPES_LABELID_TO_TRAINID)), range(34)),
+        _space("cityscapes-trainid", "cityscapes-trainid", CITYSCAPES_CLASSES,
+               {i: i for i in range(19)}, [*range(19), IGNORE]),  # type: ignore[arg-type]
+        _space("camvid11", "camvid11", CAMVID_CLASSES, {i: i for i in range(11)}, range(12)),
+        _space("carla", "cityscapes-trainid", CITYSCAPES_CLASSES, CARLA_TAG_TO_TRAINID,
+               range(CARLA_TAGS), red=True),
+    )
+}
+
+# The spaces a model can be trained in, and which mask spaces feed each.
+TARGETS = ("cityscapes-trainid", "camvid11")
+
+
+def label_space(name: str) -> LabelSpace:
+    space = SPACES.get(name)
+    if space is None:
+        raise FedrcError(f"unknown label space {name!r}; choose one of {', '.join(SPACES)}")
+    return space
+
+
+def target_space(name: str) -> LabelSpace:
+    """The model-side space for a mask space name (e.g. cityscapes-labelid -> trainid)."""
+    return SPACES[label_space(name).target]
+
+
+def check_compatible(mask_space: LabelSpace, model_space: str) -> None:
+    if mask_space.target != model_space:
+        raise FedrcError(
+            f"masks in label space {mask_space.name!r} map to {mask_space.target!r}, "
+            f"but the model is trained in {model_space!r}"
+        )

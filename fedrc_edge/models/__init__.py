@@ -1,0 +1,110 @@
+"""Model registry: names, construction, and loading local backbone weights."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..errors import FedrcError
+from .deeplab import DeepLabV3Plus
+from .resnet import SPECS, BasicBlock, ResNet
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str
+    backbone: str
+    base_width: int
+    aspp_channels: int
+    low_channels: int
+    summary: str
+
+
+MODELS: dict[str, ModelSpec] = {
+    s.name: s
+    for s in [
+        ModelSpec("deeplabv3plus-tiny", "resnet18", 16, 64, 16,
+                  "ResNet-18 layout at 1/4 width; for tests and CPU demos"),
+        ModelSpec("deeplabv3plus-resnet18", "resnet18", 64, 256, 48, "DeepLabv3+ on ResNet-18"),
+        ModelSpec("deeplabv3plus-resnet50", "resnet50", 64, 256, 48,
+                  "DeepLabv3+ on ResNet-50 (as the authors' code)"),
+        ModelSpec("deeplabv3plus-resnet101", "resnet101", 64, 256, 48,
+                  "DeepLabv3+ on ResNet-101"),
+    ]
+}
+
+
+def model_spec(name: str) -> ModelSpec:
+    spec = MODELS.get(name)
+    if spec is None:
+        raise FedrcError(f"unknown model {name!r}; choose one of {', '.join(MODELS)}")
+    return spec
+
+
+def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
+    spec = model_spec(name)
+    block, layers = SPECS[spec.backbone]
+    backbone = ResNet(block, layers, base_width=spec.base_width, dilate_last=True)
+    return DeepLabV3Plus(backbone, num_classes, spec.aspp_channels, spec.low_channels)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def load_backbone_weights(model: DeepLabV3Plus, path: str | Path) -> list[str]:
+    """Load a torchvision-format ResNet state dict from a local file into the backbone.
+
+    Accepts safetensors, or a torch file loaded with ``weights_only=True`` (never unpickles
+    arbitrary objects). ``fc.*`` keys are ignored; returns the ignored keys. Any missing key
+    or shape mismatch is an error naming the keys.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FedrcError(f"{p}: no such backbone weights file")
+    state = _read_state_dict(p)
+    own = model.backbone.state_dict()
+    ignored = sorted(k for k in state if k.startswith("fc."))
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    mismatched = sorted(
+        k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape)
+    )
+    if missing or unexpected or mismatched:
+        parts = []
+        for label, keys in (("missing", missing), ("unexpected", unexpected),
+                            ("shape mismatch", mismatched)):
+            if keys:
+                shown = ", ".join(keys[:5]) + (" ..." if len(keys) > 5 else "")
+                parts.append(f"{len(keys)} {label} ({shown})")
+        raise FedrcError(f"{p}: backbone weights do not fit {type(model.backbone).__name__}: "
+                         + "; ".join(parts))
+    model.backbone.load_state_dict(state, strict=True)
+    return ignored
+
+
+def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
+    with open(p, "rb") as fh:
+        magic = fh.read(2)
+    if magic == b"PK" or p.suffix in (".pt", ".pth"):
+        try:
+            obj = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises many types for a bad file
+            raise FedrcError(f"{p}: not a loadable torch weights file ({exc})") from exc
+        if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
+            obj = obj["state_dict"]
+        if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+            raise FedrcError(f"{p}: does not hold a state dict of tensors")
+        return dict(obj)
+    from ..safetensors_io import SafetensorsFile
+
+    with SafetensorsFile(p) as f:
+        return dict(f.iter_tensors())
+
+
+__all__ = ["MODELS", "BasicBlock", "DeepLabV3Plus", "ModelSpec", "build_model",
+           "load_backbone_weights", "model_spec", "parameter_count"]

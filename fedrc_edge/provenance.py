@@ -1,0 +1,55 @@
+"""Provenance records: who wrote a file, from what, how."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from . import __version__
+from .atomic import sha256_file
+
+
+def created_at() -> str:
+    """UTC time in ISO 8601; SOURCE_DATE_EPOCH pins it for reproducible files."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    when = (
+        datetime.fromtimestamp(int(epoch), tz=timezone.utc)
+        if epoch and epoch.isdigit()
+        else datetime.now(tz=timezone.utc)
+    )
+    return when.isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def file_input(role: str, path: str | Path, sha256: str | None = None) -> dict[str, Any]:
+    p = Path(path)
+    return {
+        "role": role,
+        "path": str(p),
+        "sha256": sha256 or sha256_file(p),
+        "bytes": p.stat().st_size,
+    }
+
+
+def provenance(
+    config: dict[str, Any],
+    inputs: list[dict[str, Any]],
+    seed: int | None = None,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    return {
+        "tool": "fedrc-edge",
+        "version": __version__,
+        "created_at": created_at(),
+        "command": shlex.join(["fedrc", *sys.argv[1:]]),
+        "config": config,
+        "seed": seed,
+        "torch": torch.__version__,
+        "device": device,
+        "inputs": inputs,
+    }

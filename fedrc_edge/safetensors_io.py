@@ -1,0 +1,261 @@
+"""Bounded reading and streaming writing of the safetensors format.
+
+The official ``safetensors`` package reads and writes whole state dicts at once; ``merge``
+must stream tensor by tensor across many files with memory bounded by about one checkpoint,
+and must bound every size it reads before trusting it. So the container layout (8-byte
+little-endian header length, JSON header, raw little-endian tensor bytes) is handled here;
+the tests check both directions against the official package.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import torch
+
+from .errors import FedrcError
+from .atomic import AtomicFile
+
+MAX_HEADER_BYTES = 64 * 1024 * 1024
+MAX_TENSORS = 200_000
+MAX_DIMS = 8
+
+DTYPES: dict[str, torch.dtype] = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "F16": torch.float16,
+    "BF16": torch.bfloat16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+DTYPE_NAMES = {v: k for k, v in DTYPES.items()}
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    """One tensor's entry in a safetensors header; offsets are relative to the data area."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    start: int
+    end: int
+
+    @property
+    def nbytes(self) -> int:
+        return self.end - self.start
+
+
+def _itemsize(dtype: str) -> int:
+    return torch.empty((), dtype=DTYPES[dtype]).element_size()
+
+
+class SafetensorsFile:
+    """An open safetensors file whose header has been checked against the file's real size."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise FedrcError(f"{path}: cannot open: {exc.strerror}") from exc
+        try:
+            self.size = os.fstat(self._fh.fileno()).st_size
+            self.header_bytes, self.metadata, self.tensors = self._parse()
+        except BaseException:
+            self._fh.close()
+            raise
+        self.data_offset = 8 + len(self.header_bytes)
+        self.by_name = {t.name: t for t in self.tensors}
+
+    def _parse(self) -> tuple[bytes, dict[str, str], list[TensorInfo]]:
+        where = str(self.path)
+        head = self._fh.read(8)
+        if len(head) < 8:
+            raise FedrcError(f"{where}: not a safetensors file (too short)")
+        (hlen,) = struct.unpack("<Q", head)
+        if hlen < 2 or hlen > MAX_HEADER_BYTES or 8 + hlen > self.size:
+            raise FedrcError(f"{where}: not a safetensors file (header length {hlen} is invalid)")
+        raw = self._fh.read(hlen)
+        if len(raw) != hlen or not raw.startswith(b"{"):
+            raise FedrcError(f"{where}: not a safetensors file (bad header)")
+        try:
+            header = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FedrcError(f"{where}: safetensors header is not valid JSON") from exc
+        if not isinstance(header, dict):
+            raise FedrcError(f"{where}: safetensors header is not an object")
+        metadata = header.pop("__metadata__", {}) or {}
+        if not isinstance(metadata, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()
+        ):
+            raise FedrcError(f"{where}: safetensors __metadata__ must map strings to strings")
+        if len(header) > MAX_TENSORS:
+            raise FedrcError(f"{where}: too many tensors ({len(header)})")
+        data_size = self.size - 8 - hlen
+        tensors = []
+        for name, entry in header.items():
+            tensors.append(_tensor_info(where, name, entry, data_size))
+        tensors.sort(key=lambda t: t.start)
+        pos = 0
+        for t in tensors:
+            if t.start != pos:
+                raise FedrcError(f"{where}: tensor {t.name!r} overlaps or leaves a gap")
+            pos = t.end
+        if pos != data_size:
+            raise FedrcError(f"{where}: data area is {data_size} bytes, tensors cover {pos}")
+        return raw, metadata, tensors
+
+    def read_bytes(self, info: TensorInfo) -> bytes:
+        data = os.pread(self._fh.fileno(), info.nbytes, self.data_offset + info.start)
+        if len(data) != info.nbytes:
+            raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
+        return data
+
+    def read(self, name: str) -> torch.Tensor:
+        info = self.by_name.get(name)
+        if info is None:
+            raise FedrcError(f"{self.path}: no tensor {name!r}")
+        return bytes_to_tensor(self.read_bytes(info), info)
+
+    def iter_tensors(self) -> Iterator[tuple[str, torch.Tensor]]:
+        for info in self.tensors:
+            yield info.name, bytes_to_tensor(self.read_bytes(info), info)
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> SafetensorsFile:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _tensor_info(where: str, name: str, entry: object, data_size: int) -> TensorInfo:
+    if not isinstance(entry, dict):
+        raise FedrcError(f"{where}: tensor {name!r} has a malformed entry")
+    dtype, shape, offsets = entry.get("dtype"), entry.get("shape"), entry.get("data_offsets")
+    if dtype not in DTYPES:
+        raise FedrcError(f"{where}: tensor {name!r} has unsupported dtype {dtype!r}")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_DIMS
+        or not all(isinstance(d, int) and 0 <= d < 2**40 for d in shape)
+    ):
+        raise FedrcError(f"{where}: tensor {name!r} has an invalid shape")
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(isinstance(o, int) for o in offsets)
+        or not 0 <= offsets[0] <= offsets[1] <= data_size
+    ):
+        raise FedrcError(f"{where}: tensor {name!r} has offsets outside the file")
+    count = 1
+    for d in shape:
+        count *= d
+    if count * _itemsize(dtype) != offsets[1] - offsets[0]:
+        raise FedrcError(f"{where}: tensor {name!r} size does not match its shape")
+    return TensorInfo(name, dtype, tuple(shape), offsets[0], offsets[1])
+
+
+def bytes_to_tensor(data: bytes, info: TensorInfo) -> torch.Tensor:
+    if info.nbytes == 0:
+        return torch.empty(info.shape, dtype=DTYPES[info.dtype])
+    flat = torch.frombuffer(bytearray(data), dtype=DTYPES[info.dtype])
+    return flat.reshape(info.shape)
+
+
+def tensor_bytes(t: torch.Tensor) -> bytes:
+    t = t.detach().contiguous().cpu()
+    if t.numel() == 0:
+        return b""
+    return t.reshape(-1).view(torch.uint8).numpy().tobytes()
+
+
+def plan(specs: list[tuple[str, str, tuple[int, ...]]], metadata: dict[str, str]) -> bytes:
+    """The header bytes (8-byte aligned) for tensors written in the given order."""
+    header: dict[str, object] = {"__metadata__": metadata}
+    pos = 0
+    for name, dtype, shape in specs:
+        count = 1
+        for d in shape:
+            count *= d
+        end = pos + count * _itemsize(dtype)
+        header[name] = {"dtype": dtype, "shape": list(shape), "data_offsets": [pos, end]}
+        pos = end
+    raw = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    return raw + b" " * (-len(raw) % 8)
+
+
+class StreamWriter:
+    """Writes a safetensors file tensor by tensor, atomically.
+
+    The header is written first; ``finish`` may rewrite it with metadata known only at the
+    end (e.g. hashes of inputs read while streaming) as long as it is not longer: the
+    remaining room is padded with spaces, which the format allows.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        specs: list[tuple[str, str, tuple[int, ...]]],
+        metadata: dict[str, str],
+        force: bool = False,
+    ) -> None:
+        self.specs = specs
+        self._next = 0
+        self._header = plan(specs, metadata)
+        self._out = AtomicFile(path, force=force)
+        self._out.write(struct.pack("<Q", len(self._header)) + self._header)
+
+    def write(self, tensor: torch.Tensor) -> None:
+        name, dtype, shape = self.specs[self._next]
+        if DTYPE_NAMES.get(tensor.dtype) != dtype or tuple(tensor.shape) != shape:
+            raise FedrcError(f"tensor {name!r} does not match its planned dtype and shape")
+        self._out.write(tensor_bytes(tensor))
+        self._next += 1
+
+    def finish(self, metadata: dict[str, str] | None = None) -> None:
+        if self._next != len(self.specs):
+            raise FedrcError("not every planned tensor was written")
+        if metadata is not None:
+            header = plan(self.specs, metadata)
+            if len(header) > len(self._header):
+                raise FedrcError("final safetensors header outgrew its reserved room")
+            header = header.rstrip(b" ") + b" " * (len(self._header) - len(header.rstrip(b" ")))
+            self._out.pwrite(header, 8)
+        self._out.commit()
+
+    def abort(self) -> None:
+        self._out.abort()
+
+
+def write_file(
+    path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str], force: bool
+) -> None:
+    """Write a whole dict of tensors (in sorted name order) atomically."""
+    specs = [(n, DTYPE_NAMES[t.dtype], tuple(t.shape)) for n, t in sorted(tensors.items())]
+    writer = StreamWriter(path, specs, metadata, force=force)
+    try:
+        for name, _, _ in specs:
+            writer.write(tensors[name])
+        writer.finish()
+    except BaseException:
+        writer.abort()
+        raise
