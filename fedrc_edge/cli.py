@@ -158,6 +158,69 @@ def inspect(
     emit(doc, as_json, human)
 
 
+def _topics(image_topic: str, mask_topic: str) -> Any:
+    from .vehicle_logs.reader import Topics
+
+    return Topics(image_topic, mask_topic)
+
+
+ImageTopicOpt = Annotated[str, typer.Option(help="Image topic in the logs.")]
+MaskTopicOpt = Annotated[str, typer.Option(help="Label-mask topic in the logs.")]
+LabelSpaceOpt = Annotated[
+    Optional[str],
+    typer.Option(help="Label space of the masks (overrides the logs' fedrc metadata)."),
+]
+
+
+@app.command()
+def stats(
+    logdirs: Annotated[list[Path], typer.Argument(help="Log folders (one subfolder a vehicle).")],
+    label_space: LabelSpaceOpt = None,
+    image_topic: ImageTopicOpt = "/camera/image",
+    mask_topic: MaskTopicOpt = "/camera/labels",
+    workers: Annotated[int, typer.Option(help="Processes decoding logs in parallel.")] = 1,
+    cache_dir: Annotated[
+        Optional[Path], typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+    ] = None,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
+    would use, with every file's losses."""
+    from .labels import label_space as check_space
+    from .progress import progress_bar
+    from .vehicle_logs.fleet import ReadOptions, default_cache_dir, fleet_stats, find_logs
+
+    if label_space:
+        check_space(label_space)
+    if workers < 1:
+        raise UsageError("--workers must be at least 1")
+    opts = ReadOptions(_topics(image_topic, mask_topic), label_space,
+                       None if no_cache else (cache_dir or default_cache_dir()), workers)
+    total = len(find_logs(logdirs))
+    with progress_bar("stats", total, not as_json) as advance:
+        fs = fleet_stats(logdirs, opts, progress=lambda f: advance(1, Path(f.path).name))
+    doc = fs.to_json()
+    lines = [f"{'vehicle':<16} {'n':>6} {'mean':>9} {'var':>9} {'distance':>10} {'weight':>8} "
+             f"{'proportion':>10} {'skipped':>7} {'unlabeled':>9}"]
+    for v in doc["vehicles"]:
+        lines.append(f"{v['id']:<16} {v['n']:>6} {v['mean']:>9.4f} {v['var']:>9.4f} "
+                     f"{v['distance']:>10.3e} {v['weight']:>8.4f} {v['proportion']:>10.4f} "
+                     f"{v['skipped']:>7} {v['unlabeled']:>9}")
+    e = doc["edge"]
+    lines.append(f"edge: n={e['n']} mean={e['mean']:.4f} var={e['var']:.4f}")
+    for v in doc["vehicles"]:
+        for f in v["files"]:
+            for d in f["damage"]:
+                lines.append(f"damage: {f['path']} at byte {d['offset']}: {d['what']}")
+            if f["skipped"]:
+                lines.append(f"skipped: {f['path']}: {f['skipped']} undecodable frames")
+            if f["outside_labels"]:
+                lines.append(f"labels: {f['path']}: {f['outside_labels']} mask pixels outside "
+                             "the label space (ignored)")
+    emit(doc, as_json, "\n".join(lines))
+
+
 @app.command()
 def models(as_json: JsonOpt = False) -> None:
     """List the models with their parameter counts."""

@@ -1,0 +1,1 @@
+"""Vehicle logs: MCAP records, image messages, reading, writing, and fleet statistics."""

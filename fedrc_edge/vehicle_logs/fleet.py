@@ -1,0 +1,225 @@
+"""From log folders to FedRC statistics: discovery, per-file statistics (cached by content),
+vehicle grouping, and the edge's weights over its vehicles."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..atomic import sha256_file, write_bytes
+from ..errors import FedrcError
+from ..labels import SPACES
+from ..labels import label_space as get_space
+from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
+from ..weights import ChildWeights, child_weights
+from .reader import Topics, VehicleLog
+from .records import peek_metadata
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class LogFile:
+    path: Path
+    folder_vehicle: str  # the first folder under the ingested folder (fallback id)
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    topics: Topics = Topics()
+    label_space: str | None = None  # overrides the logs' own metadata
+    cache_dir: Path | None = None
+    workers: int = 1
+
+
+@dataclass
+class FileStats:
+    path: str
+    sha256: str
+    bytes: int
+    moments: list[tuple[float, float]]  # (mu_i, delta^2_i) of each labelled frame
+    class_pixels: list[int]  # train-id histogram (0..C-1) when a label space is known
+    report: dict[str, Any]
+    from_cache: bool = False
+
+    @property
+    def vehicle_id(self) -> str | None:
+        vid = self.report.get("vehicle_id")
+        return str(vid) if vid else None
+
+
+@dataclass
+class VehicleStats:
+    id: str
+    gaussian: Gaussian
+    files: list[FileStats]
+    label_space: str | None
+
+    @property
+    def skipped(self) -> int:
+        return sum(int(f.report["skipped"]) for f in self.files)
+
+    @property
+    def unlabeled(self) -> int:
+        return sum(int(f.report["unlabeled"]) for f in self.files)
+
+
+@dataclass
+class FleetStats:
+    vehicles: list[VehicleStats]
+    weights: ChildWeights
+    files: list[FileStats] = field(default_factory=list)
+
+    @property
+    def edge(self) -> Gaussian:
+        return self.weights.parent
+
+    def to_json(self) -> dict[str, Any]:
+        w = self.weights
+        return {
+            "edge": self.edge.to_json(),
+            "vehicles": [
+                {
+                    **v.gaussian.to_json(), "id": v.id, "distance": d, "weight": fw,
+                    "proportion": pw, "label_space": v.label_space,
+                    "frames": v.gaussian.n, "skipped": v.skipped, "unlabeled": v.unlabeled,
+                    "files": [file_record(f) for f in v.files],
+                }
+                for v, d, fw, pw in zip(self.vehicles, w.distances, w.fedrc, w.proportion,
+                                        strict=True)
+            ],
+        }
+
+
+def file_record(f: FileStats) -> dict[str, Any]:
+    r = f.report
+    return {"path": f.path, "sha256": f.sha256, "bytes": f.bytes, "frames": r["pairs"],
+            "skipped": r["skipped"], "unlabeled": r["unlabeled"],
+            "outside_labels": r["outside_labels"], "complete": r["complete"],
+            "chunks_lost": r["chunks_lost"], "damage": r["damage"]}
+
+
+def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
+    """Every .mcap under the folders (rosbag2 bag folders included), in sorted order."""
+    out: list[LogFile] = []
+    for d in dirs:
+        root = Path(d)
+        if root.is_file():
+            out.append(LogFile(root, root.parent.name or root.stem))
+            continue
+        if not root.is_dir():
+            raise FedrcError(f"{root}: no such folder")
+        found = sorted(p for p in root.rglob("*.mcap") if p.is_file())
+        for p in found:
+            rel = p.relative_to(root)
+            out.append(LogFile(p, rel.parts[0] if len(rel.parts) > 1 else p.stem))
+    if not out:
+        raise FedrcError(f"no .mcap logs under {', '.join(str(d) for d in dirs)}")
+    return out
+
+
+def _cache_key(sha: str, opts: ReadOptions) -> str:
+    spec = json.dumps([CACHE_VERSION, sha, opts.topics.image, opts.topics.mask,
+                       opts.label_space])
+    return hashlib.sha256(spec.encode()).hexdigest()
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("FEDRC_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "fedrc-edge" / "stats"
+
+
+def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) -> FileStats:
+    """Decode every labelled frame of one log once: moments, class histogram, losses."""
+    sha = sha or sha256_file(path)
+    space_name = opts.label_space or peek_metadata(path).get("label_space")
+    space = get_space(space_name) if space_name in SPACES else None
+    log = VehicleLog(path, opts.topics, red_channel_masks=bool(space and space.red_channel))
+    moments: list[tuple[float, float]] = []
+    hist = np.zeros(256, dtype=np.int64)
+    for frame in log.frames():
+        moments.append(image_moments(image_sums(frame.image)))
+        if space is not None:
+            mapped, outside = space.map(frame.mask)
+            log.report.outside_labels += outside
+            hist += np.bincount(mapped.reshape(-1), minlength=256)
+    rep = log.report
+    if opts.label_space:
+        rep.label_space = opts.label_space
+    classes = space.num_classes if space is not None else 0
+    return FileStats(str(path), sha, path.stat().st_size, moments,
+                     [int(v) for v in hist[:classes]], rep.to_json())
+
+
+def file_stats(path: Path, opts: ReadOptions) -> FileStats:
+    """Cached by the file's sha256: an unchanged log is never decoded twice."""
+    if opts.cache_dir is None:
+        return compute_file_stats(path, opts)
+    sha = sha256_file(path)
+    entry = opts.cache_dir / f"{_cache_key(sha, opts)}.json"
+    if entry.is_file():
+        try:
+            obj = json.loads(entry.read_text())
+            return FileStats(str(path), sha, path.stat().st_size,
+                             [(float(a), float(b)) for a, b in obj["moments"]],
+                             [int(v) for v in obj["class_pixels"]],
+                             {**obj["report"], "path": str(path)}, from_cache=True)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # a damaged cache entry is recomputed
+    fs = compute_file_stats(path, opts, sha)
+    opts.cache_dir.mkdir(parents=True, exist_ok=True)
+    doc = {"moments": fs.moments, "class_pixels": fs.class_pixels, "report": fs.report}
+    write_bytes(entry, json.dumps(doc).encode(), force=True)
+    return fs
+
+
+def _one(args: tuple[Path, ReadOptions]) -> FileStats:
+    return file_stats(*args)
+
+
+def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
+                progress: Any = None) -> FleetStats:
+    """Statistics of every vehicle under the folders, and FedRC weights across them."""
+    logs = find_logs(dirs)
+    jobs = [(lf.path, opts) for lf in logs]
+    results: list[FileStats] = []
+    if opts.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=opts.workers) as pool:
+            for fs in pool.map(_one, jobs):
+                results.append(fs)
+                if progress:
+                    progress(fs)
+    else:
+        for job in jobs:
+            fs = _one(job)
+            results.append(fs)
+            if progress:
+                progress(fs)
+    groups: dict[str, list[FileStats]] = {}
+    for lf, fs in zip(logs, results, strict=True):
+        groups.setdefault(fs.vehicle_id or lf.folder_vehicle, []).append(fs)
+    vehicles = []
+    for vid in sorted(groups):
+        files = groups[vid]
+        moments = [m for f in files for m in f.moments]
+        if not moments:
+            raise FedrcError(f"vehicle {vid!r} has no labelled frames "
+                             f"({', '.join(f.path for f in files)})")
+        spaces = {f.report.get("label_space") for f in files} - {None}
+        space = opts.label_space or (spaces.pop() if len(spaces) == 1 else None)
+        if opts.label_space is None and len(spaces) > 1:
+            raise FedrcError(f"vehicle {vid!r} has logs in several label spaces")
+        g = vehicle_gaussian([m[0] for m in moments], [m[1] for m in moments])
+        vehicles.append(VehicleStats(vid, g, files, space))
+    return FleetStats(vehicles, child_weights([v.gaussian for v in vehicles]), results)

@@ -1,0 +1,34 @@
+"""`fedrc inspect LOG.mcap`: vehicle, topics, types, counts, pairs, time range, damage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..atomic import sha256_file
+from .reader import Topics, VehicleLog
+
+
+def inspect_log(path: Path, topics: Topics = Topics()) -> tuple[dict[str, Any], str]:
+    log = VehicleLog(path, topics)
+    for _ in log.frames():
+        pass
+    rep = log.report
+    vehicle = rep.vehicle_id or path.parent.name
+    doc = {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size,
+           "vehicle_id": vehicle, "vehicle_id_from": "metadata" if rep.vehicle_id else "folder",
+           **{k: v for k, v in rep.to_json().items() if k not in ("path", "vehicle_id")}}
+    lines = [f"{path}: vehicle {vehicle} (from {doc['vehicle_id_from']}), "
+             f"label space {rep.label_space or 'not recorded'}"]
+    for topic, t in sorted(rep.topics.items()):
+        lines.append(f"  {topic:<24} {t['count']:>7} msgs  {t['type']} ({t['encoding']})")
+    lines.append(f"  pairs {rep.pairs}, unlabeled images {rep.unlabeled}, masks without image "
+                 f"{rep.orphan_masks}, undecodable {rep.skipped}")
+    if rep.first_stamp is not None and rep.last_stamp is not None:
+        lines.append(f"  stamps {rep.first_stamp} .. {rep.last_stamp} "
+                     f"({(rep.last_stamp - rep.first_stamp) / 1e9:.3f} s)")
+    lines.append(f"  chunks {rep.chunks} ({rep.chunks_lost} lost), "
+                 + ("complete" if rep.complete else "INCOMPLETE"))
+    for d in rep.damage:
+        lines.append(f"  damage at byte {d['offset']}: {d['what']}")
+    return doc, "\n".join(lines)

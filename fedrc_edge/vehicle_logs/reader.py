@@ -1,0 +1,195 @@
+"""Reading one vehicle log: paired (image, mask) frames and a per-file loss report."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.records import Channel, Message, Schema
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
+
+from .images import FrameError, ImageMessage, decode_image, decode_mask, from_decoded, from_json
+from .records import ScanResult, scan
+
+IMAGE_TOPIC = "/camera/image"
+MASK_TOPIC = "/camera/labels"
+META_NAME = "fedrc"
+MAX_PENDING = 256  # unmatched messages held while waiting for a partner
+
+
+@dataclass(frozen=True)
+class Topics:
+    image: str = IMAGE_TOPIC
+    mask: str = MASK_TOPIC
+
+
+@dataclass
+class FileReport:
+    """What one log yielded and what it lost."""
+
+    path: str
+    vehicle_id: str | None = None
+    label_space: str | None = None
+    image_messages: int = 0
+    mask_messages: int = 0
+    pairs: int = 0
+    unlabeled: int = 0  # images without a mask of the same stamp
+    orphan_masks: int = 0
+    skipped: int = 0  # frames (image or mask) that failed to decode
+    outside_labels: int = 0  # mask pixels whose value is outside the label space
+    first_stamp: int | None = None
+    last_stamp: int | None = None
+    complete: bool = False
+    chunks: int = 0
+    chunks_lost: int = 0
+    damage: list[dict[str, object]] = field(default_factory=list)
+    topics: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Frame:
+    """One labelled frame: RGB (or mono) image and raw mask values, with its stamp."""
+
+    stamp: int
+    image: np.ndarray
+    mask: np.ndarray
+
+
+class _Decoders:
+    def __init__(self) -> None:
+        self._factories = [Ros2Decoders(), ProtobufDecoders()]
+        self._cache: dict[int, Callable[[bytes], ImageMessage]] = {}
+
+    def for_channel(self, channel: Channel, schema: Schema | None) -> Callable[[bytes], ImageMessage]:
+        fn = self._cache.get(channel.id)
+        if fn is not None:
+            return fn
+        if schema is None:
+            raise FrameError(f"channel {channel.topic} has no schema")
+        name = schema.name
+        if channel.message_encoding == "json":
+            fn = lambda data, _n=name: from_json(_n, data)  # noqa: E731
+        else:
+            decoder = None
+            for f in self._factories:
+                decoder = f.decoder_for(channel.message_encoding, schema)
+                if decoder is not None:
+                    break
+            if decoder is None:
+                raise FrameError(
+                    f"no decoder for {channel.message_encoding}/{schema.encoding} ({name})"
+                )
+            fn = lambda data, _d=decoder, _n=name: from_decoded(_n, _d(data))  # noqa: E731
+        self._cache[channel.id] = fn
+        return fn
+
+
+class VehicleLog:
+    """Iterate a log's labelled frames; ``report`` is complete once iteration ends."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Topics = Topics(),
+        red_channel_masks: bool = False,
+        decode: bool = True,
+    ) -> None:
+        self.path = Path(path)
+        self.topics = topics
+        self.red = red_channel_masks
+        self.decode = decode
+        self.report = FileReport(str(self.path))
+        self.scan = ScanResult()
+
+    def messages(self) -> Iterator[tuple[str, ImageMessage]]:
+        """(``"image"`` or ``"mask"``, normalised message), undecodable ones counted."""
+        decoders = _Decoders()
+        rep = self.report
+        for channel, message in scan(self.path, self.scan):
+            topic = channel.topic
+            t = rep.topics.setdefault(topic, {"count": 0, "type": None, "encoding":
+                                              channel.message_encoding})
+            t["count"] += 1
+            schema = self.scan.schemas.get(channel.schema_id)
+            if t["type"] is None and schema is not None:
+                t["type"] = schema.name
+            if topic not in (self.topics.image, self.topics.mask):
+                continue
+            kind = "image" if topic == self.topics.image else "mask"
+            if kind == "image":
+                rep.image_messages += 1
+            else:
+                rep.mask_messages += 1
+            try:
+                msg = decoders.for_channel(channel, schema)(message.data)
+            except FrameError:
+                rep.skipped += 1
+                continue
+            except Exception:  # a decoder library choking on damaged bytes
+                rep.skipped += 1
+                continue
+            yield kind, msg
+
+    def frames(self) -> Iterator[Frame]:
+        """Labelled frames in stamp-pairing order; decoding failures skip the frame."""
+        rep = self.report
+        images: OrderedDict[int, ImageMessage] = OrderedDict()
+        masks: OrderedDict[int, ImageMessage] = OrderedDict()
+        for kind, msg in self.messages():
+            mine, other = (images, masks) if kind == "image" else (masks, images)
+            partner = other.pop(msg.stamp, None)
+            if partner is None:
+                if msg.stamp in mine:  # duplicate stamp: the earlier one stays unpaired
+                    self._unpaired(kind)
+                mine[msg.stamp] = msg
+                if len(mine) > MAX_PENDING:
+                    mine.popitem(last=False)
+                    self._unpaired(kind)
+                continue
+            img, mask = (msg, partner) if kind == "image" else (partner, msg)
+            frame = self._frame(img, mask)
+            if frame is not None:
+                yield frame
+        rep.unlabeled += len(images)
+        rep.orphan_masks += len(masks)
+        self._finish()
+
+    def _unpaired(self, kind: str) -> None:
+        if kind == "image":
+            self.report.unlabeled += 1
+        else:
+            self.report.orphan_masks += 1
+
+    def _frame(self, img: ImageMessage, mask: ImageMessage) -> Frame | None:
+        rep = self.report
+        try:
+            image = decode_image(img) if self.decode else np.empty((0, 0, 3), np.uint8)
+            labels = decode_mask(mask, self.red)
+        except FrameError:
+            rep.skipped += 1
+            return None
+        if self.decode and image.shape[:2] != labels.shape[:2]:
+            rep.skipped += 1
+            return None
+        rep.pairs += 1
+        rep.first_stamp = img.stamp if rep.first_stamp is None else min(rep.first_stamp, img.stamp)
+        rep.last_stamp = img.stamp if rep.last_stamp is None else max(rep.last_stamp, img.stamp)
+        return Frame(img.stamp, image, labels)
+
+    def _finish(self) -> None:
+        rep, sc = self.report, self.scan
+        meta = sc.metadata.get(META_NAME, {})
+        rep.vehicle_id = meta.get("vehicle_id") or None
+        rep.label_space = meta.get("label_space") or None
+        rep.complete = sc.complete
+        rep.chunks, rep.chunks_lost = sc.chunks, sc.chunks_lost
+        rep.damage = [d.to_json() for d in sc.damage]
+

@@ -1,0 +1,259 @@
+"""Damage-tolerant scanning of MCAP records.
+
+Record bodies are parsed with the ``mcap`` package's record classes; only the top-level
+framing (opcode, length, body) is walked here, because the package's readers stop at the
+first damaged byte, while a vehicle log cut by a power loss or with one bad chunk still holds
+good data. Rules (formats/vehicle-log.md, "Damaged logs"):
+
+- a bad chunk (CRC mismatch, undecompressable) costs that chunk; framing goes on after it;
+- broken framing (a cut file, a garbage length) stops the linear walk; when the file's
+  summary has a chunk index, the walk resumes at the next indexed chunk;
+- a chunk cut by the end of the file yields every complete record inside it.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+
+from ..errors import FedrcError
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_RECORD = 1 << 30  # no record of a vehicle log is near 1 GiB; a larger length is damage
+
+
+@dataclass
+class Damage:
+    """One loss in one file, in words a user can act on."""
+
+    offset: int
+    what: str
+
+    def to_json(self) -> dict[str, object]:
+        return {"offset": self.offset, "what": self.what}
+
+
+@dataclass
+class ScanResult:
+    """Everything recovered from one file besides its messages."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    damage: list[Damage] = field(default_factory=list)
+    chunks: int = 0
+    chunks_lost: int = 0
+    complete: bool = False  # the footer was reached
+
+
+def _parse(opcode: int, body: bytes) -> object | None:
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    if opcode == Opcode.METADATA:
+        return Metadata.read(stream)
+    if opcode == Opcode.CHUNK:
+        return Chunk.read(stream)
+    return None
+
+
+def _inner_records(data: bytes) -> Iterator[tuple[int, bytes]]:
+    """Complete (opcode, body) pairs of a chunk's record area; stops at a cut record."""
+    pos, end = 0, len(data)
+    while pos + 9 <= end:
+        opcode = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        if pos + 9 + length > end:
+            return
+        yield opcode, data[pos + 9 : pos + 9 + length]
+        pos += 9 + length
+
+
+def _decompress(compression: str, data: bytes, size: int, partial: bool) -> bytes:
+    if size > MAX_RECORD:
+        raise ValueError(f"uncompressed size {size} is implausible")
+    if compression == "":
+        return data
+    if compression == "zstd":
+        if partial:
+            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        if partial:
+            return lz4.frame.LZ4FrameDecompressor().decompress(data)
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
+    """(compression, available record bytes, uncompressed size) of a chunk cut short."""
+    if len(body) < 32:
+        return None
+    (size,) = struct.unpack_from("<Q", body, 16)
+    (clen,) = struct.unpack_from("<I", body, 28)
+    start = 32 + clen + 8
+    if len(body) < start:
+        return None
+    compression = body[32 : 32 + clen].decode("utf-8", "replace")
+    return compression, body[start:], size
+
+
+def _summary_chunk_offsets(fh: io.BufferedReader) -> list[int]:
+    try:
+        summary = SeekingReader(fh).get_summary()
+    except (McapError, ValueError, struct.error, EOFError, UnicodeDecodeError, KeyError):
+        return []
+    finally:
+        fh.seek(0)
+    if summary is None:
+        return []
+    return sorted(ci.chunk_start_offset for ci in summary.chunk_indexes)
+
+
+def scan(path: str | Path, result: ScanResult) -> Iterator[tuple[Channel, Message]]:
+    """Yield (channel, message) in file order, filling ``result`` as it goes."""
+    p = Path(path)
+    size = p.stat().st_size
+    with open(p, "rb") as fh:
+        if fh.read(8) != MAGIC:
+            raise FedrcError(f"{p}: not an MCAP file")
+        indexed: list[int] | None = None
+        pos = 8
+        while True:
+            fh.seek(pos)
+            head = fh.read(9)
+            if len(head) == 0:
+                result.damage.append(Damage(pos, "file ends without a footer (truncated)"))
+                return
+            broken = ""
+            if len(head) < 9:
+                broken = "file cut inside a record header (truncated)"
+            else:
+                opcode = head[0]
+                (length,) = struct.unpack_from("<Q", head, 1)
+                if length > MAX_RECORD:
+                    broken = f"implausible record length {length}"
+                elif pos + 9 + length > size:
+                    broken = "file cut inside a record (truncated)"
+                    if opcode == Opcode.CHUNK:
+                        yield from _salvage(fh.read(size - pos - 9), result, pos)
+            if broken:
+                if indexed is None:
+                    indexed = _summary_chunk_offsets(fh)  # type: ignore[arg-type]
+                nxt = [o for o in indexed if o > pos]
+                result.damage.append(Damage(pos, broken + (
+                    f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
+                if not nxt:
+                    return
+                pos = nxt[0]
+                continue
+            body = fh.read(length)
+            pos += 9 + length
+            if opcode == Opcode.FOOTER:
+                result.complete = True
+                return
+            if opcode == Opcode.DATA_END:
+                continue
+            try:
+                record = _parse(opcode, body)
+            except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+                result.damage.append(Damage(pos - 9 - length, f"unreadable record: {exc}"))
+                continue
+            if isinstance(record, Chunk):
+                yield from _chunk(record, result, pos - 9 - length)
+            else:
+                yield from _record(record, result)
+
+
+def _record(record: object, result: ScanResult) -> Iterator[tuple[Channel, Message]]:
+    if isinstance(record, Schema):
+        result.schemas[record.id] = record
+    elif isinstance(record, Channel):
+        result.channels[record.id] = record
+    elif isinstance(record, Metadata):
+        result.metadata[record.name] = dict(record.metadata)
+    elif isinstance(record, Message):
+        channel = result.channels.get(record.channel_id)
+        if channel is not None:
+            yield channel, record
+
+
+def _chunk(chunk: Chunk, result: ScanResult, offset: int) -> Iterator[tuple[Channel, Message]]:
+    result.chunks += 1
+    try:
+        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size, False)
+        if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+            raise ValueError("CRC mismatch")
+    except (ValueError, zstandard.ZstdError, RuntimeError) as exc:
+        result.chunks_lost += 1
+        result.damage.append(Damage(offset, f"chunk lost ({exc}); its messages are skipped"))
+        return
+    for opcode, body in _inner_records(data):
+        try:
+            rec = _parse(opcode, body)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError):
+            result.damage.append(Damage(offset, "unreadable record inside a chunk"))
+            continue
+        yield from _record(rec, result)
+
+
+def _salvage(body: bytes, result: ScanResult, offset: int) -> Iterator[tuple[Channel, Message]]:
+    """The complete records of a chunk cut by the end of the file."""
+    part = _partial_chunk(body)
+    if part is None:
+        return
+    compression, data, size = part
+    try:
+        raw = _decompress(compression, data, size, True)
+    except (ValueError, zstandard.ZstdError, RuntimeError):
+        return
+    result.chunks += 1
+    for opcode, rec_body in _inner_records(raw):
+        try:
+            rec = _parse(opcode, rec_body)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError):
+            return
+        yield from _record(rec, result)
+
+
+def peek_metadata(path: str | Path, name: str = "fedrc") -> dict[str, str]:
+    """The first metadata record called ``name``, found by walking top-level records only
+    (no chunk is decompressed); empty when absent or past broken framing."""
+    p = Path(path)
+    size = p.stat().st_size
+    with open(p, "rb") as fh:
+        if fh.read(8) != MAGIC:
+            return {}
+        pos = 8
+        while pos + 9 <= size:
+            fh.seek(pos)
+            head = fh.read(9)
+            opcode = head[0]
+            (length,) = struct.unpack_from("<Q", head, 1)
+            if length > MAX_RECORD or pos + 9 + length > size or opcode == Opcode.FOOTER:
+                return {}
+            if opcode == Opcode.METADATA:
+                try:
+                    rec = _parse(opcode, fh.read(length))
+                except (McapError, ValueError, struct.error, UnicodeDecodeError):
+                    return {}
+                if isinstance(rec, Metadata) and rec.name == name:
+                    return dict(rec.metadata)
+            pos += 9 + length
+    return {}
