@@ -221,6 +221,154 @@ def stats(
     emit(doc, as_json, "\n".join(lines))
 
 
+DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:N.")]
+
+
+def metrics_lines(doc: dict[str, Any]) -> list[str]:
+    def f(v: float | None) -> str:
+        return "   n/a" if v is None else f"{v:6.2f}"
+
+    lines = [f"{doc['frames']} frames ({doc['skipped']} skipped)",
+             f"{'':<12} {'mIoU':>6} {'mPre':>6} {'mRec':>6} {'mF1':>6}"]
+    for key, label in (("paper", "paper Eq.17"), ("dataset", "dataset")):
+        d = doc[key]
+        lines.append(f"{label:<12} {f(d['mIoU'])} {f(d['mPrecision'])} {f(d['mRecall'])} "
+                     f"{f(d['mF1'])}")
+    lines.append(f"{'class':<16} {'IoU(paper)':>10} {'IoU(data)':>10} {'F1(data)':>9}")
+    for i, c in enumerate(doc["classes"]):
+        p, d = doc["paper"]["per_class"], doc["dataset"]["per_class"]
+        lines.append(f"{c:<16} {f(p['IoU'][i]):>10} {f(d['IoU'][i]):>10} {f(d['F1'][i]):>9}")
+    return lines
+
+
+@app.command()
+def ingest(
+    logdirs: Annotated[list[Path], typer.Argument(help="This edge's log folders "
+                                                       "(one subfolder a vehicle).")],
+    base: Annotated[Path, typer.Option("--base", help="Global checkpoint to start from.")],
+    edge_id: Annotated[str, typer.Option("--edge-id", help="This edge's id (e.g. the city).")],
+    out: Annotated[Path, typer.Option("--out", help="Edge checkpoint to write.")],
+    local_epochs: Annotated[
+        Optional[int], typer.Option(help="tau_1 as epochs over each vehicle's frames.")
+    ] = None,
+    local_steps: Annotated[Optional[int], typer.Option(help="tau_1 as optimizer steps.")] = None,
+    edge_rounds: Annotated[int, typer.Option(help="tau_2: edge aggregations this round.")] = 1,
+    state_dir: Annotated[
+        Optional[Path], typer.Option(help="Per-vehicle and edge strategy state between rounds.")
+    ] = None,
+    label_space: LabelSpaceOpt = None,
+    image_topic: ImageTopicOpt = "/camera/image",
+    mask_topic: MaskTopicOpt = "/camera/labels",
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
+    weight_decay: Annotated[float, typer.Option(help="Adam weight decay.")] = 1e-4,
+    flip: Annotated[bool, typer.Option("--flip", help="Random horizontal flips.")] = False,
+    crop: Annotated[bool, typer.Option("--crop", help="Random scale crops.")] = False,
+    cache_frames: Annotated[
+        int, typer.Option(help="Decoded frames kept per vehicle (beyond: stream each epoch).")
+    ] = 512,
+    strategy: Annotated[
+        Optional[str], typer.Option(help="Must match the base's strategy if given.")
+    ] = None,
+    weighting: Annotated[
+        Optional[str], typer.Option(help="Must match the base's weighting if given.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of shuffling, augmentation, dropout.")] = 0,
+    device: DeviceOpt = "auto",
+    stats_cache: Annotated[
+        Optional[Path], typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+    ] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Edge round: every vehicle trains from the edge model, the edge aggregates them with
+    the strategy's weights (FedRC by default), tau_2 times, and writes the edge checkpoint.
+    The strategy comes from the base checkpoint (chosen at `fedrc init`)."""
+    from .checkpoint import read_header
+    from .ingest import IngestOptions, ingest as do_ingest
+    from .labels import label_space as check_space
+    from .progress import progress_bar
+    from .training import TrainConfig
+    from .vehicle_logs.fleet import ReadOptions, default_cache_dir
+
+    if label_space:
+        check_space(label_space)
+    if local_epochs is None and local_steps is None:
+        local_epochs = 1
+    head = read_header(base)
+    if strategy is not None and strategy != head["strategy"]["name"]:
+        raise UsageError(f"--strategy {strategy} contradicts the base's strategy "
+                         f"{head['strategy']['name']} (chosen at init)")
+    if weighting is not None and weighting != head["strategy"]["weighting"]:
+        raise UsageError(f"--weighting {weighting} contradicts the base's weighting "
+                         f"{head['strategy']['weighting']} (chosen at init)")
+    size = tuple(head["model"]["input_size"])
+    cfg = TrainConfig((int(size[0]), int(size[1])), batch_size, lr, (0.9, 0.999), weight_decay,
+                      local_epochs, local_steps, flip, crop, cache_frames)
+    opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
+                         ReadOptions(_topics(image_topic, mask_topic), label_space,
+                                     stats_cache or default_cache_dir()), force)
+    with progress_bar(f"ingest {edge_id}", None, not as_json) as advance:
+        res = do_ingest(logdirs, base, out, opts, progress=lambda note: advance(0, note))
+    h = res["header"]
+    lines = [f"wrote {res['path']} (edge {edge_id}, round {h['round']}, strategy "
+             f"{h['strategy']['name']}, weighting {h['strategy']['weighting']})",
+             f"{'vehicle':<16} {'n':>6} {'distance':>10} {'weight':>8} {'proportion':>10} "
+             f"{'steps':>6} {'loss':>8}"]
+    for c in h["children"]:
+        lines.append(f"{c['id']:<16} {c['n']:>6} {c['distance']:>10.3e} {c['weight']:>8.4f} "
+                     f"{c['proportion']:>10.4f} {c['steps']:>6} {c['final_loss']:>8.4f}")
+    st = h["stats"]
+    lines.append(f"edge: n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
+    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"],
+          "stats": st, "children": h["children"]}, as_json, "\n".join(lines))
+
+
+@app.command()
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="A .fedrc checkpoint.")],
+    logdirs: Annotated[list[Path], typer.Argument(help="Labelled test log folders.")],
+    label_space: LabelSpaceOpt = None,
+    image_topic: ImageTopicOpt = "/camera/image",
+    mask_topic: MaskTopicOpt = "/camera/labels",
+    device: DeviceOpt = "auto",
+    as_json: JsonOpt = False,
+) -> None:
+    """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
+    per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures."""
+    from .evaluate import evaluate as do_eval
+    from .progress import progress_bar
+
+    with progress_bar("evaluate", None, not as_json) as advance:
+        doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
+                      progress=lambda note: advance(1, note))
+    emit(doc, as_json, "\n".join(metrics_lines(doc)))
+
+
+@app.command()
+def demo(
+    out: Annotated[
+        Optional[Path], typer.Option(help="Folder for the demo's files (default: a new "
+                                          "temporary folder).")
+    ] = None,
+    rounds: Annotated[int, typer.Option(help="Rounds of ingest + merge.")] = 2,
+    device: DeviceOpt = "auto",
+    as_json: JsonOpt = False,
+) -> None:
+    """The whole loop on the bundled example logs: init, ingest on two cities, merge,
+    evaluate; about a minute on 2 CPU cores."""
+    from .demo import run_demo
+
+    if rounds < 1:
+        raise UsageError("--rounds must be at least 1")
+    if out is not None and out.exists() and any(out.iterdir()):
+        raise FedrcError(f"{out} is not empty; the demo writes into a new or empty folder")
+    say = (lambda s: None) if as_json else (lambda s: sys.stdout.write(s + "\n"))
+    doc = run_demo(out, rounds, say, device)
+    if as_json:
+        emit(doc, True, "")
+
+
 @app.command()
 def models(as_json: JsonOpt = False) -> None:
     """List the models with their parameter counts."""

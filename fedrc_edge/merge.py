@@ -28,7 +28,7 @@ from .errors import FedrcError
 from .provenance import file_input, provenance
 from .safetensors_io import StreamWriter, bytes_to_tensor
 from .stats import Gaussian
-from .strategies import ServerInput, Strategy, is_buffer, server_update
+from .strategies import Strategy, is_buffer, server_update
 from .weights import child_weights
 
 NEEDS_BASE = ("fedavgm", "fednova", "feddyn", "scaffold")
@@ -106,7 +106,7 @@ def _merge(
     stats = [Gaussian.from_json(e.header["stats"], f"{e.path}: stats") for e in edges]
     cw = child_weights(stats)
     weights = cw.chosen(strategy.weighting)
-    steps = [int(e.header.get("steps", 0)) for e in edges]
+    steps = [float(e.header.get("steps", 0)) for e in edges]
     order = edges[0].file.tensors  # read every edge in the first one's file order
     model_names = [t.name for t in order if not t.name.startswith(STATE_PREFIX)]
     node_keys = strategy.spec.node_state
@@ -176,7 +176,7 @@ def _merge(
                     if base is not None and sname in base.file.by_name:
                         state[key] = base.read(sname)
                 new, new_state = server_update(
-                    strategy, ServerInput(info.name, tensors, weights, start, steps, state)
+                    strategy, info.name, tensors, weights, start, steps, state
                 )
                 writer.write(new)
                 if strategy.name in ("fedavgm", "feddyn") and new_state:

@@ -114,62 +114,84 @@ def is_buffer(name: str) -> bool:
     return name.rsplit(".", 1)[-1] in BUFFER_SUFFIXES
 
 
-def weighted_average(children: Sequence[torch.Tensor], weights: Sequence[float]) -> torch.Tensor:
-    """Sum p_k w_k in float64. Integer tensors take the element-wise maximum instead."""
-    first = children[0]
-    if not first.is_floating_point():
-        out = first.clone()
-        for c in children[1:]:
-            out = torch.maximum(out, c)
-        return out
-    acc = torch.zeros(first.shape, dtype=torch.float64)
-    for c, p in zip(children, weights, strict=True):
-        acc.add_(c.to(torch.float64), alpha=p)
-    return acc
+class Aggregate:
+    """Running sums for one tensor over a node's children, fed one child at a time.
+
+    Holds sum p_k w_k (float64), and for FedNova sum p_k (w_start - w_k)/tau_k and
+    sum p_k tau_k; integer tensors keep an element-wise maximum.
+    """
+
+    def __init__(self, strategy: Strategy) -> None:
+        self.strategy = strategy
+        self.avg: torch.Tensor | None = None
+        self.nova: torch.Tensor | None = None
+        self.tau_eff = 0.0
+        self.dtype: torch.dtype | None = None
+
+    def add(self, child: torch.Tensor, weight: float, steps: float = 0,
+            start: torch.Tensor | None = None) -> None:
+        if self.dtype is None:
+            self.dtype = child.dtype
+        if not child.is_floating_point():
+            self.avg = child.clone() if self.avg is None else torch.maximum(self.avg, child)
+            return
+        c64 = child.to(torch.float64)
+        if self.avg is None:
+            self.avg = torch.zeros_like(c64)
+        self.avg.add_(c64, alpha=weight)
+        if self.strategy.name == "fednova":
+            if steps <= 0:
+                raise FedrcError("fednova needs each child's optimizer steps (> 0)")
+            if start is None:
+                raise FedrcError("fednova needs the model the children started from")
+            if self.nova is None:
+                self.nova = torch.zeros_like(c64)
+            self.nova.add_(start.to(torch.float64) - c64, alpha=weight / steps)
+            self.tau_eff += weight * steps
+
+    def finish(
+        self, name: str, start: torch.Tensor | None, state: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The node's new tensor (stored dtype) and its new state for this tensor."""
+        if self.avg is None or self.dtype is None:
+            raise FedrcError(f"no child delivered tensor {name!r}")
+        avg, dtype, name_ = self.avg, self.dtype, self.strategy.name
+        if not avg.is_floating_point() or is_buffer(name) or name_ in PLAIN_SERVER:
+            # SCAFFOLD with global step size 1: w_start + sum p_k (w_k - w_start) = avg.
+            return avg.to(dtype), {}
+        if start is None:
+            raise FedrcError(f"{name_} needs the model the children started from")
+        w0 = start.to(torch.float64)
+        p = self.strategy.params
+        if name_ == "fedavgm":
+            v = state.get("v", torch.zeros_like(w0)).to(torch.float64)
+            v = p["beta"] * v + (w0 - avg)
+            return (w0 - v).to(dtype), {"v": v.to(torch.float32)}
+        if name_ == "fednova":
+            assert self.nova is not None
+            return (w0 - self.tau_eff * self.nova).to(dtype), {}
+        if name_ == "feddyn":
+            alpha = p["alpha"]
+            h = state.get("h", torch.zeros_like(w0)).to(torch.float64)
+            h = h - alpha * (avg - w0)
+            return (avg - h / alpha).to(dtype), {"h": h.to(torch.float32)}
+        raise FedrcError(f"no server update for strategy {name_!r}")
 
 
-@dataclass
-class ServerInput:
-    """One tensor's worth of a node's aggregation."""
-
-    name: str
-    children: list[torch.Tensor]
-    weights: list[float]
-    start: torch.Tensor | None = None  # the model the children started from
-    steps: list[int] | None = None  # optimizer steps per child (FedNova)
-    state: dict[str, torch.Tensor] = field(default_factory=dict)  # this node's state
+PLAIN_SERVER = ("fedavg", "fedrc", "fedprox", "fedir", "scaffold")
 
 
 def server_update(
-    strategy: Strategy, inp: ServerInput
+    strategy: Strategy,
+    name: str,
+    children: Sequence[torch.Tensor],
+    weights: Sequence[float],
+    start: torch.Tensor | None = None,
+    steps: Sequence[float] | None = None,
+    state: dict[str, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Aggregate one tensor; returns it (in its stored dtype) and the node's new state."""
-    first = inp.children[0]
-    avg = weighted_average(inp.children, inp.weights)
-    if not first.is_floating_point() or is_buffer(inp.name) or strategy.name in (
-        "fedavg", "fedrc", "fedprox", "fedir", "scaffold"
-    ):
-        # SCAFFOLD with global step size 1: w_start + sum p_k (w_k - w_start) = sum p_k w_k.
-        return avg.to(first.dtype), {}
-    if inp.start is None:
-        raise FedrcError(f"{strategy.name} needs the model the children started from")
-    start = inp.start.to(torch.float64)
-    p = strategy.params
-    if strategy.name == "fedavgm":
-        v = inp.state.get("v", torch.zeros_like(start)).to(torch.float64)
-        v = p["beta"] * v + (start - avg)
-        return (start - v).to(first.dtype), {"v": v.to(torch.float32)}
-    if strategy.name == "fednova":
-        if inp.steps is None or any(t <= 0 for t in inp.steps):
-            raise FedrcError("fednova needs each child's optimizer steps (> 0)")
-        tau_eff = sum(w * t for w, t in zip(inp.weights, inp.steps, strict=True))
-        d = torch.zeros_like(start)
-        for c, w, t in zip(inp.children, inp.weights, inp.steps, strict=True):
-            d.add_(start - c.to(torch.float64), alpha=w / t)
-        return (start - tau_eff * d).to(first.dtype), {}
-    if strategy.name == "feddyn":
-        alpha = p["alpha"]
-        h = inp.state.get("h", torch.zeros_like(start)).to(torch.float64)
-        h = h - alpha * (avg - start)
-        return (avg - h / alpha).to(first.dtype), {"h": h.to(torch.float32)}
-    raise FedrcError(f"no server update for strategy {strategy.name!r}")
+    """Aggregate one tensor of every child at once (see ``Aggregate``)."""
+    agg = Aggregate(strategy)
+    for i, (c, w) in enumerate(zip(children, weights, strict=True)):
+        agg.add(c, w, steps[i] if steps else 0, start)
+    return agg.finish(name, start, state or {})

@@ -1,0 +1,82 @@
+"""`fedrc evaluate`: a checkpoint's segmentation quality on labelled logs."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .checkpoint import load_all
+from .errors import FedrcError
+from .frames import preprocess, to_tensors
+from .ingest import pick_device
+from .labels import SPACES, check_compatible, label_space
+from .metrics import SegmentationMetrics
+from .models import build_model
+from .vehicle_logs.fleet import find_logs
+from .vehicle_logs.reader import Frame, Topics, VehicleLog
+from .vehicle_logs.records import peek_metadata
+
+BATCH = 8
+
+
+def evaluate(
+    checkpoint: str | Path,
+    logdirs: Sequence[str | Path],
+    space_name: str | None = None,
+    device: str = "auto",
+    topics: Topics = Topics(),
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    header, tensors = load_all(checkpoint)
+    m = header["model"]
+    model = build_model(m["name"], m["num_classes"])
+    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
+    dev = pick_device(device)
+    model.to(dev).eval()
+    size = (int(m["input_size"][0]), int(m["input_size"][1]))
+    metrics = SegmentationMetrics(m["num_classes"])
+    skipped = 0
+    logs = find_logs(logdirs)
+    for lf in logs:
+        name = space_name or peek_metadata(lf.path).get("label_space")
+        if name not in SPACES:
+            raise FedrcError(f"{lf.path}: label space unknown; pass --label-space")
+        space = label_space(name)
+        check_compatible(space, m["label_space"])
+        log = VehicleLog(lf.path, topics, red_channel_masks=space.red_channel)
+        pending: list[Frame] = []
+        for frame in log.frames():
+            pending.append(frame)
+            if len(pending) == BATCH:
+                _predict(model, pending, space, size, dev, metrics)
+                pending = []
+        if pending:
+            _predict(model, pending, space, size, dev, metrics)
+        skipped += log.report.skipped
+        if progress:
+            progress(str(lf.path))
+    if metrics.images == 0:
+        raise FedrcError("no labelled frames to evaluate")
+    classes = list(SPACES[m["label_space"]].classes)
+    return {"checkpoint": str(checkpoint), "round": header["round"], "frames": metrics.images,
+            "skipped": skipped, "classes": classes, "paper": metrics.paper(),
+            "dataset": metrics.dataset()}
+
+
+@torch.no_grad()
+def _predict(model: torch.nn.Module, frames: list[Frame], space: Any, size: tuple[int, int],
+             dev: torch.device, metrics: SegmentationMetrics) -> None:
+    samples = [preprocess(f.image, f.mask, space, size) for f in frames]
+    x, _ = to_tensors(samples)
+    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+        logits = model(x.to(dev)).float()
+    for i, f in enumerate(frames):
+        h, w = f.mask.shape
+        up = F.interpolate(logits[i:i + 1], size=(h, w), mode="bilinear", align_corners=False)
+        pred = up.argmax(1)[0].cpu().numpy().astype(np.int64)
+        metrics.add(pred, space.lut[f.mask])

@@ -1,0 +1,112 @@
+"""Training frames of one vehicle: streamed from its logs, resized, with a bounded cache.
+
+Frames are kept preprocessed (uint8 at the training input size). When a vehicle's frames fit
+in the cache they are decoded once and reshuffled every epoch; otherwise each epoch streams
+the logs again through a bounded shuffle buffer, so memory never grows with the log size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .labels import LabelSpace
+from .vehicle_logs.reader import Topics, VehicleLog
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+SHUFFLE_BUFFER = 64
+
+
+@dataclass(frozen=True)
+class Sample:
+    image: np.ndarray  # H x W x 3 uint8 RGB at the input size
+    mask: np.ndarray  # H x W uint8 train ids (255 ignore)
+
+
+def preprocess(image: np.ndarray, mask: np.ndarray, space: LabelSpace,
+               size: tuple[int, int]) -> Sample:
+    """Resize (image bilinear, mask nearest) and map raw mask values to train ids."""
+    h, w = size
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    img = cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_LINEAR)
+    m = cv2.resize(space.lut[mask], (w, h), interpolation=cv2.INTER_NEAREST)
+    return Sample(img, m)
+
+
+def to_tensors(samples: Sequence[Sample]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batch of normalised float images (N,3,H,W) and long masks (N,H,W)."""
+    imgs = torch.from_numpy(np.stack([s.image for s in samples])).permute(0, 3, 1, 2)
+    x = imgs.float().div_(255.0)
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    x = (x - mean) / std
+    y = torch.from_numpy(np.stack([s.mask for s in samples]).astype(np.int64))
+    return x, y
+
+
+def augment(sample: Sample, rng: np.random.Generator, flip: bool, crop: bool) -> Sample:
+    img, mask = sample.image, sample.mask
+    if crop:
+        h, w = mask.shape
+        scale = rng.uniform(0.6, 1.0)
+        ch, cw = max(1, int(h * scale)), max(1, int(w * scale))
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        img = cv2.resize(np.ascontiguousarray(img[y0:y0 + ch, x0:x0 + cw]), (w, h),
+                         interpolation=cv2.INTER_LINEAR)
+        mask = cv2.resize(np.ascontiguousarray(mask[y0:y0 + ch, x0:x0 + cw]), (w, h),
+                          interpolation=cv2.INTER_NEAREST)
+    if flip and rng.random() < 0.5:
+        img, mask = img[:, ::-1], mask[:, ::-1]
+    return Sample(np.ascontiguousarray(img), np.ascontiguousarray(mask))
+
+
+class VehicleFrames:
+    """The labelled frames of one vehicle's logs, as training samples."""
+
+    def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
+                 topics: Topics = Topics(), cache_frames: int = 512) -> None:
+        self.files = list(files)
+        self.space = space
+        self.size = size
+        self.topics = topics
+        self.cache_frames = cache_frames
+        self._cache: list[Sample] | None = None
+
+    def stream(self, order: Sequence[int] | None = None) -> Iterator[Sample]:
+        for i in order if order is not None else range(len(self.files)):
+            log = VehicleLog(self.files[i], self.topics, red_channel_masks=self.space.red_channel)
+            for frame in log.frames():
+                yield preprocess(frame.image, frame.mask, self.space, self.size)
+
+    def _cached(self) -> list[Sample] | None:
+        if self._cache is None:
+            kept: list[Sample] = []
+            for s in self.stream():
+                kept.append(s)
+                if len(kept) > self.cache_frames:
+                    self._cache = []  # too many: stream every epoch
+                    return None
+            self._cache = kept
+        return self._cache or None
+
+    def epoch(self, rng: np.random.Generator) -> Iterator[Sample]:
+        """One pass over every frame in a seeded random order."""
+        cached = self._cached()
+        if cached is not None:
+            for i in rng.permutation(len(cached)):
+                yield cached[int(i)]
+            return
+        buffer: list[Sample] = []
+        for s in self.stream(rng.permutation(len(self.files)).tolist()):
+            buffer.append(s)
+            if len(buffer) >= SHUFFLE_BUFFER:
+                yield buffer.pop(int(rng.integers(len(buffer))))
+        while buffer:
+            yield buffer.pop(int(rng.integers(len(buffer))))

@@ -1,0 +1,214 @@
+"""`fedrc ingest`: an edge's round. Vehicles train from the edge model; the edge aggregates
+them with the strategy's weights, tau_2 times; the edge checkpoint records it all."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .atomic import sha256_file
+from .checkpoint import FORMAT, STATE_PREFIX, VERSION, open_checkpoint, write_checkpoint
+from .errors import FedrcError, UsageError
+from .frames import VehicleFrames
+from .labels import check_compatible, label_space
+from .models import build_model
+from .provenance import file_input, provenance
+from .state_dir import load_state, save_state
+from .strategies import Aggregate, Strategy
+from .training import ClientTerms, TrainConfig, fedir_weights, train_vehicle
+from .vehicle_logs.fleet import ReadOptions, file_record, fleet_stats
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    edge_id: str
+    train: TrainConfig
+    edge_rounds: int = 1
+    seed: int = 0
+    device: str = "auto"
+    state_dir: Path | None = None
+    read: ReadOptions = ReadOptions()
+    force: bool = False
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise FedrcError("--device cuda asked for, but no CUDA device is available")
+    try:
+        return torch.device(name)
+    except RuntimeError as exc:
+        raise UsageError(f"unknown device {name!r}") from exc
+
+
+def edge_state_keys(strategy: Strategy) -> tuple[str, ...]:
+    """Server state an edge keeps itself; SCAFFOLD's c is the cloud's alone."""
+    return () if strategy.name == "scaffold" else strategy.spec.node_state
+
+
+def _seed(*parts: object) -> int:
+    digest = hashlib.sha256(repr(parts).encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def ingest(
+    logdirs: Sequence[str | Path],
+    base_path: str | Path,
+    out: str | Path,
+    opts: IngestOptions,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    out = Path(out)
+    if out.exists() and not opts.force:
+        raise FedrcError(f"{out} exists; pass --force to overwrite it")
+    if opts.edge_rounds < 1:
+        raise UsageError("--edge-rounds must be at least 1")
+    with open_checkpoint(base_path) as base:
+        header = base.header
+        if header["kind"] != "global":
+            raise FedrcError(f"{base_path}: is an {header['kind']} checkpoint; ingest starts "
+                             "from a global checkpoint")
+        base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
+    base_sha = sha256_file(base_path)
+    strategy = Strategy.from_json(header["strategy"])
+    model_info = header["model"]
+    spec = strategy.spec
+    if (spec.vehicle_state or spec.node_state) and opts.state_dir is None:
+        raise UsageError(f"strategy {strategy.name} keeps state between rounds: "
+                         "give --state-dir DIR")
+    device = pick_device(opts.device)
+
+    fleet = fleet_stats(logdirs, opts.read)
+    for v in fleet.vehicles:
+        if v.label_space is None:
+            raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
+                             "record in its logs); pass --label-space")
+        check_compatible(label_space(v.label_space), model_info["label_space"])
+    cw = fleet.weights
+    weights = cw.chosen(strategy.weighting)
+
+    model = build_model(model_info["name"], model_info["num_classes"])
+    model_keys = list(model.state_dict().keys())
+    missing = [k for k in model_keys if k not in base_tensors]
+    if missing:
+        raise FedrcError(f"{base_path}: lacks model tensor {missing[0]!r}")
+    edge_w = {k: base_tensors[k] for k in model_keys}
+    param_names = [k for k, _ in model.named_parameters()]
+    shapes = {k: tuple(edge_w[k].shape) for k in param_names}
+    c_global = {k: base_tensors.get(f"{STATE_PREFIX}c.{k}", torch.zeros_like(edge_w[k]))
+                for k in param_names} if strategy.name == "scaffold" else {}
+
+    sd = opts.state_dir
+    edge_keys = edge_state_keys(strategy)
+    edge_state = (load_state(sd, "edge", opts.edge_id, model_info["name"], strategy.name,
+                             base_sha, shapes) if sd and edge_keys else {})
+    veh_state = {
+        v.id: load_state(sd, "vehicle", v.id, model_info["name"], strategy.name, base_sha, shapes)
+        for v in fleet.vehicles
+    } if sd and spec.vehicle_state else {}
+
+    parent_hist = [sum(col) for col in zip(*(f.class_pixels for f in fleet.files), strict=True)]
+    size = tuple(model_info["input_size"])
+    frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
+                                  (int(size[0]), int(size[1])), opts.read.topics,
+                                  opts.train.cache_frames)
+              for v in fleet.vehicles}
+    records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
+    dc_sum = {k: torch.zeros_like(edge_w[k], dtype=torch.float64) for k in param_names} \
+        if strategy.name == "scaffold" else {}
+    effective_steps = 0.0
+    for r2 in range(opts.edge_rounds):
+        aggs = {k: Aggregate(strategy) for k in model_keys}
+        round_tau = 0.0
+        for v, p in zip(fleet.vehicles, weights, strict=True):
+            if progress:
+                progress(f"edge round {r2 + 1}/{opts.edge_rounds}: vehicle {v.id}")
+            model.load_state_dict(edge_w)
+            terms = ClientTerms(start=edge_w)
+            vs = veh_state.get(v.id, {})
+            if strategy.name == "feddyn":
+                terms.g = {k: vs.get(f"g.{k}", torch.zeros_like(edge_w[k])) for k in param_names}
+            if strategy.name == "scaffold":
+                terms.c = c_global
+                terms.c_k = {k: vs.get(f"c.{k}", torch.zeros_like(edge_w[k]))
+                             for k in param_names}
+            if strategy.name == "fedir":
+                local = [sum(col) for col in zip(*(f.class_pixels for f in v.files), strict=True)]
+                terms.class_weights = fedir_weights(parent_hist, local)
+            res = train_vehicle(model, frames[v.id], opts.train, strategy, terms,
+                                _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device)
+            for k in model_keys:
+                aggs[k].add(res.state[k], p, res.steps, edge_w[k])
+            round_tau += p * res.steps
+            rec = records[v.id]
+            rec["steps"] += res.steps
+            rec["loss"] = res.loss
+            if strategy.name == "feddyn":
+                veh_state[v.id] = {f"g.{k}": t for k, t in res.new_g.items()}
+            if strategy.name == "scaffold":
+                old = terms.c_k
+                for k in param_names:
+                    dc_sum[k].add_((res.new_c_k[k] - old[k]).to(torch.float64))
+                veh_state[v.id] = {f"c.{k}": t for k, t in res.new_c_k.items()}
+        new_w: dict[str, torch.Tensor] = {}
+        new_state: dict[str, torch.Tensor] = {}
+        for k in model_keys:
+            state = {key: edge_state[f"{key}.{k}"] for key in edge_keys
+                     if f"{key}.{k}" in edge_state}
+            t, st = aggs[k].finish(k, edge_w[k], state)
+            new_w[k] = t
+            for key, val in st.items():
+                new_state[f"{key}.{k}"] = val
+        edge_w = new_w
+        if new_state:
+            edge_state = new_state
+        effective_steps += round_tau
+
+    tensors = dict(edge_w)
+    if strategy.name == "scaffold":
+        for k in param_names:
+            tensors[f"{STATE_PREFIX}dc.{k}"] = dc_sum[k].to(torch.float32)
+    children = []
+    for v, d, w, pr in zip(fleet.vehicles, cw.distances, weights, cw.proportion, strict=True):
+        children.append({
+            "id": v.id, "kind": "vehicle", **v.gaussian.to_json(), "distance": d, "weight": w,
+            "proportion": pr, "fedrc_weight": cw.fedrc[len(children)],
+            "frames": v.gaussian.n, "skipped": v.skipped, "unlabeled": v.unlabeled,
+            "steps": records[v.id]["steps"], "final_loss": records[v.id]["loss"],
+            "label_space": v.label_space,
+            "files": [{k: fr[k] for k in ("path", "sha256", "bytes", "frames", "skipped",
+                                          "damage")} for fr in map(file_record, v.files)],
+        })
+    config = {"edge_id": opts.edge_id, "edge_rounds": opts.edge_rounds,
+              "training": opts.train.to_json(), "strategy": strategy.to_json(),
+              "image_topic": opts.read.topics.image, "mask_topic": opts.read.topics.mask,
+              "label_space": opts.read.label_space,
+              "logdirs": [str(d) for d in logdirs]}
+    inputs = [file_input("base", base_path, base_sha)]
+    inputs += [file_input("log", f.path, f.sha256) for f in fleet.files]
+    out_header: dict[str, Any] = {
+        "format": FORMAT, "version": VERSION, "kind": "edge", "id": opts.edge_id,
+        "round": int(header["round"]) + 1, "model": model_info, "strategy": header["strategy"],
+        "stats": cw.parent.to_json(), "children": children,
+        "base": {"sha256": base_sha, "round": int(header["round"])},
+        "steps": effective_steps,
+        "provenance": provenance(config, inputs, seed=opts.seed, device=str(device)),
+    }
+    sha = write_checkpoint(out, out_header, tensors, force=opts.force)
+    if sd is not None:
+        round_ = int(header["round"]) + 1
+        if edge_state:
+            save_state(sd, "edge", opts.edge_id, model_info["name"], strategy.name, base_sha,
+                       round_, edge_state)
+        for vid, st in veh_state.items():
+            save_state(sd, "vehicle", vid, model_info["name"], strategy.name, base_sha,
+                       round_, st)
+    return {"path": str(out), "sha256": sha, "header": out_header}

@@ -1,0 +1,103 @@
+"""Segmentation metrics in two definitions, kept apart by name.
+
+- ``paper``: the paper's Eq. 17. Per class, the mean over test images of the per-image ratios
+  TP/(TP+FP+FN), TP/(TP+FP), TP/(TP+FN); an image whose denominator is 0 for a class is
+  skipped for that class. F1_c = 2 Pre_c Rec_c / (Pre_c + Rec_c) from those means.
+- ``dataset``: the standard figures from one confusion matrix over all pixels (as
+  cityscapesScripts computes IoU); F1_c = 2TP / (2TP + FP + FN).
+Means run over the classes where the figure is defined. Values are in percent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .labels import IGNORE
+
+
+def confusion(pred: np.ndarray, gt: np.ndarray, num_classes: int) -> np.ndarray:
+    """C x C counts, rows ground truth, columns prediction; ignore pixels left out."""
+    valid = gt != IGNORE
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ")
+    g = gt[valid].astype(np.int64)
+    p = pred[valid].astype(np.int64)
+    if g.size and (g.max() >= num_classes or p.max() >= num_classes or p.min() < 0):
+        raise ValueError("class id out of range")
+    return np.bincount(g * num_classes + p, minlength=num_classes * num_classes).reshape(
+        num_classes, num_classes)
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    out = np.full(num.shape, np.nan)
+    ok = den > 0
+    out[ok] = num[ok] / den[ok]
+    return out
+
+
+def _mean(values: np.ndarray) -> float | None:
+    ok = ~np.isnan(values)
+    return float(values[ok].mean() * 100) if ok.any() else None
+
+
+def _pct(values: np.ndarray) -> list[float | None]:
+    return [None if np.isnan(v) else float(v * 100) for v in values]
+
+
+@dataclass
+class SegmentationMetrics:
+    """Accumulates images one at a time; memory is O(C^2)."""
+
+    num_classes: int
+    total: np.ndarray = field(init=False)
+    sums: dict[str, np.ndarray] = field(init=False)
+    counts: dict[str, np.ndarray] = field(init=False)
+    images: int = 0
+
+    def __post_init__(self) -> None:
+        c = self.num_classes
+        self.total = np.zeros((c, c), dtype=np.int64)
+        self.sums = {k: np.zeros(c) for k in ("iou", "precision", "recall")}
+        self.counts = {k: np.zeros(c, dtype=np.int64) for k in ("iou", "precision", "recall")}
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        cm = confusion(pred, gt, self.num_classes)
+        self.total += cm
+        tp = np.diag(cm).astype(np.float64)
+        fp = cm.sum(axis=0) - tp
+        fn = cm.sum(axis=1) - tp
+        for key, den in (("iou", tp + fp + fn), ("precision", tp + fp), ("recall", tp + fn)):
+            ok = den > 0
+            self.sums[key][ok] += tp[ok] / den[ok]
+            self.counts[key][ok] += 1
+        self.images += 1
+
+    def paper(self) -> dict[str, Any]:
+        per = {k: _ratio(self.sums[k], self.counts[k].astype(np.float64)) for k in self.sums}
+        pre, rec = per["precision"], per["recall"]
+        f1 = np.full(self.num_classes, np.nan)
+        both = ~np.isnan(pre) & ~np.isnan(rec)
+        s = pre + rec
+        f1[both] = np.where(s[both] > 0, 2 * pre[both] * rec[both] / np.where(
+            s[both] > 0, s[both], 1), 0.0)
+        return _summary(per["iou"], pre, rec, f1)
+
+    def dataset(self) -> dict[str, Any]:
+        cm = self.total
+        tp = np.diag(cm).astype(np.float64)
+        fp = cm.sum(axis=0) - tp
+        fn = cm.sum(axis=1) - tp
+        return _summary(_ratio(tp, tp + fp + fn), _ratio(tp, tp + fp), _ratio(tp, tp + fn),
+                        _ratio(2 * tp, 2 * tp + fp + fn))
+
+
+def _summary(iou: np.ndarray, pre: np.ndarray, rec: np.ndarray, f1: np.ndarray
+             ) -> dict[str, Any]:
+    return {
+        "mIoU": _mean(iou), "mPrecision": _mean(pre), "mRecall": _mean(rec), "mF1": _mean(f1),
+        "per_class": {"IoU": _pct(iou), "Precision": _pct(pre), "Recall": _pct(rec),
+                      "F1": _pct(f1)},
+    }

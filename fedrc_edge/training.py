@@ -1,0 +1,191 @@
+"""Local training of one vehicle (the client side of every strategy).
+
+Paper recipe by default: cross-entropy ignoring 255, Adam (0.9, 0.999), weight decay 1e-4,
+batch 8, lr 3e-4. Client-side terms: FedProx's proximal term, FedDyn's linear and quadratic
+terms, SCAFFOLD's control-variate correction, FedIR's per-class importance weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .errors import FedrcError, UsageError
+from .frames import Sample, VehicleFrames, augment, to_tensors
+from .labels import IGNORE
+from .strategies import Strategy
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    input_size: tuple[int, int]
+    batch_size: int = 8
+    lr: float = 3e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4
+    local_epochs: int | None = 1
+    local_steps: int | None = None
+    flip: bool = False
+    crop: bool = False
+    cache_frames: int = 512
+
+    def __post_init__(self) -> None:
+        if (self.local_epochs is None) == (self.local_steps is None):
+            raise UsageError("give one of --local-epochs and --local-steps")
+        if (self.local_epochs or self.local_steps or 0) < 1:
+            raise UsageError("--local-epochs / --local-steps must be at least 1")
+        if self.batch_size < 1 or not self.lr > 0:
+            raise UsageError("--batch-size must be >= 1 and --lr > 0")
+
+    def to_json(self) -> dict[str, object]:
+        return {"input_size": list(self.input_size), "batch_size": self.batch_size,
+                "lr": self.lr, "betas": list(self.betas), "weight_decay": self.weight_decay,
+                "local_epochs": self.local_epochs, "local_steps": self.local_steps,
+                "flip": self.flip, "crop": self.crop, "optimizer": "adam",
+                "loss": "cross_entropy(ignore_index=255)"}
+
+
+@dataclass
+class ClientTerms:
+    """What a strategy adds to one vehicle's training (tensors keyed by parameter name)."""
+
+    start: dict[str, torch.Tensor] = field(default_factory=dict)  # w_start
+    g: dict[str, torch.Tensor] = field(default_factory=dict)  # FedDyn's g_k
+    c: dict[str, torch.Tensor] = field(default_factory=dict)  # SCAFFOLD's server c
+    c_k: dict[str, torch.Tensor] = field(default_factory=dict)  # SCAFFOLD's c_k
+    class_weights: torch.Tensor | None = None  # FedIR: p_parent(y) / p_local(y)
+
+
+@dataclass
+class TrainResult:
+    state: dict[str, torch.Tensor]
+    steps: int
+    loss: float
+    new_g: dict[str, torch.Tensor] = field(default_factory=dict)
+    new_c_k: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+def fedir_weights(parent: list[int], local: list[int]) -> torch.Tensor:
+    """FedIR (Hsu et al. 2020): w(y) = p_parent(y) / p_local(y); 0 where y is absent locally."""
+    p = np.asarray(parent, dtype=np.float64)
+    q = np.asarray(local, dtype=np.float64)
+    if p.sum() <= 0 or q.sum() <= 0:
+        raise FedrcError("FedIR needs labelled pixels at the vehicle and its parent")
+    p, q = p / p.sum(), q / q.sum()
+    w = np.where(q > 0, p / np.where(q > 0, q, 1.0), 0.0)
+    return torch.tensor(w, dtype=torch.float32)
+
+
+def batches(frames: VehicleFrames, cfg: TrainConfig, rng: np.random.Generator,
+            ) -> Iterator[list[Sample]]:
+    """Batches for tau_1 epochs or tau_1 steps (epochs repeat as needed)."""
+    steps = epochs = 0
+    while True:
+        for batch in _epoch_batches(frames, cfg, rng):
+            yield batch
+            steps += 1
+            if cfg.local_steps is not None and steps >= cfg.local_steps:
+                return
+        if steps == 0:
+            raise FedrcError("a vehicle has no training frames")
+        epochs += 1
+        if cfg.local_epochs is not None and epochs >= cfg.local_epochs:
+            return
+
+
+def _epoch_batches(frames: VehicleFrames, cfg: TrainConfig, rng: np.random.Generator,
+                   ) -> Iterator[list[Sample]]:
+    """One epoch. A last batch of one frame joins the one before (BatchNorm needs two
+    samples); a lone frame is paired with a flipped copy of itself."""
+    batch: list[Sample] = []
+    pending: list[Sample] | None = None
+    for s in frames.epoch(rng):
+        batch.append(augment(s, rng, cfg.flip, cfg.crop))
+        if len(batch) == cfg.batch_size:
+            if pending is not None:
+                yield pending
+            pending, batch = batch, []
+    if pending is not None and len(batch) == 1:
+        pending, batch = pending + batch, []
+    for b in (pending, batch):
+        if b:
+            yield b if len(b) > 1 else b + [augment(b[0], rng, True, False)]
+
+
+def train_vehicle(
+    model: nn.Module,
+    frames: VehicleFrames,
+    cfg: TrainConfig,
+    strategy: Strategy,
+    terms: ClientTerms,
+    seed: int,
+    device: torch.device,
+) -> TrainResult:
+    """Train ``model`` (already holding w_start) in place; returns its new state."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model.to(device).train()
+    params = dict(model.named_parameters())
+    opt = torch.optim.Adam(params.values(), lr=cfg.lr, betas=cfg.betas,
+                           weight_decay=cfg.weight_decay)
+    name = strategy.name
+    start = {k: terms.start[k].to(device) for k in params} if name in (
+        "fedprox", "feddyn", "scaffold") else {}
+    g = {k: terms.g[k].to(device) for k in params} if name == "feddyn" else {}
+    correction = ({k: (terms.c[k] - terms.c_k[k]).to(device) for k in params}
+                  if name == "scaffold" else {})
+    weight = terms.class_weights.to(device) if name == "fedir" and terms.class_weights is not None \
+        else None
+    mu = strategy.params.get("mu", 0.0)
+    alpha = strategy.params.get("alpha", 0.0)
+    use_amp = device.type == "cuda"
+    steps, total = 0, 0.0
+    for batch in batches(frames, cfg, rng):
+        x, y = to_tensors(batch)
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+            logits = model(x)
+        loss = _task_loss(logits.float(), y, weight)
+        if name == "fedprox":
+            loss = loss + (mu / 2) * sum(
+                (p - start[k]).pow(2).sum() for k, p in params.items())
+        elif name == "feddyn":
+            loss = loss - sum((g[k] * p).sum() for k, p in params.items()) + (alpha / 2) * sum(
+                (p - start[k]).pow(2).sum() for k, p in params.items())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if correction:
+            for k, p in params.items():
+                if p.grad is not None:
+                    p.grad.add_(correction[k])
+        opt.step()
+        steps += 1
+        total += float(loss.detach())
+        if not math.isfinite(total):
+            raise FedrcError("training diverged (non-finite loss); lower --lr")
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    result = TrainResult(state, steps, total / max(steps, 1))
+    if name == "feddyn":
+        result.new_g = {k: (terms.g[k] - alpha * (state[k] - terms.start[k])).float()
+                        for k in params}
+    if name == "scaffold":
+        scale = 1.0 / (steps * cfg.lr)
+        result.new_c_k = {k: (terms.c_k[k] - terms.c[k]
+                              + scale * (terms.start[k] - state[k])).float() for k in params}
+    return result
+
+
+def _task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None
+               ) -> torch.Tensor:
+    if weight is None:
+        return F.cross_entropy(logits, y, ignore_index=IGNORE)
+    per_pixel = F.cross_entropy(logits, y, ignore_index=IGNORE, reduction="none")
+    valid = y != IGNORE
+    w = weight[torch.where(valid, y, 0)] * valid
+    return (per_pixel * w).sum() / valid.sum().clamp_min(1)
