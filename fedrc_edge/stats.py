@@ -145,7 +145,8 @@ def pool(children: Iterable[Gaussian]) -> Gaussian:
         raise FedrcError("pooling needs at least one child")
     n = sum(k.n for k in kids)
     mean = math.fsum(k.n * k.mean for k in kids) / n
-    var = math.fsum((k.n * k.n) * k.var for k in kids) / (n * n)
+    # (n_k / n)^2 * var_k rather than n_k^2 * var_k / n^2: the same value without overflow
+    var = math.fsum((k.n / n) ** 2 * k.var for k in kids)
     return validate(Gaussian(n, mean, var), "pooled")
 
 

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Creates .venv and installs fedrc-edge into it. With --test, also the test tools.
+# Without an NVIDIA GPU, the CPU build of torch is installed first (a plain torch
+# requirement would pull a CUDA build of several GB); with one, bring your own CUDA build
+# or let pip choose.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras=""
+editable=""
+if [ "${1:-}" = "--test" ]; then extras="[test]"; editable="-e"; fi
+python3 -m venv .venv
+pip=".venv/bin/pip"
+export PIP_DISABLE_PIP_VERSION_CHECK=1
+if ! .venv/bin/python -c "import torch" 2>/dev/null; then
+  if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
+    "$pip" install -q "torch>=2.2,<3"
+  else
+    "$pip" install -q torch==2.13.0 || "$pip" install -q torch==2.13.0 \
+      --index-url https://download.pytorch.org/whl/cpu
+  fi
+fi
+"$pip" install -q $editable ".$extras"

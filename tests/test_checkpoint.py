@@ -1,0 +1,151 @@
+"""`.fedrc` files: safetensors container, header schema, bounds, atomic writes."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import pytest
+import safetensors.torch
+import torch
+
+import fedrc_edge
+from fedrc_edge.atomic import sha256_file
+from fedrc_edge.checkpoint import (
+    load_state_dict,
+    open_checkpoint,
+    read_header,
+    schema,
+    validate_header,
+    write_checkpoint,
+)
+from fedrc_edge.errors import FedrcError
+from fedrc_edge.models import build_model
+from fedrc_edge.safetensors_io import SafetensorsFile
+
+from .helpers import header
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tensors() -> dict[str, torch.Tensor]:
+    return {"a.weight": torch.arange(12, dtype=torch.float32).reshape(3, 4),
+            "a.num_batches_tracked": torch.tensor(5, dtype=torch.int64),
+            "b": torch.ones(2, dtype=torch.bfloat16), "empty": torch.zeros(0)}
+
+
+def test_roundtrip_and_official_reader(tmp_path: Path) -> None:
+    p = tmp_path / "x.fedrc"
+    sha = write_checkpoint(p, header(), _tensors(), force=False)
+    assert sha == sha256_file(p)
+    official = safetensors.torch.load_file(str(p))
+    for k, v in _tensors().items():
+        assert torch.equal(official[k], v)
+    with safetensors.safe_open(str(p), "pt") as f:
+        meta = f.metadata()
+    assert set(meta) == {"fedrc"}
+    assert json.loads(meta["fedrc"]) == read_header(p)
+
+
+def test_reads_files_from_the_official_writer(tmp_path: Path) -> None:
+    p = tmp_path / "y.fedrc"
+    safetensors.torch.save_file(_tensors(), str(p), metadata={"fedrc": json.dumps(header())})
+    with open_checkpoint(p) as ck:
+        for k, v in _tensors().items():
+            assert torch.equal(ck.read(k), v)
+
+
+def test_never_overwrites_without_force(tmp_path: Path) -> None:
+    p = tmp_path / "x.fedrc"
+    write_checkpoint(p, header(), _tensors(), force=False)
+    before = p.read_bytes()
+    with pytest.raises(FedrcError, match="--force"):
+        write_checkpoint(p, header(ident="other"), _tensors(), force=False)
+    assert p.read_bytes() == before
+    write_checkpoint(p, header(ident="other"), _tensors(), force=True)
+    assert read_header(p)["id"] == "other"
+    assert [q.name for q in tmp_path.iterdir()] == ["x.fedrc"]  # no temp files left
+
+
+def test_schema_is_the_published_one() -> None:
+    published = json.loads((ROOT / "formats" / "checkpoint.schema.json").read_text())
+    assert published == schema()
+
+
+def test_design_fields_are_enough() -> None:
+    validate_header(header(), "h")  # exactly DESIGN §5's fields
+    h = header()
+    h["extra_field"] = {"anything": 1}
+    validate_header(h, "h")
+
+
+@pytest.mark.parametrize("mutate, where", [
+    (lambda h: h.pop("provenance"), r"\(top\)"),
+    (lambda h: h.update(kind="vehicle"), "kind"),
+    (lambda h: h.update(version=2), "version"),
+    (lambda h: h["children"][0].update(weight=1.5), "children/0/weight"),
+    (lambda h: h["stats"].update(var=0), "stats"),
+    (lambda h: h.update(base={"sha256": "xyz", "round": 0}), "base"),
+])
+def test_header_failures_name_the_place(mutate: object, where: str) -> None:
+    h = header()
+    mutate(h)  # type: ignore[operator]
+    with pytest.raises(FedrcError, match="fails the schema at " + where):
+        validate_header(h, "h")
+
+
+def _raw_file(path: Path, header_bytes: bytes, data: bytes = b"") -> Path:
+    path.write_bytes(struct.pack("<Q", len(header_bytes)) + header_bytes + data)
+    return path
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", "too short"),
+    (struct.pack("<Q", 2**40) + b"{}", "header length"),
+    (struct.pack("<Q", 4) + b"[1]x", "bad header"),
+])
+def test_bounds_on_garbage(tmp_path: Path, content: bytes, message: str) -> None:
+    p = tmp_path / "bad.fedrc"
+    p.write_bytes(content)
+    with pytest.raises(FedrcError, match=message):
+        SafetensorsFile(p)
+
+
+def test_offsets_outside_the_file_are_refused(tmp_path: Path) -> None:
+    h = json.dumps({"t": {"dtype": "F32", "shape": [1000], "data_offsets": [0, 4000]}})
+    p = _raw_file(tmp_path / "b.fedrc", h.encode(), b"\0" * 16)
+    with pytest.raises(FedrcError, match="outside the file"):
+        SafetensorsFile(p)
+    h = json.dumps({"t": {"dtype": "F32", "shape": [3], "data_offsets": [0, 16]}})
+    p = _raw_file(tmp_path / "c.fedrc", h.encode(), b"\0" * 16)
+    with pytest.raises(FedrcError, match="does not match its shape"):
+        SafetensorsFile(p)
+
+
+def test_not_a_fedrc_file(tmp_path: Path) -> None:
+    p = tmp_path / "plain.safetensors"
+    safetensors.torch.save_file(_tensors(), str(p))
+    with pytest.raises(FedrcError, match="not a .fedrc checkpoint"):
+        open_checkpoint(p)
+
+
+def test_non_finite_header_numbers_are_refused(tmp_path: Path) -> None:
+    p = tmp_path / "n.fedrc"
+    text = json.dumps(header()).replace('"mean": 100.0', '"mean": NaN', 1)
+    safetensors.torch.save_file(_tensors(), str(p), metadata={"fedrc": text})
+    with pytest.raises(FedrcError, match="non-finite"):
+        open_checkpoint(p)
+
+
+def test_one_call_state_dict(tmp_path: Path) -> None:
+    model = build_model("deeplabv3plus-tiny", 11)
+    tensors = dict(model.state_dict())
+    tensors["__fedrc__.v.classifier.weight"] = torch.zeros_like(tensors["classifier.weight"])
+    p = tmp_path / "m.fedrc"
+    write_checkpoint(p, header(), tensors, force=False)
+    fresh = build_model("deeplabv3plus-tiny", 11)
+    fresh.load_state_dict(fedrc_edge.load_state_dict(p))  # strict: no state tensors leak in
+    for k, v in model.state_dict().items():
+        assert torch.equal(fresh.state_dict()[k], v)
+    assert load_state_dict is fedrc_edge.load_state_dict
