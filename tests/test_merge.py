@@ -1,0 +1,146 @@
+"""`merge`: cloud aggregation over edge checkpoints, and its refusals."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import safetensors.torch
+import torch
+
+from fedrc_edge.atomic import sha256_file
+from fedrc_edge.checkpoint import load_all, read_header
+from fedrc_edge.errors import FedrcError
+from fedrc_edge.merge import merge
+from fedrc_edge.stats import Gaussian
+from fedrc_edge.weights import child_weights
+
+from .helpers import write_edge
+
+
+def _tensors(scale: float) -> dict[str, torch.Tensor]:
+    return {"conv.weight": torch.full((2, 3), scale),
+            "bn.running_mean": torch.full((3,), 2 * scale),
+            "bn.num_batches_tracked": torch.tensor(int(scale * 10), dtype=torch.int64)}
+
+
+def _edges(tmp_path: Path, specs: list[tuple[str, float, int, float, float]]) -> list[Path]:
+    return [write_edge(tmp_path / f"{i}.fedrc", _tensors(s), ident=i, n=n, mean=m, var=v)
+            for i, s, n, m, v in specs]
+
+
+def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
+    edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 30, 60.0, 20.0),
+                              ("c", 2.0, 5, 90.0, 80.0)])
+    res = merge(edges, tmp_path / "g.fedrc")
+    header, tensors = load_all(tmp_path / "g.fedrc")
+    cw = child_weights([Gaussian(10, 100.0, 40.0), Gaussian(30, 60.0, 20.0),
+                        Gaussian(5, 90.0, 80.0)])
+    expect = math.fsum(w * s for w, s in zip(cw.fedrc, [1.0, 3.0, 2.0], strict=True))
+    assert torch.allclose(tensors["conv.weight"], torch.full((2, 3), expect))
+    assert torch.allclose(tensors["bn.running_mean"], torch.full((3,), 2 * expect))
+    assert int(tensors["bn.num_batches_tracked"]) == 30  # counters: maximum, not averaged
+    assert [c["weight"] for c in header["children"]] == cw.fedrc
+    assert [c["proportion"] for c in header["children"]] == cw.proportion
+    assert [c["distance"] for c in header["children"]] == cw.distances
+    assert [c["sha256"] for c in header["children"]] == [sha256_file(p) for p in edges]
+    assert header["stats"] == cw.parent.to_json()
+    assert header["round"] == 1 and header["kind"] == "global"
+    assert res["sha256"] == sha256_file(tmp_path / "g.fedrc")
+    official = safetensors.torch.load_file(str(tmp_path / "g.fedrc"))
+    assert torch.equal(official["conv.weight"], tensors["conv.weight"])
+
+
+def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a", n=7, mean=90.0, var=30.0)
+    b = write_edge(tmp_path / "b.fedrc", _tensors(5.0), ident="b", n=7, mean=90.0, var=30.0)
+    fa = write_edge(tmp_path / "fa.fedrc", _tensors(1.0), ident="a", n=7, mean=90.0, var=30.0,
+                    strategy="fedavg", weighting="proportion")
+    fb = write_edge(tmp_path / "fb.fedrc", _tensors(5.0), ident="b", n=7, mean=90.0, var=30.0,
+                    strategy="fedavg", weighting="proportion")
+    _, t_rc = load_all(merge([a, b], tmp_path / "rc.fedrc")["path"])
+    _, t_avg = load_all(merge([fa, fb], tmp_path / "avg.fedrc")["path"])
+    for k in t_rc:
+        assert torch.equal(t_rc[k], t_avg[k])
+    assert torch.equal(t_rc["conv.weight"], torch.full((2, 3), 3.0))
+
+
+def test_order_of_arguments_does_not_matter(tmp_path: Path) -> None:
+    edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 30, 60.0, 20.0)])
+    _, t1 = load_all(merge(edges, tmp_path / "g1.fedrc")["path"])
+    _, t2 = load_all(merge(edges[::-1], tmp_path / "g2.fedrc")["path"])
+    assert all(torch.equal(t1[k], t2[k]) for k in t1)
+
+
+def _refused(tmp_path: Path, edges: list[Path], match: str) -> None:
+    out = tmp_path / "out.fedrc"
+    with pytest.raises(FedrcError, match=match):
+        merge(edges, out)
+    assert not out.exists()
+    assert not list(tmp_path.glob(".out.fedrc.*"))
+
+
+def test_refuses_different_bases(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    b = write_edge(tmp_path / "b.fedrc", _tensors(1.0), ident="b", base_sha="1" * 64)
+    _refused(tmp_path, [a, b], "different base")
+
+
+def test_refuses_duplicate_ids(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    b = write_edge(tmp_path / "b.fedrc", _tensors(2.0), ident="a")
+    _refused(tmp_path, [a, b], "duplicate edge id")
+
+
+def test_refuses_shape_and_dtype_mismatch(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    t = _tensors(1.0)
+    t["conv.weight"] = torch.zeros(3, 2)
+    b = write_edge(tmp_path / "b.fedrc", t, ident="b")
+    _refused(tmp_path, [a, b], "shapes or dtypes differ")
+    t = _tensors(1.0)
+    t["conv.weight"] = t["conv.weight"].double()
+    c = write_edge(tmp_path / "c.fedrc", t, ident="c")
+    _refused(tmp_path, [a, c], "shapes or dtypes differ")
+    t = _tensors(1.0)
+    t["extra"] = torch.zeros(1)
+    d = write_edge(tmp_path / "d.fedrc", t, ident="d")
+    _refused(tmp_path, [a, d], "names, shapes or dtypes differ")
+
+
+def test_refuses_other_models(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    b = write_edge(tmp_path / "b.fedrc", _tensors(1.0), ident="b",
+                   model={"name": "deeplabv3plus-resnet18", "num_classes": 11,
+                          "label_space": "camvid11", "input_size": [64, 96]})
+    _refused(tmp_path, [a, b], "model")
+
+
+def test_refuses_non_finite_values(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    t = _tensors(1.0)
+    t["conv.weight"][0, 0] = float("nan")
+    b = write_edge(tmp_path / "b.fedrc", t, ident="b")
+    _refused(tmp_path, [a, b], "non-finite")
+
+
+def test_refuses_global_and_foreign_files(tmp_path: Path) -> None:
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+    g = write_edge(tmp_path / "g.fedrc", _tensors(1.0), ident="cloud", kind="global")
+    _refused(tmp_path, [a, g], "merge takes edge checkpoints")
+    junk = tmp_path / "junk.fedrc"
+    junk.write_bytes(b"\x89PNG not a checkpoint at all")
+    _refused(tmp_path, [a, junk], "not a safetensors file")
+
+
+def test_refuses_existing_output_without_force(tmp_path: Path) -> None:
+    edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 30, 60.0, 20.0)])
+    out = tmp_path / "g.fedrc"
+    merge(edges, out)
+    before = out.read_bytes()
+    with pytest.raises(FedrcError, match="--force"):
+        merge(edges, out)
+    assert out.read_bytes() == before
+    merge(edges, out, force=True)
+    assert read_header(out)["round"] == 1
