@@ -44,7 +44,7 @@ def parse_header(text: str, where: str) -> dict[str, Any]:
     except ValueError as exc:
         raise FedrcError(f"{where}: checkpoint header is not valid JSON ({exc})") from exc
     validate_header(header, where)
-    return header  # type: ignore[no-any-return]
+    return header
 
 
 def validate_header(header: Any, where: str) -> None:

@@ -9,7 +9,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -80,18 +80,18 @@ def init(
     ] = "cityscapes-labelid",
     strategy: Annotated[str, typer.Option(help="Algorithm; see `fedrc strategies`.")] = "fedrc",
     weighting: Annotated[
-        Optional[str],
+        str | None,
         typer.Option(help="proportion | fedrc | uniform (default: the strategy's own)."),
     ] = None,
-    mu: Annotated[Optional[float], typer.Option(help="FedProx mu (default 0.005).")] = None,
-    alpha: Annotated[Optional[float], typer.Option(help="FedDyn alpha (default 0.005).")] = None,
-    beta: Annotated[Optional[float], typer.Option(help="FedAvgM beta (default 0.9).")] = None,
+    mu: Annotated[float | None, typer.Option(help="FedProx mu (default 0.005).")] = None,
+    alpha: Annotated[float | None, typer.Option(help="FedDyn alpha (default 0.005).")] = None,
+    beta: Annotated[float | None, typer.Option(help="FedAvgM beta (default 0.9).")] = None,
     input_size: Annotated[
         str, typer.Option(help="Training input size HxW (images resized bilinearly).")
     ] = "512x1024",
     seed: Annotated[int, typer.Option(help="Seed of the initial weights.")] = 0,
     backbone_weights: Annotated[
-        Optional[Path],
+        Path | None,
         typer.Option(help="Local torchvision-format ResNet state dict (.safetensors or .pth)."),
     ] = None,
     force: ForceOpt = False,
@@ -120,7 +120,7 @@ def merge(
     edges: Annotated[list[Path], typer.Argument(help="Edge checkpoints of one round.")],
     out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write.")],
     base: Annotated[
-        Optional[Path],
+        Path | None,
         typer.Option(help="The global checkpoint the edges started from (needed by fedavgm, "
                           "fednova, feddyn and scaffold, which update from it)."),
     ] = None,
@@ -167,7 +167,7 @@ def _topics(image_topic: str, mask_topic: str) -> Any:
 ImageTopicOpt = Annotated[str, typer.Option(help="Image topic in the logs.")]
 MaskTopicOpt = Annotated[str, typer.Option(help="Label-mask topic in the logs.")]
 LabelSpaceOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option(help="Label space of the masks (overrides the logs' fedrc metadata)."),
 ]
 
@@ -180,7 +180,7 @@ def stats(
     mask_topic: MaskTopicOpt = "/camera/labels",
     workers: Annotated[int, typer.Option(help="Processes decoding logs in parallel.")] = 1,
     cache_dir: Annotated[
-        Optional[Path], typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+        Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
     as_json: JsonOpt = False,
@@ -189,7 +189,7 @@ def stats(
     would use, with every file's losses."""
     from .labels import label_space as check_space
     from .progress import progress_bar
-    from .vehicle_logs.fleet import ReadOptions, default_cache_dir, fleet_stats, find_logs
+    from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
 
     if label_space:
         check_space(label_space)
@@ -249,12 +249,12 @@ def ingest(
     edge_id: Annotated[str, typer.Option("--edge-id", help="This edge's id (e.g. the city).")],
     out: Annotated[Path, typer.Option("--out", help="Edge checkpoint to write.")],
     local_epochs: Annotated[
-        Optional[int], typer.Option(help="tau_1 as epochs over each vehicle's frames.")
+        int | None, typer.Option(help="tau_1 as epochs over each vehicle's frames.")
     ] = None,
-    local_steps: Annotated[Optional[int], typer.Option(help="tau_1 as optimizer steps.")] = None,
+    local_steps: Annotated[int | None, typer.Option(help="tau_1 as optimizer steps.")] = None,
     edge_rounds: Annotated[int, typer.Option(help="tau_2: edge aggregations this round.")] = 1,
     state_dir: Annotated[
-        Optional[Path], typer.Option(help="Per-vehicle and edge strategy state between rounds.")
+        Path | None, typer.Option(help="Per-vehicle and edge strategy state between rounds.")
     ] = None,
     label_space: LabelSpaceOpt = None,
     image_topic: ImageTopicOpt = "/camera/image",
@@ -268,15 +268,15 @@ def ingest(
         int, typer.Option(help="Decoded frames kept per vehicle (beyond: stream each epoch).")
     ] = 512,
     strategy: Annotated[
-        Optional[str], typer.Option(help="Must match the base's strategy if given.")
+        str | None, typer.Option(help="Must match the base's strategy if given.")
     ] = None,
     weighting: Annotated[
-        Optional[str], typer.Option(help="Must match the base's weighting if given.")
+        str | None, typer.Option(help="Must match the base's weighting if given.")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of shuffling, augmentation, dropout.")] = 0,
     device: DeviceOpt = "auto",
     stats_cache: Annotated[
-        Optional[Path], typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+        Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -285,7 +285,8 @@ def ingest(
     the strategy's weights (FedRC by default), tau_2 times, and writes the edge checkpoint.
     The strategy comes from the base checkpoint (chosen at `fedrc init`)."""
     from .checkpoint import read_header
-    from .ingest import IngestOptions, ingest as do_ingest
+    from .ingest import IngestOptions
+    from .ingest import ingest as do_ingest
     from .labels import label_space as check_space
     from .progress import progress_bar
     from .training import TrainConfig
@@ -348,7 +349,7 @@ def evaluate(
 @app.command()
 def demo(
     out: Annotated[
-        Optional[Path], typer.Option(help="Folder for the demo's files (default: a new "
+        Path | None, typer.Option(help="Folder for the demo's files (default: a new "
                                           "temporary folder).")
     ] = None,
     rounds: Annotated[int, typer.Option(help="Rounds of ingest + merge.")] = 2,
@@ -363,7 +364,10 @@ def demo(
         raise UsageError("--rounds must be at least 1")
     if out is not None and out.exists() and any(out.iterdir()):
         raise FedrcError(f"{out} is not empty; the demo writes into a new or empty folder")
-    say = (lambda s: None) if as_json else (lambda s: sys.stdout.write(s + "\n"))
+    def say(line: str) -> None:
+        if not as_json:
+            sys.stdout.write(line + "\n")
+
     doc = run_demo(out, rounds, say, device)
     if as_json:
         emit(doc, True, "")
@@ -389,8 +393,9 @@ def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms, their parameters and default weighting."""
     from .strategies import SPECS
 
-    rows = [{"name": s.name, "summary": s.summary, "weighting": s.weighting,
-             "params": s.params} for s in SPECS.values()]
+    rows: list[dict[str, Any]] = [{"name": s.name, "summary": s.summary,
+                                   "weighting": s.weighting, "params": s.params}
+                                  for s in SPECS.values()]
     human = "\n".join(
         f"{r['name']:<9} {r['summary']}  [weighting {r['weighting']}"
         + "".join(f", {k}={v}" for k, v in r["params"].items()) + "]"
@@ -412,7 +417,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: interrupted\n")
         return 1
     except OSError as exc:
-        sys.stderr.write(f"error: {exc.strerror or exc}: {exc.filename or ''}\n".replace(": \n", "\n"))
+        where = f": {exc.filename}" if exc.filename else ""
+        sys.stderr.write(f"error: {exc.strerror or exc}{where}\n")
         return 3
     except Exception as exc:  # anything unexpected: one line, traceback on request
         if os.environ.get("FEDRC_DEBUG"):

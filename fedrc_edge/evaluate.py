@@ -18,7 +18,7 @@ from .labels import SPACES, check_compatible, label_space
 from .metrics import SegmentationMetrics
 from .models import build_model
 from .vehicle_logs.fleet import find_logs
-from .vehicle_logs.reader import Frame, Topics, VehicleLog
+from .vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
 from .vehicle_logs.records import peek_metadata
 
 BATCH = 8
@@ -29,7 +29,7 @@ def evaluate(
     logdirs: Sequence[str | Path],
     space_name: str | None = None,
     device: str = "auto",
-    topics: Topics = Topics(),
+    topics: Topics = DEFAULT_TOPICS,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     header, tensors = load_all(checkpoint)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .labels import LabelSpace
-from .vehicle_logs.reader import Topics, VehicleLog
+from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -71,7 +71,7 @@ class VehicleFrames:
     """The labelled frames of one vehicle's logs, as training samples."""
 
     def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
-                 topics: Topics = Topics(), cache_frames: int = 512) -> None:
+                 topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512) -> None:
         self.files = list(files)
         self.space = space
         self.size = size

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ class IngestOptions:
     seed: int = 0
     device: str = "auto"
     state_dir: Path | None = None
-    read: ReadOptions = ReadOptions()
+    read: ReadOptions = field(default_factory=ReadOptions)
     force: bool = False
 
 
@@ -176,7 +176,7 @@ def ingest(
     if strategy.name == "scaffold":
         for k in param_names:
             tensors[f"{STATE_PREFIX}dc.{k}"] = dc_sum[k].to(torch.float32)
-    children = []
+    children: list[dict[str, Any]] = []
     for v, d, w, pr in zip(fleet.vehicles, cw.distances, weights, cw.proportion, strict=True):
         children.append({
             "id": v.id, "kind": "vehicle", **v.gaussian.to_json(), "distance": d, "weight": w,

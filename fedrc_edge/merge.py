@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +64,7 @@ def _check_edges(edges: list[Checkpoint]) -> None:
 
 
 def merge(
-    edge_paths: list[str | Path],
+    edge_paths: Sequence[str | Path],
     out: str | Path,
     base_path: str | Path | None = None,
     force: bool = False,
@@ -108,7 +109,6 @@ def _merge(
     weights = cw.chosen(strategy.weighting)
     steps = [float(e.header.get("steps", 0)) for e in edges]
     order = edges[0].file.tensors  # read every edge in the first one's file order
-    model_names = [t.name for t in order if not t.name.startswith(STATE_PREFIX)]
     node_keys = strategy.spec.node_state
     specs: list[tuple[str, str, tuple[int, ...]]] = []
     for t in order:
@@ -164,10 +164,10 @@ def _merge(
                 raw = e.file.read_bytes(raw_info)
                 if ok:
                     hs.update(raw)
-                t = bytes_to_tensor(raw, raw_info)
-                if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                tensor = bytes_to_tensor(raw, raw_info)
+                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
                     raise FedrcError(f"{e.path}: tensor {info.name!r} has non-finite values")
-                tensors.append(t)
+                tensors.append(tensor)
             if not info.name.startswith(STATE_PREFIX):
                 start = base.read(info.name) if base is not None else None
                 state = {}
@@ -186,8 +186,8 @@ def _merge(
                 assert base is not None
                 c_old = base.read(f"{STATE_PREFIX}c.{pname}").to(torch.float64)
                 total = torch.zeros_like(c_old)
-                for t in tensors:
-                    total.add_(t.to(torch.float64))
+                for tensor in tensors:
+                    total.add_(tensor.to(torch.float64))
                 writer.write((c_old + total / scaffold_total).to(torch.float32))
         digests = []
         for e, hs, ok in zip(edges, hashers, inline, strict=True):

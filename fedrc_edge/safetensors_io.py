@@ -19,8 +19,8 @@ from types import TracebackType
 
 import torch
 
-from .errors import FedrcError
 from .atomic import AtomicFile
+from .errors import FedrcError
 
 MAX_HEADER_BYTES = 64 * 1024 * 1024
 MAX_TENSORS = 200_000

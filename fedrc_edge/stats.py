@@ -8,9 +8,9 @@ float64. Datasets are pooled with one rule for vehicles, edges and the cloud.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np

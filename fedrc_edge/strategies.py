@@ -8,7 +8,7 @@ A strategy is a name, its parameters, a default weighting, and two halves:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -85,7 +85,7 @@ def strategy_spec(name: str) -> StrategySpec:
 
 
 def make_strategy(
-    name: str, weighting: str | None = None, params: dict[str, float | None] | None = None
+    name: str, weighting: str | None = None, params: Mapping[str, float | None] | None = None
 ) -> Strategy:
     spec = strategy_spec(name)
     given = {k: v for k, v in (params or {}).items() if v is not None}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +20,7 @@ from ..labels import SPACES
 from ..labels import label_space as get_space
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..weights import ChildWeights, child_weights
-from .reader import Topics, VehicleLog
+from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 from .records import peek_metadata
 
 CACHE_VERSION = 1
@@ -34,7 +34,7 @@ class LogFile:
 
 @dataclass(frozen=True)
 class ReadOptions:
-    topics: Topics = Topics()
+    topics: Topics = DEFAULT_TOPICS
     label_space: str | None = None  # overrides the logs' own metadata
     cache_dir: Path | None = None
     workers: int = 1

@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import sha256_file
-from .reader import Topics, VehicleLog
+from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 
-def inspect_log(path: Path, topics: Topics = Topics()) -> tuple[dict[str, Any], str]:
+def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS) -> tuple[dict[str, Any], str]:
     log = VehicleLog(path, topics)
     for _ in log.frames():
         pass

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
@@ -26,6 +26,9 @@ MAX_PENDING = 256  # unmatched messages held while waiting for a partner
 class Topics:
     image: str = IMAGE_TOPIC
     mask: str = MASK_TOPIC
+
+
+DEFAULT_TOPICS = Topics()
 
 
 @dataclass
@@ -68,7 +71,8 @@ class _Decoders:
         self._factories = [Ros2Decoders(), ProtobufDecoders()]
         self._cache: dict[int, Callable[[bytes], ImageMessage]] = {}
 
-    def for_channel(self, channel: Channel, schema: Schema | None) -> Callable[[bytes], ImageMessage]:
+    def for_channel(self, channel: Channel, schema: Schema | None,
+                    ) -> Callable[[bytes], ImageMessage]:
         fn = self._cache.get(channel.id)
         if fn is not None:
             return fn
@@ -98,7 +102,7 @@ class VehicleLog:
     def __init__(
         self,
         path: str | Path,
-        topics: Topics = Topics(),
+        topics: Topics = DEFAULT_TOPICS,
         red_channel_masks: bool = False,
         decode: bool = True,
     ) -> None:

@@ -155,7 +155,7 @@ def scan(path: str | Path, result: ScanResult) -> Iterator[tuple[Channel, Messag
                         yield from _salvage(fh.read(size - pos - 9), result, pos)
             if broken:
                 if indexed is None:
-                    indexed = _summary_chunk_offsets(fh)  # type: ignore[arg-type]
+                    indexed = _summary_chunk_offsets(fh)
                 nxt = [o for o in indexed if o > pos]
                 result.damage.append(Damage(pos, broken + (
                     f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
