@@ -406,6 +406,9 @@ def strategies(as_json: JsonOpt = False) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
+    from .provenance import set_command
+
+    set_command(list(sys.argv[1:] if argv is None else argv))
     try:
         app(args=argv, prog_name="fedrc")  # standalone: usage errors print and exit 2
     except SystemExit as exc:

@@ -15,6 +15,15 @@ from . import __version__
 from .atomic import sha256_file
 
 
+_command: list[str] | None = None
+
+
+def set_command(args: list[str]) -> None:
+    """Record the command line being run (the CLI calls this with its arguments)."""
+    global _command
+    _command = ["fedrc", *args]
+
+
 def created_at() -> str:
     """UTC time in ISO 8601; SOURCE_DATE_EPOCH pins it for reproducible files."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
@@ -46,7 +55,7 @@ def provenance(
         "tool": "fedrc-edge",
         "version": __version__,
         "created_at": created_at(),
-        "command": shlex.join(["fedrc", *sys.argv[1:]]),
+        "command": shlex.join(_command or [Path(sys.argv[0]).name, *sys.argv[1:]]),
         "config": config,
         "seed": seed,
         "torch": torch.__version__,
