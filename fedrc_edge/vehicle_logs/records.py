@@ -116,6 +116,7 @@ def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
 
 def _summary_chunk_offsets(fh: io.BufferedReader) -> list[int]:
     try:
+        fh.seek(0)
         summary = SeekingReader(fh).get_summary()
     except (McapError, ValueError, struct.error, EOFError, UnicodeDecodeError, KeyError):
         return []
