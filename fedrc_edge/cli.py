@@ -294,8 +294,6 @@ def ingest(
 
     if label_space:
         check_space(label_space)
-    if local_epochs is None and local_steps is None:
-        local_epochs = 1
     head = read_header(base)
     if strategy is not None and strategy != head["strategy"]["name"]:
         raise UsageError(f"--strategy {strategy} contradicts the base's strategy "

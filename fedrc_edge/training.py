@@ -29,15 +29,17 @@ class TrainConfig:
     lr: float = 3e-4
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 1e-4
-    local_epochs: int | None = 1
-    local_steps: int | None = None
+    local_epochs: int | None = None  # tau_1 as epochs (the default, 1) ...
+    local_steps: int | None = None  # ... or as optimizer steps
     flip: bool = False
     crop: bool = False
     cache_frames: int = 512
 
     def __post_init__(self) -> None:
-        if (self.local_epochs is None) == (self.local_steps is None):
-            raise UsageError("give one of --local-epochs and --local-steps")
+        if self.local_epochs is not None and self.local_steps is not None:
+            raise UsageError("give one of --local-epochs and --local-steps, not both")
+        if self.local_epochs is None and self.local_steps is None:
+            object.__setattr__(self, "local_epochs", 1)
         if (self.local_epochs or self.local_steps or 0) < 1:
             raise UsageError("--local-epochs / --local-steps must be at least 1")
         if self.batch_size < 1 or not self.lr > 0:

@@ -1,0 +1,82 @@
+"""mIoU / mPrecision / mRecall / mF1 in the paper's and the dataset-level definitions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fedrc_edge.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES
+from fedrc_edge.metrics import SegmentationMetrics, confusion
+
+
+def _two_images() -> SegmentationMetrics:
+    m = SegmentationMetrics(3)
+    m.add(np.array([[0, 1], [1, 1]]), np.array([[0, 0], [1, 1]], np.uint8))
+    m.add(np.array([[1, 1], [0, 0]]), np.array([[1, 1], [1, 255]], np.uint8))
+    return m
+
+
+def test_paper_definition_hand_computed() -> None:
+    p = _two_images().paper()
+    iou, pre, rec, f1 = (p["per_class"][k] for k in ("IoU", "Precision", "Recall", "F1"))
+    assert iou[:2] == pytest.approx([25.0, 200 / 3])
+    assert pre[:2] == pytest.approx([50.0, 250 / 3])
+    assert rec[:2] == pytest.approx([50.0, 250 / 3])  # class 0's empty 2nd term is skipped
+    assert f1[:2] == pytest.approx([50.0, 250 / 3])
+    assert iou[2] is None and f1[2] is None  # class 2 never appears: no term at all
+    assert p["mIoU"] == pytest.approx((25 + 200 / 3) / 2)
+    assert p["mF1"] == pytest.approx((50 + 250 / 3) / 2)
+
+
+def test_dataset_definition_hand_computed() -> None:
+    d = _two_images().dataset()
+    assert d["per_class"]["IoU"][:2] == pytest.approx([100 / 3, 200 / 3])
+    assert d["per_class"]["Precision"][:2] == pytest.approx([50.0, 80.0])
+    assert d["per_class"]["Recall"][:2] == pytest.approx([50.0, 80.0])
+    assert d["per_class"]["F1"][:2] == pytest.approx([50.0, 80.0])
+    assert d["mIoU"] == pytest.approx(50.0)
+
+
+def test_confusion_ignores_255() -> None:
+    cm = confusion(np.array([0, 1, 1]), np.array([0, 255, 1], np.uint8), 2)
+    assert cm.tolist() == [[1, 0], [0, 1]]
+
+
+def test_agrees_with_cityscapesscripts(tmp_path: Path) -> None:
+    from cityscapesscripts.evaluation import evalPixelLevelSemanticLabeling as csev
+    from cityscapesscripts.helpers.labels import labels
+
+    eval_ids = [lab.id for lab in labels if not lab.ignoreInEval and lab.id >= 0]
+    rng = np.random.default_rng(0)
+    preds, gts = [], []
+    ours = SegmentationMetrics(19)
+    lut = np.array(CITYSCAPES_LABELID_TO_TRAINID + (255,) * (256 - 34), dtype=np.uint8)
+    for i in range(4):
+        gt = rng.integers(0, 34, (32, 64), dtype=np.uint8)
+        right = rng.random(gt.shape) < 0.6
+        pred = np.where(right & np.isin(gt, eval_ids), gt,
+                        rng.choice(eval_ids, gt.shape)).astype(np.uint8)
+        stem = f"aachen_000000_00000{i}"
+        gp = tmp_path / f"{stem}_gtFine_labelIds.png"
+        pp = tmp_path / f"{stem}_pred.png"
+        cv2.imwrite(str(gp), gt)
+        cv2.imwrite(str(pp), pred)
+        gts.append(str(gp))
+        preds.append(str(pp))
+        ours.add(lut[pred].astype(np.int64), SPACES["cityscapes-labelid"].lut[gt])
+    args = csev.args
+    args.evalInstLevelScore = False
+    args.JSONOutput = False
+    args.quiet = True
+    args.exportFile = str(tmp_path / "result.json")
+    args.evalPixelAccuracy = False
+    res = csev.evaluateImgLists(preds, gts, args)
+    theirs = res["classScores"]
+    mine = ours.dataset()["per_class"]["IoU"]
+    names = SPACES["cityscapes-labelid"].classes
+    for k, name in enumerate(names):
+        assert mine[k] == pytest.approx(theirs[name] * 100, abs=1e-9), name
+    assert ours.dataset()["mIoU"] == pytest.approx(res["averageScoreClasses"] * 100, abs=1e-9)
