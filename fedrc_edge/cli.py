@@ -261,7 +261,8 @@ def ingest(
     mask_topic: MaskTopicOpt = "/camera/labels",
     batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
-    weight_decay: Annotated[float, typer.Option(help="Adam weight decay.")] = 1e-4,
+    weight_decay: Annotated[float, typer.Option(help="Weight decay.")] = 1e-4,
+    optimizer: Annotated[str, typer.Option(help="adam (the paper's) or sgd.")] = "adam",
     flip: Annotated[bool, typer.Option("--flip", help="Random horizontal flips.")] = False,
     crop: Annotated[bool, typer.Option("--crop", help="Random scale crops.")] = False,
     cache_frames: Annotated[
@@ -303,7 +304,7 @@ def ingest(
                          f"{head['strategy']['weighting']} (chosen at init)")
     size = tuple(head["model"]["input_size"])
     cfg = TrainConfig((int(size[0]), int(size[1])), batch_size, lr, (0.9, 0.999), weight_decay,
-                      local_epochs, local_steps, flip, crop, cache_frames)
+                      local_epochs, local_steps, flip, crop, cache_frames, optimizer)
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
                                      stats_cache or default_cache_dir()), force)

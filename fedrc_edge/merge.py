@@ -29,7 +29,7 @@ from .errors import FedrcError
 from .provenance import file_input, provenance
 from .safetensors_io import StreamWriter, bytes_to_tensor
 from .stats import Gaussian
-from .strategies import Strategy, is_buffer, server_update
+from .strategies import Strategy, is_buffer, scaffold_control, server_update
 from .weights import child_weights
 
 NEEDS_BASE = ("fedavgm", "fednova", "feddyn", "scaffold")
@@ -184,11 +184,11 @@ def _merge(
             elif strategy.name == "scaffold" and info.name.startswith(f"{STATE_PREFIX}dc."):
                 pname = info.name[len(STATE_PREFIX) + 3:]
                 assert base is not None
-                c_old = base.read(f"{STATE_PREFIX}c.{pname}").to(torch.float64)
-                total = torch.zeros_like(c_old)
+                c_old = base.read(f"{STATE_PREFIX}c.{pname}")
+                total = torch.zeros(c_old.shape, dtype=torch.float64)
                 for tensor in tensors:
                     total.add_(tensor.to(torch.float64))
-                writer.write((c_old + total / scaffold_total).to(torch.float32))
+                writer.write(scaffold_control(c_old, total, scaffold_total))
         digests = []
         for e, hs, ok in zip(edges, hashers, inline, strict=True):
             digests.append(hs.hexdigest() if ok else sha256_file(e.path))

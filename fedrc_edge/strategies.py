@@ -195,3 +195,11 @@ def server_update(
     for i, (c, w) in enumerate(zip(children, weights, strict=True)):
         agg.add(c, w, steps[i] if steps else 0, start)
     return agg.finish(name, start, state or {})
+
+
+def scaffold_control(c: torch.Tensor, delta_sum: torch.Tensor, clients: int) -> torch.Tensor:
+    """SCAFFOLD's server control variate: c + (|S|/N) mean(c_k+ - c_k) with every client
+    taking part (|S| = N), i.e. c + sum(c_k+ - c_k) / N."""
+    if clients <= 0:
+        raise FedrcError("scaffold needs at least one client")
+    return (c.to(torch.float64) + delta_sum.to(torch.float64) / clients).to(torch.float32)

@@ -8,7 +8,7 @@ terms, SCAFFOLD's control-variate correction, FedIR's per-class importance weigh
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +34,7 @@ class TrainConfig:
     flip: bool = False
     crop: bool = False
     cache_frames: int = 512
+    optimizer: str = "adam"  # the paper's; "sgd" for the algorithms' textbook settings
 
     def __post_init__(self) -> None:
         if self.local_epochs is not None and self.local_steps is not None:
@@ -42,6 +43,8 @@ class TrainConfig:
             object.__setattr__(self, "local_epochs", 1)
         if (self.local_epochs or self.local_steps or 0) < 1:
             raise UsageError("--local-epochs / --local-steps must be at least 1")
+        if self.optimizer not in ("adam", "sgd"):
+            raise UsageError("--optimizer must be adam or sgd")
         if self.batch_size < 1 or not self.lr > 0:
             raise UsageError("--batch-size must be >= 1 and --lr > 0")
 
@@ -49,7 +52,7 @@ class TrainConfig:
         return {"input_size": list(self.input_size), "batch_size": self.batch_size,
                 "lr": self.lr, "betas": list(self.betas), "weight_decay": self.weight_decay,
                 "local_epochs": self.local_epochs, "local_steps": self.local_steps,
-                "flip": self.flip, "crop": self.crop, "optimizer": "adam",
+                "flip": self.flip, "crop": self.crop, "optimizer": self.optimizer,
                 "loss": "cross_entropy(ignore_index=255)"}
 
 
@@ -120,6 +123,70 @@ def _epoch_batches(frames: VehicleFrames, cfg: TrainConfig, rng: np.random.Gener
             yield b if len(b) > 1 else b + [augment(b[0], rng, True, False)]
 
 
+def make_optimizer(params: Iterable[torch.Tensor], cfg: TrainConfig) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr, betas=cfg.betas,
+                                weight_decay=cfg.weight_decay)
+    return torch.optim.SGD(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def local_update(
+    model: nn.Module,
+    task_losses: Iterable[Callable[[], torch.Tensor]],
+    cfg: TrainConfig,
+    strategy: Strategy,
+    terms: ClientTerms,
+    device: torch.device,
+) -> TrainResult:
+    """tau_1 optimizer steps of one client, with its strategy's terms, on any model.
+
+    ``task_losses`` yields one closure a step, computing that batch's task loss (forward
+    pass included). ``model`` holds w_start on entry and w_k on return.
+    """
+    params = dict(model.named_parameters())
+    opt = make_optimizer(params.values(), cfg)
+    name = strategy.name
+    start = {k: terms.start[k].to(device) for k in params} if name in (
+        "fedprox", "feddyn", "scaffold") else {}
+    g = {k: terms.g[k].to(device) for k in params} if name == "feddyn" else {}
+    correction = ({k: (terms.c[k] - terms.c_k[k]).to(device) for k in params}
+                  if name == "scaffold" else {})
+    mu = strategy.params.get("mu", 0.0)
+    alpha = strategy.params.get("alpha", 0.0)
+    steps, total = 0, 0.0
+    for task_loss in task_losses:
+        task = task_loss()
+        loss = task
+        if name == "fedprox":
+            loss = loss + (mu / 2) * sum((p - start[k]).pow(2).sum() for k, p in params.items())
+        elif name == "feddyn":
+            loss = loss - sum((g[k] * p).sum() for k, p in params.items()) + (alpha / 2) * sum(
+                (p - start[k]).pow(2).sum() for k, p in params.items())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if correction:  # SCAFFOLD: step on g - c_k + c
+            for k, p in params.items():
+                if p.grad is not None:
+                    p.grad.add_(correction[k])
+        opt.step()
+        steps += 1
+        total += float(task.detach())
+        if not math.isfinite(total):
+            raise FedrcError("training diverged (non-finite loss); lower --lr")
+    if steps == 0:
+        raise FedrcError("a client took no training step")
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    result = TrainResult(state, steps, total / steps)
+    if name == "feddyn":  # g_k <- g_k - alpha (w_k - w_start)
+        result.new_g = {k: (terms.g[k] - alpha * (state[k] - terms.start[k])).float()
+                        for k in params}
+    if name == "scaffold":  # option II: c_k+ = c_k - c + (w_start - w_k) / (K eta)
+        scale = 1.0 / (steps * cfg.lr)
+        result.new_c_k = {k: (terms.c_k[k] - terms.c[k]
+                              + scale * (terms.start[k] - state[k])).float() for k in params}
+    return result
+
+
 def train_vehicle(
     model: nn.Module,
     frames: VehicleFrames,
@@ -129,62 +196,32 @@ def train_vehicle(
     seed: int,
     device: torch.device,
 ) -> TrainResult:
-    """Train ``model`` (already holding w_start) in place; returns its new state."""
+    """Train a segmentation ``model`` (holding w_start) on one vehicle's frames."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model.to(device).train()
-    params = dict(model.named_parameters())
-    opt = torch.optim.Adam(params.values(), lr=cfg.lr, betas=cfg.betas,
-                           weight_decay=cfg.weight_decay)
-    name = strategy.name
-    start = {k: terms.start[k].to(device) for k in params} if name in (
-        "fedprox", "feddyn", "scaffold") else {}
-    g = {k: terms.g[k].to(device) for k in params} if name == "feddyn" else {}
-    correction = ({k: (terms.c[k] - terms.c_k[k]).to(device) for k in params}
-                  if name == "scaffold" else {})
-    weight = terms.class_weights.to(device) if name == "fedir" and terms.class_weights is not None \
-        else None
-    mu = strategy.params.get("mu", 0.0)
-    alpha = strategy.params.get("alpha", 0.0)
+    weight = (terms.class_weights.to(device)
+              if strategy.name == "fedir" and terms.class_weights is not None else None)
     use_amp = device.type == "cuda"
-    steps, total = 0, 0.0
-    for batch in batches(frames, cfg, rng):
-        x, y = to_tensors(batch)
-        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
-            logits = model(x)
-        loss = _task_loss(logits.float(), y, weight)
-        if name == "fedprox":
-            loss = loss + (mu / 2) * sum(
-                (p - start[k]).pow(2).sum() for k, p in params.items())
-        elif name == "feddyn":
-            loss = loss - sum((g[k] * p).sum() for k, p in params.items()) + (alpha / 2) * sum(
-                (p - start[k]).pow(2).sum() for k, p in params.items())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if correction:
-            for k, p in params.items():
-                if p.grad is not None:
-                    p.grad.add_(correction[k])
-        opt.step()
-        steps += 1
-        total += float(loss.detach())
-        if not math.isfinite(total):
-            raise FedrcError("training diverged (non-finite loss); lower --lr")
-    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    result = TrainResult(state, steps, total / max(steps, 1))
-    if name == "feddyn":
-        result.new_g = {k: (terms.g[k] - alpha * (state[k] - terms.start[k])).float()
-                        for k in params}
-    if name == "scaffold":
-        scale = 1.0 / (steps * cfg.lr)
-        result.new_c_k = {k: (terms.c_k[k] - terms.c[k]
-                              + scale * (terms.start[k] - state[k])).float() for k in params}
-    return result
+
+    def closures() -> Iterator[Callable[[], torch.Tensor]]:
+        for batch in batches(frames, cfg, rng):
+            x, y = to_tensors(batch)
+            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+
+            def task(x: torch.Tensor = x, y: torch.Tensor = y) -> torch.Tensor:
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+                    logits = model(x)
+                return task_loss(logits.float(), y, weight)
+
+            yield task
+
+    return local_update(model, closures(), cfg, strategy, terms, device)
 
 
-def _task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None
-               ) -> torch.Tensor:
+def task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None
+              ) -> torch.Tensor:
+    """Cross-entropy over non-ignored pixels; FedIR weighs each pixel by w(y)."""
     if weight is None:
         return F.cross_entropy(logits, y, ignore_index=IGNORE)
     per_pixel = F.cross_entropy(logits, y, ignore_index=IGNORE, reduction="none")
