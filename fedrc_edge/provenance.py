@@ -14,7 +14,6 @@ import torch
 from . import __version__
 from .atomic import sha256_file
 
-
 _command: list[str] | None = None
 
 

@@ -85,7 +85,7 @@ def test_fedprox_large_mu_stays_near_start() -> None:
     for mu in (0.0, 100.0):
         model = Quadratic(2)
         cfg = TrainConfig((1, 1), lr=0.005, weight_decay=0.0, local_steps=50, optimizer="sgd")
-        res = local_update(model, [lambda: model.loss(A[0], B[0])] * 50, cfg,
+        res = local_update(model, [lambda m=model: m.loss(A[0], B[0])] * 50, cfg,
                            make_strategy("fedprox", params={"mu": mu}),
                            ClientTerms(start={"w": torch.zeros(2, dtype=torch.float64)}), CPU)
         far.append(float(res.state["w"].norm()))
