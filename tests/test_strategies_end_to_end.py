@@ -1,0 +1,90 @@
+"""Every strategy through init -> ingest -> merge for several rounds on the example logs, as
+separate command invocations, with state surviving between them in files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from fedrc_edge.checkpoint import load_all
+from fedrc_edge.cli import main
+from fedrc_edge.safetensors_io import SafetensorsFile
+from fedrc_edge.strategies import SPECS
+
+VEHICLE_STATE = {"feddyn": "g.", "scaffold": "c."}
+CLOUD_STATE = {"fedavgm": "v.", "feddyn": "h.", "scaffold": "c."}
+
+
+def _ok(args: list[str]) -> None:
+    assert main(args) == 0, args
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs: Path) -> None:
+    g = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
+         "32x48", "--strategy", name, "--out", str(g)])
+    seen_states: list[dict[str, torch.Tensor]] = []
+    for r in (1, 2):
+        edges = []
+        for city in ("city-a", "city-b"):
+            e = tmp_path / f"{city}-r{r}.fedrc"
+            _ok(["ingest", str(example_logs / city), "--base", str(g), "--edge-id", city,
+                 "--out", str(e), "--local-steps", "2", "--batch-size", "4",
+                 "--state-dir", str(tmp_path / f"state-{city}")])
+            edges.append(str(e))
+        nxt = tmp_path / f"g{r}.fedrc"
+        _ok(["merge", *edges, "--base", str(g), "--out", str(nxt)])
+        header, tensors = load_all(nxt)
+        assert header["strategy"]["name"] == name and header["round"] == r
+        if name in CLOUD_STATE:
+            state = {k: v for k, v in tensors.items()
+                     if k.startswith("__fedrc__." + CLOUD_STATE[name])}
+            assert state, f"{name}: no cloud state in round {r}"
+            seen_states.append(state)
+        g = nxt
+    if name in CLOUD_STATE:
+        first, second = seen_states
+        assert any(not torch.equal(first[k], second[k]) for k in first)  # state advanced
+    state_files = sorted((tmp_path / "state-city-a").glob("*.safetensors"))
+    if name in VEHICLE_STATE:
+        vehicles = [p for p in state_files if p.name.startswith("vehicle-")]
+        assert [p.name for p in vehicles] == ["vehicle-veh-a1.safetensors",
+                                              "vehicle-veh-a2.safetensors"]
+        with SafetensorsFile(vehicles[0]) as f:
+            assert all(t.name.startswith(VEHICLE_STATE[name]) for t in f.tensors)
+    if name in ("fedavgm", "feddyn"):
+        assert (tmp_path / "state-city-a" / "edge-city-a.safetensors").is_file()
+    if not (SPECS[name].vehicle_state or SPECS[name].node_state):
+        assert state_files == []
+
+
+def test_state_is_not_advanced_twice_from_one_base(tmp_path: Path, example_logs: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    g = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
+         "32x48", "--strategy", "scaffold", "--out", str(g)])
+    args = ["ingest", str(example_logs / "city-a"), "--base", str(g), "--edge-id", "a",
+            "--local-steps", "1", "--state-dir", str(tmp_path / "s")]
+    _ok([*args, "--out", str(tmp_path / "e1.fedrc")])
+    assert main([*args, "--out", str(tmp_path / "e2.fedrc")]) == 3
+    assert "already advanced from this base" in capsys.readouterr().err
+    assert not (tmp_path / "e2.fedrc").exists()
+
+
+def test_merge_needs_the_base_for_server_state(tmp_path: Path, example_logs: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    g = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
+         "32x48", "--strategy", "fedavgm", "--beta", "0.7", "--out", str(g)])
+    e = tmp_path / "e.fedrc"
+    _ok(["ingest", str(example_logs / "city-a"), "--base", str(g), "--edge-id", "a",
+         "--local-steps", "1", "--state-dir", str(tmp_path / "s"), "--out", str(e)])
+    assert main(["merge", str(e), "--out", str(tmp_path / "g1.fedrc")]) == 3
+    assert "needs --base" in capsys.readouterr().err
+    assert main(["merge", str(e), "--base", str(e), "--out", str(tmp_path / "g1.fedrc")]) == 3
+    assert "is not the base the edges started from" in capsys.readouterr().err
+    header, _ = load_all(g)
+    assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion", "beta": 0.7}
