@@ -372,6 +372,68 @@ def demo(
         emit(doc, True, "")
 
 
+@app.command("import")
+def import_(
+    dataset: Annotated[str, typer.Argument(help="camvid | cityscapes | carla")],
+    src: Annotated[Path, typer.Argument(help="The dataset's folder, in its released layout.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the vehicle logs.")],
+    partition: Annotated[
+        Path | None, typer.Option(help="TOML partition overriding the default one.")
+    ] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Turn a public dataset into vehicle logs: one folder per edge (city), one subfolder per
+    vehicle, plus a held-out test folder; image bytes are carried over unchanged."""
+    from .importers.camvid import import_camvid
+    from .importers.carla import import_carla
+    from .importers.cityscapes import import_cityscapes
+
+    importers = {"camvid": import_camvid, "cityscapes": import_cityscapes,
+                 "carla": import_carla}
+    if dataset not in importers:
+        raise UsageError(f"unknown dataset {dataset!r}; choose camvid, cityscapes or carla")
+    if not src.is_dir():
+        raise FedrcError(f"{src}: no such folder")
+    doc = importers[dataset](src, out, partition, force)
+    lines = [f"imported {doc['frames']} frames into {out}"]
+    for edge, vs in doc["edges"].items():
+        lines.append(f"  edge {edge}: " + ", ".join(f"{v} ({n})" for v, n in vs.items()))
+    lines.append("  test: " + ", ".join(f"{g} ({n})" for g, n in doc["test"].items()))
+    emit(doc, as_json, "\n".join(lines))
+
+
+@app.command()
+def simulate(
+    experiment: Annotated[Path, typer.Argument(help="EXPERIMENT.toml (see examples/).")],
+    device: Annotated[str | None, typer.Option(help="Override the experiment's device.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
+    the same files and code as those commands; resumable; writes metrics.csv and the report."""
+    from .simulate import simulate as run_sim
+
+    def say(line: str) -> None:
+        sys.stderr.write(line + "\n")
+
+    doc = run_sim(experiment, say, device)
+    emit(doc, as_json, f"metrics: {doc['metrics']}\nreport: {doc['report']['markdown']}\n"
+         f"{doc['seconds']:.0f} s")
+
+
+@app.command()
+def report(
+    out: Annotated[Path, typer.Argument(help="A simulate output folder.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Rebuild the report (curves, rounds-to-target, final table, Gaussians) from
+    metrics.csv."""
+    from .report import write_report
+
+    doc = write_report(out)
+    emit(doc, as_json, f"report: {doc['markdown']}")
+
+
 @app.command()
 def models(as_json: JsonOpt = False) -> None:
     """List the models with their parameter counts."""

@@ -78,5 +78,6 @@ def _predict(model: torch.nn.Module, frames: list[Frame], space: Any, size: tupl
     for i, f in enumerate(frames):
         h, w = f.mask.shape
         up = F.interpolate(logits[i:i + 1], size=(h, w), mode="bilinear", align_corners=False)
-        pred = up.argmax(1)[0].cpu().numpy().astype(np.int64)
+        # numpy's argmax: first maximum on ties, and far faster than torch's over dim 1
+        pred = np.argmax(up[0].cpu().numpy(), axis=0)
         metrics.add(pred, space.lut[f.mask])

@@ -1,0 +1,208 @@
+"""The experiment report, rebuilt from ``metrics.csv`` (and ``stats.json``) alone:
+convergence curves (PNG), rounds-to-target (DESIGN §8), the final table in the form of the
+paper's Table 2, and the paper's Fig. 6 view of the data's Gaussians."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+from .atomic import write_bytes
+from .errors import FedrcError
+
+METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
+TARGET = 0.95
+
+
+def load_rows(out: Path) -> list[dict[str, Any]]:
+    path = out / "metrics.csv"
+    if not path.is_file():
+        raise FedrcError(f"{path}: no metrics table (run `fedrc simulate` first)")
+    rows = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            row: dict[str, Any] = dict(r)
+            row["seed"], row["round"] = int(r["seed"]), int(r["round"])
+            for m in METRICS:
+                row[m] = float(r[m]) if r[m] not in ("", "None") else math.nan
+            rows.append(row)
+    return rows
+
+
+def curves(rows: list[dict[str, Any]], definition: str) -> dict[str, dict[int, dict[int, Any]]]:
+    """strategy -> seed -> round -> row."""
+    out: dict[str, dict[int, dict[int, Any]]] = {}
+    for r in rows:
+        if r["definition"] == definition:
+            out.setdefault(r["strategy"], {}).setdefault(r["seed"], {})[r["round"]] = r
+    return out
+
+
+def first_reaching(series: dict[int, Any], metric: str, target: float) -> int | None:
+    for rnd in sorted(series):
+        if series[rnd][metric] >= target:
+            return rnd
+    return None
+
+
+def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
+                     ) -> dict[str, Any]:
+    """Per metric and seed: R for every strategy at 95% of the best the baseline reaches."""
+    if baseline not in c:
+        return {}
+    result: dict[str, Any] = {}
+    for m in METRICS:
+        per_strategy: dict[str, dict[int, int | None]] = {}
+        for seed, series in c[baseline].items():
+            target = TARGET * max(r[m] for r in series.values())
+            for strat, seeds in c.items():
+                if seed in seeds:
+                    per_strategy.setdefault(strat, {})[seed] = first_reaching(seeds[seed], m,
+                                                                              target)
+        reductions = []
+        if "fedrc" in per_strategy:
+            for seed, r_avg in per_strategy[baseline].items():
+                r_rc = per_strategy["fedrc"].get(seed)
+                if r_avg and r_rc:
+                    reductions.append((r_avg - r_rc) / r_avg)
+        result[m] = {"rounds": per_strategy, "fedrc_reduction": reductions,
+                     "fedrc_reduction_mean": statistics.fmean(reductions) if reductions else None,
+                     "fedrc_reduction_std": statistics.stdev(reductions)
+                     if len(reductions) > 1 else None}
+    return result
+
+
+def final_table(c: dict[str, dict[int, dict[int, Any]]]) -> dict[str, dict[str, Any]]:
+    table = {}
+    for strat, seeds in c.items():
+        last = [series[max(series)] for series in seeds.values()]
+        table[strat] = {m: {"mean": statistics.fmean(r[m] for r in last),
+                            "std": statistics.stdev(r[m] for r in last) if len(last) > 1
+                            else 0.0} for m in METRICS}
+        table[strat]["seeds"] = len(last)
+        table[strat]["round"] = max(max(s) for s in seeds.values())
+    return table
+
+
+def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
+    for ax, m in zip(axes, METRICS, strict=True):
+        for strat in sorted(c):
+            seeds = c[strat]
+            rounds = sorted(set.intersection(*(set(s) for s in seeds.values())))
+            vals = [[seeds[s][r][m] for s in seeds] for r in rounds]
+            mean = [statistics.fmean(v) for v in vals]
+            lo = [min(v) for v in vals]
+            hi = [max(v) for v in vals]
+            style = {"linewidth": 2.4} if strat == "fedrc" else {"linewidth": 1.2}
+            ax.plot(rounds, mean, label=strat, **style)
+            ax.fill_between(rounds, lo, hi, alpha=0.15)
+        ax.set_title(m)
+        ax.set_xlabel("round")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("% (mean over seeds; band: min-max)")
+    axes[-1].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    edges = stats["edges"]
+    fig, axes = plt.subplots(1, len(edges) + 1, figsize=(4.2 * (len(edges) + 1), 3.6))
+
+    def pdf(ax: Any, g: dict[str, Any], label: str, bold: bool = False) -> None:
+        sd = math.sqrt(g["var"])
+        x = np.linspace(g["mean"] - 4 * sd, g["mean"] + 4 * sd, 300)
+        y = np.exp(-((x - g["mean"]) ** 2) / (2 * g["var"])) / (sd * math.sqrt(2 * math.pi))
+        ax.plot(x, y, label=label, linewidth=2.5 if bold else 1.2,
+                linestyle="--" if bold else "-")
+
+    for ax, e in zip(axes, edges, strict=False):
+        for v in e["vehicles"]:
+            pdf(ax, v, f"{v['id']}-{v['n']}-{v['proportion']:.2f}-{v['weight']:.2f}")
+        pdf(ax, e["edge"], f"{e['id']}-{e['edge']['n']}", bold=True)
+        ax.set_title(e["id"])
+        ax.legend(fontsize=7)
+    ax = axes[-1]
+    for e in stats["cloud"]["edges"]:
+        pdf(ax, e, f"{e['id']}-{e['n']}-{e['proportion']:.2f}-{e['weight']:.2f}")
+    pdf(ax, stats["cloud"], f"cloud-{stats['cloud']['n']}", bold=True)
+    ax.set_title("cloud")
+    ax.legend(fontsize=7)
+    fig.suptitle("Gaussians of the data (legend: id-n-proportion weight-FedRC weight)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(v: float | None, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    return f"{v * 100:.1f}%" if pct else f"{v:.2f}"
+
+
+def write_report(out: str | Path) -> dict[str, Any]:
+    out = Path(out)
+    rows = load_rows(out)
+    doc: dict[str, Any] = {"definitions": {}}
+    md = [f"# Experiment report: {out.name}", ""]
+    for definition in ("paper", "dataset"):
+        c = curves(rows, definition)
+        if not c:
+            continue
+        png = out / f"convergence-{definition}.png"
+        _plot_curves(c, png, f"Convergence ({definition} definition)")
+        rtt = rounds_to_target(c)
+        table = final_table(c)
+        doc["definitions"][definition] = {"rounds_to_target": rtt, "final": table,
+                                          "curves_png": png.name}
+        md += [f"## {definition} definition", "", f"![convergence]({png.name})", "",
+               "### Final round (mean ± std over seeds), %", "",
+               "| algorithm | seeds | round | mIoU | mF1 | mPrecision | mRecall |",
+               "|---|---|---|---|---|---|---|"]
+        for strat, t in sorted(table.items()):
+            cells = " | ".join(f"{t[m]['mean']:.2f} ± {t[m]['std']:.2f}"
+                               for m in ("mIoU", "mF1", "mPrecision", "mRecall"))
+            md.append(f"| {strat} | {t['seeds']} | {t['round']} | {cells} |")
+        if rtt:
+            md += ["", "### Rounds to 95% of FedAvg's best (per seed)", "",
+                   "| metric | algorithm | rounds by seed |", "|---|---|---|"]
+            for m, r in rtt.items():
+                for strat, by_seed in sorted(r["rounds"].items()):
+                    seeds = ", ".join(f"s{s}: {v if v is not None else 'never'}"
+                                      for s, v in sorted(by_seed.items()))
+                    md.append(f"| {m} | {strat} | {seeds} |")
+            md += ["", "| metric | (R_fedavg - R_fedrc) / R_fedavg per seed | mean | std |",
+                   "|---|---|---|---|"]
+            for m, r in rtt.items():
+                per = ", ".join(_fmt(x, True) for x in r["fedrc_reduction"]) or "n/a"
+                md.append(f"| {m} | {per} | {_fmt(r['fedrc_reduction_mean'], True)} | "
+                          f"{_fmt(r['fedrc_reduction_std'], True)} |")
+        md.append("")
+    stats_file = out / "stats.json"
+    if stats_file.is_file():
+        png = out / "gaussians.png"
+        _plot_gaussians(json.loads(stats_file.read_text()), png)
+        doc["gaussians_png"] = png.name
+        md += ["## The data as Gaussians (paper Fig. 6)", "", f"![gaussians]({png.name})", ""]
+    write_bytes(out / "report.md", "\n".join(md).encode(), force=True)
+    write_bytes(out / "report.json", json.dumps(doc, indent=1).encode(), force=True)
+    doc["markdown"] = str(out / "report.md")
+    return doc

@@ -1,0 +1,200 @@
+"""`fedrc simulate EXPERIMENT.toml`: strategies x seeds x rounds through the same library
+code and files as `init`, `ingest`, `merge` and `evaluate`. Resumable: a round whose global
+checkpoint and metrics rows exist is not redone.
+
+Layout under ``out``: ``RUN/global-rNNN.fedrc``, ``RUN/rNNN/EDGE.fedrc``, ``RUN/state/EDGE``,
+``metrics.csv`` (one row per run, round and definition; with ``keep = "globals"``, the
+default, a round's edge checkpoints are deleted once the next round is done), ``stats.json`` (the FedRC view of
+the data: vehicles, edges, cloud), and the report (see ``report``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .atomic import write_bytes
+from .errors import FedrcError
+from .evaluate import evaluate
+from .ingest import IngestOptions, ingest
+from .init_global import init_global
+from .merge import merge
+from .strategies import make_strategy
+from .training import TrainConfig
+from .vehicle_logs.fleet import ReadOptions, fleet_stats
+from .weights import child_weights
+
+METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
+COLUMNS = ("run", "strategy", "seed", "round", "definition", *METRICS, "seconds")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    label: str  # e.g. "fedprox(0.005)"
+    strategy: dict[str, Any]
+    seed: int
+
+    @property
+    def dirname(self) -> str:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.label)
+        return f"{safe}-seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class Experiment:
+    path: Path
+    raw: dict[str, Any]
+    logs: Path
+    test: Path
+    out: Path
+    edges: list[Path]
+
+    @property
+    def rounds(self) -> int:
+        return int(self.raw.get("rounds", 10))
+
+    def runs(self) -> list[RunSpec]:
+        out = []
+        for s in self.raw["strategy"]:
+            params = {k: v for k, v in s.items() if k not in ("name", "weighting", "label")}
+            label = s.get("label") or (s["name"] + "".join(f"({v})" for v in params.values()))
+            for seed in self.raw.get("seeds", [0]):
+                out.append(RunSpec(str(label), dict(s), int(seed)))
+        return out
+
+    def train_config(self) -> TrainConfig:
+        r = self.raw
+        return TrainConfig(tuple(r.get("input_size", [64, 96])),  # type: ignore[arg-type]
+                           batch_size=int(r.get("batch_size", 8)), lr=float(r.get("lr", 3e-4)),
+                           weight_decay=float(r.get("weight_decay", 1e-4)),
+                           local_epochs=r.get("local_epochs"), local_steps=r.get("local_steps"),
+                           flip=bool(r.get("flip", False)), crop=bool(r.get("crop", False)),
+                           optimizer=str(r.get("optimizer", "adam")))
+
+
+def load_experiment(path: str | Path) -> Experiment:
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise FedrcError(f"{p}: cannot read experiment: {exc}") from exc
+    for key in ("logs", "out", "strategy"):
+        if key not in raw:
+            raise FedrcError(f"{p}: experiment needs '{key}'")
+    base = p.parent
+    logs = (base / raw["logs"]).resolve()
+    test = (base / raw.get("test", Path(raw["logs"]) / "test")).resolve()
+    out = (base / raw["out"]).resolve()
+    if not logs.is_dir():
+        raise FedrcError(f"{logs}: no such folder (run `fedrc import` first?)")
+    edges = sorted(d for d in logs.iterdir() if d.is_dir() and d.resolve() != test)
+    if not edges:
+        raise FedrcError(f"{logs}: no edge folders")
+    return Experiment(p, raw, logs, test, out, edges)
+
+
+def _read_metrics(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r.get(k, "") for k in COLUMNS})
+    write_bytes(path, buf.getvalue().encode(), force=True)
+
+
+def data_view(exp: Experiment) -> dict[str, Any]:
+    """Vehicles, edges and cloud as Gaussians with proportion and FedRC weights (Fig. 6)."""
+    edges = []
+    for d in exp.edges:
+        fs = fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
+        edges.append({"id": d.name, **fs.to_json()})
+    from .stats import Gaussian
+
+    gs = [Gaussian.from_json(e["edge"]) for e in edges]
+    cw = child_weights(gs)
+    return {"edges": edges, "cloud": {**cw.parent.to_json(), "edges": [
+        {"id": e["id"], **g.to_json(), "distance": d, "weight": w, "proportion": p}
+        for e, g, d, w, p in zip(edges, gs, cw.distances, cw.fedrc, cw.proportion,
+                                 strict=True)]}}
+
+
+def simulate(path: str | Path, say: Callable[[str], None] = print,
+             device: str | None = None) -> dict[str, Any]:
+    exp = load_experiment(path)
+    exp.out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(exp.path, exp.out / "experiment.toml")
+    r = exp.raw
+    dev = device or str(r.get("device", "auto"))
+    stats_file = exp.out / "stats.json"
+    if not stats_file.is_file():
+        write_bytes(stats_file, json.dumps(data_view(exp), indent=1).encode(), force=True)
+    metrics_path = exp.out / "metrics.csv"
+    rows = _read_metrics(metrics_path)
+    done = {(x["run"], int(x["round"])) for x in rows}
+    cfg = exp.train_config()
+    t_start = time.perf_counter()
+    for run in exp.runs():
+        rdir = exp.out / run.dirname
+        rdir.mkdir(exist_ok=True)
+        s = run.strategy
+        params = {k: v for k, v in s.items() if k not in ("name", "weighting", "label")}
+        g = rdir / "global-r000.fedrc"
+        if not g.is_file():
+            init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
+                        str(r.get("label_space", "camvid11")),
+                        make_strategy(s["name"], s.get("weighting"), params),
+                        tuple(r.get("input_size", [64, 96])),  # type: ignore[arg-type]
+                        seed=run.seed, backbone_weights=r.get("backbone_weights"))
+        for rnd in range(1, exp.rounds + 1):
+            nxt = rdir / f"global-r{rnd:03d}.fedrc"
+            if nxt.is_file() and (run.dirname, rnd) in done:
+                g = nxt
+                continue
+            t0 = time.perf_counter()
+            edges = []
+            for edir in exp.edges:
+                e = rdir / f"r{rnd:03d}" / f"{edir.name}.fedrc"
+                e.parent.mkdir(exist_ok=True)
+                opts = IngestOptions(edir.name, cfg, edge_rounds=int(r.get("edge_rounds", 1)),
+                                     seed=run.seed * 1000 + rnd, device=dev,
+                                     state_dir=rdir / "state" / edir.name,
+                                     read=ReadOptions(cache_dir=exp.out / "stats-cache"),
+                                     force=True)
+                if not e.is_file():
+                    ingest([edir], g, e, opts)
+                edges.append(e)
+            merge(edges, nxt, base_path=g, force=True)
+            ev = evaluate(nxt, [exp.test], device=dev)
+            secs = time.perf_counter() - t0
+            rows = [x for x in rows if not (x["run"] == run.dirname and int(x["round"]) == rnd)]
+            for definition in ("paper", "dataset"):
+                rows.append({"run": run.dirname, "strategy": run.label, "seed": run.seed,
+                             "round": rnd, "definition": definition, "seconds": f"{secs:.2f}",
+                             **{m: ev[definition][m] for m in METRICS}})
+            _write_metrics(metrics_path, rows)
+            say(f"{run.label} seed {run.seed} round {rnd}/{exp.rounds}: mIoU "
+                f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
+                f"{secs:.1f} s")
+            if str(r.get("keep", "globals")) == "globals" and rnd > 1:
+                shutil.rmtree(rdir / f"r{rnd - 1:03d}", ignore_errors=True)
+            g = nxt
+    from .report import write_report
+
+    report = write_report(exp.out)
+    return {"out": str(exp.out), "metrics": str(metrics_path), "report": report,
+            "seconds": time.perf_counter() - t_start}
