@@ -63,13 +63,18 @@ def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "f
                 if seed in seeds:
                     per_strategy.setdefault(strat, {})[seed] = first_reaching(seeds[seed], m,
                                                                               target)
-        reductions = []
+        reductions, censored = [], 0
         if "fedrc" in per_strategy:
             for seed, r_avg in per_strategy[baseline].items():
-                r_rc = per_strategy["fedrc"].get(seed)
-                if r_avg and r_rc:
-                    reductions.append((r_avg - r_rc) / r_avg)
+                if seed not in per_strategy["fedrc"] or r_avg is None:
+                    continue
+                r_rc = per_strategy["fedrc"][seed]
+                if r_rc is None:  # never reached: counted as one round past the last one
+                    r_rc = max(c["fedrc"][seed]) + 1
+                    censored += 1
+                reductions.append((r_avg - r_rc) / r_avg)
         result[m] = {"rounds": per_strategy, "fedrc_reduction": reductions,
+                     "fedrc_censored": censored,
                      "fedrc_reduction_mean": statistics.fmean(reductions) if reductions else None,
                      "fedrc_reduction_std": statistics.stdev(reductions)
                      if len(reductions) > 1 else None}
@@ -189,12 +194,15 @@ def write_report(out: str | Path) -> dict[str, Any]:
                     seeds = ", ".join(f"s{s}: {v if v is not None else 'never'}"
                                       for s, v in sorted(by_seed.items()))
                     md.append(f"| {m} | {strat} | {seeds} |")
-            md += ["", "| metric | (R_fedavg - R_fedrc) / R_fedavg per seed | mean | std |",
-                   "|---|---|---|---|"]
+            md += ["", "| metric | (R_fedavg - R_fedrc) / R_fedavg per seed | mean | std | "
+                   "FedRC never reached |", "|---|---|---|---|---|"]
             for m, r in rtt.items():
                 per = ", ".join(_fmt(x, True) for x in r["fedrc_reduction"]) or "n/a"
                 md.append(f"| {m} | {per} | {_fmt(r['fedrc_reduction_mean'], True)} | "
-                          f"{_fmt(r['fedrc_reduction_std'], True)} |")
+                          f"{_fmt(r['fedrc_reduction_std'], True)} | {r['fedrc_censored']} |")
+            md += ["", "A run that never reaches the target counts as reaching it one round "
+                   "after the last; the target is 95% of the best value the FedAvg run with the "
+                   "same seed reaches."]
         md.append("")
     stats_file = out / "stats.json"
     if stats_file.is_file():

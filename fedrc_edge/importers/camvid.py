@@ -11,8 +11,15 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import FedrcError
-from . import Partition, Sample, chunks, explicit_partition, read_partition_file, \
-    stratified_test, write_partition
+from . import (
+    Partition,
+    Sample,
+    chunks,
+    explicit_partition,
+    read_partition_file,
+    stratified_test,
+    write_partition,
+)
 
 SPLITS = ("train", "val", "test")
 

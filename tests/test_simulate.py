@@ -1,0 +1,65 @@
+"""`fedrc simulate` and `fedrc report` on the example logs: a short run, resumed."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from fedrc_edge.cli import main
+from fedrc_edge.report import rounds_to_target
+
+
+def _experiment(tmp_path: Path, logs: Path, rounds: int) -> Path:
+    p = tmp_path / "exp.toml"
+    p.write_text(f'''
+logs = "{logs}"
+test = "{logs / 'test'}"
+out = "{tmp_path / 'out'}"
+model = "deeplabv3plus-tiny"
+label_space = "camvid11"
+input_size = [32, 48]
+rounds = {rounds}
+seeds = [0, 1]
+local_steps = 1
+batch_size = 4
+lr = 1e-3
+[[strategy]]
+name = "fedavg"
+[[strategy]]
+name = "fedrc"
+''')
+    return p
+
+
+def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path) -> None:
+    exp = _experiment(tmp_path, example_logs, 1)
+    assert main(["simulate", str(exp)]) == 0
+    out = tmp_path / "out"
+    first = (out / "fedavg-seed0" / "global-r001.fedrc").stat().st_mtime_ns
+    exp = _experiment(tmp_path, example_logs, 2)  # extend: round 1 is not redone
+    assert main(["simulate", str(exp)]) == 0
+    assert (out / "fedavg-seed0" / "global-r001.fedrc").stat().st_mtime_ns == first
+    with open(out / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * 2 * 2 * 2  # strategies x seeds x rounds x definitions
+    assert {r["definition"] for r in rows} == {"paper", "dataset"}
+    for name in ("convergence-paper.png", "convergence-dataset.png", "gaussians.png",
+                 "report.md", "report.json"):
+        assert (out / name).is_file()
+    assert not (out / "fedrc-seed0" / "r001").exists()  # old edge files cleaned up
+    (out / "report.md").unlink()
+    assert main(["report", str(out)]) == 0
+    assert "Rounds to 95%" in (out / "report.md").read_text()
+
+
+def test_rounds_to_target_hand_computed() -> None:
+    def run(values: list[float]) -> dict[int, dict[int, dict[str, float]]]:
+        return {0: {i + 1: {m: v for m in ("mIoU", "mPrecision", "mRecall", "mF1")}
+                    for i, v in enumerate(values)}}
+
+    c = {"fedavg": run([10, 40, 60, 80, 100]), "fedrc": run([30, 70, 96, 97, 98])}
+    r = rounds_to_target(c)["mIoU"]
+    assert r["rounds"]["fedavg"][0] == 5 and r["rounds"]["fedrc"][0] == 3
+    assert r["fedrc_reduction"] == pytest.approx([0.4])
