@@ -82,7 +82,7 @@ def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "f
 
 
 def final_table(c: dict[str, dict[int, dict[int, Any]]]) -> dict[str, dict[str, Any]]:
-    table = {}
+    table: dict[str, dict[str, Any]] = {}
     for strat, seeds in c.items():
         last = [series[max(series)] for series in seeds.values()]
         table[strat] = {m: {"mean": statistics.fmean(r[m] for r in last),

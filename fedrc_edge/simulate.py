@@ -4,8 +4,8 @@ checkpoint and metrics rows exist is not redone.
 
 Layout under ``out``: ``RUN/global-rNNN.fedrc``, ``RUN/rNNN/EDGE.fedrc``, ``RUN/state/EDGE``,
 ``metrics.csv`` (one row per run, round and definition; with ``keep = "globals"``, the
-default, a round's edge checkpoints are deleted once the next round is done), ``stats.json`` (the FedRC view of
-the data: vehicles, edges, cloud), and the report (see ``report``).
+default, a round's edge checkpoints are deleted once the next round is done),
+``stats.json`` (the FedRC view of the data: vehicles, edges, cloud), and the report.
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ class Experiment:
 
     def train_config(self) -> TrainConfig:
         r = self.raw
-        return TrainConfig(tuple(r.get("input_size", [64, 96])),  # type: ignore[arg-type]
+        size = r.get("input_size", [64, 96])
+        return TrainConfig((int(size[0]), int(size[1])),
                            batch_size=int(r.get("batch_size", 8)), lr=float(r.get("lr", 3e-4)),
                            weight_decay=float(r.get("weight_decay", 1e-4)),
                            local_epochs=r.get("local_epochs"), local_steps=r.get("local_steps"),
@@ -145,7 +146,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
     if not stats_file.is_file():
         write_bytes(stats_file, json.dumps(data_view(exp), indent=1).encode(), force=True)
     metrics_path = exp.out / "metrics.csv"
-    rows = _read_metrics(metrics_path)
+    rows: list[dict[str, Any]] = list(_read_metrics(metrics_path))
     done = {(x["run"], int(x["round"])) for x in rows}
     cfg = exp.train_config()
     t_start = time.perf_counter()
@@ -159,7 +160,8 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
             init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
                         str(r.get("label_space", "camvid11")),
                         make_strategy(s["name"], s.get("weighting"), params),
-                        tuple(r.get("input_size", [64, 96])),  # type: ignore[arg-type]
+                        (int(r.get("input_size", [64, 96])[0]),
+                         int(r.get("input_size", [64, 96])[1])),
                         seed=run.seed, backbone_weights=r.get("backbone_weights"))
         for rnd in range(1, exp.rounds + 1):
             nxt = rdir / f"global-r{rnd:03d}.fedrc"
