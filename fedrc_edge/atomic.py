@@ -27,7 +27,7 @@ class AtomicFile:
         self._tmp = Path(tmp)
         self._done = False
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes | memoryview) -> None:
         view = memoryview(data)
         while view:
             n = os.write(self._fd, view)

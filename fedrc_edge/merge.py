@@ -7,8 +7,10 @@ one tensor per edge); each edge's sha256 is computed from the same reads, in fil
 from __future__ import annotations
 
 import hashlib
+import math
 import struct
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +29,13 @@ from .checkpoint import (
 )
 from .errors import FedrcError
 from .provenance import file_input, provenance
-from .safetensors_io import StreamWriter, bytes_to_tensor
+from .safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from .stats import Gaussian
-from .strategies import Strategy, is_buffer, scaffold_control, server_update
+from .strategies import Aggregate, Strategy, is_buffer, scaffold_control
 from .weights import child_weights
 
 NEEDS_BASE = ("fedavgm", "fednova", "feddyn", "scaffold")
+CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
 _PLACEHOLDER = "0" * 64
 
 
@@ -155,40 +158,50 @@ def _merge(
         ),
     }
     writer = StreamWriter(out, specs, {META_KEY: dumps_header(header)}, force=force)
+    # sha256 of the inputs runs on a second core while this one aggregates (hashlib releases
+    # the GIL); one worker keeps each file's pieces in order.
+    hashing = ThreadPoolExecutor(max_workers=1)
+    pending: list[Future[None]] = []
     try:
         scaffold_total = sum(len(e.header["children"]) for e in edges)
         for info in order:
-            tensors = []
-            for e, hs, ok in zip(edges, hashers, inline, strict=True):
-                raw_info = e.file.by_name[info.name]
-                raw = e.file.read_bytes(raw_info)
-                if ok:
-                    hs.update(raw)
-                tensor = bytes_to_tensor(raw, raw_info)
-                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-                    raise FedrcError(f"{e.path}: tensor {info.name!r} has non-finite values")
-                tensors.append(tensor)
-            if not info.name.startswith(STATE_PREFIX):
-                start = base.read(info.name) if base is not None else None
-                state = {}
-                for key in node_keys:
-                    sname = f"{STATE_PREFIX}{key}.{info.name}"
-                    if base is not None and sname in base.file.by_name:
-                        state[key] = base.read(sname)
-                new, new_state = server_update(
-                    strategy, info.name, tensors, weights, start, steps, state
-                )
-                writer.write(new)
-                if strategy.name in ("fedavgm", "feddyn") and new_state:
-                    writer.write(new_state[node_keys[0]])
-            elif strategy.name == "scaffold" and info.name.startswith(f"{STATE_PREFIX}dc."):
-                pname = info.name[len(STATE_PREFIX) + 3:]
-                assert base is not None
-                c_old = base.read(f"{STATE_PREFIX}c.{pname}")
-                total = torch.zeros(c_old.shape, dtype=torch.float64)
-                for tensor in tensors:
-                    total.add_(tensor.to(torch.float64))
-                writer.write(scaffold_control(c_old, total, scaffold_total))
+            model_tensor = not info.name.startswith(STATE_PREFIX)
+            is_dc = strategy.name == "scaffold" and info.name.startswith(f"{STATE_PREFIX}dc.")
+            item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
+            count = _numel(info.shape)
+            state_parts: list[torch.Tensor] = []
+            for a in range(0, max(count, 1), CHUNK):
+                b = min(count, a + CHUNK)
+                last = b >= count
+                parts = []
+                for e, hs, ok in zip(edges, hashers, inline, strict=True):
+                    raw = e.file.read_bytes(e.file.by_name[info.name], a * item, b * item)
+                    if ok:
+                        pending.append(hashing.submit(hs.update, raw))
+                    parts.append(bytes_to_flat(raw, info.dtype))
+                for f in pending[: -2 * len(edges)]:  # bounded: two pieces an edge in flight
+                    f.result()
+                del pending[: -2 * len(edges)]
+                if model_tensor:
+                    new, new_state = _aggregate_piece(strategy, info, parts, weights, steps,
+                                                      base, node_keys, edges, a * item,
+                                                      b * item)
+                    writer.write_part(new, last)
+                    if new_state is not None:
+                        state_parts.append(new_state)
+                elif is_dc:
+                    total = parts[0].to(torch.float64)
+                    for p in parts[1:]:
+                        total.add_(p)
+                    assert base is not None
+                    pname = info.name[len(STATE_PREFIX) + 3:]
+                    c_info = base.file.by_name[f"{STATE_PREFIX}c.{pname}"]
+                    c_old = bytes_to_flat(base.file.read_bytes(c_info, a * 4, b * 4), "F32")
+                    writer.write_part(scaffold_control(c_old, total, scaffold_total), last)
+            if state_parts:
+                writer.write(torch.cat(state_parts).reshape(info.shape))
+        for f in pending:
+            f.result()
         digests = []
         for e, hs, ok in zip(edges, hashers, inline, strict=True):
             digests.append(hs.hexdigest() if ok else sha256_file(e.path))
@@ -201,5 +214,55 @@ def _merge(
     except BaseException:
         writer.abort()
         raise
+    finally:
+        hashing.shutdown(wait=True)
     return {"path": str(out), "sha256": sha256_file(out), "header": header}
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n
+
+
+def _aggregate_piece(
+    strategy: Strategy, info: TensorInfo, parts: list[torch.Tensor], weights: list[float],
+    steps: list[float], base: Checkpoint | None, node_keys: tuple[str, ...],
+    edges: list[Checkpoint], lo: int, hi: int,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One piece (bytes [lo, hi)) of one tensor across all edges: its aggregate, and the
+    node state piece where the strategy keeps one for this tensor."""
+    start = None
+    state: dict[str, torch.Tensor] = {}
+    if base is not None:
+        start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name], lo, hi),
+                              info.dtype)
+        for key in node_keys:
+            sinfo = base.file.by_name.get(f"{STATE_PREFIX}{key}.{info.name}")
+            if sinfo is not None:  # same elements, in the state's own dtype
+                scale = sinfo.nbytes // max(info.nbytes, 1) if info.nbytes else 1
+                num = sinfo.nbytes * lo // info.nbytes if info.nbytes else 0
+                state[key] = bytes_to_flat(
+                    base.file.read_bytes(sinfo, num, num + (hi - lo) * scale), sinfo.dtype)
+    agg = Aggregate(strategy)
+    for p, w, tau in zip(parts, weights, steps, strict=True):
+        agg.add(p, w, tau, start)
+    _check_finite(agg, info.name, edges)
+    new, new_state = agg.finish(info.name, start, state)
+    if strategy.name in ("fedavgm", "feddyn") and new_state:
+        return new, new_state[node_keys[0]]
+    return new, None
+
+
+def _check_finite(agg: Aggregate, name: str, edges: list[Checkpoint]) -> None:
+    """A NaN or infinity in any child propagates into the float64 sum (even at weight 0), so
+    one check of the sum suffices; only then are the children searched for the culprit."""
+    if agg.avg is None or not agg.avg.is_floating_point() or math.isfinite(float(agg.avg.sum())):
+        return  # the float64 sum of float32 values cannot overflow: a finite sum is exact proof
+    for e in edges:
+        t = e.read(name)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise FedrcError(f"{e.path}: tensor {name!r} has non-finite values")
+    raise FedrcError(f"tensor {name!r}: the weighted sum overflows")
 

@@ -116,9 +116,16 @@ class SafetensorsFile:
             raise FedrcError(f"{where}: data area is {data_size} bytes, tensors cover {pos}")
         return raw, metadata, tensors
 
-    def read_bytes(self, info: TensorInfo) -> bytes:
-        data = os.pread(self._fh.fileno(), info.nbytes, self.data_offset + info.start)
-        if len(data) != info.nbytes:
+    def read_bytes(self, info: TensorInfo, start: int = 0, end: int | None = None
+                   ) -> bytearray:
+        """Bytes [start, end) of a tensor, read straight into a writable buffer."""
+        stop = info.nbytes if end is None else end
+        if not 0 <= start <= stop <= info.nbytes:
+            raise FedrcError(f"{self.path}: byte range outside tensor {info.name!r}")
+        data = bytearray(stop - start)
+        got = os.preadv(self._fh.fileno(), [data], self.data_offset + info.start + start) \
+            if data else 0
+        if got != len(data):
             raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
         return data
 
@@ -174,18 +181,27 @@ def _tensor_info(where: str, name: str, entry: object, data_size: int) -> Tensor
     return TensorInfo(name, dtype, tuple(shape), offsets[0], offsets[1])
 
 
-def bytes_to_tensor(data: bytes, info: TensorInfo) -> torch.Tensor:
+def bytes_to_tensor(data: bytearray, info: TensorInfo) -> torch.Tensor:
+    """A tensor sharing ``data``'s memory (little-endian, as the format stores it)."""
     if info.nbytes == 0:
         return torch.empty(info.shape, dtype=DTYPES[info.dtype])
-    flat = torch.frombuffer(bytearray(data), dtype=DTYPES[info.dtype])
+    flat = torch.frombuffer(data, dtype=DTYPES[info.dtype])
     return flat.reshape(info.shape)
 
 
-def tensor_bytes(t: torch.Tensor) -> bytes:
+def bytes_to_flat(data: bytearray, dtype: str) -> torch.Tensor:
+    """A flat tensor sharing ``data``'s memory."""
+    if not data:
+        return torch.empty(0, dtype=DTYPES[dtype])
+    return torch.frombuffer(data, dtype=DTYPES[dtype])
+
+
+def tensor_bytes(t: torch.Tensor) -> memoryview:
+    """A view of the tensor's bytes for writing (no copy when already contiguous on CPU)."""
     t = t.detach().contiguous().cpu()
     if t.numel() == 0:
-        return b""
-    return t.reshape(-1).view(torch.uint8).numpy().tobytes()
+        return memoryview(b"")
+    return memoryview(t.reshape(-1).view(torch.uint8).numpy().data)
 
 
 def plan(specs: list[tuple[str, str, tuple[int, ...]]], metadata: dict[str, str]) -> bytes:
@@ -220,6 +236,7 @@ class StreamWriter:
     ) -> None:
         self.specs = specs
         self._next = 0
+        self._partial = 0
         self._header = plan(specs, metadata)
         self._out = AtomicFile(path, force=force)
         self._out.write(struct.pack("<Q", len(self._header)) + self._header)
@@ -230,6 +247,23 @@ class StreamWriter:
             raise FedrcError(f"tensor {name!r} does not match its planned dtype and shape")
         self._out.write(tensor_bytes(tensor))
         self._next += 1
+
+    def write_part(self, part: torch.Tensor, last: bool) -> None:
+        """Stream the next tensor in pieces (flat, in its planned dtype); ``last`` ends it."""
+        name, dtype, shape = self.specs[self._next]
+        if DTYPE_NAMES.get(part.dtype) != dtype:
+            raise FedrcError(f"tensor {name!r} does not match its planned dtype")
+        data = tensor_bytes(part)
+        self._partial += len(data)
+        self._out.write(data)
+        if last:
+            count = 1
+            for d in shape:
+                count *= d
+            if self._partial != count * _itemsize(dtype):
+                raise FedrcError(f"tensor {name!r} was not written whole")
+            self._partial = 0
+            self._next += 1
 
     def finish(self, metadata: dict[str, str] | None = None) -> None:
         if self._next != len(self.specs):

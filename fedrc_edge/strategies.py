@@ -127,6 +127,7 @@ class Aggregate:
         self.nova: torch.Tensor | None = None
         self.tau_eff = 0.0
         self.dtype: torch.dtype | None = None
+        self._wide: torch.Tensor | None = None
 
     def add(self, child: torch.Tensor, weight: float, steps: float = 0,
             start: torch.Tensor | None = None) -> None:
@@ -135,18 +136,22 @@ class Aggregate:
         if not child.is_floating_point():
             self.avg = child.clone() if self.avg is None else torch.maximum(self.avg, child)
             return
-        c64 = child.to(torch.float64)
+        # float64 accumulators; the child is widened into a reused buffer first, which is
+        # several times faster than a mixed-dtype in-place add
         if self.avg is None:
-            self.avg = torch.zeros_like(c64)
-        self.avg.add_(c64, alpha=weight)
+            self.avg = torch.empty(child.shape, dtype=torch.float64).copy_(child).mul_(weight)
+        else:
+            if self._wide is None:
+                self._wide = torch.empty_like(self.avg)
+            self.avg.add_(self._wide.copy_(child), alpha=weight)
         if self.strategy.name == "fednova":
             if steps <= 0:
                 raise FedrcError("fednova needs each child's optimizer steps (> 0)")
             if start is None:
                 raise FedrcError("fednova needs the model the children started from")
             if self.nova is None:
-                self.nova = torch.zeros_like(c64)
-            self.nova.add_(start.to(torch.float64) - c64, alpha=weight / steps)
+                self.nova = torch.zeros(child.shape, dtype=torch.float64)
+            self.nova.add_(start, alpha=weight / steps).add_(child, alpha=-weight / steps)
             self.tau_eff += weight * steps
 
     def finish(
