@@ -54,11 +54,28 @@ class LabelSpace:
     def num_classes(self) -> int:
         return len(self.classes)
 
+    def train_histogram(self, raw: np.ndarray) -> tuple[np.ndarray, int]:
+        """(train-id pixel counts 0..C-1, pixels outside this space) from a histogram of raw
+        mask values; the mapped mask itself is never built."""
+        mapped = np.bincount(self.lut, weights=raw, minlength=256).astype(np.int64)
+        return mapped[: self.num_classes], int(raw[~self.valid].sum())
+
     def map(self, mask: np.ndarray) -> tuple[np.ndarray, int]:
         """(train-id mask, number of pixels whose raw value is outside this space)."""
         hist = np.bincount(mask.reshape(-1), minlength=256)
         outside = int(hist[~self.valid].sum())
         return self.lut[mask], outside
+
+
+def raw_histogram(mask: np.ndarray) -> np.ndarray:
+    """Counts of each 8-bit value (int64[256]). OpenCV's histogram is several times faster
+    than numpy's bincount on uint8; its float32 counts are exact below 2**24 pixels."""
+    if mask.size < 2**24:
+        import cv2
+
+        h = cv2.calcHist([np.ascontiguousarray(mask)], [0], None, [256], [0, 256])
+        return h.reshape(-1).astype(np.int64)
+    return np.bincount(mask.reshape(-1), minlength=256).astype(np.int64)
 
 
 def _space(name: str, target: str, classes: tuple[str, ...], table: dict[int, int],

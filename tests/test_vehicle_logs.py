@@ -250,9 +250,9 @@ def test_stats_cache_decodes_only_new_logs(tmp_path: Path,
     calls = {"n": 0}
     real = reader.decode_image
 
-    def counting(msg: object) -> np.ndarray:
+    def counting(msg: object, *args: object) -> np.ndarray:
         calls["n"] += 1
-        return real(msg)  # type: ignore[arg-type]
+        return real(msg, *args)  # type: ignore[arg-type]
 
     monkeypatch.setattr(reader, "decode_image", counting)
     logs = tmp_path / "logs"

@@ -7,7 +7,7 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,7 +16,7 @@ import numpy as np
 
 from ..atomic import sha256_file, write_bytes
 from ..errors import FedrcError
-from ..labels import SPACES
+from ..labels import SPACES, raw_histogram
 from ..labels import label_space as get_space
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..weights import ChildWeights, child_weights
@@ -140,26 +140,49 @@ def default_cache_dir() -> Path:
     return Path(base) / "fedrc-edge" / "stats"
 
 
+def _frame_stats(image: np.ndarray, mask: np.ndarray
+                 ) -> tuple[tuple[float, float], np.ndarray]:
+    return image_moments(image_sums(image)), raw_histogram(mask)
+
+
 def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) -> FileStats:
     """Decode every labelled frame of one log once: moments, class histogram, losses."""
-    sha = sha or sha256_file(path)
+    hashing = None
+    if sha is None:  # hash on a second core while this one decodes
+        hashing = ThreadPoolExecutor(max_workers=1)
+        pending = hashing.submit(sha256_file, path)
     space_name = opts.label_space or peek_metadata(path).get("label_space")
     space = get_space(space_name) if space_name in SPACES else None
-    log = VehicleLog(path, opts.topics, red_channel_masks=bool(space and space.red_channel))
+    log = VehicleLog(path, opts.topics, red_channel_masks=bool(space and space.red_channel),
+                     rgb=False)
     moments: list[tuple[float, float]] = []
-    hist = np.zeros(256, dtype=np.int64)
-    for frame in log.frames():
-        moments.append(image_moments(image_sums(frame.image)))
-        if space is not None:
-            mapped, outside = space.map(frame.mask)
-            log.report.outside_labels += outside
-            hist += np.bincount(mapped.reshape(-1), minlength=256)
+    raw = np.zeros(256, dtype=np.int64)
+    # The per-frame sums run on a helper thread (OpenCV releases the GIL) while the next frame
+    # decodes; at most a few decoded frames wait, so memory stays bounded.
+    with ThreadPoolExecutor(max_workers=1) as helper:
+        queue: list[Future[tuple[tuple[float, float], np.ndarray]]] = []
+        for frame in log.frames():
+            queue.append(helper.submit(_frame_stats, frame.image, frame.mask))
+            while len(queue) > 3 or (queue and queue[0].done()):
+                m, h = queue.pop(0).result()
+                moments.append(m)
+                raw += h
+        for fut in queue:
+            m, h = fut.result()
+            moments.append(m)
+            raw += h
     rep = log.report
     if opts.label_space:
         rep.label_space = opts.label_space
-    classes = space.num_classes if space is not None else 0
-    return FileStats(str(path), sha, path.stat().st_size, moments,
-                     [int(v) for v in hist[:classes]], rep.to_json())
+    classes: list[int] = []
+    if space is not None:
+        train, rep.outside_labels = space.train_histogram(raw)
+        classes = [int(v) for v in train]
+    if hashing is not None:
+        sha = pending.result()
+        hashing.shutdown()
+    assert sha is not None
+    return FileStats(str(path), sha, path.stat().st_size, moments, classes, rep.to_json())
 
 
 def file_stats(path: Path, opts: ReadOptions) -> FileStats:

@@ -106,8 +106,9 @@ def _raw(msg: ImageMessage) -> np.ndarray:
     return arr[:, :, 0] if ch == 1 else arr
 
 
-def decode_image(msg: ImageMessage) -> np.ndarray:
-    """RGB H x W x 3 (or H x W for mono) uint8."""
+def decode_image(msg: ImageMessage, rgb: bool = True) -> np.ndarray:
+    """RGB H x W x 3 (or H x W for mono) uint8; with ``rgb=False`` the channels come in
+    whatever order is cheapest (statistics do not depend on it)."""
     if not msg.compressed:
         return _raw(msg)
     arr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -117,7 +118,7 @@ def decode_image(msg: ImageMessage) -> np.ndarray:
         raise FrameError(f"image is {arr.dtype}, only 8-bit images are supported")
     if arr.ndim == 3 and arr.shape[2] == 4:
         arr = arr[:, :, :3]
-    if arr.ndim == 3:
+    if arr.ndim == 3 and rgb:
         arr = arr[:, :, ::-1]  # OpenCV decodes to BGR
     return arr
 

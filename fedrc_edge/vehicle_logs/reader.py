@@ -104,12 +104,12 @@ class VehicleLog:
         path: str | Path,
         topics: Topics = DEFAULT_TOPICS,
         red_channel_masks: bool = False,
-        decode: bool = True,
+        rgb: bool = True,
     ) -> None:
         self.path = Path(path)
         self.topics = topics
         self.red = red_channel_masks
-        self.decode = decode
+        self.rgb = rgb  # False: images in any channel order (enough for statistics)
         self.report = FileReport(str(self.path))
         self.scan = ScanResult()
 
@@ -175,12 +175,12 @@ class VehicleLog:
     def _frame(self, img: ImageMessage, mask: ImageMessage) -> Frame | None:
         rep = self.report
         try:
-            image = decode_image(img) if self.decode else np.empty((0, 0, 3), np.uint8)
+            image = decode_image(img, self.rgb)
             labels = decode_mask(mask, self.red)
         except FrameError:
             rep.skipped += 1
             return None
-        if self.decode and image.shape[:2] != labels.shape[:2]:
+        if image.shape[:2] != labels.shape[:2]:
             rep.skipped += 1
             return None
         rep.pairs += 1
