@@ -18,15 +18,30 @@ METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 TARGET = 0.95
 
 
+def _horizon(out: Path) -> int | None:
+    """The experiment's rounds (from its copy in the folder): later rows, left by an earlier
+    longer run, are not part of the comparison."""
+    exp = out / "experiment.toml"
+    if not exp.is_file():
+        return None
+    import tomllib
+
+    value = tomllib.loads(exp.read_text()).get("rounds")
+    return int(value) if value is not None else None
+
+
 def load_rows(out: Path) -> list[dict[str, Any]]:
     path = out / "metrics.csv"
     if not path.is_file():
         raise FedrcError(f"{path}: no metrics table (run `fedrc simulate` first)")
     rows = []
+    horizon = _horizon(out)
     with open(path, newline="") as fh:
         for r in csv.DictReader(fh):
             row: dict[str, Any] = dict(r)
             row["seed"], row["round"] = int(r["seed"]), int(r["round"])
+            if horizon is not None and row["round"] > horizon:
+                continue
             for m in METRICS:
                 row[m] = float(r[m]) if r[m] not in ("", "None") else math.nan
             rows.append(row)
