@@ -253,6 +253,10 @@ def ingest(
     ] = None,
     local_steps: Annotated[int | None, typer.Option(help="tau_1 as optimizer steps.")] = None,
     edge_rounds: Annotated[int, typer.Option(help="tau_2: edge aggregations this round.")] = 1,
+    input_size: Annotated[
+        str | None, typer.Option(help="Training input size HxW (default: the model's, from "
+                                      "init); images bilinear, masks nearest.")
+    ] = None,
     state_dir: Annotated[
         Path | None, typer.Option(help="Per-vehicle and edge strategy state between rounds.")
     ] = None,
@@ -302,7 +306,7 @@ def ingest(
     if weighting is not None and weighting != head["strategy"]["weighting"]:
         raise UsageError(f"--weighting {weighting} contradicts the base's weighting "
                          f"{head['strategy']['weighting']} (chosen at init)")
-    size = tuple(head["model"]["input_size"])
+    size = parse_size(input_size) if input_size else tuple(head["model"]["input_size"])
     cfg = TrainConfig((int(size[0]), int(size[1])), batch_size, lr, (0.9, 0.999), weight_decay,
                       local_epochs, local_steps, flip, crop, cache_frames, optimizer)
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,

@@ -116,9 +116,8 @@ def ingest(
     } if sd and spec.vehicle_state else {}
 
     parent_hist = [sum(col) for col in zip(*(f.class_pixels for f in fleet.files), strict=True)]
-    size = tuple(model_info["input_size"])
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
-                                  (int(size[0]), int(size[1])), opts.read.topics,
+                                  opts.train.input_size, opts.read.topics,
                                   opts.train.cache_frames)
               for v in fleet.vehicles}
     records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
