@@ -38,6 +38,15 @@ def emit(doc: Any, as_json: bool, human: str) -> None:
         sys.stdout.write(human.rstrip("\n") + "\n")
 
 
+def emit_written(res: dict[str, Any], node: str, lines: list[str], as_json: bool) -> None:
+    """Report a checkpoint just written: its node's Gaussian below a table of children."""
+    h = res["header"]
+    st = h["stats"]
+    lines.append(f"{node}: n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
+    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"], "stats": st,
+          "children": h["children"]}, as_json, "\n".join(lines))
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"fedrc {__version__}")
@@ -140,10 +149,7 @@ def merge(
     for c in h["children"]:
         lines.append(f"{c['id']:<20} {c['n']:>7} {c['mean']:>9.4f} {c['var']:>9.4f} "
                      f"{c['distance']:>10.3e} {c['weight']:>8.4f} {c['proportion']:>10.4f}")
-    s = h["stats"]
-    lines.append(f"cloud: n={s['n']} mean={s['mean']:.4f} var={s['var']:.4f}")
-    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"],
-          "stats": h["stats"], "children": h["children"]}, as_json, "\n".join(lines))
+    emit_written(res, "cloud", lines, as_json)
 
 
 @app.command()
@@ -322,10 +328,7 @@ def ingest(
     for c in h["children"]:
         lines.append(f"{c['id']:<16} {c['n']:>6} {c['distance']:>10.3e} {c['weight']:>8.4f} "
                      f"{c['proportion']:>10.4f} {c['steps']:>6} {c['final_loss']:>8.4f}")
-    st = h["stats"]
-    lines.append(f"edge: n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
-    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"],
-          "stats": st, "children": h["children"]}, as_json, "\n".join(lines))
+    emit_written(res, "edge", lines, as_json)
 
 
 @app.command()
