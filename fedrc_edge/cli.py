@@ -358,7 +358,7 @@ def demo(
         Path | None, typer.Option(help="Folder for the demo's files (default: a new "
                                           "temporary folder).")
     ] = None,
-    rounds: Annotated[int, typer.Option(help="Rounds of ingest + merge.")] = 2,
+    rounds: Annotated[int, typer.Option(help="Rounds of ingest + merge.")] = 3,
     device: DeviceOpt = "auto",
     as_json: JsonOpt = False,
 ) -> None:
