@@ -27,8 +27,10 @@ HEX64 = re.compile(r"^[0-9a-f]{64}$")
 def _normalise(obj: Any, subs: dict[str, str]) -> Any:
     if isinstance(obj, dict):
         out = {}
+        # a checkpoint's size depends on the length of the paths its header records
+        sized = str(obj.get("path", "")).endswith(".fedrc")
         for k, v in obj.items():
-            if k in VOLATILE:
+            if k in VOLATILE or (sized and k == "bytes"):
                 out[k] = f"<{k}>"
             elif k == "sha256" and isinstance(v, str):
                 assert HEX64.match(v), v
