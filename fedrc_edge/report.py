@@ -113,6 +113,7 @@ def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
     for ax, m in zip(axes, METRICS, strict=True):
@@ -128,6 +129,7 @@ def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str
             ax.fill_between(rounds, lo, hi, alpha=0.15)
         ax.set_title(m)
         ax.set_xlabel("round")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("% (mean over seeds; band: min-max)")
     axes[-1].legend(fontsize=8)
