@@ -306,3 +306,17 @@ def test_camvid_frames_as_a_vehicle_log(tmp_path: Path, camvid: Path) -> None:
     imgs = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in names]
     _approx(fs.vehicles[0].gaussian, expected_vehicle(imgs))
     assert fleet.file_record(fs.files[0])["outside_labels"] == 0
+
+
+def test_pairing_window_is_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Unmatched messages wait in a bounded window; those pushed out are counted, not kept."""
+    monkeypatch.setattr(reader, "MAX_PENDING", 4)
+    fr = frames(10)
+    images = [LabelledFrame(s, i, None) for s, i, _ in fr]
+    masks = [LabelledFrame(s, None, m) for s, _, m in fr]
+    p = tmp_path / "d.mcap"
+    write_vehicle_log(p, images + masks)  # every mask arrives after all ten images
+    log = VehicleLog(p)
+    got = [f.stamp for f in log.frames()]
+    assert got == [s for s, _, _ in fr[6:]]  # only the last four images were still waiting
+    assert log.report.unlabeled == 6 and log.report.orphan_masks == 6

@@ -19,7 +19,8 @@ from .records import ScanResult, scan
 IMAGE_TOPIC = "/camera/image"
 MASK_TOPIC = "/camera/labels"
 META_NAME = "fedrc"
-MAX_PENDING = 256  # unmatched messages held while waiting for a partner
+MAX_PENDING = 64  # unmatched messages held (per topic) while waiting for a partner ...
+MAX_PENDING_BYTES = 256 << 20  # ... and their bytes; beyond either, the oldest is given up
 
 
 @dataclass(frozen=True)
@@ -147,17 +148,22 @@ class VehicleLog:
         rep = self.report
         images: OrderedDict[int, ImageMessage] = OrderedDict()
         masks: OrderedDict[int, ImageMessage] = OrderedDict()
+        held = {"image": 0, "mask": 0}
         for kind, msg in self.messages():
             mine, other = (images, masks) if kind == "image" else (masks, images)
             partner = other.pop(msg.stamp, None)
             if partner is None:
                 if msg.stamp in mine:  # duplicate stamp: the earlier one stays unpaired
+                    held[kind] -= len(mine[msg.stamp].data)
                     self._unpaired(kind)
                 mine[msg.stamp] = msg
-                if len(mine) > MAX_PENDING:
-                    mine.popitem(last=False)
+                held[kind] += len(msg.data)
+                while len(mine) > MAX_PENDING or held[kind] > MAX_PENDING_BYTES:
+                    _, old = mine.popitem(last=False)
+                    held[kind] -= len(old.data)
                     self._unpaired(kind)
                 continue
+            held["mask" if kind == "image" else "image"] -= len(partner.data)
             img, mask = (msg, partner) if kind == "image" else (partner, msg)
             frame = self._frame(img, mask)
             if frame is not None:
