@@ -158,3 +158,22 @@ def test_no_labelled_frames_is_an_input_error(tmp_path: Path,
     assert main(["stats", str(tmp_path)]) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: vehicle 'veh' has no labelled frames")
+
+
+def test_inspect_shows_vehicle_topics_pairs_range_and_damage(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    data = _log(tmp_path, "zstd").read_bytes()
+    cut = tmp_path / "veh-x" / "cut.mcap"
+    cut.parent.mkdir()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert main(["inspect", str(cut), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["vehicle_id"] == "veh-1" and doc["vehicle_id_from"] == "metadata"
+    assert doc["topics"]["/camera/image"]["type"] == "sensor_msgs/msg/Image"
+    assert 0 < doc["pairs"] < len(FR) and not doc["complete"] and doc["damage"]
+    assert doc["first_stamp"] == FR[0][0] and doc["last_stamp"] == FR[doc["pairs"] - 1][0]
+    assert main(["inspect", str(cut)]) == 0
+    human = capsys.readouterr().out
+    assert "INCOMPLETE" in human and "damage at byte" in human and "/camera/labels" in human
