@@ -91,7 +91,14 @@ def merge(
         elif strategy.name in NEEDS_BASE:
             raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
                              "the edges started from)")
-        return _merge(edges, base, strategy, out, force)
+        # One torch thread: the second core hashes the inputs, and torch's intra-op threads
+        # fighting that thread for it made merging twice as slow.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return _merge(edges, base, strategy, out, force)
+        finally:
+            torch.set_num_threads(threads)
     finally:
         for e in edges:
             e.close()
