@@ -6,7 +6,9 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import BinaryIO
 
 from .errors import FedrcError
 
@@ -36,7 +38,14 @@ class AtomicFile:
     def pwrite(self, data: bytes, offset: int) -> None:
         os.pwrite(self._fd, data, offset)
 
-    def commit(self) -> None:
+    def commit(self, digest: bool = False) -> str | None:
+        """Make the file durable and visible; with ``digest``, also return its sha256,
+        computed from the page cache on a second thread while fsync waits for the disk."""
+        hashing = None
+        if digest:
+            hashing = ThreadPoolExecutor(max_workers=1)
+            reader = open(self._tmp, "rb")  # noqa: SIM115 - opened here, before any rename
+            pending = hashing.submit(_sha256_and_close, reader)
         os.fsync(self._fd)
         os.close(self._fd)
         self._done = True
@@ -57,6 +66,12 @@ class AtomicFile:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+        if hashing is None:
+            return None
+        try:
+            return pending.result()
+        finally:
+            hashing.shutdown()
 
     def abort(self) -> None:
         if not self._done:
@@ -75,9 +90,13 @@ def write_bytes(path: str | Path, data: bytes, force: bool = False) -> None:
         raise
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
+def _sha256_and_close(fh: BinaryIO) -> str:
+    with fh:
+        h = hashlib.sha256()
         while chunk := fh.read(HASH_CHUNK):
             h.update(chunk)
-    return h.hexdigest()
+        return h.hexdigest()
+
+
+def sha256_file(path: str | Path) -> str:
+    return _sha256_and_close(open(path, "rb"))  # noqa: SIM115 - closed by the callee

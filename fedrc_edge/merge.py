@@ -217,13 +217,13 @@ def _merge(
             child["sha256"] = dg
             record["sha256"] = dg
         validate_header(header, str(out))
-        writer.finish({META_KEY: dumps_header(header)})
+        out_sha = writer.finish({META_KEY: dumps_header(header)}, digest=True)
     except BaseException:
         writer.abort()
         raise
     finally:
         hashing.shutdown(wait=True)
-    return {"path": str(out), "sha256": sha256_file(out), "header": header}
+    return {"path": str(out), "sha256": out_sha, "header": header}
 
 
 def _numel(shape: tuple[int, ...]) -> int:

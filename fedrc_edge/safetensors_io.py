@@ -265,7 +265,9 @@ class StreamWriter:
             self._partial = 0
             self._next += 1
 
-    def finish(self, metadata: dict[str, str] | None = None) -> None:
+    def finish(self, metadata: dict[str, str] | None = None, digest: bool = False
+               ) -> str | None:
+        """Complete the file (see class doc); with ``digest``, return its sha256."""
         if self._next != len(self.specs):
             raise FedrcError("not every planned tensor was written")
         if metadata is not None:
@@ -274,7 +276,7 @@ class StreamWriter:
                 raise FedrcError("final safetensors header outgrew its reserved room")
             header = header.rstrip(b" ") + b" " * (len(self._header) - len(header.rstrip(b" ")))
             self._out.pwrite(header, 8)
-        self._out.commit()
+        return self._out.commit(digest)
 
     def abort(self) -> None:
         self._out.abort()
