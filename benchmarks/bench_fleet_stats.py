@@ -48,8 +48,8 @@ def main() -> None:
     print(f"{frames} frames: read+decode loop {frames / t_dec:6.1f} frames/s; "
           f"fedrc stats {frames / t_one:6.1f} frames/s ({t_dec / t_one:.3f}x); "
           f"--workers 2 {frames / t_two:6.1f} frames/s ({t_dec / t_two:.2f}x)")
-    print(f"peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}"
-          " MiB (frames are never held beyond one pair per worker)")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS of this process {peak:.0f} MiB (a few decoded frames at a time)")
 
 
 if __name__ == "__main__":
