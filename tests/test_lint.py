@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,9 +17,8 @@ def test_ruff() -> None:
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-@pytest.mark.skipif(shutil.which("mypy") is None and not (ROOT / ".venv").exists(),
-                    reason="mypy not installed")
 def test_mypy() -> None:
+    pytest.importorskip("mypy", reason="mypy is in the test extras")
     res = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
