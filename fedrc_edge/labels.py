@@ -101,9 +101,6 @@ SPACES: dict[str, LabelSpace] = {
     )
 }
 
-# The spaces a model can be trained in, and which mask spaces feed each.
-TARGETS = ("cityscapes-trainid", "camvid11")
-
 
 def label_space(name: str) -> LabelSpace:
     space = SPACES.get(name)

@@ -103,30 +103,6 @@ def image_moments(sums: ImageSums) -> tuple[float, float]:
     return float(mean), float(var)
 
 
-@dataclass
-class VehicleAccumulator:
-    """Per-image moments of one vehicle, kept (16 bytes an image) so that Eq. 7's sums are
-    taken with the correctly rounded math.fsum and do not depend on the images' order."""
-
-    means: list[float]
-    variances: list[float]
-
-    def __init__(self) -> None:
-        self.means = []
-        self.variances = []
-
-    def add(self, mean: float, var: float) -> None:
-        self.means.append(mean)
-        self.variances.append(var)
-
-    def extend(self, other: VehicleAccumulator) -> None:
-        self.means.extend(other.means)
-        self.variances.extend(other.variances)
-
-    def finish(self) -> Gaussian:
-        return vehicle_gaussian(self.means, self.variances)
-
-
 def vehicle_gaussian(means: Sequence[float], variances: Sequence[float]) -> Gaussian:
     """Eq. 7: n images, mu = (1/n) sum mu_i, delta^2 = (1/n^2) sum delta^2_i."""
     n = len(means)
