@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import tempfile
@@ -16,7 +17,11 @@ HASH_CHUNK = 1 << 20
 
 
 class AtomicFile:
-    def __init__(self, path: str | Path, force: bool = False) -> None:
+    """One output being written. The temp file is locked (``flock``) while it is written, so
+    a later writer of the same output can tell a dead writer's leftover from a live one's and
+    sweeps only the former."""
+
+    def __init__(self, path: str | Path, force: bool = False, mode: int | None = None) -> None:
         self.path = Path(path)
         self.force = force
         if self.path.exists() and not force:
@@ -24,10 +29,30 @@ class AtomicFile:
         parent = self.path.parent
         if not parent.is_dir():
             raise FedrcError(f"{parent} is not a folder")
+        sweep_stale_temps(self.path)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
         self._fd = fd
         self._tmp = Path(tmp)
         self._done = False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if mode is not None:
+                os.fchmod(fd, mode)
+        except BaseException:
+            self.abort()
+            raise
+
+    def size(self) -> int:
+        """Bytes written so far."""
+        return os.fstat(self._fd).st_size
+
+    def hash_prefix(self) -> hashlib._Hash:
+        """SHA-256 state over every byte written so far (read back from the page cache)."""
+        h = hashlib.sha256()
+        with open(self._tmp, "rb") as fh:
+            while chunk := fh.read(HASH_CHUNK):
+                h.update(chunk)
+        return h
 
     def write(self, data: bytes | memoryview) -> None:
         view = memoryview(data)
@@ -80,8 +105,35 @@ class AtomicFile:
         self._tmp.unlink(missing_ok=True)
 
 
-def write_bytes(path: str | Path, data: bytes, force: bool = False) -> None:
-    out = AtomicFile(path, force=force)
+def sweep_stale_temps(path: Path) -> list[Path]:
+    """Remove temp files of ``path`` left by writers that died (their lock is gone)."""
+    removed = []
+    for tmp in path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"):
+        try:
+            fd = os.open(tmp, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)  # a live writer holds it
+            continue
+        try:
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+        finally:
+            os.close(fd)
+    return removed
+
+
+def _glob_escape(name: str) -> str:
+    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
+
+
+def write_bytes(path: str | Path, data: bytes, force: bool = False, mode: int | None = None
+                ) -> None:
+    """Write ``data`` to ``path`` atomically (optionally with a file mode)."""
+    out = AtomicFile(path, force=force, mode=mode)
     try:
         out.write(data)
         out.commit()

@@ -6,8 +6,10 @@ prefix ``__fedrc__.``. The safetensors metadata has one key, ``fedrc``, holding 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -17,9 +19,17 @@ from typing import Any
 import jsonschema
 import torch
 
+from . import bounded_json
 from .atomic import sha256_file
 from .errors import FedrcError
 from .safetensors_io import SafetensorsFile, write_file
+from .signing import (
+    SIGNATURE_BYTES,
+    SIGNATURE_TENSOR,
+    SignatureCheck,
+    SigningKey,
+    check_signature,
+)
 
 FORMAT = "fedrc-checkpoint"
 VERSION = 1
@@ -34,13 +44,11 @@ def schema() -> dict[str, Any]:
     return loaded
 
 
-def _reject_nonfinite(value: str) -> float:
-    raise ValueError(f"non-finite number {value} in header")
-
-
 def parse_header(text: str, where: str) -> dict[str, Any]:
+    """The fedrc header from its JSON text: bounded parsing, then the schema, before any
+    field is used."""
     try:
-        header = json.loads(text, parse_constant=_reject_nonfinite)
+        header = bounded_json.loads(text)
     except ValueError as exc:
         raise FedrcError(f"{where}: checkpoint header is not valid JSON ({exc})") from exc
     validate_header(header, where)
@@ -79,7 +87,35 @@ class Checkpoint:
 
     @property
     def state_names(self) -> list[str]:
-        return [t.name for t in self.file.tensors if t.name.startswith(STATE_PREFIX)]
+        return [t.name for t in self.file.tensors
+                if t.name.startswith(STATE_PREFIX) and t.name != SIGNATURE_TENSOR]
+
+    def signature(self) -> bytes | None:
+        """The signature bytes when the signature tensor is where the format puts it: last
+        in the data area, U8 [64], ending at the end of the file; else None."""
+        info = self.file.by_name.get(SIGNATURE_TENSOR)
+        if (info is None or info.dtype != "U8" or info.shape != (SIGNATURE_BYTES,)
+                or self.file.data_offset + info.end != self.file.size):
+            return None
+        return bytes(self.file.read_bytes(info))
+
+    def hash_and_verify(self) -> tuple[str, SignatureCheck]:
+        """The file's sha256 and its signature check, from one read of the file."""
+        sig = self.signature()
+        signed_end = self.file.size - (SIGNATURE_BYTES if sig is not None else 0)
+        h = hashlib.sha256()
+        fd = self.file.fileno()
+        pos = 0
+        while pos < signed_end:
+            piece = os.pread(fd, min(1 << 20, signed_end - pos), pos)
+            if not piece:
+                raise FedrcError(f"{self.path}: file changed while reading")
+            h.update(piece)
+            pos += len(piece)
+        check = check_signature(self.header, sig, h.digest())
+        if sig is not None:
+            h.update(sig)
+        return h.hexdigest(), check
 
     def read(self, name: str) -> torch.Tensor:
         return self.file.read(name)
@@ -124,15 +160,48 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         return {name: ck.read(name) for name in ck.model_names}
 
 
+def check_model_fit(ck: Checkpoint) -> None:
+    """The header names a known model with its label space's class count, and the file's
+    model tensors are exactly that model's (names, shapes, kinds of dtype)."""
+    from .models import check_model_header, tensor_specs
+    from .screening import check_model_tensors
+
+    m = ck.header["model"]
+    check_model_header(str(ck.path), m)
+    check_model_tensors(str(ck.path), m["name"], tensor_specs(m["name"], m["num_classes"]),
+                        {n: (ck.file.by_name[n].dtype, ck.file.by_name[n].shape)
+                         for n in ck.model_names})
+
+
+def load_model_tensors(path: str | Path, finite: bool = True
+                       ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Header and every tensor of a checkpoint whose model tensors fit its model, refusing
+    non-finite model tensors (a diverged or forged model) unless ``finite`` is False."""
+    with open_checkpoint(path) as ck:
+        check_model_fit(ck)
+        tensors = {t.name: ck.read(t.name) for t in ck.file.tensors}
+    if finite:
+        for name in ck.model_names:
+            t = tensors[name]
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                raise FedrcError(f"{path}: tensor {name!r} has non-finite values")
+    return ck.header, tensors
+
+
 def load_all(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     with open_checkpoint(path) as ck:
         return ck.header, {t.name: ck.read(t.name) for t in ck.file.tensors}
 
 
 def write_checkpoint(
-    path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool
+    path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool,
+    sign_key: SigningKey | None = None,
 ) -> str:
-    """Validate and write atomically; returns the new file's sha256."""
+    """Validate and write atomically, signed with ``sign_key`` if given (the header then
+    records the signer); returns the new file's sha256."""
+    if sign_key is not None:
+        header["signer"] = sign_key.signer_record()
     validate_header(header, str(path))
-    write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force)
-    return sha256_file(path)
+    sha = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
+                     signer=sign_key)
+    return sha if sha is not None else sha256_file(path)

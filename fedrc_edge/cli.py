@@ -29,6 +29,35 @@ app = typer.Typer(
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
+SignKeyOpt = Annotated[
+    Path | None,
+    typer.Option("--sign-key", help="Sign the checkpoint with this Ed25519 private key "
+                                    "(from `fedrc keys new`)."),
+]
+TrustedKeysOpt = Annotated[
+    Path | None,
+    typer.Option("--trusted-keys", help="Roster of trusted keys: a TOML file of ID = "
+                                        "\"KEY.pub\" | \"sha256:HEX\", or a folder of ID.pub "
+                                        "files. Unsigned or misattributed inputs are refused."),
+]
+
+
+def _sign_key(path: Path | None) -> Any:
+    from .signing import load_signing_key
+
+    return load_signing_key(path) if path is not None else None
+
+
+def _roster(path: Path | None) -> Any:
+    from .signing import load_roster
+
+    return load_roster(path) if path is not None else None
+
+
+def warn(lines: list[str]) -> None:
+    """Warnings go to stderr, one line each, whatever the output format."""
+    for line in lines:
+        sys.stderr.write(f"warning: {line}\n")
 
 
 def emit(doc: Any, as_json: bool, human: str) -> None:
@@ -103,6 +132,7 @@ def init(
         Path | None,
         typer.Option(help="Local torchvision-format ResNet state dict (.safetensors or .pth)."),
     ] = None,
+    sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -111,8 +141,9 @@ def init(
     from .strategies import make_strategy
 
     strat = make_strategy(strategy, weighting, _given(mu=mu, alpha=alpha, beta=beta))
+    key = _sign_key(sign_key)
     res = init_global(out, model, label_space, strat, parse_size(input_size), seed,
-                      backbone_weights, force)
+                      backbone_weights, force, key)
     h = res["header"]
     emit(
         {"path": res["path"], "sha256": res["sha256"], "round": 0, "model": h["model"],
@@ -133,14 +164,35 @@ def merge(
         typer.Option(help="The global checkpoint the edges started from (needed by fedavgm, "
                           "fednova, feddyn and scaffold, which update from it)."),
     ] = None,
+    trusted_keys: TrustedKeysOpt = None,
+    max_update_ratio: Annotated[
+        float, typer.Option(help="Refuse an edge whose update norm |edge - base| exceeds this "
+                                 "many times the median of the other edges' (needs --base).")
+    ] = 10.0,
+    drop_outliers: Annotated[
+        bool, typer.Option("--drop-outliers", help="Leave screened edges out (recorded in the "
+                                                    "header) instead of refusing the merge.")
+    ] = False,
+    max_weight: Annotated[
+        float | None, typer.Option(help="Cap any one edge's weight at W and renormalise the "
+                                        "others.")
+    ] = None,
+    sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Cloud aggregation: weight edge checkpoints (FedRC or the strategy's weighting) into
-    the next global checkpoint."""
+    the next global checkpoint. Each edge's claims are checked first (its statistics against
+    its vehicles, its tensors against its model), and with --base each edge's update is
+    screened against the others'; with --trusted-keys every edge must be signed by its own
+    registered key."""
+    from .merge import MergeOptions
     from .merge import merge as do_merge
 
-    res = do_merge(list(edges), out, base, force)
+    opts = MergeOptions(base, force, _sign_key(sign_key), _roster(trusted_keys),
+                        max_update_ratio, drop_outliers, max_weight)
+    res = do_merge(list(edges), out, opts)
+    warn(res["warnings"])
     h = res["header"]
     lines = [f"wrote {res['path']} (round {h['round']}, strategy {h['strategy']['name']}, "
              f"weighting {h['strategy']['weighting']})"]
@@ -289,6 +341,8 @@ def ingest(
     stats_cache: Annotated[
         Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
+    trusted_keys: TrustedKeysOpt = None,
+    sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -317,7 +371,8 @@ def ingest(
                       local_epochs, local_steps, flip, crop, cache_frames, optimizer)
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
-                                     stats_cache or default_cache_dir()), force)
+                                     stats_cache or default_cache_dir()), force,
+                         _sign_key(sign_key), _roster(trusted_keys))
     with progress_bar(f"ingest {edge_id}", None, not as_json) as advance:
         res = do_ingest(logdirs, base, out, opts, progress=lambda note: advance(0, note))
     h = res["header"]
@@ -470,6 +525,38 @@ def strategies(as_json: JsonOpt = False) -> None:
         for r in rows
     )
     emit({"strategies": rows}, as_json, human)
+
+
+keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.")
+app.add_typer(keys_app, name="keys")
+
+
+@keys_app.command("new")
+def keys_new(
+    out: Annotated[Path, typer.Option("--out", help="DIR/NAME: writes NAME.key (private, "
+                                                    "mode 0600) and NAME.pub.")],
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Make a key pair: the private key signs (--sign-key); the public key goes into the
+    other side's roster (--trusted-keys)."""
+    from .signing import new_key_pair
+
+    key, pub, fp = new_key_pair(out, force)
+    emit({"private": str(key), "public": str(pub), "fingerprint": f"sha256:{fp}"}, as_json,
+         f"wrote {key} (private, keep it secret) and {pub}\nfingerprint sha256:{fp}")
+
+
+@keys_app.command("show")
+def keys_show(
+    file: Annotated[Path, typer.Argument(help="A .pub or .key file.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Print a key's fingerprint (what `inspect` shows for a signed checkpoint)."""
+    from .signing import fingerprint, load_public_key
+
+    fp = fingerprint(load_public_key(file))
+    emit({"path": str(file), "fingerprint": f"sha256:{fp}"}, as_json, f"sha256:{fp}  {file}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import load_all
+from .checkpoint import load_model_tensors
 from .errors import FedrcError
 from .frames import preprocess, to_tensors
 from .ingest import pick_device
@@ -32,7 +32,7 @@ def evaluate(
     topics: Topics = DEFAULT_TOPICS,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    header, tensors = load_all(checkpoint)
+    header, tensors = load_model_tensors(checkpoint)
     m = header["model"]
     model = build_model(m["name"], m["num_classes"])
     model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})

@@ -11,13 +11,20 @@ from typing import Any
 
 import torch
 
-from .atomic import sha256_file
-from .checkpoint import FORMAT, STATE_PREFIX, VERSION, open_checkpoint, write_checkpoint
+from .checkpoint import (
+    FORMAT,
+    STATE_PREFIX,
+    VERSION,
+    check_model_fit,
+    open_checkpoint,
+    write_checkpoint,
+)
 from .errors import FedrcError, UsageError
 from .frames import VehicleFrames
 from .labels import check_compatible, label_space
 from .models import build_model
 from .provenance import file_input, provenance
+from .signing import Roster, SigningKey, require_valid
 from .state_dir import load_state, save_state
 from .strategies import Aggregate, Strategy
 from .training import ClientTerms, TrainConfig, fedir_weights, train_vehicle
@@ -36,6 +43,8 @@ class IngestOptions:
     state_dir: Path | None = None
     read: ReadOptions = field(default_factory=ReadOptions)
     force: bool = False
+    sign_key: SigningKey | None = None
+    roster: Roster | None = None  # when given, the base must be signed by the cloud's key
 
 
 def pick_device(name: str) -> torch.device:
@@ -76,8 +85,12 @@ def ingest(
         if header["kind"] != "global":
             raise FedrcError(f"{base_path}: is an {header['kind']} checkpoint; ingest starts "
                              "from a global checkpoint")
+        check_model_fit(base)
+        base_sha, check = base.hash_and_verify()
+        require_valid(str(base_path), check)
+        if opts.roster is not None:
+            opts.roster.check(str(base_path), header["id"], check)
         base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
-    base_sha = sha256_file(base_path)
     strategy = Strategy.from_json(header["strategy"])
     model_info = header["model"]
     spec = strategy.spec
@@ -201,7 +214,7 @@ def ingest(
         "steps": effective_steps,
         "provenance": provenance(config, inputs, seed=opts.seed, device=str(device)),
     }
-    sha = write_checkpoint(out, out_header, tensors, force=opts.force)
+    sha = write_checkpoint(out, out_header, tensors, force=opts.force, sign_key=opts.sign_key)
     if sd is not None:
         round_ = int(header["round"]) + 1
         if edge_state:

@@ -11,6 +11,7 @@ from .checkpoint import FORMAT, STATE_PREFIX, VERSION, write_checkpoint
 from .labels import target_space
 from .models import build_model, load_backbone_weights
 from .provenance import file_input, provenance
+from .signing import SigningKey
 from .strategies import Strategy, is_buffer
 
 
@@ -23,7 +24,9 @@ def init_global(
     seed: int = 0,
     backbone_weights: str | Path | None = None,
     force: bool = False,
+    sign_key: SigningKey | None = None,
 ) -> dict[str, Any]:
+    """Write the round-0 global checkpoint (signed with ``sign_key`` if given)."""
     space = target_space(label_space)
     torch.manual_seed(seed)
     net = build_model(model, space.num_classes)
@@ -56,7 +59,7 @@ def init_global(
             seed=seed,
         ),
     }
-    sha = write_checkpoint(out, header, tensors, force=force)
+    sha = write_checkpoint(out, header, tensors, force=force, sign_key=sign_key)
     return {"path": str(out), "sha256": sha, "header": header}
 
 

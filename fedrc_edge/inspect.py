@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .atomic import sha256_file
 from .checkpoint import open_checkpoint
 from .errors import FedrcError
 
@@ -30,9 +29,10 @@ def inspect_checkpoint(path: Path) -> tuple[dict[str, Any], str]:
         model_tensors = ck.model_names
         state_tensors = ck.state_names
         params = sum(_numel(ck.file.by_name[n].shape) for n in model_tensors)
-    doc = {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size,
+        sha, sig = ck.hash_and_verify()
+    doc = {"path": str(path), "sha256": sha, "bytes": path.stat().st_size,
            "tensors": len(model_tensors), "state_tensors": len(state_tensors),
-           "values": params, "header": h}
+           "values": params, "signature": sig.to_json(), "header": h}
     m, s = h["model"], h["strategy"]
     lines = [
         f"{path}: {h['kind']} checkpoint '{h['id']}', round {h['round']}",
@@ -43,6 +43,11 @@ def inspect_checkpoint(path: Path) -> tuple[dict[str, Any], str]:
     ]
     if state_tensors:
         lines.append(f"  state     {len(state_tensors)} tensors")
+    if sig.signed:
+        lines.append(f"  signed    by sha256:{sig.fingerprint}: "
+                     + ("signature verifies" if sig.valid else f"INVALID ({sig.reason})"))
+    else:
+        lines.append("  signed    no" + (f" ({sig.reason})" if sig.reason else ""))
     if h["stats"]:
         st = h["stats"]
         lines.append(f"  stats     n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")

@@ -19,8 +19,10 @@ from types import TracebackType
 
 import torch
 
+from . import bounded_json
 from .atomic import AtomicFile
 from .errors import FedrcError
+from .signing import SIGNATURE_BYTES, SIGNATURE_TENSOR, SigningKey
 
 MAX_HEADER_BYTES = 64 * 1024 * 1024
 MAX_TENSORS = 200_000
@@ -90,9 +92,9 @@ class SafetensorsFile:
         if len(raw) != hlen or not raw.startswith(b"{"):
             raise FedrcError(f"{where}: not a safetensors file (bad header)")
         try:
-            header = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FedrcError(f"{where}: safetensors header is not valid JSON") from exc
+            header = bounded_json.loads(raw.decode("utf-8"))
+        except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError, JsonLimitError
+            raise FedrcError(f"{where}: safetensors header is not valid JSON ({exc})") from exc
         if not isinstance(header, dict):
             raise FedrcError(f"{where}: safetensors header is not an object")
         metadata = header.pop("__metadata__", {}) or {}
@@ -138,6 +140,9 @@ class SafetensorsFile:
     def iter_tensors(self) -> Iterator[tuple[str, torch.Tensor]]:
         for info in self.tensors:
             yield info.name, bytes_to_tensor(self.read_bytes(info), info)
+
+    def fileno(self) -> int:
+        return self._fh.fileno()
 
     def close(self) -> None:
         self._fh.close()
@@ -204,8 +209,10 @@ def tensor_bytes(t: torch.Tensor) -> memoryview:
     return memoryview(t.reshape(-1).view(torch.uint8).numpy().data)
 
 
-def plan(specs: list[tuple[str, str, tuple[int, ...]]], metadata: dict[str, str]) -> bytes:
-    """The header bytes (8-byte aligned) for tensors written in the given order."""
+def plan(specs: list[tuple[str, str, tuple[int, ...]]], metadata: dict[str, str],
+         reserve: int = 0) -> bytes:
+    """The header bytes (8-byte aligned, plus ``reserve`` bytes of spaces) for tensors
+    written in the given order."""
     header: dict[str, object] = {"__metadata__": metadata}
     pos = 0
     for name, dtype, shape in specs:
@@ -216,6 +223,7 @@ def plan(specs: list[tuple[str, str, tuple[int, ...]]], metadata: dict[str, str]
         header[name] = {"dtype": dtype, "shape": list(shape), "data_offsets": [pos, end]}
         pos = end
     raw = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    raw += b" " * reserve
     return raw + b" " * (-len(raw) % 8)
 
 
@@ -233,13 +241,22 @@ class StreamWriter:
         specs: list[tuple[str, str, tuple[int, ...]]],
         metadata: dict[str, str],
         force: bool = False,
+        signer: SigningKey | None = None,
+        reserve: int = 0,
     ) -> None:
-        self.specs = specs
+        """``signer`` appends the signature tensor (formats/checkpoint.md §7); ``reserve``
+        leaves that many header bytes of room for metadata known only at ``finish``."""
+        self.signer = signer
+        self.specs = specs + ([(SIGNATURE_TENSOR, "U8", (SIGNATURE_BYTES,))] if signer else [])
         self._next = 0
         self._partial = 0
-        self._header = plan(specs, metadata)
+        self._header = plan(self.specs, metadata, reserve)
         self._out = AtomicFile(path, force=force)
-        self._out.write(struct.pack("<Q", len(self._header)) + self._header)
+        try:
+            self._out.write(struct.pack("<Q", len(self._header)) + self._header)
+        except BaseException:
+            self._out.abort()
+            raise
 
     def write(self, tensor: torch.Tensor) -> None:
         name, dtype, shape = self.specs[self._next]
@@ -267,8 +284,9 @@ class StreamWriter:
 
     def finish(self, metadata: dict[str, str] | None = None, digest: bool = False
                ) -> str | None:
-        """Complete the file (see class doc); with ``digest``, return its sha256."""
-        if self._next != len(self.specs):
+        """Complete the file (see class doc); with ``digest``, return its sha256. A signed
+        file is signed here, over every byte before the signature."""
+        if self._next != len(self.specs) - (1 if self.signer else 0):
             raise FedrcError("not every planned tensor was written")
         if metadata is not None:
             header = plan(self.specs, metadata)
@@ -276,22 +294,31 @@ class StreamWriter:
                 raise FedrcError("final safetensors header outgrew its reserved room")
             header = header.rstrip(b" ") + b" " * (len(self._header) - len(header.rstrip(b" ")))
             self._out.pwrite(header, 8)
-        return self._out.commit(digest)
+        if self.signer is None:
+            return self._out.commit(digest)
+        prefix = self._out.hash_prefix()
+        signature = self.signer.sign_digest(prefix.digest())
+        self._out.write(signature)
+        prefix.update(signature)
+        self._out.commit(False)
+        return prefix.hexdigest() if digest else None
 
     def abort(self) -> None:
         self._out.abort()
 
 
 def write_file(
-    path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str], force: bool
-) -> None:
-    """Write a whole dict of tensors (in sorted name order) atomically."""
+    path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str], force: bool,
+    signer: SigningKey | None = None,
+) -> str | None:
+    """Write a whole dict of tensors (in sorted name order) atomically; returns the sha256
+    of the file when it is signed (the signing pass computes it anyway), else None."""
     specs = [(n, DTYPE_NAMES[t.dtype], tuple(t.shape)) for n, t in sorted(tensors.items())]
-    writer = StreamWriter(path, specs, metadata, force=force)
+    writer = StreamWriter(path, specs, metadata, force=force, signer=signer)
     try:
         for name, _, _ in specs:
             writer.write(tensors[name])
-        writer.finish()
+        return writer.finish(digest=signer is not None)
     except BaseException:
         writer.abort()
         raise

@@ -27,7 +27,7 @@ from .errors import FedrcError
 from .evaluate import evaluate
 from .ingest import IngestOptions, ingest
 from .init_global import init_global
-from .merge import merge
+from .merge import MergeOptions, merge
 from .strategies import make_strategy
 from .training import TrainConfig
 from .vehicle_logs.fleet import ReadOptions, fleet_stats
@@ -181,7 +181,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
                 if not e.is_file():
                     ingest([edir], g, e, opts)
                 edges.append(e)
-            merge(edges, nxt, base_path=g, force=True)
+            merge(edges, nxt, MergeOptions(base_path=g, force=True))
             ev = evaluate(nxt, [exp.test], device=dev)
             secs = time.perf_counter() - t0
             rows = [x for x in rows if not (x["run"] == run.dirname and int(x["round"]) == rnd)]

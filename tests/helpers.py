@@ -23,12 +23,26 @@ def header(kind: str = "edge", ident: str = "e1", round_: int = 1, n: int = 10,
         "strategy": {"name": strategy, "weighting": weighting},
         "stats": {"n": n, "mean": mean, "var": var},
         "children": [{"id": f"{ident}-v1", "kind": "vehicle", "n": n, "mean": mean, "var": var,
-                      "distance": 0.0, "weight": 1.0, "proportion": 1.0}],
+                      "distance": 0.0, "weight": 1.0, "proportion": 1.0, "frames": n}],
         "base": {"sha256": base_sha, "round": round_ - 1},
         "provenance": provenance({}, [], seed=0),
     }
     h.update(extra)
     return h
+
+
+def model_tensors(scale: float, classes: int = 11) -> dict[str, torch.Tensor]:
+    """The tiny model's state dict with every float value ``scale`` (running variances
+    ``2 * scale``) and every counter ``int(10 * scale)``: edges whose averages are known."""
+    from fedrc_edge.models import build_model
+
+    out = {}
+    for k, t in build_model("deeplabv3plus-tiny", classes).state_dict().items():
+        if t.is_floating_point():
+            out[k] = torch.full(t.shape, 2 * scale if k.endswith("running_var") else scale)
+        else:
+            out[k] = torch.full(t.shape, int(10 * scale), dtype=t.dtype)
+    return out
 
 
 def write_edge(path: Path, tensors: dict[str, torch.Tensor], **kw: Any) -> Path:

@@ -12,17 +12,19 @@ import torch
 from fedrc_edge.atomic import sha256_file
 from fedrc_edge.checkpoint import load_all, read_header
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.merge import merge
+from fedrc_edge.merge import MergeOptions, merge
 from fedrc_edge.stats import Gaussian
 from fedrc_edge.weights import child_weights
 
-from .helpers import write_edge
+from .helpers import model_tensors, write_edge
+
+CONV = "classifier.weight"
+RUNNING = "decoder.1.1.running_var"
+COUNTER = "decoder.1.1.num_batches_tracked"
 
 
 def _tensors(scale: float) -> dict[str, torch.Tensor]:
-    return {"conv.weight": torch.full((2, 3), scale),
-            "bn.running_mean": torch.full((3,), 2 * scale),
-            "bn.num_batches_tracked": torch.tensor(int(scale * 10), dtype=torch.int64)}
+    return model_tensors(scale)
 
 
 def _edges(tmp_path: Path, specs: list[tuple[str, float, int, float, float]]) -> list[Path]:
@@ -38,9 +40,9 @@ def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
     cw = child_weights([Gaussian(10, 100.0, 40.0), Gaussian(30, 60.0, 20.0),
                         Gaussian(5, 90.0, 80.0)])
     expect = math.fsum(w * s for w, s in zip(cw.fedrc, [1.0, 3.0, 2.0], strict=True))
-    assert torch.allclose(tensors["conv.weight"], torch.full((2, 3), expect))
-    assert torch.allclose(tensors["bn.running_mean"], torch.full((3,), 2 * expect))
-    assert int(tensors["bn.num_batches_tracked"]) == 30  # counters: maximum, not averaged
+    assert torch.allclose(tensors[CONV], torch.full((11, 64, 1, 1), expect))
+    assert torch.allclose(tensors[RUNNING], torch.full((64,), 2 * expect))
+    assert int(tensors[COUNTER]) == 30  # counters: maximum, not averaged
     assert [c["weight"] for c in header["children"]] == cw.fedrc
     assert [c["proportion"] for c in header["children"]] == cw.proportion
     assert [c["distance"] for c in header["children"]] == cw.distances
@@ -49,7 +51,7 @@ def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
     assert header["round"] == 1 and header["kind"] == "global"
     assert res["sha256"] == sha256_file(tmp_path / "g.fedrc")
     official = safetensors.torch.load_file(str(tmp_path / "g.fedrc"))
-    assert torch.equal(official["conv.weight"], tensors["conv.weight"])
+    assert torch.equal(official[CONV], tensors[CONV])
 
 
 def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
@@ -63,7 +65,7 @@ def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
     _, t_avg = load_all(merge([fa, fb], tmp_path / "avg.fedrc")["path"])
     for k in t_rc:
         assert torch.equal(t_rc[k], t_avg[k])
-    assert torch.equal(t_rc["conv.weight"], torch.full((2, 3), 3.0))
+    assert torch.equal(t_rc[CONV], torch.full((11, 64, 1, 1), 3.0))
 
 
 def test_order_of_arguments_does_not_matter(tmp_path: Path) -> None:
@@ -96,17 +98,21 @@ def test_refuses_duplicate_ids(tmp_path: Path) -> None:
 def test_refuses_shape_and_dtype_mismatch(tmp_path: Path) -> None:
     a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
     t = _tensors(1.0)
-    t["conv.weight"] = torch.zeros(3, 2)
+    t[CONV] = torch.zeros(64, 11, 1, 1)
     b = write_edge(tmp_path / "b.fedrc", t, ident="b")
-    _refused(tmp_path, [a, b], "shapes or dtypes differ")
+    _refused(tmp_path, [a, b], "shape \\[64, 11, 1, 1\\], model 'deeplabv3plus-tiny' has")
     t = _tensors(1.0)
-    t["conv.weight"] = t["conv.weight"].double()
+    t[CONV] = t[CONV].double()
     c = write_edge(tmp_path / "c.fedrc", t, ident="c")
     _refused(tmp_path, [a, c], "shapes or dtypes differ")
     t = _tensors(1.0)
     t["extra"] = torch.zeros(1)
     d = write_edge(tmp_path / "d.fedrc", t, ident="d")
-    _refused(tmp_path, [a, d], "names, shapes or dtypes differ")
+    _refused(tmp_path, [a, d], "'extra': is not a tensor of model")
+    t = _tensors(1.0)
+    del t[CONV]
+    e = write_edge(tmp_path / "e.fedrc", t, ident="e")
+    _refused(tmp_path, [a, e], "'classifier.weight': missing")
 
 
 def test_refuses_other_models(tmp_path: Path) -> None:
@@ -120,7 +126,7 @@ def test_refuses_other_models(tmp_path: Path) -> None:
 def test_refuses_non_finite_values(tmp_path: Path) -> None:
     a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
     t = _tensors(1.0)
-    t["conv.weight"][0, 0] = float("nan")
+    t[CONV][0, 0] = float("nan")
     b = write_edge(tmp_path / "b.fedrc", t, ident="b")
     _refused(tmp_path, [a, b], "non-finite")
 
@@ -142,5 +148,5 @@ def test_refuses_existing_output_without_force(tmp_path: Path) -> None:
     with pytest.raises(FedrcError, match="--force"):
         merge(edges, out)
     assert out.read_bytes() == before
-    merge(edges, out, force=True)
+    merge(edges, out, MergeOptions(force=True))
     assert read_header(out)["round"] == 1

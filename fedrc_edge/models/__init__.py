@@ -51,6 +51,28 @@ def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
     return DeepLabV3Plus(backbone, num_classes, spec.aspp_channels, spec.low_channels)
 
 
+def tensor_specs(name: str, num_classes: int) -> dict[str, tuple[bool, tuple[int, ...]]]:
+    """Every state-dict tensor of a model: (floating point?, shape), built on the meta
+    device so no memory is allocated."""
+    with torch.device("meta"):
+        net = build_model(name, num_classes)
+    return {k: (t.is_floating_point(), tuple(t.shape)) for k, t in net.state_dict().items()}
+
+
+def check_model_header(where: str, model: dict[str, object]) -> None:
+    """A header's model record names a known model whose class count is its label space's."""
+    from ..labels import SPACES
+
+    model_spec(str(model["name"]))
+    space = SPACES.get(str(model["label_space"]))
+    if space is None:
+        raise FedrcError(f"{where}: model.label_space: unknown label space "
+                         f"{model['label_space']!r}")
+    if space.num_classes != model["num_classes"]:
+        raise FedrcError(f"{where}: model.num_classes: {model['num_classes']} contradicts label "
+                         f"space {space.name!r} ({space.num_classes} classes)")
+
+
 def parameter_count(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -94,7 +116,9 @@ def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
         try:
             obj = torch.load(p, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many types for a bad file
-            raise FedrcError(f"{p}: not a loadable torch weights file ({exc})") from exc
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise FedrcError(f"{p}: not a loadable torch weights file ({first[:200]})"
+                             ) from exc
         if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
             obj = obj["state_dict"]
         if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
@@ -107,4 +131,5 @@ def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
 
 
 __all__ = ["MODELS", "BasicBlock", "DeepLabV3Plus", "ModelSpec", "build_model",
-           "load_backbone_weights", "model_spec", "parameter_count"]
+           "check_model_header", "load_backbone_weights", "model_spec", "parameter_count",
+           "tensor_specs"]

@@ -1,0 +1,176 @@
+"""What the cloud checks before an edge's claims weigh (formats/checkpoint.md §8). Pure.
+
+FedRC's weights come from statistics the edge reports. Without the data nothing can prove
+them, but much can be refuted: the edge's Gaussian must be the pooling (Eqs. 8-9) of the
+vehicles it lists, every n must be the frames its files yielded, every mean and variance
+must be possible for 8-bit pixels, the tensors must be the model the header names, and the
+update must not dwarf the other edges' updates. A signed, consistent, plausible lie still
+passes; the docs say so.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import FedrcError
+from .stats import Gaussian, pool
+
+REL_TOL = 1e-9
+PIXEL_MAX = 255.0
+# The largest unbiased variance of L >= 3 values in [0, 255] (L = 3WH >= 3): 255^2/3 at L = 3
+# or 4, falling towards 255^2/4 as L grows. A node of n images has delta^2 <= this / n.
+IMAGE_VAR_MAX = PIXEL_MAX * PIXEL_MAX / 3.0
+
+
+class ClaimError(FedrcError):
+    """An edge checkpoint whose claims contradict themselves or the model (exit 3).
+    ``field`` names the header field or tensor."""
+
+    def __init__(self, where: str, field: str, message: str) -> None:
+        super().__init__(f"{where}: {field}: {message}")
+        self.field = field
+
+
+def check_gaussian(where: str, name: str, g: Mapping[str, Any]) -> Gaussian:
+    """A reported (n, mean, var) that 8-bit images could give."""
+    n, mean, var = g["n"], g["mean"], g["var"]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ClaimError(where, f"{name}.n", f"must be a positive integer, got {n!r}")
+    for key, value in (("mean", mean), ("var", var)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
+            raise ClaimError(where, f"{name}.{key}", f"must be a finite number, got {value!r}")
+    if not 0.0 <= mean <= PIXEL_MAX:
+        raise ClaimError(where, f"{name}.mean", f"{mean} is outside [0, 255]")
+    if not 0.0 < var <= IMAGE_VAR_MAX / n:
+        raise ClaimError(where, f"{name}.var", f"{var} is impossible for {n} 8-bit images "
+                         f"(must be in (0, {IMAGE_VAR_MAX / n:.6g}])")
+    return Gaussian(int(n), float(mean), float(var))
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=REL_TOL, abs_tol=0.0) or a == b
+
+
+def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
+    """An edge header's statistics against its own children; returns its Gaussian."""
+    edge = check_gaussian(where, "stats", header["stats"])
+    children = header["children"]
+    if not children:
+        raise ClaimError(where, "children", "an edge checkpoint must list its vehicles")
+    kids = []
+    seen: set[str] = set()
+    for i, c in enumerate(children):
+        name = f"children[{i}]"
+        if c["kind"] != "vehicle":
+            raise ClaimError(where, f"{name}.kind", f"an edge's children are vehicles, "
+                             f"not {c['kind']!r}")
+        if c["id"] in seen:
+            raise ClaimError(where, f"{name}.id", f"vehicle {c['id']!r} is listed twice")
+        seen.add(c["id"])
+        g = check_gaussian(where, name, c)
+        frames = c.get("frames")
+        if frames != g.n:
+            raise ClaimError(where, f"{name}.frames", f"{frames!r} frames trained, but n = "
+                             f"{g.n}")
+        files = c.get("files")
+        if files is not None and sum(int(f["frames"]) for f in files) != g.n:
+            raise ClaimError(where, f"{name}.files", f"its files yielded "
+                             f"{sum(int(f['frames']) for f in files)} frames, but n = {g.n}")
+        kids.append(g)
+    pooled = pool(kids)
+    if pooled.n != edge.n:
+        raise ClaimError(where, "stats.n", f"{edge.n} is not the sum of its vehicles' n "
+                         f"({pooled.n})")
+    if not _close(pooled.mean, edge.mean):
+        raise ClaimError(where, "stats.mean", f"{edge.mean!r} is not the pooling of its "
+                         f"vehicles (Eq. 8 gives {pooled.mean!r})")
+    if not _close(pooled.var, edge.var):
+        raise ClaimError(where, "stats.var", f"{edge.var!r} is not the pooling of its "
+                         f"vehicles (Eq. 8 gives {pooled.var!r})")
+    return edge
+
+
+TensorSpec = tuple[bool, tuple[int, ...]]  # (floating point?, shape)
+
+
+def check_model_tensors(where: str, model: str, expected: Mapping[str, TensorSpec],
+                        actual: Mapping[str, tuple[str, tuple[int, ...]]]) -> None:
+    """The file's model tensors (name -> (safetensors dtype, shape)) are the named model's."""
+    missing = sorted(set(expected) - set(actual))
+    extra = sorted(set(actual) - set(expected))
+    if missing:
+        raise ClaimError(where, f"tensor {missing[0]!r}", f"missing; model {model!r} has it"
+                         + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+    if extra:
+        raise ClaimError(where, f"tensor {extra[0]!r}", f"is not a tensor of model {model!r}")
+    for name, (floating, shape) in expected.items():
+        dtype, got = actual[name]
+        if got != shape:
+            raise ClaimError(where, f"tensor {name!r}", f"shape {list(got)}, model {model!r} "
+                             f"has {list(shape)}")
+        if (dtype in ("F64", "F32", "F16", "BF16")) != floating:
+            raise ClaimError(where, f"tensor {name!r}", f"dtype {dtype} does not fit model "
+                             f"{model!r}")
+
+
+def cap_weights(weights: Sequence[float], cap: float) -> list[float]:
+    """Cap every weight at ``cap`` and give the excess to the uncapped ones in proportion to
+    their weights (water-filling), so the result still sums to 1."""
+    m = len(weights)
+    if not 0.0 < cap <= 1.0:
+        raise FedrcError(f"--max-weight must be in (0, 1], got {cap}")
+    if cap * m < 1.0 - 1e-12:
+        raise FedrcError(f"--max-weight {cap} cannot hold for {m} children (weights sum to 1; "
+                         f"the cap must be at least 1/{m})")
+    out = [float(w) for w in weights]
+    fixed: set[int] = set()
+    while True:
+        over = [i for i in range(m) if i not in fixed and out[i] > cap]
+        if not over:
+            return out
+        fixed.update(over)
+        free = [i for i in range(m) if i not in fixed]
+        room = 1.0 - cap * len(fixed)
+        free_sum = math.fsum(out[i] for i in free)
+        for i in fixed:
+            out[i] = cap
+        for i in free:
+            out[i] = room * out[i] / free_sum if free_sum > 0 else room / len(free)
+
+
+@dataclass
+class Screening:
+    """The update-norm screen over one merge: ‖edge − base‖ against the others' median."""
+
+    ratio_limit: float
+    norms: dict[str, float]
+    ratios: dict[str, float] = field(default_factory=dict)
+    outliers: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"max_update_ratio": self.ratio_limit, "update_norms": self.norms,
+                "ratios_to_median_of_others": self.ratios, "outliers": self.outliers}
+
+
+def screen_updates(norms: Mapping[str, float], ratio_limit: float) -> Screening:
+    """Flag every edge whose update norm exceeds ``ratio_limit`` times the median norm of the
+    other edges. One edge alone has nothing to be compared with and is never flagged."""
+    if not ratio_limit > 0:
+        raise FedrcError(f"--max-update-ratio must be positive, got {ratio_limit}")
+    out = Screening(ratio_limit, dict(norms))
+    ids = list(norms)
+    for ident in ids:
+        others = [norms[o] for o in ids if o != ident]
+        if not others:
+            continue
+        median = statistics.median(others)
+        ratio = norms[ident] / median if median > 0 else (math.inf if norms[ident] > 0 else 1.0)
+        out.ratios[ident] = ratio if math.isfinite(ratio) else 1e308
+        if ratio > ratio_limit:
+            out.outliers.append(ident)
+    return out
