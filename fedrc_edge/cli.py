@@ -207,12 +207,15 @@ def merge(
 @app.command()
 def inspect(
     file: Annotated[Path, typer.Argument(help="A .fedrc checkpoint or an .mcap vehicle log.")],
+    max_pixels: MaxPixelsOpt = 64_000_000,
+    max_chunk_bytes: MaxChunkOpt = 1 << 30,
     as_json: JsonOpt = False,
 ) -> None:
-    """Show a checkpoint's header, or a vehicle log's vehicle, topics, pairs and damage."""
+    """Show a checkpoint's header and signature, or a vehicle log's vehicle, topics, pairs
+    and damage."""
     from .inspect import inspect_file
 
-    doc, human = inspect_file(file)
+    doc, human = inspect_file(file, _limits(max_pixels, max_chunk_bytes))
     emit(doc, as_json, human)
 
 
@@ -223,6 +226,23 @@ def _topics(image_topic: str, mask_topic: str) -> Any:
 
 
 ImageTopicOpt = Annotated[str, typer.Option(help="Image topic in the logs.")]
+MaxPixelsOpt = Annotated[
+    int, typer.Option(help="Largest image or mask (width x height) decoded; larger frames "
+                           "are skipped and counted.")
+]
+MaxChunkOpt = Annotated[
+    int, typer.Option(help="Largest MCAP chunk (bytes, compressed or not); a larger one is "
+                           "damage and is skipped.")
+]
+
+
+def _limits(max_pixels: int, max_chunk_bytes: int) -> Any:
+    from .vehicle_logs.limits import DecodeLimits
+
+    if max_pixels < 1 or max_chunk_bytes < 1:
+        raise UsageError("--max-pixels and --max-chunk-bytes must be positive")
+    return DecodeLimits(max_chunk_bytes=max_chunk_bytes, max_pixels=max_pixels)
+
 MaskTopicOpt = Annotated[str, typer.Option(help="Label-mask topic in the logs.")]
 LabelSpaceOpt = Annotated[
     str | None,
@@ -241,6 +261,8 @@ def stats(
         Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
+    max_pixels: MaxPixelsOpt = 64_000_000,
+    max_chunk_bytes: MaxChunkOpt = 1 << 30,
     as_json: JsonOpt = False,
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
@@ -254,7 +276,8 @@ def stats(
     if workers < 1:
         raise UsageError("--workers must be at least 1")
     opts = ReadOptions(_topics(image_topic, mask_topic), label_space,
-                       None if no_cache else (cache_dir or default_cache_dir()), workers)
+                       None if no_cache else (cache_dir or default_cache_dir()), workers,
+                       _limits(max_pixels, max_chunk_bytes))
     total = len(find_logs(logdirs))
     with progress_bar("stats", total, not as_json) as advance:
         fs = fleet_stats(logdirs, opts, progress=lambda f: advance(1, Path(f.path).name))
@@ -272,7 +295,9 @@ def stats(
             for d in f["damage"]:
                 lines.append(f"damage: {f['path']} at byte {d['offset']}: {d['what']}")
             if f["skipped"]:
-                lines.append(f"skipped: {f['path']}: {f['skipped']} undecodable frames")
+                why = "; ".join(f"{n}x {r}" for r, n in f["skip_reasons"].items())
+                lines.append(f"skipped: {f['path']}: {f['skipped']} undecodable frames"
+                             + (f" ({why})" if why else ""))
             if f["outside_labels"]:
                 lines.append(f"labels: {f['path']}: {f['outside_labels']} mask pixels outside "
                              "the label space (ignored)")
@@ -343,6 +368,8 @@ def ingest(
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     sign_key: SignKeyOpt = None,
+    max_pixels: MaxPixelsOpt = 64_000_000,
+    max_chunk_bytes: MaxChunkOpt = 1 << 30,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -371,7 +398,8 @@ def ingest(
                       local_epochs, local_steps, flip, crop, cache_frames, optimizer)
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
-                                     stats_cache or default_cache_dir()), force,
+                                     stats_cache or default_cache_dir(),
+                                     limits=_limits(max_pixels, max_chunk_bytes)), force,
                          _sign_key(sign_key), _roster(trusted_keys))
     with progress_bar(f"ingest {edge_id}", None, not as_json) as advance:
         res = do_ingest(logdirs, base, out, opts, progress=lambda note: advance(0, note))
@@ -394,6 +422,8 @@ def evaluate(
     image_topic: ImageTopicOpt = "/camera/image",
     mask_topic: MaskTopicOpt = "/camera/labels",
     device: DeviceOpt = "auto",
+    max_pixels: MaxPixelsOpt = 64_000_000,
+    max_chunk_bytes: MaxChunkOpt = 1 << 30,
     as_json: JsonOpt = False,
 ) -> None:
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
@@ -403,7 +433,8 @@ def evaluate(
 
     with progress_bar("evaluate", None, not as_json) as advance:
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
-                      progress=lambda note: advance(1, note))
+                      progress=lambda note: advance(1, note),
+                      limits=_limits(max_pixels, max_chunk_bytes))
     emit(doc, as_json, "\n".join(metrics_lines(doc)))
 
 

@@ -18,6 +18,7 @@ from .labels import SPACES, check_compatible, label_space
 from .metrics import SegmentationMetrics
 from .models import build_model
 from .vehicle_logs.fleet import find_logs
+from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
 from .vehicle_logs.records import peek_metadata
 
@@ -31,6 +32,7 @@ def evaluate(
     device: str = "auto",
     topics: Topics = DEFAULT_TOPICS,
     progress: Callable[[str], None] | None = None,
+    limits: DecodeLimits = DEFAULT_LIMITS,
 ) -> dict[str, Any]:
     header, tensors = load_model_tensors(checkpoint)
     m = header["model"]
@@ -43,12 +45,12 @@ def evaluate(
     skipped = 0
     logs = find_logs(logdirs)
     for lf in logs:
-        name = space_name or peek_metadata(lf.path).get("label_space")
+        name = space_name or peek_metadata(lf.path, limits=limits).get("label_space")
         if name not in SPACES:
             raise FedrcError(f"{lf.path}: label space unknown; pass --label-space")
         space = label_space(name)
         check_compatible(space, m["label_space"])
-        log = VehicleLog(lf.path, topics, red_channel_masks=space.red_channel)
+        log = VehicleLog(lf.path, topics, red_channel_masks=space.red_channel, limits=limits)
         pending: list[Frame] = []
         for frame in log.frames():
             pending.append(frame)

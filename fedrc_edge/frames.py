@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .labels import LabelSpace
+from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -71,7 +72,9 @@ class VehicleFrames:
     """The labelled frames of one vehicle's logs, as training samples."""
 
     def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
-                 topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512) -> None:
+                 topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512,
+                 limits: DecodeLimits = DEFAULT_LIMITS) -> None:
+        self.limits = limits
         self.files = list(files)
         self.space = space
         self.size = size
@@ -81,7 +84,8 @@ class VehicleFrames:
 
     def stream(self, order: Sequence[int] | None = None) -> Iterator[Sample]:
         for i in order if order is not None else range(len(self.files)):
-            log = VehicleLog(self.files[i], self.topics, red_channel_masks=self.space.red_channel)
+            log = VehicleLog(self.files[i], self.topics, red_channel_masks=self.space.red_channel,
+                             limits=self.limits)
             for frame in log.frames():
                 yield preprocess(frame.image, frame.mask, self.space, self.size)
 

@@ -131,7 +131,7 @@ def ingest(
     parent_hist = [sum(col) for col in zip(*(f.class_pixels for f in fleet.files), strict=True)]
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
                                   opts.train.input_size, opts.read.topics,
-                                  opts.train.cache_frames)
+                                  opts.train.cache_frames, opts.read.limits)
               for v in fleet.vehicles}
     records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
     dc_sum = {k: torch.zeros_like(edge_w[k], dtype=torch.float64) for k in param_names} \

@@ -7,11 +7,16 @@ from typing import Any
 
 from .checkpoint import open_checkpoint
 from .errors import FedrcError
+from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def inspect_file(path: Path) -> tuple[dict[str, Any], str]:
+def inspect_file(path: Path, limits: DecodeLimits = DEFAULT_LIMITS
+                 ) -> tuple[dict[str, Any], str]:
+    """Describe a checkpoint or a vehicle log, told apart by their first bytes."""
+    if path.is_dir():
+        raise FedrcError(f"{path}: is a folder; inspect takes one .fedrc or .mcap file")
     if not path.is_file():
         raise FedrcError(f"{path}: no such file")
     with open(path, "rb") as fh:
@@ -19,7 +24,9 @@ def inspect_file(path: Path) -> tuple[dict[str, Any], str]:
     if magic == MCAP_MAGIC:
         from .vehicle_logs.inspect import inspect_log
 
-        return inspect_log(path)
+        return inspect_log(path, limits=limits)
+    if len(magic) < 8:
+        raise FedrcError(f"{path}: is {len(magic)} bytes long, neither a checkpoint nor a log")
     return inspect_checkpoint(path)
 
 

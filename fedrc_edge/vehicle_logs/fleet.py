@@ -20,6 +20,7 @@ from ..labels import SPACES, raw_histogram
 from ..labels import label_space as get_space
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..weights import ChildWeights, child_weights
+from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 from .records import peek_metadata
 
@@ -38,6 +39,7 @@ class ReadOptions:
     label_space: str | None = None  # overrides the logs' own metadata
     cache_dir: Path | None = None
     workers: int = 1
+    limits: DecodeLimits = DEFAULT_LIMITS
 
 
 @dataclass
@@ -102,7 +104,8 @@ class FleetStats:
 def file_record(f: FileStats) -> dict[str, Any]:
     r = f.report
     return {"path": f.path, "sha256": f.sha256, "bytes": f.bytes, "frames": r["pairs"],
-            "skipped": r["skipped"], "unlabeled": r["unlabeled"],
+            "skipped": r["skipped"], "skip_reasons": r.get("skip_reasons", {}),
+            "unlabeled": r["unlabeled"],
             "outside_labels": r["outside_labels"], "complete": r["complete"],
             "chunks_lost": r["chunks_lost"], "damage": r["damage"]}
 
@@ -127,8 +130,10 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
 
 
 def _cache_key(sha: str, opts: ReadOptions) -> str:
+    lim = opts.limits
     spec = json.dumps([CACHE_VERSION, sha, opts.topics.image, opts.topics.mask,
-                       opts.label_space])
+                       opts.label_space, lim.max_chunk_bytes, lim.max_chunk_records,
+                       lim.max_pixels])
     return hashlib.sha256(spec.encode()).hexdigest()
 
 
@@ -151,10 +156,10 @@ def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) ->
     if sha is None:  # hash on a second core while this one decodes
         hashing = ThreadPoolExecutor(max_workers=1)
         pending = hashing.submit(sha256_file, path)
-    space_name = opts.label_space or peek_metadata(path).get("label_space")
+    space_name = opts.label_space or peek_metadata(path, limits=opts.limits).get("label_space")
     space = get_space(space_name) if space_name in SPACES else None
     log = VehicleLog(path, opts.topics, red_channel_masks=bool(space and space.red_channel),
-                     rgb=False)
+                     rgb=False, limits=opts.limits)
     moments: list[tuple[float, float]] = []
     raw = np.zeros(256, dtype=np.int64)
     # The per-frame sums run on a helper thread (OpenCV releases the GIL) while the next frame

@@ -6,11 +6,14 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import sha256_file
+from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 
-def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS) -> tuple[dict[str, Any], str]:
-    log = VehicleLog(path, topics)
+def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS,
+                limits: DecodeLimits = DEFAULT_LIMITS) -> tuple[dict[str, Any], str]:
+    """Read the whole log as training would, and describe what it holds and lost."""
+    log = VehicleLog(path, topics, limits=limits)
     for _ in log.frames():
         pass
     rep = log.report
@@ -31,4 +34,6 @@ def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS) -> tuple[dict[str, 
                  + ("complete" if rep.complete else "INCOMPLETE"))
     for d in rep.damage:
         lines.append(f"  damage at byte {d['offset']}: {d['what']}")
+    for reason, count in rep.skip_reasons.items():
+        lines.append(f"  skipped {count}x: {reason}")
     return doc, "\n".join(lines)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -9,11 +10,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
 from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
 from .images import FrameError, ImageMessage, decode_image, decode_mask, from_decoded, from_json
+from .limits import DEFAULT_LIMITS, DecodeLimits
 from .records import ScanResult, scan
 
 IMAGE_TOPIC = "/camera/image"
@@ -21,6 +25,10 @@ MASK_TOPIC = "/camera/labels"
 META_NAME = "fedrc"
 MAX_PENDING = 64  # unmatched messages held (per topic) while waiting for a partner ...
 MAX_PENDING_BYTES = 256 << 20  # ... and their bytes; beyond either, the oldest is given up
+# What the message decoders raise on damaged bytes: mcap-ros2's CDR reader (struct.error,
+# IndexError, ValueError, RuntimeError for seeks outside the data), protobuf's DecodeError,
+# the mcap package's own errors. Anything else is our bug and is not swallowed.
+DECODER_ERRORS = (struct.error, IndexError, ValueError, RuntimeError, DecodeError, McapError)
 
 
 @dataclass(frozen=True)
@@ -30,6 +38,7 @@ class Topics:
 
 
 DEFAULT_TOPICS = Topics()
+MAX_REASONS = 16  # distinct skip reasons kept per file
 
 
 @dataclass
@@ -45,6 +54,7 @@ class FileReport:
     unlabeled: int = 0  # images without a mask of the same stamp
     orphan_masks: int = 0
     skipped: int = 0  # frames (image or mask) that failed to decode
+    skip_reasons: dict[str, int] = field(default_factory=dict)  # why, with counts
     outside_labels: int = 0  # mask pixels whose value is outside the label space
     first_stamp: int | None = None
     last_stamp: int | None = None
@@ -106,8 +116,10 @@ class VehicleLog:
         topics: Topics = DEFAULT_TOPICS,
         red_channel_masks: bool = False,
         rgb: bool = True,
+        limits: DecodeLimits = DEFAULT_LIMITS,
     ) -> None:
         self.path = Path(path)
+        self.limits = limits
         self.topics = topics
         self.red = red_channel_masks
         self.rgb = rgb  # False: images in any channel order (enough for statistics)
@@ -118,7 +130,7 @@ class VehicleLog:
         """(``"image"`` or ``"mask"``, normalised message), undecodable ones counted."""
         decoders = _Decoders()
         rep = self.report
-        for channel, message in scan(self.path, self.scan):
+        for channel, message in scan(self.path, self.scan, self.limits):
             topic = channel.topic
             t = rep.topics.setdefault(topic, {"count": 0, "type": None, "encoding":
                                               channel.message_encoding})
@@ -135,11 +147,11 @@ class VehicleLog:
                 rep.mask_messages += 1
             try:
                 msg = decoders.for_channel(channel, schema)(message.data)
-            except FrameError:
-                rep.skipped += 1
+            except FrameError as exc:
+                self._skip(str(exc))
                 continue
-            except Exception:  # a decoder library choking on damaged bytes
-                rep.skipped += 1
+            except DECODER_ERRORS as exc:
+                self._skip(f"undecodable {kind} message ({type(exc).__name__})")
                 continue
             yield kind, msg
 
@@ -172,6 +184,13 @@ class VehicleLog:
         rep.orphan_masks += len(masks)
         self._finish()
 
+    def _skip(self, reason: str) -> None:
+        """Count a skipped frame and keep its reason (how many times each reason occurred)."""
+        self.report.skipped += 1
+        reasons = self.report.skip_reasons
+        if reason in reasons or len(reasons) < MAX_REASONS:
+            reasons[reason] = reasons.get(reason, 0) + 1
+
     def _unpaired(self, kind: str) -> None:
         if kind == "image":
             self.report.unlabeled += 1
@@ -181,13 +200,14 @@ class VehicleLog:
     def _frame(self, img: ImageMessage, mask: ImageMessage) -> Frame | None:
         rep = self.report
         try:
-            image = decode_image(img, self.rgb)
-            labels = decode_mask(mask, self.red)
-        except FrameError:
-            rep.skipped += 1
+            image = decode_image(img, self.rgb, self.limits.max_pixels)
+            labels = decode_mask(mask, self.red, self.limits.max_pixels)
+        except FrameError as exc:
+            self._skip(str(exc))
             return None
         if image.shape[:2] != labels.shape[:2]:
-            rep.skipped += 1
+            self._skip(f"image {image.shape[1]}x{image.shape[0]} and mask "
+                       f"{labels.shape[1]}x{labels.shape[0]} differ in size")
             return None
         rep.pairs += 1
         rep.first_stamp = img.stamp if rep.first_stamp is None else min(rep.first_stamp, img.stamp)

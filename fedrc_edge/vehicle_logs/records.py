@@ -29,9 +29,12 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from ..errors import FedrcError
+from .limits import DEFAULT_LIMITS, DecodeLimits
 
 MAGIC = b"\x89MCAP0\r\n"
-MAX_RECORD = 1 << 30  # no record of a vehicle log is near 1 GiB; a larger length is damage
+CHUNK_RECORDS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)  # all a chunk may hold
+USER_OPCODES = 0x80  # 0x80-0xFF are user records, skipped by every reader
+_PIECE = 1 << 20
 
 
 @dataclass
@@ -73,32 +76,78 @@ def _parse(opcode: int, body: bytes) -> object | None:
     return None
 
 
-def _inner_records(data: bytes) -> Iterator[tuple[int, bytes]]:
-    """Complete (opcode, body) pairs of a chunk's record area; stops at a cut record."""
-    pos, end = 0, len(data)
+def _inner_records(data: bytes, limits: DecodeLimits, problems: list[str]
+                   ) -> Iterator[tuple[int, bytes]]:
+    """Complete (opcode, body) pairs of a chunk's record area; stops at a cut record, at an
+    opcode no chunk may hold (a run of zero bytes is one) and after
+    ``limits.max_chunk_records`` records, saying why in ``problems``."""
+    pos, end, count = 0, len(data), 0
     while pos + 9 <= end:
         opcode = data[pos]
         (length,) = struct.unpack_from("<Q", data, pos + 1)
         if pos + 9 + length > end:
             return
-        yield opcode, data[pos + 9 : pos + 9 + length]
+        if opcode not in CHUNK_RECORDS and opcode < USER_OPCODES:
+            problems.append(f"opcode {opcode:#04x} cannot stand in a chunk; the rest of the "
+                            "chunk is skipped")
+            return
+        count += 1
+        if count > limits.max_chunk_records:
+            problems.append(f"more than {limits.max_chunk_records} records in one chunk; the "
+                            "rest of the chunk is skipped")
+            return
+        if opcode < USER_OPCODES:
+            yield opcode, data[pos + 9 : pos + 9 + length]
         pos += 9 + length
 
 
-def _decompress(compression: str, data: bytes, size: int, partial: bool) -> bytes:
-    if size > MAX_RECORD:
-        raise ValueError(f"uncompressed size {size} is implausible")
+def _decompress(compression: str, data: bytes, size: int, partial: bool,
+                limits: DecodeLimits) -> bytes:
+    """A chunk's records, never more than the ``size`` it declares (itself bounded by
+    ``limits.max_chunk_bytes``), streamed in pieces so memory follows the real output; with
+    ``partial``, the prefix a cut chunk still yields."""
+    if size > limits.max_chunk_bytes:
+        raise ValueError(f"chunk declares {size} uncompressed bytes, above the limit of "
+                         f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
     if compression == "":
-        return data
-    if compression == "zstd":
-        if partial:
-            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        if partial:
-            return lz4.frame.LZ4FrameDecompressor().decompress(data)
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unsupported chunk compression {compression!r}")
+        out = data
+    elif compression == "zstd":
+        out = _zstd(data, size)
+    elif compression == "lz4":
+        out = _lz4(data, size, partial)
+    else:
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+    if len(out) > size:
+        raise ValueError(f"chunk decompresses beyond its declared {size} bytes")
+    if not partial and len(out) != size:
+        raise ValueError(f"chunk decompresses to {len(out)} bytes, it declares {size}")
+    return out
+
+
+def _zstd(data: bytes, size: int) -> bytes:
+    # ZstdDecompressor.decompress trusts the frame's own content size over max_output_size
+    # (a 23 KB frame declaring 1 TiB raised MemoryError), so the streaming reader is used.
+    reader = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
+    out = bytearray()
+    while len(out) <= size:
+        piece = reader.read(min(_PIECE, size + 1 - len(out)))
+        if not piece:
+            break
+        out += piece
+    return bytes(out)
+
+
+def _lz4(data: bytes, size: int, partial: bool) -> bytes:
+    dec = lz4.frame.LZ4FrameDecompressor()
+    out = bytearray(dec.decompress(data, max_length=min(_PIECE, size + 1)))
+    while len(out) <= size and not dec.eof and not dec.needs_input:
+        piece = dec.decompress(b"", max_length=min(_PIECE, size + 1 - len(out)))
+        if not piece:
+            break
+        out += piece
+    if not partial and not dec.eof and len(out) <= size:
+        raise ValueError("lz4 frame is cut short")
+    return bytes(out)
 
 
 def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
@@ -127,7 +176,8 @@ def _summary_chunk_offsets(fh: io.BufferedReader) -> list[int]:
     return sorted(ci.chunk_start_offset for ci in summary.chunk_indexes)
 
 
-def scan(path: str | Path, result: ScanResult) -> Iterator[tuple[Channel, Message]]:
+def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS
+         ) -> Iterator[tuple[Channel, Message]]:
     """Yield (channel, message) in file order, filling ``result`` as it goes."""
     p = Path(path)
     size = p.stat().st_size
@@ -148,12 +198,13 @@ def scan(path: str | Path, result: ScanResult) -> Iterator[tuple[Channel, Messag
             else:
                 opcode = head[0]
                 (length,) = struct.unpack_from("<Q", head, 1)
-                if length > MAX_RECORD:
-                    broken = f"implausible record length {length}"
+                if length > limits.max_chunk_bytes:
+                    broken = (f"record length {length} above the limit of "
+                              f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
                 elif pos + 9 + length > size:
                     broken = "file cut inside a record (truncated)"
                     if opcode == Opcode.CHUNK:
-                        yield from _salvage(fh.read(size - pos - 9), result, pos)
+                        yield from _salvage(fh.read(size - pos - 9), result, pos, limits)
             if broken:
                 if indexed is None:
                     indexed = _summary_chunk_offsets(fh)
@@ -177,7 +228,7 @@ def scan(path: str | Path, result: ScanResult) -> Iterator[tuple[Channel, Messag
                 result.damage.append(Damage(pos - 9 - length, f"unreadable record: {exc}"))
                 continue
             if isinstance(record, Chunk):
-                yield from _chunk(record, result, pos - 9 - length)
+                yield from _chunk(record, result, pos - 9 - length, limits)
             else:
                 yield from _record(record, result)
 
@@ -195,45 +246,54 @@ def _record(record: object, result: ScanResult) -> Iterator[tuple[Channel, Messa
             yield channel, record
 
 
-def _chunk(chunk: Chunk, result: ScanResult, offset: int) -> Iterator[tuple[Channel, Message]]:
+def _chunk(chunk: Chunk, result: ScanResult, offset: int, limits: DecodeLimits
+           ) -> Iterator[tuple[Channel, Message]]:
     result.chunks += 1
     try:
-        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size, False)
+        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size, False,
+                           limits)
         if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
             raise ValueError("CRC mismatch")
     except (ValueError, zstandard.ZstdError, RuntimeError) as exc:
         result.chunks_lost += 1
         result.damage.append(Damage(offset, f"chunk lost ({exc}); its messages are skipped"))
         return
-    for opcode, body in _inner_records(data):
+    problems: list[str] = []
+    for opcode, body in _inner_records(data, limits, problems):
         try:
             rec = _parse(opcode, body)
         except (McapError, ValueError, struct.error, UnicodeDecodeError):
             result.damage.append(Damage(offset, "unreadable record inside a chunk"))
             continue
         yield from _record(rec, result)
+    result.damage.extend(Damage(offset, p) for p in problems)
 
 
-def _salvage(body: bytes, result: ScanResult, offset: int) -> Iterator[tuple[Channel, Message]]:
+def _salvage(body: bytes, result: ScanResult, offset: int, limits: DecodeLimits
+             ) -> Iterator[tuple[Channel, Message]]:
     """The complete records of a chunk cut by the end of the file."""
     part = _partial_chunk(body)
     if part is None:
         return
     compression, data, size = part
     try:
-        raw = _decompress(compression, data, size, True)
-    except (ValueError, zstandard.ZstdError, RuntimeError):
+        raw = _decompress(compression, data, size, True, limits)
+    except (ValueError, zstandard.ZstdError, RuntimeError) as exc:
+        result.damage.append(Damage(offset, f"cut chunk not salvaged ({exc})"))
         return
     result.chunks += 1
-    for opcode, rec_body in _inner_records(raw):
+    problems: list[str] = []
+    for opcode, rec_body in _inner_records(raw, limits, problems):
         try:
             rec = _parse(opcode, rec_body)
         except (McapError, ValueError, struct.error, UnicodeDecodeError):
             return
         yield from _record(rec, result)
+    result.damage.extend(Damage(offset, p) for p in problems)
 
 
-def peek_metadata(path: str | Path, name: str = "fedrc") -> dict[str, str]:
+def peek_metadata(path: str | Path, name: str = "fedrc",
+                  limits: DecodeLimits = DEFAULT_LIMITS) -> dict[str, str]:
     """The first metadata record called ``name``, found by walking top-level records only
     (no chunk is decompressed); empty when absent or past broken framing."""
     p = Path(path)
@@ -247,7 +307,8 @@ def peek_metadata(path: str | Path, name: str = "fedrc") -> dict[str, str]:
             head = fh.read(9)
             opcode = head[0]
             (length,) = struct.unpack_from("<Q", head, 1)
-            if length > MAX_RECORD or pos + 9 + length > size or opcode == Opcode.FOOTER:
+            if (length > limits.max_chunk_bytes or pos + 9 + length > size
+                    or opcode == Opcode.FOOTER):
                 return {}
             if opcode == Opcode.METADATA:
                 try:
