@@ -64,16 +64,25 @@ class AtomicFile:
         os.pwrite(self._fd, data, offset)
 
     def commit(self, digest: bool = False) -> str | None:
-        """Make the file durable and visible; with ``digest``, also return its sha256,
-        computed from the page cache on a second thread while fsync waits for the disk."""
-        hashing = None
-        if digest:
-            hashing = ThreadPoolExecutor(max_workers=1)
-            reader = open(self._tmp, "rb")  # noqa: SIM115 - opened here, before any rename
-            pending = hashing.submit(_sha256_and_close, reader)
-        os.fsync(self._fd)
-        os.close(self._fd)
-        self._done = True
+        """Make the file durable and visible; with ``digest``, also return its sha256."""
+        sha = self.seal(digest)
+        self.publish()
+        return sha
+
+    def seal(self, digest: bool = False) -> str | None:
+        """Make the temp file durable (fsync) without publishing it; with ``digest``, return
+        its sha256, computed from the page cache on a second thread while fsync waits for
+        the disk. The temp file stays locked until ``publish`` or ``abort``."""
+        if not digest:
+            os.fsync(self._fd)
+            return None
+        with ThreadPoolExecutor(max_workers=1) as hashing:
+            pending = hashing.submit(_sha256_and_close, open(self._tmp, "rb"))  # noqa: SIM115
+            os.fsync(self._fd)
+            return pending.result()
+
+    def publish(self) -> None:
+        """Put the sealed file in place: a no-clobber link, or with ``force`` a rename."""
         try:
             if self.force:
                 os.replace(self._tmp, self.path)
@@ -82,23 +91,18 @@ class AtomicFile:
                     os.link(self._tmp, self.path)
                 except FileExistsError as exc:
                     raise FedrcError(f"{self.path} exists; pass --force to overwrite it") from exc
-                finally:
-                    self._tmp.unlink(missing_ok=True)
         finally:
             self._tmp.unlink(missing_ok=True)
+            os.close(self._fd)
+            self._done = True
         dfd = os.open(self.path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
-        if hashing is None:
-            return None
-        try:
-            return pending.result()
-        finally:
-            hashing.shutdown()
 
     def abort(self) -> None:
+        """Remove the temp file; the output is left as it was."""
         if not self._done:
             os.close(self._fd)
             self._done = True

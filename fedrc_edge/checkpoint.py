@@ -20,9 +20,8 @@ import jsonschema
 import torch
 
 from . import bounded_json
-from .atomic import sha256_file
 from .errors import FedrcError
-from .safetensors_io import SafetensorsFile, write_file
+from .safetensors_io import SafetensorsFile, StreamWriter, write_file
 from .signing import (
     SIGNATURE_BYTES,
     SIGNATURE_TENSOR,
@@ -193,15 +192,45 @@ def load_all(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
         return ck.header, {t.name: ck.read(t.name) for t in ck.file.tensors}
 
 
+@dataclass
+class StagedCheckpoint:
+    """A checkpoint written and fsynced but not yet in place (see ``stage_checkpoint``)."""
+
+    path: Path
+    sha256: str
+    writer: StreamWriter
+
+    def publish(self) -> None:
+        self.writer.publish()
+
+    def abort(self) -> None:
+        self.writer.abort()
+
+
+def stage_checkpoint(
+    path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool,
+    sign_key: SigningKey | None = None,
+) -> StagedCheckpoint:
+    """Validate and write to a temp file beside ``path``, signed with ``sign_key`` if given
+    (the header then records the signer); the sha256 is known before it is published, so
+    state that names it can be committed first."""
+    if sign_key is not None:
+        header["signer"] = sign_key.signer_record()
+    validate_header(header, str(path))
+    sha, writer = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
+                             signer=sign_key, publish=False)
+    return StagedCheckpoint(Path(path), sha, writer)
+
+
 def write_checkpoint(
     path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool,
     sign_key: SigningKey | None = None,
 ) -> str:
-    """Validate and write atomically, signed with ``sign_key`` if given (the header then
-    records the signer); returns the new file's sha256."""
-    if sign_key is not None:
-        header["signer"] = sign_key.signer_record()
-    validate_header(header, str(path))
-    sha = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
-                     signer=sign_key)
-    return sha if sha is not None else sha256_file(path)
+    """Validate and write atomically (see ``stage_checkpoint``); returns the sha256."""
+    staged = stage_checkpoint(path, header, tensors, force, sign_key)
+    try:
+        staged.publish()
+    except BaseException:
+        staged.abort()
+        raise
+    return staged.sha256

@@ -17,7 +17,7 @@ from .checkpoint import (
     VERSION,
     check_model_fit,
     open_checkpoint,
-    write_checkpoint,
+    stage_checkpoint,
 )
 from .errors import FedrcError, UsageError
 from .frames import VehicleFrames
@@ -25,7 +25,7 @@ from .labels import check_compatible, label_space
 from .models import build_model
 from .provenance import file_input, provenance
 from .signing import Roster, SigningKey, require_valid
-from .state_dir import load_state, save_state
+from .state_dir import StateDir
 from .strategies import Aggregate, Strategy
 from .training import ClientTerms, TrainConfig, fedir_weights, train_vehicle
 from .vehicle_logs.fleet import ReadOptions, file_record, fleet_stats
@@ -75,7 +75,24 @@ def ingest(
     opts: IngestOptions,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
-    out = Path(out)
+    """An edge's round: train every vehicle, aggregate, and commit the edge checkpoint and
+    the state folder together (a killed ingest leaves the previous round intact)."""
+    if opts.state_dir is None:
+        return _ingest(logdirs, base_path, Path(out), opts, None, progress)
+    with open_checkpoint(base_path) as base:
+        head = base.header
+    with StateDir(opts.state_dir, head["model"]["name"], head["strategy"]["name"]) as sd:
+        return _ingest(logdirs, base_path, Path(out), opts, sd, progress)
+
+
+def _ingest(
+    logdirs: Sequence[str | Path],
+    base_path: str | Path,
+    out: Path,
+    opts: IngestOptions,
+    sd: StateDir | None,
+    progress: Progress | None,
+) -> dict[str, Any]:
     if out.exists() and not opts.force:
         raise FedrcError(f"{out} exists; pass --force to overwrite it")
     if opts.edge_rounds < 1:
@@ -119,14 +136,12 @@ def ingest(
     c_global = {k: base_tensors.get(f"{STATE_PREFIX}c.{k}", torch.zeros_like(edge_w[k]))
                 for k in param_names} if strategy.name == "scaffold" else {}
 
-    sd = opts.state_dir
     edge_keys = edge_state_keys(strategy)
-    edge_state = (load_state(sd, "edge", opts.edge_id, model_info["name"], strategy.name,
-                             base_sha, shapes) if sd and edge_keys else {})
-    veh_state = {
-        v.id: load_state(sd, "vehicle", v.id, model_info["name"], strategy.name, base_sha, shapes)
-        for v in fleet.vehicles
-    } if sd and spec.vehicle_state else {}
+    if sd is not None:
+        sd.resolve(base_sha, header)
+    edge_state = sd.load("edge", opts.edge_id, shapes) if sd and edge_keys else {}
+    veh_state = {v.id: sd.load("vehicle", v.id, shapes) for v in fleet.vehicles} \
+        if sd and spec.vehicle_state else {}
 
     parent_hist = [sum(col) for col in zip(*(f.class_pixels for f in fleet.files), strict=True)]
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
@@ -214,13 +229,26 @@ def ingest(
         "steps": effective_steps,
         "provenance": provenance(config, inputs, seed=opts.seed, device=str(device)),
     }
-    sha = write_checkpoint(out, out_header, tensors, force=opts.force, sign_key=opts.sign_key)
-    if sd is not None:
-        round_ = int(header["round"]) + 1
-        if edge_state:
-            save_state(sd, "edge", opts.edge_id, model_info["name"], strategy.name, base_sha,
-                       round_, edge_state)
-        for vid, st in veh_state.items():
-            save_state(sd, "vehicle", vid, model_info["name"], strategy.name, base_sha,
-                       round_, st)
+    states = {("vehicle", vid): st for vid, st in veh_state.items()}
+    if edge_state:
+        states[("edge", opts.edge_id)] = edge_state
+    sha = _commit(out, out_header, tensors, opts, sd, base_sha, states)
     return {"path": str(out), "sha256": sha, "header": out_header}
+
+
+def _commit(out: Path, header: dict[str, Any], tensors: dict[str, torch.Tensor],
+            opts: IngestOptions, sd: StateDir | None, base_sha: str,
+            states: dict[tuple[str, str], dict[str, torch.Tensor]]) -> str:
+    """Checkpoint to its temp file, state folder and pointer, then the checkpoint in place:
+    the round is done exactly when the checkpoint is (see state_dir)."""
+    staged = stage_checkpoint(out, header, tensors, force=opts.force, sign_key=opts.sign_key)
+    try:
+        if sd is not None:
+            sd.commit(int(header["round"]), base_sha, out, staged.sha256, states)
+        staged.publish()
+    except BaseException:
+        staged.abort()
+        raise
+    if sd is not None:
+        sd.tidy()
+    return staged.sha256

@@ -282,10 +282,11 @@ class StreamWriter:
             self._partial = 0
             self._next += 1
 
-    def finish(self, metadata: dict[str, str] | None = None, digest: bool = False
-               ) -> str | None:
+    def finish(self, metadata: dict[str, str] | None = None, digest: bool = False,
+               publish: bool = True) -> str | None:
         """Complete the file (see class doc); with ``digest``, return its sha256. A signed
-        file is signed here, over every byte before the signature."""
+        file is signed here, over every byte before the signature. With ``publish=False``
+        the file is durable but not yet in place: call ``publish`` (or ``abort``) later."""
         if self._next != len(self.specs) - (1 if self.signer else 0):
             raise FedrcError("not every planned tensor was written")
         if metadata is not None:
@@ -295,13 +296,21 @@ class StreamWriter:
             header = header.rstrip(b" ") + b" " * (len(self._header) - len(header.rstrip(b" ")))
             self._out.pwrite(header, 8)
         if self.signer is None:
-            return self._out.commit(digest)
-        prefix = self._out.hash_prefix()
-        signature = self.signer.sign_digest(prefix.digest())
-        self._out.write(signature)
-        prefix.update(signature)
-        self._out.commit(False)
-        return prefix.hexdigest() if digest else None
+            sha = self._out.seal(digest)
+        else:
+            prefix = self._out.hash_prefix()
+            signature = self.signer.sign_digest(prefix.digest())
+            self._out.write(signature)
+            prefix.update(signature)
+            self._out.seal(False)
+            sha = prefix.hexdigest() if digest else None
+        if publish:
+            self._out.publish()
+        return sha
+
+    def publish(self) -> None:
+        """Put a file finished with ``publish=False`` in place."""
+        self._out.publish()
 
     def abort(self) -> None:
         self._out.abort()
@@ -309,16 +318,18 @@ class StreamWriter:
 
 def write_file(
     path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str], force: bool,
-    signer: SigningKey | None = None,
-) -> str | None:
-    """Write a whole dict of tensors (in sorted name order) atomically; returns the sha256
-    of the file when it is signed (the signing pass computes it anyway), else None."""
+    signer: SigningKey | None = None, publish: bool = True,
+) -> tuple[str, StreamWriter]:
+    """Write a whole dict of tensors (in sorted name order) atomically; returns the file's
+    sha256 and its writer (with ``publish=False``, still to be published or aborted)."""
     specs = [(n, DTYPE_NAMES[t.dtype], tuple(t.shape)) for n, t in sorted(tensors.items())]
     writer = StreamWriter(path, specs, metadata, force=force, signer=signer)
     try:
         for name, _, _ in specs:
             writer.write(tensors[name])
-        return writer.finish(digest=signer is not None)
+        sha = writer.finish(digest=True, publish=publish)
     except BaseException:
         writer.abort()
         raise
+    assert sha is not None
+    return sha, writer

@@ -3,6 +3,7 @@ separate command invocations, with state surviving between them in files."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -48,7 +49,13 @@ def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs
     if name in CLOUD_STATE:
         first, second = seen_states
         assert any(not torch.equal(first[k], second[k]) for k in first)  # state advanced
-    state_files = sorted((tmp_path / "state-city-a").glob("*.safetensors"))
+    root = tmp_path / "state-city-a"
+    pointer = root / "CURRENT"
+    folder = root / json.loads(pointer.read_text())["folder"] if pointer.is_file() else root
+    state_files = sorted(folder.glob("*.safetensors"))
+    if pointer.is_file():  # the second round's state, kept beside the first (its previous)
+        assert folder.name.startswith("000002-")
+        assert len(list((root / "rounds").iterdir())) == 2
     if name in VEHICLE_STATE:
         vehicles = [p for p in state_files if p.name.startswith("vehicle-")]
         assert [p.name for p in vehicles] == ["vehicle-veh-a1.safetensors",
@@ -56,7 +63,7 @@ def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs
         with SafetensorsFile(vehicles[0]) as f:
             assert all(t.name.startswith(VEHICLE_STATE[name]) for t in f.tensors)
     if name in ("fedavgm", "feddyn"):
-        assert (tmp_path / "state-city-a" / "edge-city-a.safetensors").is_file()
+        assert (folder / "edge-city-a.safetensors").is_file()
     if not (SPECS[name].vehicle_state or SPECS[name].node_state):
         assert state_files == []
 
