@@ -35,6 +35,7 @@ from .screening import (
     ClaimError,
     Screening,
     cap_weights,
+    check_disjoint_logs,
     check_edge_claims,
     check_model_tensors,
     screen_updates,
@@ -104,6 +105,7 @@ def _check_edges(edges: list[Checkpoint], roster: Roster | None) -> None:
             diff = sorted(set(mine) ^ set(theirs))[:3]
             raise FedrcError(f"{where}: tensor names, shapes or dtypes differ from "
                              f"{first.path}'s (e.g. {diff[0][0]!r})")
+    check_disjoint_logs([(str(e.path), e.header) for e in edges])
 
 
 def _layout(e: Checkpoint) -> list[tuple[str, str, tuple[int, ...]]]:

@@ -24,6 +24,9 @@ PIXEL_MAX = 255.0
 # The largest unbiased variance of L >= 3 values in [0, 255] (L = 3WH >= 3): 255^2/3 at L = 3
 # or 4, falling towards 255^2/4 as L grows. A node of n images has delta^2 <= this / n.
 IMAGE_VAR_MAX = PIXEL_MAX * PIXEL_MAX / 3.0
+# A labelled frame is two MCAP message records (31 bytes of framing each) with an image and
+# a mask inside: no log holds more frames than its bytes / 64.
+MIN_FRAME_BYTES = 64
 
 
 class ClaimError(FedrcError):
@@ -78,9 +81,16 @@ def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
             raise ClaimError(where, f"{name}.frames", f"{frames!r} frames trained, but n = "
                              f"{g.n}")
         files = c.get("files")
-        if files is not None and sum(int(f["frames"]) for f in files) != g.n:
-            raise ClaimError(where, f"{name}.files", f"its files yielded "
-                             f"{sum(int(f['frames']) for f in files)} frames, but n = {g.n}")
+        if files is not None:
+            if sum(int(f["frames"]) for f in files) != g.n:
+                raise ClaimError(where, f"{name}.files", f"its files yielded "
+                                 f"{sum(int(f['frames']) for f in files)} frames, but n = "
+                                 f"{g.n}")
+            for j, f in enumerate(files):
+                if f["frames"] * MIN_FRAME_BYTES > f["bytes"]:
+                    raise ClaimError(where, f"{name}.files[{j}].frames",
+                                     f"{f['frames']} frames cannot fit in a log of "
+                                     f"{f['bytes']} bytes")
         kids.append(g)
     pooled = pool(kids)
     if pooled.n != edge.n:
@@ -93,6 +103,19 @@ def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
         raise ClaimError(where, "stats.var", f"{edge.var!r} is not the pooling of its "
                          f"vehicles (Eq. 8 gives {pooled.var!r})")
     return edge
+
+
+def check_disjoint_logs(edges: Sequence[tuple[str, Mapping[str, Any]]]) -> None:
+    """No log (by sha256) is claimed by two edges: the same drives under two edge ids
+    would count twice."""
+    owner: dict[str, str] = {}
+    for where, header in edges:
+        for c in header["children"]:
+            for f in c.get("files") or []:
+                first = owner.setdefault(f["sha256"], where)
+                if first != where:
+                    raise ClaimError(where, "children.files", f"log {f['path']} (sha256 "
+                                     f"{f['sha256'][:12]}...) was also trained on by {first}")
 
 
 TensorSpec = tuple[bool, tuple[int, ...]]  # (floating point?, shape)

@@ -63,7 +63,9 @@ def check_model_header(where: str, model: dict[str, object]) -> None:
     """A header's model record names a known model whose class count is its label space's."""
     from ..labels import SPACES
 
-    model_spec(str(model["name"]))
+    if model["name"] not in MODELS:
+        raise FedrcError(f"{where}: model.name: unknown model {model['name']!r}; this tool "
+                         f"knows {', '.join(MODELS)}")
     space = SPACES.get(str(model["label_space"]))
     if space is None:
         raise FedrcError(f"{where}: model.label_space: unknown label space "

@@ -25,7 +25,6 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from ..errors import FedrcError
@@ -163,17 +162,37 @@ def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
     return compression, body[start:], size
 
 
-def _summary_chunk_offsets(fh: io.BufferedReader) -> list[int]:
-    try:
-        fh.seek(0)
-        summary = SeekingReader(fh).get_summary()
-    except (McapError, ValueError, struct.error, EOFError, UnicodeDecodeError, KeyError):
+def _summary_chunk_offsets(fh: io.BufferedReader, size: int) -> list[int]:
+    """Chunk start offsets from the summary's chunk indexes; empty when there is no usable
+    summary. Walked here with every length checked against the file: the mcap package's
+    summary reader reads a record's declared length in one allocation (a damaged length of
+    2^60 raised MemoryError)."""
+    tail = len(MAGIC) + 9 + 20
+    if size < len(MAGIC) + tail:
         return []
-    finally:
-        fh.seek(0)
-    if summary is None:
+    fh.seek(size - tail)
+    footer = fh.read(tail)
+    if footer[-len(MAGIC):] != MAGIC or footer[0] != Opcode.FOOTER:
         return []
-    return sorted(ci.chunk_start_offset for ci in summary.chunk_indexes)
+    (summary_start,) = struct.unpack_from("<Q", footer, 9)
+    end = size - tail
+    if not len(MAGIC) <= summary_start < end:
+        return []
+    offsets = []
+    pos = summary_start
+    while pos + 9 <= end:
+        fh.seek(pos)
+        head = fh.read(9)
+        (length,) = struct.unpack_from("<Q", head, 1)
+        if pos + 9 + length > end:
+            return []
+        if head[0] == Opcode.CHUNK_INDEX and length >= 24:
+            body = fh.read(24)
+            (start,) = struct.unpack_from("<Q", body, 16)
+            if len(MAGIC) <= start < size:
+                offsets.append(start)
+        pos += 9 + length
+    return sorted(offsets)
 
 
 def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS
@@ -207,7 +226,7 @@ def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LI
                         yield from _salvage(fh.read(size - pos - 9), result, pos, limits)
             if broken:
                 if indexed is None:
-                    indexed = _summary_chunk_offsets(fh)
+                    indexed = _summary_chunk_offsets(fh, size)
                 nxt = [o for o in indexed if o > pos]
                 result.damage.append(Damage(pos, broken + (
                     f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
