@@ -93,7 +93,8 @@ def _write(tmp_path: Path, name: str, h: dict[str, Any], tensors: dict[str, torc
     """An attacker's file, written by the official safetensors package (our writer would
     refuse most of these headers)."""
     p = tmp_path / name
-    safetensors.torch.save_file(tensors, str(p), metadata={"fedrc": json.dumps(h, separators=(",", ":"))})
+    text = json.dumps(h, separators=(",", ":"))
+    safetensors.torch.save_file(tensors, str(p), metadata={"fedrc": text})
     return p
 
 
