@@ -97,6 +97,9 @@ def _ingest(
         raise FedrcError(f"{out} exists; pass --force to overwrite it")
     if opts.edge_rounds < 1:
         raise UsageError("--edge-rounds must be at least 1")
+    if not opts.edge_id or any(ord(c) < 32 or ord(c) == 127 for c in opts.edge_id):
+        raise UsageError(f"--edge-id {opts.edge_id!r} must be non-empty text without control "
+                         "characters")
     with open_checkpoint(base_path) as base:
         header = base.header
         if header["kind"] != "global":
@@ -122,6 +125,12 @@ def _ingest(
             raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
                              "record in its logs); pass --label-space")
         check_compatible(label_space(v.label_space), model_info["label_space"])
+    for v in fleet.vehicles:
+        if not any(c for f in v.files for c in f.class_pixels):
+            outside = sum(int(f.report["outside_labels"]) for f in v.files)
+            raise FedrcError(f"vehicle {v.id!r}: no mask pixel is inside label space "
+                             f"{v.label_space!r} ({outside} outside it); check --label-space "
+                             "or the logs' mask topic")
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)
 

@@ -90,7 +90,9 @@ class ResNet(nn.Module):
             self.avgpool = nn.AdaptiveAvgPool2d(1)
             self.fc = nn.Linear(self.out_channels, num_classes)
         for m in self.modules():
-            if isinstance(m, nn.Conv2d):
+            # on the meta device (shapes only) there are no values to initialise, and
+            # normal_ there goes through torch's reference kernels: a second of imports
+            if isinstance(m, nn.Conv2d) and not m.weight.is_meta:
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def _make_layer(

@@ -111,7 +111,8 @@ def file_record(f: FileStats) -> dict[str, Any]:
 
 
 def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
-    """Every .mcap under the folders (rosbag2 bag folders included), in sorted order."""
+    """Every .mcap under the folders (rosbag2 bag folders included), in sorted order.
+    Symlinked folders are followed (a folder reached twice is read once)."""
     out: list[LogFile] = []
     for d in dirs:
         root = Path(d)
@@ -120,13 +121,27 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
             continue
         if not root.is_dir():
             raise FedrcError(f"{root}: no such folder")
-        found = sorted(p for p in root.rglob("*.mcap") if p.is_file())
-        for p in found:
+        for p in _walk_logs(root):
             rel = p.relative_to(root)
             out.append(LogFile(p, rel.parts[0] if len(rel.parts) > 1 else p.stem))
     if not out:
         raise FedrcError(f"no .mcap logs under {', '.join(str(d) for d in dirs)}")
     return out
+
+
+def _walk_logs(root: Path) -> list[Path]:
+    found: list[Path] = []
+    seen: set[str] = set()
+    for folder, subdirs, names in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subdirs[:] = []  # a link back up the tree, or two links to one folder
+            continue
+        seen.add(real)
+        subdirs.sort()
+        found += [Path(folder) / n for n in names
+                  if n.endswith(".mcap") and (Path(folder) / n).is_file()]
+    return sorted(found)
 
 
 def _cache_key(sha: str, opts: ReadOptions) -> str:
@@ -248,6 +263,10 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
         space = opts.label_space or (spaces.pop() if len(spaces) == 1 else None)
         if opts.label_space is None and len(spaces) > 1:
             raise FedrcError(f"vehicle {vid!r} has logs in several label spaces")
-        g = vehicle_gaussian([m[0] for m in moments], [m[1] for m in moments])
+        try:
+            g = vehicle_gaussian([m[0] for m in moments], [m[1] for m in moments])
+        except FedrcError as exc:  # e.g. every frame one flat colour: no variance at all
+            raise FedrcError(f"vehicle {vid!r} ({', '.join(f.path for f in files)}): "
+                             f"{exc}") from exc
         vehicles.append(VehicleStats(vid, g, files, space))
     return FleetStats(vehicles, child_weights([v.gaussian for v in vehicles]), results)

@@ -60,7 +60,7 @@ class ScanResult:
     complete: bool = False  # the footer was reached
 
 
-def _parse(opcode: int, body: bytes) -> object | None:
+def _parse(opcode: int, body: bytes | bytearray) -> object | None:
     stream = ReadDataStream(io.BytesIO(body))
     if opcode == Opcode.SCHEMA:
         return Schema.read(stream)
@@ -75,8 +75,8 @@ def _parse(opcode: int, body: bytes) -> object | None:
     return None
 
 
-def _inner_records(data: bytes, limits: DecodeLimits, problems: list[str]
-                   ) -> Iterator[tuple[int, bytes]]:
+def _inner_records(data: bytes | bytearray, limits: DecodeLimits, problems: list[str]
+                   ) -> Iterator[tuple[int, bytes | bytearray]]:
     """Complete (opcode, body) pairs of a chunk's record area; stops at a cut record, at an
     opcode no chunk may hold (a run of zero bytes is one) and after
     ``limits.max_chunk_records`` records, saying why in ``problems``."""
@@ -101,13 +101,14 @@ def _inner_records(data: bytes, limits: DecodeLimits, problems: list[str]
 
 
 def _decompress(compression: str, data: bytes, size: int, partial: bool,
-                limits: DecodeLimits) -> bytes:
+                limits: DecodeLimits) -> bytes | bytearray:
     """A chunk's records, never more than the ``size`` it declares (itself bounded by
     ``limits.max_chunk_bytes``), streamed in pieces so memory follows the real output; with
     ``partial``, the prefix a cut chunk still yields."""
     if size > limits.max_chunk_bytes:
         raise ValueError(f"chunk declares {size} uncompressed bytes, above the limit of "
                          f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
+    out: bytes | bytearray
     if compression == "":
         out = data
     elif compression == "zstd":
@@ -123,7 +124,7 @@ def _decompress(compression: str, data: bytes, size: int, partial: bool,
     return out
 
 
-def _zstd(data: bytes, size: int) -> bytes:
+def _zstd(data: bytes, size: int) -> bytearray:
     # ZstdDecompressor.decompress trusts the frame's own content size over max_output_size
     # (a 23 KB frame declaring 1 TiB raised MemoryError), so the streaming reader is used.
     reader = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
@@ -133,10 +134,10 @@ def _zstd(data: bytes, size: int) -> bytes:
         if not piece:
             break
         out += piece
-    return bytes(out)
+    return out  # no copy: the chunk's records are read straight from this buffer
 
 
-def _lz4(data: bytes, size: int, partial: bool) -> bytes:
+def _lz4(data: bytes, size: int, partial: bool) -> bytearray:
     dec = lz4.frame.LZ4FrameDecompressor()
     out = bytearray(dec.decompress(data, max_length=min(_PIECE, size + 1)))
     while len(out) <= size and not dec.eof and not dec.needs_input:
@@ -146,7 +147,7 @@ def _lz4(data: bytes, size: int, partial: bool) -> bytes:
         out += piece
     if not partial and not dec.eof and len(out) <= size:
         raise ValueError("lz4 frame is cut short")
-    return bytes(out)
+    return out
 
 
 def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
