@@ -1,5 +1,7 @@
 """`merge` of N edge checkpoints of the ResNet-50 model vs reading and hashing the same files
-(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N).
+(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N). Three
+merges: plain; with --base (update screening reads the base and computes every edge's
+update norm); and signed edges checked against a roster, output signed.
 
     python benchmarks/bench_merge.py [N ...]    (default: 2 8)
 """
@@ -20,42 +22,69 @@ from common import machine
 from fedrc_edge.checkpoint import FORMAT, VERSION, write_checkpoint
 from fedrc_edge.models import build_model
 from fedrc_edge.provenance import provenance
+from fedrc_edge.signing import load_signing_key, new_key_pair
 
 CHILD = r"""
 import sys, time, json
-from fedrc_edge.merge import merge
+from pathlib import Path
+from fedrc_edge.merge import MergeOptions, merge
+from fedrc_edge.signing import load_roster, load_signing_key
 import fedrc_edge.checkpoint, fedrc_edge.strategies, torch
 def status_kb(key):  # VmHWM, unlike ru_maxrss, is not inherited from the parent at exec
     with open("/proc/self/status") as fh:
         for line in fh:
             if line.startswith(key + ":"):
                 return int(line.split()[1])
+mode, out, edges = sys.argv[1], sys.argv[2], sys.argv[3:]
+opts = MergeOptions()
+if mode == "screen":
+    opts = MergeOptions(base_path=Path(edges[0]).parent / "base.fedrc")
+elif mode == "signed":
+    keys = Path(edges[0]).parent / "keys"
+    opts = MergeOptions(roster=load_roster(keys), sign_key=load_signing_key(keys / "cloud.key"))
 before = status_kb("VmRSS")
 t = time.perf_counter()
-merge(sys.argv[2:], sys.argv[1])
+merge(edges, out, opts)
 wall = time.perf_counter() - t
 peak = status_kb("VmHWM")
 print(json.dumps({"wall": wall, "rss_before_kb": before, "peak_kb": peak}))
 """
 
 
-def make_edges(root: Path, n: int) -> list[Path]:
+MODEL = {"name": "deeplabv3plus-resnet50", "num_classes": 19,
+         "label_space": "cityscapes-trainid", "input_size": [512, 1024]}
+
+
+def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
+    """N edges (signed ones in ``root/signed``) and their base ``base.fedrc`` beside them."""
     torch.manual_seed(0)
     model = build_model("deeplabv3plus-resnet50", 19)
     base = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    keys = root / "keys"
+    if signed:
+        keys.mkdir()
+        new_key_pair(keys / "cloud")
+    g = {"format": FORMAT, "version": VERSION, "kind": "global", "id": "cloud", "round": 0,
+         "model": MODEL, "strategy": {"name": "fedrc", "weighting": "fedrc"}, "stats": None,
+         "children": [], "base": None, "provenance": provenance({}, [], seed=0)}
+    base_sha = write_checkpoint(root / "base.fedrc", g, base, force=True)
     paths = []
     for i in range(n):
         tensors = {k: (v + 0.01 * i if v.is_floating_point() else v) for k, v in base.items()}
+        stats = {"n": 100 + i, "mean": 90.0 + i, "var": 0.2 + 0.01 * i}
         header = {"format": FORMAT, "version": VERSION, "kind": "edge", "id": f"edge-{i}",
-                  "round": 1, "model": {"name": "deeplabv3plus-resnet50", "num_classes": 19,
-                                        "label_space": "cityscapes-trainid",
-                                        "input_size": [512, 1024]},
-                  "strategy": {"name": "fedrc", "weighting": "fedrc"},
-                  "stats": {"n": 100 + i, "mean": 90.0 + i, "var": 20.0 + i},
-                  "children": [], "base": {"sha256": "0" * 64, "round": 0},
+                  "round": 1, "model": MODEL,
+                  "strategy": {"name": "fedrc", "weighting": "fedrc"}, "stats": stats,
+                  "children": [{"id": f"veh-{i}", "kind": "vehicle", **stats, "frames": stats["n"],
+                                "distance": 0.0, "weight": 1.0, "proportion": 1.0}],
+                  "base": {"sha256": base_sha, "round": 0},
                   "provenance": provenance({}, [], seed=0)}
+        key = None
+        if signed:
+            new_key_pair(keys / f"edge-{i}")
+            key = load_signing_key(keys / f"edge-{i}.key")
         p = root / f"edge-{i}.fedrc"
-        write_checkpoint(p, header, tensors, force=True)
+        write_checkpoint(p, header, tensors, force=True, sign_key=key)
         paths.append(p)
     return paths
 
@@ -74,28 +103,33 @@ def main() -> None:
     counts = [int(a) for a in sys.argv[1:]] or [2, 8]
     print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
-        root = Path(tmp)
-        paths = make_edges(root, max(counts))
-        size = paths[0].stat().st_size
+        plain, signed = Path(tmp) / "plain", Path(tmp) / "signed"
+        plain.mkdir()
+        signed.mkdir()
+        edges = {"plain": make_edges(plain, max(counts), False),
+                 "signed": make_edges(signed, max(counts), True)}
+        edges["screen"] = edges["plain"]
+        size = edges["plain"][0].stat().st_size
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
-            sub = paths[:n]
-            read_and_hash(sub)  # warm the page cache for both sides alike
-            base = min(read_and_hash(sub) for _ in range(3))
-            out = root / f"global-{n}.fedrc"
-            runs = []
-            for _ in range(3):
-                out.unlink(missing_ok=True)
-                res = subprocess.run([sys.executable, "-c", CHILD, str(out), *map(str, sub)],
-                                     check=True, capture_output=True, text=True)
-                runs.append(json.loads(res.stdout))
-            r = min(runs, key=lambda x: x["wall"])
-            grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
-            print(f"{n} edges: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s "
-                  f"-> {r['wall'] / base:.2f}x; memory beyond the idle process "
-                  f"{grown / 2**20:7.1f} MiB = {grown / size:.2f}x one checkpoint "
-                  f"(peak RSS {r['peak_kb'] / 1024:.0f} MiB, idle {r['rss_before_kb'] / 1024:.0f} "
-                  "MiB)")
+            for mode in ("plain", "screen", "signed"):
+                sub = edges[mode][:n]
+                read = sub + ([sub[0].parent / "base.fedrc"] if mode == "screen" else [])
+                read_and_hash(read)  # warm the page cache for both sides alike
+                base = min(read_and_hash(read) for _ in range(3))
+                out = Path(tmp) / f"global-{n}-{mode}.fedrc"
+                runs = []
+                for _ in range(3):
+                    out.unlink(missing_ok=True)
+                    res = subprocess.run([sys.executable, "-c", CHILD, mode, str(out),
+                                          *map(str, sub)],
+                                         check=True, capture_output=True, text=True)
+                    runs.append(json.loads(res.stdout))
+                r = min(runs, key=lambda x: x["wall"])
+                grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
+                print(f"{n} edges, {mode:<6}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
+                      f" -> {r['wall'] / base:.2f}x; memory beyond the idle process "
+                      f"{grown / 2**20:7.1f} MiB = {grown / size:.2f}x one checkpoint")
 
 
 if __name__ == "__main__":

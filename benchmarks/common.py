@@ -5,7 +5,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Callable
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import torch
 
@@ -22,4 +22,4 @@ def best(fn: Callable[[], object], repeat: int = 5) -> float:
 def machine() -> str:
     return (f"{platform.machine()}, {torch.get_num_threads()} torch threads, "
             f"Python {platform.python_version()}, torch {torch.__version__}, "
-            f"{datetime.now(timezone.utc).date().isoformat()}")
+            f"{datetime.now(UTC).date().isoformat()}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import shlex
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +27,9 @@ def created_at() -> str:
     """UTC time in ISO 8601; SOURCE_DATE_EPOCH pins it for reproducible files."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
     when = (
-        datetime.fromtimestamp(int(epoch), tz=timezone.utc)
+        datetime.fromtimestamp(int(epoch), tz=UTC)
         if epoch and epoch.isdigit()
-        else datetime.now(tz=timezone.utc)
+        else datetime.now(tz=UTC)
     )
     return when.isoformat(timespec="seconds").replace("+00:00", "Z")
 

@@ -15,12 +15,11 @@ import io
 import json
 import shutil
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from .atomic import write_bytes
 from .errors import FedrcError

@@ -3,12 +3,11 @@ vehicle, plus a held-out ``test`` folder). Image bytes are carried over unchange
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from ..errors import FedrcError
 from ..vehicle_logs.writer import LabelledFrame, write_vehicle_log
