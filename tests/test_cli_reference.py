@@ -14,7 +14,7 @@ from fedrc_edge.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["init", "stats", "ingest", "merge", "evaluate", "inspect", "import", "simulate",
-            "report", "demo", "models", "strategies"]
+            "report", "demo", "models", "strategies", "keys new", "keys show"]
 INTRO = """# `fedrc` command reference
 
 All commands read files and write files; none stays running. Every command that reports
@@ -40,7 +40,7 @@ def _help(args: list[str]) -> str:
 def render() -> str:
     parts = [INTRO, "## fedrc", "", "```text", _help([]), "```", ""]
     for cmd in COMMANDS:
-        parts += [f"## fedrc {cmd}", "", "```text", _help([cmd]), "```", ""]
+        parts += [f"## fedrc {cmd}", "", "```text", _help(cmd.split()), "```", ""]
     return "\n".join(parts)
 
 

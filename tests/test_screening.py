@@ -163,6 +163,7 @@ def test_header_numbers_and_types_are_checked_before_use(tmp_path: Path,
         "inf": ('"mean":100.0,', '"mean":1e999,'),
         "deep": ('"base":', '"x":' + "[" * 5000 + "]" * 5000 + ',"base":'),
         "input-size": ('"input_size":[64,96]', '"input_size":[40000,40000]'),
+        "newline-id": ('"id":"a"', '"id":"a\\ncity-z 999"'),
     }
     for name, (old, new) in cases.items():
         text = _replace_header(data, old, new)
