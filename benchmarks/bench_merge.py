@@ -70,7 +70,8 @@ def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
     base_sha = write_checkpoint(root / "base.fedrc", g, base, force=True)
     paths = []
     for i in range(n):
-        tensors = {k: (v + 0.01 * i if v.is_floating_point() else v) for k, v in base.items()}
+        tensors = {k: (v + 0.01 * (i + 1) if v.is_floating_point() else v)
+                   for k, v in base.items()}
         stats = {"n": 100 + i, "mean": 90.0 + i, "var": 0.2 + 0.01 * i}
         header = {"format": FORMAT, "version": VERSION, "kind": "edge", "id": f"edge-{i}",
                   "round": 1, "model": MODEL,

@@ -161,8 +161,9 @@ def merge(
     out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write.")],
     base: Annotated[
         Path | None,
-        typer.Option(help="The global checkpoint the edges started from (needed by fedavgm, "
-                          "fednova, feddyn and scaffold, which update from it)."),
+        typer.Option(help="The global checkpoint the edges started from: checked by sha256, "
+                          "needed by fedavgm, fednova, feddyn and scaffold, and what the "
+                          "update screen measures each edge's update against."),
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     max_update_ratio: Annotated[

@@ -408,10 +408,12 @@ def _aggregate_piece(
     for p, w, tau in zip(parts, weights, steps, strict=True):
         agg.add(p, w, tau, start)
     if start is not None and start.is_floating_point() and not is_buffer(info.name):
-        w0 = start.to(torch.float64)
+        # in the stored dtype: a screen against a 10x limit needs no float64 sums, and the
+        # widening copy doubled the cost of merging (never in place: p's bytes are hashed)
         for i, p in enumerate(parts):
-            d = p.to(torch.float64) - w0  # never in place: p shares the bytes being hashed
-            norms[i] += float(torch.dot(d, d))
+            d = p - start
+            norms[i] += float(torch.dot(d, d)) if d.dtype in (torch.float32, torch.float64) \
+                else float(torch.dot(d.float(), d.float()))
     _check_finite(agg, info.name, edges)
     new, new_state = agg.finish(info.name, start, state)
     if strategy.name in ("fedavgm", "feddyn") and new_state:

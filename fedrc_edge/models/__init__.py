@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import torch
@@ -51,9 +52,10 @@ def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
     return DeepLabV3Plus(backbone, num_classes, spec.aspp_channels, spec.low_channels)
 
 
+@lru_cache(maxsize=8)
 def tensor_specs(name: str, num_classes: int) -> dict[str, tuple[bool, tuple[int, ...]]]:
     """Every state-dict tensor of a model: (floating point?, shape), built on the meta
-    device so no memory is allocated."""
+    device so no memory is allocated (cached: treat the result as read-only)."""
     with torch.device("meta"):
         net = build_model(name, num_classes)
     return {k: (t.is_floating_point(), tuple(t.shape)) for k, t in net.state_dict().items()}
