@@ -241,6 +241,8 @@ class Corpus:
     partner: Path  # a valid edge checkpoint to merge a mutated one with
     test_logs: Path  # labelled logs for `evaluate`
     work: Path
+    base: Path  # a valid global checkpoint, mutated as the base of `ingest`
+    train_logs: Path  # one city's logs for `ingest`
 
 
 def run_one(worker: Worker, corpus: Corpus, campaign: Campaign, rng: random.Random) -> None:
@@ -258,11 +260,18 @@ def run_one(worker: Worker, corpus: Corpus, campaign: Campaign, rng: random.Rand
             campaign.add(argv, worker.run(argv), f"log/{name}")
         return
     name = rng.choice(sorted(CHECKPOINT_MUTATORS))
-    data = CHECKPOINT_MUTATORS[name](corpus.checkpoint.read_bytes(), rng)
-    target = corpus.work / "mutant.fedrc"
-    target.write_bytes(data)
     out = corpus.work / "merged.fedrc"
     out.unlink(missing_ok=True)
+    target = corpus.work / "mutant.fedrc"
+    if rng.random() < 0.1:  # a hostile base reaching an edge
+        target.write_bytes(CHECKPOINT_MUTATORS[name](corpus.base.read_bytes(), rng))
+        runs = [["ingest", str(corpus.train_logs), "--base", str(target), "--edge-id", "e",
+                 "--local-steps", "1", "--out", str(out), "--stats-cache",
+                 str(corpus.work / "cache")]]
+        for argv in runs:
+            campaign.add(argv, worker.run(argv), f"base/{name}")
+        return
+    target.write_bytes(CHECKPOINT_MUTATORS[name](corpus.checkpoint.read_bytes(), rng))
     runs = [["inspect", str(target)], ["merge", str(target), str(corpus.partner), "--out",
                                        str(out)]]
     if rng.random() < 0.15:
@@ -300,4 +309,4 @@ def build_corpus(work: Path) -> Corpus:
                          ["ingest", str(logs_root / "city-b"), "--base", str(g0), "--edge-id",
                           "city-b", "--local-steps", "1", "--out", str(b)]):
                 assert main(args) == 0, args
-    return Corpus(logs, a, b, logs_root / "test", work)
+    return Corpus(logs, a, b, logs_root / "test", work, g0, logs_root / "city-a")
