@@ -126,7 +126,7 @@ def _ingest(
                              "record in its logs); pass --label-space")
         check_compatible(label_space(v.label_space), model_info["label_space"])
     for v in fleet.vehicles:
-        if not any(c for f in v.files for c in f.class_pixels):
+        if not any(v.class_pixels()):
             outside = sum(int(f.report["outside_labels"]) for f in v.files)
             raise FedrcError(f"vehicle {v.id!r}: no mask pixel is inside label space "
                              f"{v.label_space!r} ({outside} outside it); check --label-space "
@@ -152,7 +152,8 @@ def _ingest(
     veh_state = {v.id: sd.load("vehicle", v.id, shapes) for v in fleet.vehicles} \
         if sd and spec.vehicle_state else {}
 
-    parent_hist = [sum(col) for col in zip(*(f.class_pixels for f in fleet.files), strict=True)]
+    parent_hist = [sum(col) for col in zip(*(v.class_pixels() for v in fleet.vehicles),
+                                           strict=True)]
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
                                   opts.train.input_size, opts.read.topics,
                                   opts.train.cache_frames, opts.read.limits)
@@ -177,8 +178,7 @@ def _ingest(
                 terms.c_k = {k: vs.get(f"c.{k}", torch.zeros_like(edge_w[k]))
                              for k in param_names}
             if strategy.name == "fedir":
-                local = [sum(col) for col in zip(*(f.class_pixels for f in v.files), strict=True)]
-                terms.class_weights = fedir_weights(parent_hist, local)
+                terms.class_weights = fedir_weights(parent_hist, v.class_pixels())
             res = train_vehicle(model, frames[v.id], opts.train, strategy, terms,
                                 _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device)
             for k in model_keys:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from mcap.writer import Writer as McapWriter
 
+from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES, label_space
 from fedrc_edge.vehicle_logs import fleet, reader
@@ -232,7 +233,7 @@ def test_carla_red_channel_masks(tmp_path: Path) -> None:
                                         .tobytes())], label_space="carla")
     fs = fleet.compute_file_stats(p, ReadOptions())
     hist = np.bincount(SPACES["carla"].lut[tags].reshape(-1), minlength=256)[:19]
-    assert fs.class_pixels == hist.tolist()
+    assert fs.class_pixels(SPACES["carla"]) == hist.tolist()
 
 
 def test_outside_label_values_are_reported(tmp_path: Path) -> None:
@@ -320,3 +321,26 @@ def test_pairing_window_is_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     got = [f.stamp for f in log.frames()]
     assert got == [s for s, _, _ in fr[6:]]  # only the last four images were still waiting
     assert log.report.unlabeled == 6 and log.report.orphan_masks == 6
+
+
+def test_a_vehicle_with_and_without_metadata_is_read_in_its_one_space(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One drive carries the fedrc record (camvid11), the other is a plain bag without it:
+    both count in camvid11 (once an internal error from per-file class histograms)."""
+    fr = frames(6, seed=3, classes=13)  # 11 is camvid11's void; 12 is outside the space
+    (tmp_path / "edge" / "veh-1").mkdir(parents=True)
+    write_vehicle_log(tmp_path / "edge" / "veh-1" / "a.mcap",
+                      [LabelledFrame(s, i, m) for s, i, m in fr[:3]], "veh-1", "camvid11")
+    write_vehicle_log(tmp_path / "edge" / "veh-1" / "b.mcap",
+                      [LabelledFrame(s, i, m) for s, i, m in fr[3:]])  # no metadata at all
+    fs = fleet.fleet_stats([tmp_path / "edge"], ReadOptions())
+    (v,) = fs.vehicles
+    masks = np.stack([m for _, _, m in fr])
+    assert v.class_pixels() == np.bincount(masks[masks < 11], minlength=11).tolist()
+    assert [f.report["outside_labels"] for f in v.files] == [
+        int((np.stack([m for _, _, m in part]) == 12).sum()) for part in (fr[:3], fr[3:])]
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--strategy", "fedir", "--input-size", "32x32", "--out", str(g0)]) == 0
+    assert main(["ingest", str(tmp_path / "edge"), "--base", str(g0), "--edge-id", "e",
+                 "--local-steps", "1", "--out", str(tmp_path / "e.fedrc")]) == 0

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..atomic import sha256_file, write_bytes
 from ..errors import FedrcError
-from ..labels import SPACES, raw_histogram
+from ..labels import SPACES, LabelSpace, raw_histogram
 from ..labels import label_space as get_space
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..weights import ChildWeights, child_weights
@@ -24,7 +24,7 @@ from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 from .records import peek_metadata
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: raw 256-bin mask histograms instead of train-id counts
 
 
 @dataclass(frozen=True)
@@ -48,9 +48,14 @@ class FileStats:
     sha256: str
     bytes: int
     moments: list[tuple[float, float]]  # (mu_i, delta^2_i) of each labelled frame
-    class_pixels: list[int]  # train-id histogram (0..C-1) when a label space is known
+    mask_values: list[int]  # histogram of raw mask values 0..255, whatever the label space
     report: dict[str, Any]
     from_cache: bool = False
+
+    def class_pixels(self, space: LabelSpace) -> list[int]:
+        """Train-id pixel counts (0..C-1) of this file's masks read in ``space``."""
+        train, _ = space.train_histogram(np.asarray(self.mask_values, dtype=np.int64))
+        return [int(v) for v in train]
 
     @property
     def vehicle_id(self) -> str | None:
@@ -68,6 +73,16 @@ class VehicleStats:
     @property
     def skipped(self) -> int:
         return sum(int(f.report["skipped"]) for f in self.files)
+
+    def class_pixels(self) -> list[int]:
+        """Train-id pixel counts over all the vehicle's files, read in the vehicle's label
+        space (known only once every file is read: a drive without the fedrc metadata
+        record takes its vehicle's space); empty when the space is unknown."""
+        if self.label_space is None:
+            return []
+        raw = np.asarray([f.mask_values for f in self.files], dtype=np.int64).sum(axis=0)
+        train, _ = get_space(self.label_space).train_histogram(raw)
+        return [int(v) for v in train]
 
     @property
     def unlabeled(self) -> int:
@@ -194,15 +209,14 @@ def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) ->
     rep = log.report
     if opts.label_space:
         rep.label_space = opts.label_space
-    classes: list[int] = []
     if space is not None:
-        train, rep.outside_labels = space.train_histogram(raw)
-        classes = [int(v) for v in train]
+        _, rep.outside_labels = space.train_histogram(raw)
     if hashing is not None:
         sha = pending.result()
         hashing.shutdown()
     assert sha is not None
-    return FileStats(str(path), sha, path.stat().st_size, moments, classes, rep.to_json())
+    return FileStats(str(path), sha, path.stat().st_size, moments, [int(v) for v in raw],
+                     rep.to_json())
 
 
 def file_stats(path: Path, opts: ReadOptions) -> FileStats:
@@ -216,13 +230,13 @@ def file_stats(path: Path, opts: ReadOptions) -> FileStats:
             obj = json.loads(entry.read_text())
             return FileStats(str(path), sha, path.stat().st_size,
                              [(float(a), float(b)) for a, b in obj["moments"]],
-                             [int(v) for v in obj["class_pixels"]],
+                             [int(v) for v in obj["mask_values"]],
                              {**obj["report"], "path": str(path)}, from_cache=True)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # a damaged cache entry is recomputed
     fs = compute_file_stats(path, opts, sha)
     opts.cache_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"moments": fs.moments, "class_pixels": fs.class_pixels, "report": fs.report}
+    doc = {"moments": fs.moments, "mask_values": fs.mask_values, "report": fs.report}
     write_bytes(entry, json.dumps(doc).encode(), force=True)
     return fs
 
@@ -263,6 +277,12 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
         space = opts.label_space or (spaces.pop() if len(spaces) == 1 else None)
         if opts.label_space is None and len(spaces) > 1:
             raise FedrcError(f"vehicle {vid!r} has logs in several label spaces")
+        if space in SPACES:
+            for f in files:  # drives without their own space are counted in the vehicle's
+                if f.report.get("label_space") is None:
+                    f.report["label_space"] = space
+                    _, f.report["outside_labels"] = get_space(space).train_histogram(
+                        np.asarray(f.mask_values, dtype=np.int64))
         try:
             g = vehicle_gaussian([m[0] for m in moments], [m[1] for m in moments])
         except FedrcError as exc:  # e.g. every frame one flat colour: no variance at all
