@@ -14,14 +14,17 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jsonschema
-import torch
 
 from . import bounded_json
 from .errors import FedrcError
 from .safetensors_io import SafetensorsFile, StreamWriter, write_file
+
+if TYPE_CHECKING:
+    import torch
+
 from .signing import (
     SIGNATURE_BYTES,
     SIGNATURE_TENSOR,
@@ -180,6 +183,8 @@ def load_model_tensors(path: str | Path, finite: bool = True
         check_model_fit(ck)
         tensors = {t.name: ck.read(t.name) for t in ck.file.tensors}
     if finite:
+        import torch
+
         for name in ck.model_names:
             t = tensors[name]
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):

@@ -17,8 +17,9 @@ from . import __version__
 from .errors import FedrcError, UsageError
 
 app = typer.Typer(
-    add_completion=False,
+    add_completion=True,
     no_args_is_help=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
     rich_markup_mode=None,
     pretty_exceptions_enable=False,
     help="Hierarchical federated street-scene segmentation with FedRC weights.\n\n"
@@ -531,13 +532,10 @@ def report(
 @app.command()
 def models(as_json: JsonOpt = False) -> None:
     """List the models with their parameter counts."""
-    from .models import MODELS, build_model, parameter_count
+    from .models import MODELS
 
-    rows = []
-    for spec in MODELS.values():
-        rows.append({"name": spec.name, "backbone": spec.backbone,
-                     "parameters": parameter_count(build_model(spec.name, 19)),
-                     "summary": spec.summary})
+    rows = [{"name": spec.name, "backbone": spec.backbone, "parameters": spec.parameters,
+             "summary": spec.summary} for spec in MODELS.values()]
     human = "\n".join(f"{r['name']:<26} {r['parameters']:>11,} params  {r['summary']}"
                       for r in rows) + "\n(parameter counts with 19 classes)"
     emit({"models": rows}, as_json, human)
@@ -559,7 +557,8 @@ def strategies(as_json: JsonOpt = False) -> None:
     emit({"strategies": rows}, as_json, human)
 
 
-keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.")
+keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.",
+                       context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(keys_app, name="keys")
 
 
@@ -621,3 +620,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run() -> None:
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    run()

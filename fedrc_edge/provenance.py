@@ -9,8 +9,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from . import __version__
 from .atomic import sha256_file
 
@@ -44,6 +42,12 @@ def file_input(role: str, path: str | Path, sha256: str | None = None) -> dict[s
     }
 
 
+def _torch_version() -> str:
+    import torch  # by the time a file records provenance, torch is loaded anyway
+
+    return str(torch.__version__)
+
+
 def provenance(
     config: dict[str, Any],
     inputs: list[dict[str, Any]],
@@ -57,7 +61,7 @@ def provenance(
         "command": shlex.join(_command or [Path(sys.argv[0]).name, *sys.argv[1:]]),
         "config": config,
         "seed": seed,
-        "torch": torch.__version__,
+        "torch": _torch_version(),
         "device": device,
         "inputs": inputs,
     }

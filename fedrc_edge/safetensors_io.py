@@ -16,31 +16,42 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-
-import torch
+from typing import TYPE_CHECKING
 
 from . import bounded_json
 from .atomic import AtomicFile
 from .errors import FedrcError
 from .signing import SIGNATURE_BYTES, SIGNATURE_TENSOR, SigningKey
 
+if TYPE_CHECKING:
+    import torch
+
 MAX_HEADER_BYTES = 64 * 1024 * 1024
 MAX_TENSORS = 200_000
 MAX_DIMS = 8
 
-DTYPES: dict[str, torch.dtype] = {
-    "F64": torch.float64,
-    "F32": torch.float32,
-    "F16": torch.float16,
-    "BF16": torch.bfloat16,
-    "I64": torch.int64,
-    "I32": torch.int32,
-    "I16": torch.int16,
-    "I8": torch.int8,
-    "U8": torch.uint8,
-    "BOOL": torch.bool,
-}
-DTYPE_NAMES = {v: k for k, v in DTYPES.items()}
+ITEMSIZE = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1,
+            "U8": 1, "BOOL": 1}
+_TORCH_NAMES = {"F64": "float64", "F32": "float32", "F16": "float16", "BF16": "bfloat16",
+                "I64": "int64", "I32": "int32", "I16": "int16", "I8": "int8", "U8": "uint8",
+                "BOOL": "bool"}
+
+
+def torch_dtype(name: str) -> torch.dtype:
+    """The torch dtype of a safetensors dtype name (torch is imported only here and in the
+    other tensor functions: reading headers needs no torch)."""
+    import torch
+
+    dtype: torch.dtype = getattr(torch, _TORCH_NAMES[name])
+    return dtype
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    """The safetensors name of a torch dtype."""
+    for name, attr in _TORCH_NAMES.items():
+        if str(dtype) == f"torch.{attr}":
+            return name
+    raise FedrcError(f"dtype {dtype} cannot be stored")
 
 
 @dataclass(frozen=True)
@@ -59,7 +70,7 @@ class TensorInfo:
 
 
 def _itemsize(dtype: str) -> int:
-    return torch.empty((), dtype=DTYPES[dtype]).element_size()
+    return ITEMSIZE[dtype]
 
 
 class SafetensorsFile:
@@ -163,7 +174,7 @@ def _tensor_info(where: str, name: str, entry: object, data_size: int) -> Tensor
     if not isinstance(entry, dict):
         raise FedrcError(f"{where}: tensor {name!r} has a malformed entry")
     dtype, shape, offsets = entry.get("dtype"), entry.get("shape"), entry.get("data_offsets")
-    if dtype not in DTYPES:
+    if dtype not in ITEMSIZE:
         raise FedrcError(f"{where}: tensor {name!r} has unsupported dtype {dtype!r}")
     if (
         not isinstance(shape, list)
@@ -188,21 +199,27 @@ def _tensor_info(where: str, name: str, entry: object, data_size: int) -> Tensor
 
 def bytes_to_tensor(data: bytearray, info: TensorInfo) -> torch.Tensor:
     """A tensor sharing ``data``'s memory (little-endian, as the format stores it)."""
+    import torch
+
     if info.nbytes == 0:
-        return torch.empty(info.shape, dtype=DTYPES[info.dtype])
-    flat = torch.frombuffer(data, dtype=DTYPES[info.dtype])
+        return torch.empty(info.shape, dtype=torch_dtype(info.dtype))
+    flat = torch.frombuffer(data, dtype=torch_dtype(info.dtype))
     return flat.reshape(info.shape)
 
 
 def bytes_to_flat(data: bytearray, dtype: str) -> torch.Tensor:
     """A flat tensor sharing ``data``'s memory."""
+    import torch
+
     if not data:
-        return torch.empty(0, dtype=DTYPES[dtype])
-    return torch.frombuffer(data, dtype=DTYPES[dtype])
+        return torch.empty(0, dtype=torch_dtype(dtype))
+    return torch.frombuffer(data, dtype=torch_dtype(dtype))
 
 
 def tensor_bytes(t: torch.Tensor) -> memoryview:
     """A view of the tensor's bytes for writing (no copy when already contiguous on CPU)."""
+    import torch
+
     t = t.detach().contiguous().cpu()
     if t.numel() == 0:
         return memoryview(b"")
@@ -260,7 +277,7 @@ class StreamWriter:
 
     def write(self, tensor: torch.Tensor) -> None:
         name, dtype, shape = self.specs[self._next]
-        if DTYPE_NAMES.get(tensor.dtype) != dtype or tuple(tensor.shape) != shape:
+        if dtype_name(tensor.dtype) != dtype or tuple(tensor.shape) != shape:
             raise FedrcError(f"tensor {name!r} does not match its planned dtype and shape")
         self._out.write(tensor_bytes(tensor))
         self._next += 1
@@ -268,7 +285,7 @@ class StreamWriter:
     def write_part(self, part: torch.Tensor, last: bool) -> None:
         """Stream the next tensor in pieces (flat, in its planned dtype); ``last`` ends it."""
         name, dtype, shape = self.specs[self._next]
-        if DTYPE_NAMES.get(part.dtype) != dtype:
+        if dtype_name(part.dtype) != dtype:
             raise FedrcError(f"tensor {name!r} does not match its planned dtype")
         data = tensor_bytes(part)
         self._partial += len(data)
@@ -322,7 +339,7 @@ def write_file(
 ) -> tuple[str, StreamWriter]:
     """Write a whole dict of tensors (in sorted name order) atomically; returns the file's
     sha256 and its writer (with ``publish=False``, still to be published or aborted)."""
-    specs = [(n, DTYPE_NAMES[t.dtype], tuple(t.shape)) for n, t in sorted(tensors.items())]
+    specs = [(n, dtype_name(t.dtype), tuple(t.shape)) for n, t in sorted(tensors.items())]
     writer = StreamWriter(path, specs, metadata, force=force, signer=signer)
     try:
         for name, _, _ in specs:

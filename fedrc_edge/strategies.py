@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-
-import torch
+from typing import TYPE_CHECKING
 
 from .errors import FedrcError, UsageError
 from .weights import WEIGHTINGS
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,8 @@ class Aggregate:
 
     def add(self, child: torch.Tensor, weight: float, steps: float = 0,
             start: torch.Tensor | None = None) -> None:
+        import torch
+
         if self.dtype is None:
             self.dtype = child.dtype
         if not child.is_floating_point():
@@ -158,6 +162,8 @@ class Aggregate:
         self, name: str, start: torch.Tensor | None, state: dict[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The node's new tensor (stored dtype) and its new state for this tensor."""
+        import torch
+
         if self.avg is None or self.dtype is None:
             raise FedrcError(f"no child delivered tensor {name!r}")
         avg, dtype, name_ = self.avg, self.dtype, self.strategy.name
@@ -205,6 +211,8 @@ def server_update(
 def scaffold_control(c: torch.Tensor, delta_sum: torch.Tensor, clients: int) -> torch.Tensor:
     """SCAFFOLD's server control variate: c + (|S|/N) mean(c_k+ - c_k) with every client
     taking part (|S| = N), i.e. c + sum(c_k+ - c_k) / N."""
+    import torch
+
     if clients <= 0:
         raise FedrcError("scaffold needs at least one client")
     return (c.to(torch.float64) + delta_sum.to(torch.float64) / clients).to(torch.float32)

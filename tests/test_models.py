@@ -81,3 +81,9 @@ def test_pickled_objects_are_not_loaded(tmp_path: Path) -> None:
     torch.save({"conv1.weight": torch.zeros(1), "x": object()}, p)  # noqa: S614
     with pytest.raises(FedrcError, match="not a loadable torch weights file"):
         load_backbone_weights(build_model("deeplabv3plus-tiny", 11), p)
+
+
+def test_the_registry_states_each_models_parameter_count() -> None:
+    """`fedrc models` lists the registry's counts without building (or importing torch)."""
+    for spec in MODELS.values():
+        assert spec.parameters == parameter_count(build_model(spec.name, 19)), spec.name

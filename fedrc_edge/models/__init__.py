@@ -1,17 +1,19 @@
-"""Model registry: names, construction, and loading local backbone weights."""
+"""Model registry: names and what they are (no torch needed); building them and loading
+local backbone weights live in ``build`` and are imported on first use, so that commands
+that need no model start without torch."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
-
-import torch
-from torch import nn
+from typing import TYPE_CHECKING
 
 from ..errors import FedrcError
-from .deeplab import DeepLabV3Plus
-from .resnet import SPECS, BasicBlock, ResNet
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from .deeplab import DeepLabV3Plus
 
 
 @dataclass(frozen=True)
@@ -22,18 +24,20 @@ class ModelSpec:
     aspp_channels: int
     low_channels: int
     summary: str
+    parameters: int  # with 19 classes, as `fedrc models` lists them (tested against the model)
 
 
 MODELS: dict[str, ModelSpec] = {
     s.name: s
     for s in [
         ModelSpec("deeplabv3plus-tiny", "resnet18", 16, 64, 16,
-                  "ResNet-18 layout at 1/4 width; for tests and CPU demos"),
-        ModelSpec("deeplabv3plus-resnet18", "resnet18", 64, 256, 48, "DeepLabv3+ on ResNet-18"),
+                  "ResNet-18 layout at 1/4 width; for tests and CPU demos", 1_045_635),
+        ModelSpec("deeplabv3plus-resnet18", "resnet18", 64, 256, 48, "DeepLabv3+ on ResNet-18",
+                  16_607_667),
         ModelSpec("deeplabv3plus-resnet50", "resnet50", 64, 256, 48,
-                  "DeepLabv3+ on ResNet-50 (as the authors' code)"),
+                  "DeepLabv3+ on ResNet-50 (as the authors' code)", 40_351_667),
         ModelSpec("deeplabv3plus-resnet101", "resnet101", 64, 256, 48,
-                  "DeepLabv3+ on ResNet-101"),
+                  "DeepLabv3+ on ResNet-101", 59_343_795),
     ]
 }
 
@@ -43,22 +47,6 @@ def model_spec(name: str) -> ModelSpec:
     if spec is None:
         raise FedrcError(f"unknown model {name!r}; choose one of {', '.join(MODELS)}")
     return spec
-
-
-def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
-    spec = model_spec(name)
-    block, layers = SPECS[spec.backbone]
-    backbone = ResNet(block, layers, base_width=spec.base_width, dilate_last=True)
-    return DeepLabV3Plus(backbone, num_classes, spec.aspp_channels, spec.low_channels)
-
-
-@lru_cache(maxsize=8)
-def tensor_specs(name: str, num_classes: int) -> dict[str, tuple[bool, tuple[int, ...]]]:
-    """Every state-dict tensor of a model: (floating point?, shape), built on the meta
-    device so no memory is allocated (cached: treat the result as read-only)."""
-    with torch.device("meta"):
-        net = build_model(name, num_classes)
-    return {k: (t.is_floating_point(), tuple(t.shape)) for k, t in net.state_dict().items()}
 
 
 def check_model_header(where: str, model: dict[str, object]) -> None:
@@ -77,63 +65,32 @@ def check_model_header(where: str, model: dict[str, object]) -> None:
                          f"space {space.name!r} ({space.num_classes} classes)")
 
 
+def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
+    """DeepLabv3+ of a registered name with ``num_classes`` outputs (torchvision names)."""
+    from .build import build_model as build
+
+    return build(name, num_classes)
+
+
+def tensor_specs(name: str, num_classes: int) -> dict[str, tuple[bool, tuple[int, ...]]]:
+    """Every state-dict tensor of a model: (floating point?, shape), without allocating."""
+    from .build import tensor_specs as specs
+
+    return specs(name, num_classes)
+
+
 def parameter_count(model: nn.Module) -> int:
+    """Learnable values of a model."""
     return sum(p.numel() for p in model.parameters())
 
 
 def load_backbone_weights(model: DeepLabV3Plus, path: str | Path) -> list[str]:
-    """Load a torchvision-format ResNet state dict from a local file into the backbone.
+    """Load a torchvision-format ResNet state dict from a local file into the backbone; see
+    ``build.load_backbone_weights``."""
+    from .build import load_backbone_weights as load
 
-    Accepts safetensors, or a torch file loaded with ``weights_only=True`` (never unpickles
-    arbitrary objects). ``fc.*`` keys are ignored; returns the ignored keys. Any missing key
-    or shape mismatch is an error naming the keys.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise FedrcError(f"{p}: no such backbone weights file")
-    state = _read_state_dict(p)
-    own = model.backbone.state_dict()
-    ignored = sorted(k for k in state if k.startswith("fc."))
-    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    mismatched = sorted(
-        k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape)
-    )
-    if missing or unexpected or mismatched:
-        parts = []
-        for label, keys in (("missing", missing), ("unexpected", unexpected),
-                            ("shape mismatch", mismatched)):
-            if keys:
-                shown = ", ".join(keys[:5]) + (" ..." if len(keys) > 5 else "")
-                parts.append(f"{len(keys)} {label} ({shown})")
-        raise FedrcError(f"{p}: backbone weights do not fit {type(model.backbone).__name__}: "
-                         + "; ".join(parts))
-    model.backbone.load_state_dict(state, strict=True)
-    return ignored
+    return load(model, path)
 
 
-def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
-    with open(p, "rb") as fh:
-        magic = fh.read(2)
-    if magic == b"PK" or p.suffix in (".pt", ".pth"):
-        try:
-            obj = torch.load(p, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises many types for a bad file
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise FedrcError(f"{p}: not a loadable torch weights file ({first[:200]})"
-                             ) from exc
-        if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
-            obj = obj["state_dict"]
-        if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-            raise FedrcError(f"{p}: does not hold a state dict of tensors")
-        return dict(obj)
-    from ..safetensors_io import SafetensorsFile
-
-    with SafetensorsFile(p) as f:
-        return dict(f.iter_tensors())
-
-
-__all__ = ["MODELS", "BasicBlock", "DeepLabV3Plus", "ModelSpec", "build_model",
-           "check_model_header", "load_backbone_weights", "model_spec", "parameter_count",
-           "tensor_specs"]
+__all__ = ["MODELS", "ModelSpec", "build_model", "check_model_header", "load_backbone_weights",
+           "model_spec", "parameter_count", "tensor_specs"]

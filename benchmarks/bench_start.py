@@ -1,0 +1,46 @@
+"""Start-up: `fedrc --version` and `fedrc inspect CKPT` against a bare `python -c "import
+torch"` and an empty interpreter, each the best of 7 runs, measured in one run (target:
+both commands at most 0.5 s).
+
+    python benchmarks/bench_start.py
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common import machine
+
+
+def best(argv: list[str], repeat: int = 7) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        subprocess.run(argv, check=True, capture_output=True)
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main() -> None:
+    print(f"machine: {machine()}")
+    fedrc = [sys.executable, "-m", "fedrc_edge"]
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / "g0.fedrc"
+        subprocess.run([*fedrc, "init", "--model", "deeplabv3plus-tiny", "--label-space",
+                        "camvid11", "--out", str(ckpt)], check=True, capture_output=True)
+        empty = best([sys.executable, "-c", "pass"])
+        torch = best([sys.executable, "-c", "import torch"])
+        version = best([*fedrc, "--version"])
+        inspect = best([*fedrc, "inspect", str(ckpt)])
+    print(f"python -c pass            {empty:.3f} s")
+    print(f'python -c "import torch"  {torch:.3f} s')
+    print(f"fedrc --version           {version:.3f} s = {version / torch:.2f}x import torch")
+    print(f"fedrc inspect CKPT        {inspect:.3f} s = {inspect / torch:.2f}x import torch")
+
+
+if __name__ == "__main__":
+    main()

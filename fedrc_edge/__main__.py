@@ -1,0 +1,5 @@
+"""`python -m fedrc_edge ...` is `fedrc ...`."""
+
+from .cli import run
+
+run()

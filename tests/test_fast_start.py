@@ -1,0 +1,54 @@
+"""Commands that need no model start without importing torch (`fedrc --version` and
+`fedrc inspect` in well under a second; benchmarks/bench_start.py measures it)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fedrc_edge.cli import main
+
+PROBE = """
+import contextlib, io, json, sys
+from fedrc_edge.cli import main
+with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    try:
+        code = main(json.loads(sys.argv[1]))
+    except SystemExit as exc:
+        code = exc.code
+print(json.dumps({"code": code, "torch": "torch" in sys.modules}))
+"""
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("start") / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(p)]) == 0
+    return p
+
+
+def test_no_torch_for_commands_that_need_no_model(checkpoint: Path, example_logs: Path,
+                                                  tmp_path: Path) -> None:
+    import json
+
+    log = next(example_logs.glob("city-a/*/*.mcap"))
+    commands = [["--version"], ["--help"], ["-h"], ["inspect", str(checkpoint)],
+                ["inspect", str(log)], ["stats", str(example_logs / "city-a"), "--no-cache"],
+                ["models"], ["strategies"], ["keys", "new", "--out", str(tmp_path / "k")],
+                ["keys", "show", str(tmp_path / "k.pub")]]
+    for argv in commands:
+        res = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv)], check=True,
+                             capture_output=True, text=True)
+        doc = json.loads(res.stdout)
+        assert doc == {"code": 0, "torch": False}, (argv, doc)
+
+
+def test_python_dash_m_runs_the_cli() -> None:
+    for module in ("fedrc_edge", "fedrc_edge.cli"):
+        res = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True,
+                             text=True, check=True)
+        assert res.stdout.startswith("fedrc ")
