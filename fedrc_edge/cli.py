@@ -179,6 +179,10 @@ def merge(
         float | None, typer.Option(help="Cap any one edge's weight at W and renormalise the "
                                         "others.")
     ] = None,
+    allow_shared_logs: Annotated[
+        bool, typer.Option("--allow-shared-logs", help="Accept two edges that trained on the "
+                                                        "same log (by sha256).")
+    ] = False,
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -192,7 +196,7 @@ def merge(
     from .merge import merge as do_merge
 
     opts = MergeOptions(base, force, _sign_key(sign_key), _roster(trusted_keys),
-                        max_update_ratio, drop_outliers, max_weight)
+                        max_update_ratio, drop_outliers, max_weight, allow_shared_logs)
     res = do_merge(list(edges), out, opts)
     warn(res["warnings"])
     h = res["header"]
@@ -232,6 +236,10 @@ MaxPixelsOpt = Annotated[
     int, typer.Option(help="Largest image or mask (width x height) decoded; larger frames "
                            "are skipped and counted.")
 ]
+AllowSplitsOpt = Annotated[
+    bool, typer.Option("--allow-splits", help="Read folders named test/, val/, holdout/ ... "
+                                              "as vehicle logs (refused by default).")
+]
 MaxChunkOpt = Annotated[
     int, typer.Option(help="Largest MCAP chunk (bytes, compressed or not); a larger one is "
                            "damage and is skipped.")
@@ -263,6 +271,7 @@ def stats(
         Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
+    allow_splits: AllowSplitsOpt = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     as_json: JsonOpt = False,
@@ -279,7 +288,7 @@ def stats(
         raise UsageError("--workers must be at least 1")
     opts = ReadOptions(_topics(image_topic, mask_topic), label_space,
                        None if no_cache else (cache_dir or default_cache_dir()), workers,
-                       _limits(max_pixels, max_chunk_bytes))
+                       _limits(max_pixels, max_chunk_bytes), allow_splits)
     total = len(find_logs(logdirs))
     with progress_bar("stats", total, not as_json) as advance:
         fs = fleet_stats(logdirs, opts, progress=lambda f: advance(1, Path(f.path).name))
@@ -370,6 +379,7 @@ def ingest(
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     sign_key: SignKeyOpt = None,
+    allow_splits: AllowSplitsOpt = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     force: ForceOpt = False,
@@ -401,7 +411,8 @@ def ingest(
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
                                      stats_cache or default_cache_dir(),
-                                     limits=_limits(max_pixels, max_chunk_bytes)), force,
+                                     limits=_limits(max_pixels, max_chunk_bytes),
+                                     allow_splits=allow_splits), force,
                          _sign_key(sign_key), _roster(trusted_keys))
     with progress_bar(f"ingest {edge_id}", None, not as_json) as advance:
         res = do_ingest(logdirs, base, out, opts, progress=lambda note: advance(0, note))

@@ -21,6 +21,7 @@ from .checkpoint import (
 )
 from .errors import FedrcError, UsageError
 from .frames import VehicleFrames
+from .guards import check_folder_writable, check_output, check_readable
 from .labels import check_compatible, label_space
 from .models import build_model
 from .provenance import file_input, provenance
@@ -77,6 +78,10 @@ def ingest(
 ) -> dict[str, Any]:
     """An edge's round: train every vehicle, aggregate, and commit the edge checkpoint and
     the state folder together (a killed ingest leaves the previous round intact)."""
+    check_readable([base_path, *logdirs], "input")
+    check_output(out, [base_path, *logdirs], opts.force)
+    if opts.state_dir is not None:
+        check_folder_writable(opts.state_dir, "--state-dir")
     if opts.state_dir is None:
         return _ingest(logdirs, base_path, Path(out), opts, None, progress)
     with open_checkpoint(base_path) as base:

@@ -8,6 +8,7 @@ from typing import Any
 import torch
 
 from .checkpoint import FORMAT, STATE_PREFIX, VERSION, write_checkpoint
+from .guards import check_output
 from .labels import target_space
 from .models import build_model, load_backbone_weights
 from .provenance import file_input, provenance
@@ -27,6 +28,7 @@ def init_global(
     sign_key: SigningKey | None = None,
 ) -> dict[str, Any]:
     """Write the round-0 global checkpoint (signed with ``sign_key`` if given)."""
+    check_output(out, [backbone_weights] if backbone_weights is not None else [], force)
     space = target_space(label_space)
     torch.manual_seed(seed)
     net = build_model(model, space.num_classes)

@@ -28,6 +28,7 @@ from .checkpoint import (
     validate_header,
 )
 from .errors import FedrcError
+from .guards import check_output, check_readable
 from .models import check_model_header, tensor_specs
 from .provenance import file_input, provenance
 from .safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
@@ -68,9 +69,11 @@ class MergeOptions:
     max_update_ratio: float = 10.0
     drop_outliers: bool = False
     max_weight: float | None = None
+    allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
 
 
-def _check_edges(edges: list[Checkpoint], roster: Roster | None) -> None:
+def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool
+                 ) -> None:
     """Everything that can be refused from the headers alone, before any tensor is read."""
     first = edges[0]
     ids: set[str] = set()
@@ -105,7 +108,8 @@ def _check_edges(edges: list[Checkpoint], roster: Roster | None) -> None:
             diff = sorted(set(mine) ^ set(theirs))[:3]
             raise FedrcError(f"{where}: tensor names, shapes or dtypes differ from "
                              f"{first.path}'s (e.g. {diff[0][0]!r})")
-    check_disjoint_logs([(str(e.path), e.header) for e in edges])
+    if not allow_shared_logs:
+        check_disjoint_logs([(str(e.path), e.header) for e in edges])
 
 
 def _layout(e: Checkpoint) -> list[tuple[str, str, tuple[int, ...]]]:
@@ -125,13 +129,16 @@ def merge(
     opts = opts or MergeOptions()
     if not edge_paths:
         raise FedrcError("merge needs at least one edge checkpoint")
+    inputs = [*edge_paths, *([opts.base_path] if opts.base_path is not None else [])]
+    check_readable(inputs, "input")
+    check_output(out, inputs, opts.force)
     edges: list[Checkpoint] = []
     base: Checkpoint | None = None
     try:
         for p in edge_paths:
             edges.append(open_checkpoint(p))
         edges.sort(key=lambda e: e.header["id"])
-        _check_edges(edges, opts.roster)
+        _check_edges(edges, opts.roster, opts.allow_shared_logs)
         head = edges[0].header
         strategy = Strategy.from_json(head["strategy"])
         if opts.base_path is not None:

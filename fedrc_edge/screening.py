@@ -115,7 +115,8 @@ def check_disjoint_logs(edges: Sequence[tuple[str, Mapping[str, Any]]]) -> None:
                 first = owner.setdefault(f["sha256"], where)
                 if first != where:
                     raise ClaimError(where, "children.files", f"log {f['path']} (sha256 "
-                                     f"{f['sha256'][:12]}...) was also trained on by {first}")
+                                     f"{f['sha256'][:12]}...) was also trained on by {first}; "
+                                     "pass --allow-shared-logs if that is meant")
 
 
 TensorSpec = tuple[bool, tuple[int, ...]]  # (floating point?, shape)

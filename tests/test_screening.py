@@ -148,6 +148,8 @@ def test_merge_refuses_one_log_under_two_edges(tmp_path: Path,
     pb = _write(tmp_path, "b.fedrc", b, model_tensors(1.0))
     _refused_cli(["merge", str(pa), str(pb), "--out", str(tmp_path / "g.fedrc")], capsys,
                  "b.fedrc", "was also trained on by", "a.fedrc")
+    assert main(["merge", str(pa), str(pb), "--out", str(tmp_path / "g.fedrc"),
+                 "--allow-shared-logs"]) == 0
 
 
 def test_header_numbers_and_types_are_checked_before_use(tmp_path: Path,

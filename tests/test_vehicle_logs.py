@@ -289,7 +289,7 @@ def test_workers_give_identical_results(tmp_path: Path) -> None:
 def test_fedrc_metadata_names_the_vehicle(tmp_path: Path) -> None:
     for folder, vid in (("x", "veh-1"), ("y", "veh-1"), ("z", None)):
         (tmp_path / folder).mkdir()
-        fr = frames(2, seed=len(folder))
+        fr = frames(2, seed=ord(folder))  # distinct drives: identical files are refused
         write_vehicle_log(tmp_path / folder / "d.mcap",
                           [LabelledFrame(s, i, m) for s, i, m in fr], vid, "camvid11")
     fs = fleet_stats([tmp_path], ReadOptions())

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..atomic import sha256_file, write_bytes
 from ..errors import FedrcError
+from ..guards import check_distinct_logs, check_log_folders
 from ..labels import SPACES, LabelSpace, raw_histogram
 from ..labels import label_space as get_space
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
@@ -40,6 +41,7 @@ class ReadOptions:
     cache_dir: Path | None = None
     workers: int = 1
     limits: DecodeLimits = DEFAULT_LIMITS
+    allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
 
 
 @dataclass
@@ -247,7 +249,10 @@ def _one(args: tuple[Path, ReadOptions]) -> FileStats:
 
 def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
                 progress: Any = None) -> FleetStats:
-    """Statistics of every vehicle under the folders, and FedRC weights across them."""
+    """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
+    folders given twice or inside each other, held-out splits (unless
+    ``opts.allow_splits``) and the same log twice by content."""
+    check_log_folders(dirs, opts.allow_splits)
     logs = find_logs(dirs)
     jobs = [(lf.path, opts) for lf in logs]
     results: list[FileStats] = []
@@ -263,6 +268,7 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
             results.append(fs)
             if progress:
                 progress(fs)
+    check_distinct_logs((fs.path, fs.sha256) for fs in results)
     groups: dict[str, list[FileStats]] = {}
     for lf, fs in zip(logs, results, strict=True):
         groups.setdefault(fs.vehicle_id or lf.folder_vehicle, []).append(fs)

@@ -1,0 +1,95 @@
+"""Checks made before any work starts, so that a mistake costs seconds, not a training run:
+outputs that cannot be written, outputs that are inputs, inputs that cannot be read, and log
+folders that would count drives twice or train on a held-out split."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from .errors import FedrcError, UsageError
+
+SPLIT_NAMES = ("test", "val", "valid", "validation", "holdout", "eval")
+
+
+def check_output(out: str | Path, inputs: Iterable[str | Path], force: bool,
+                 what: str = "--out") -> Path:
+    """``out`` can be written (its folder exists and is writable; it is no folder itself;
+    it does not exist unless ``force``) and is none of ``inputs``, even with ``force``."""
+    p = Path(out)
+    for inp in inputs:
+        if _same(p, Path(inp)):
+            raise UsageError(f"{what} {p} is also an input; write the output to another file")
+    if p.is_dir():
+        raise FedrcError(f"{what} {p} is a folder; give a file name inside it")
+    if p.exists() and not force:
+        raise FedrcError(f"{p} exists; pass --force to overwrite it")
+    parent = p.parent
+    if not parent.is_dir():
+        raise FedrcError(f"{what} {p}: the folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise FedrcError(f"{what} {p}: cannot write into {parent}")
+    return p
+
+
+def check_folder_writable(folder: str | Path, what: str) -> None:
+    """A folder that will be written into (created if absent, under a writable parent)."""
+    p = Path(folder)
+    probe = p
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise FedrcError(f"{what} {p}: cannot write into {probe}")
+
+
+def check_readable(paths: Iterable[str | Path], what: str) -> None:
+    for p in map(Path, paths):
+        if not p.exists():
+            raise FedrcError(f"{what} {p}: no such file or folder")
+        if not os.access(p, os.R_OK):
+            raise FedrcError(f"{what} {p}: not readable")
+
+
+def check_log_folders(dirs: Sequence[str | Path], allow_splits: bool = False) -> None:
+    """No log folder inside another given one (its drives would count twice), and no
+    vehicle folder named like a held-out split (``test/`` of `fedrc import`) unless
+    ``allow_splits``."""
+    roots = [Path(d).resolve() for d in dirs]
+    for i, a in enumerate(roots):
+        for j, b in enumerate(roots):
+            if i != j and (a == b or b in a.parents):
+                raise FedrcError(f"log folder {dirs[i]} is inside (or is) {dirs[j]}: its "
+                                 "drives would count twice; give each folder once")
+    if allow_splits:
+        return
+    for d in dirs:
+        root = Path(d)
+        if root.name.lower() in SPLIT_NAMES:
+            raise FedrcError(f"{root} looks like a held-out split, not vehicle logs; pass "
+                             "--allow-splits to train on it anyway")
+        if root.is_dir():
+            for sub in sorted(root.iterdir()):
+                if sub.is_dir() and sub.name.lower() in SPLIT_NAMES:
+                    raise FedrcError(f"{sub} looks like a held-out split, not a vehicle "
+                                     f"folder; give the edge's own folders (not {root}), or "
+                                     "pass --allow-splits to train on it anyway")
+
+
+def check_distinct_logs(files: Iterable[tuple[str, str]]) -> None:
+    """(path, sha256) pairs: the same log (by content) twice would double its vehicle's n."""
+    seen: dict[str, str] = {}
+    for path, sha in files:
+        first = seen.setdefault(sha, path)
+        if first != path:
+            raise FedrcError(f"the same log twice: {first} and {path} (sha256 {sha[:12]}...);"
+                             " each drive must count once")
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
