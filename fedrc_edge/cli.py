@@ -568,6 +568,32 @@ def strategies(as_json: JsonOpt = False) -> None:
     emit({"strategies": rows}, as_json, human)
 
 
+@app.command()
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="A global (or edge) .fedrc checkpoint.")],
+    onnx: Annotated[
+        Path | None, typer.Option("--onnx", help="Write the model as ONNX (needs the onnx "
+                                                 "extra).")
+    ] = None,
+    torchscript: Annotated[
+        Path | None, typer.Option("--torchscript", help="Write the model as TorchScript.")
+    ] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """The model a vehicle runs: ONNX (or TorchScript) with its preprocessing (input size,
+    mean/std, label space and classes) recorded in the file's metadata. This is how the
+    global model goes back to the fleet."""
+    from .export import export as do_export
+
+    res = do_export(checkpoint, onnx, torchscript, force)
+    m = res.metadata
+    lines = [f"wrote {p}" for p in (res.onnx, res.torchscript) if p]
+    lines.append(f"  {m['fedrc.model']}, input {m['fedrc.input_size']} RGB, mean "
+                 f"{m['fedrc.mean']}, std {m['fedrc.std']}, label space {m['fedrc.label_space']}")
+    emit(res.to_json(), as_json, "\n".join(lines))
+
+
 keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.",
                        context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(keys_app, name="keys")

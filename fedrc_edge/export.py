@@ -1,0 +1,119 @@
+"""`fedrc export`: the global model as the vehicles run it — ONNX (and TorchScript), with the
+preprocessing a vehicle must apply recorded in the file's own metadata.
+
+Input ``image``: float32 N x 3 x H x W, RGB, ``(pixel / 255 - mean) / std`` after a bilinear
+resize to the recorded input size; output ``logits``: N x C x H x W (argmax over C gives
+train ids of the recorded label space). ONNX needs the ``onnx`` extra
+(`pip install fedrc-edge[onnx]`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from . import __version__
+from .atomic import write_bytes
+from .checkpoint import load_model_tensors
+from .errors import FedrcError
+from .frames import IMAGENET_MEAN, IMAGENET_STD
+from .guards import check_output
+from .labels import SPACES
+from .models import build_model
+
+OPSET = 18
+
+
+@dataclass(frozen=True)
+class Exported:
+    """What was written, and the preprocessing recorded in it."""
+
+    onnx: str | None
+    torchscript: str | None
+    metadata: dict[str, str]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"onnx": self.onnx, "torchscript": self.torchscript, "metadata": self.metadata}
+
+
+def preprocessing_metadata(header: dict[str, Any], sha256: str) -> dict[str, str]:
+    """String key/value pairs (ONNX ``metadata_props``, TorchScript ``extra_files``)."""
+    m = header["model"]
+    return {
+        "fedrc.model": m["name"],
+        "fedrc.label_space": m["label_space"],
+        "fedrc.classes": json.dumps(list(SPACES[m["label_space"]].classes)),
+        "fedrc.input_size": json.dumps(m["input_size"]),
+        "fedrc.input": "image: float32 NCHW RGB, bilinear resize to input_size, "
+                       "(pixel / 255 - mean) / std; output logits: NCHW, argmax over C",
+        "fedrc.mean": json.dumps(list(IMAGENET_MEAN)),
+        "fedrc.std": json.dumps(list(IMAGENET_STD)),
+        "fedrc.checkpoint_sha256": sha256,
+        "fedrc.round": str(header["round"]),
+        "fedrc.version": __version__,
+    }
+
+
+def export(checkpoint: str | Path, onnx_path: str | Path | None = None,
+           torchscript_path: str | Path | None = None, force: bool = False) -> Exported:
+    """Write the checkpoint's model as ONNX and/or TorchScript (atomic, no clobber)."""
+    if onnx_path is None and torchscript_path is None:
+        raise FedrcError("nothing to export: give --onnx and/or --torchscript")
+    for out in (onnx_path, torchscript_path):
+        if out is not None:
+            check_output(out, [checkpoint], force)
+    header, tensors = load_model_tensors(checkpoint)
+    from .atomic import sha256_file
+
+    meta = preprocessing_metadata(header, sha256_file(checkpoint))
+    m = header["model"]
+    model = build_model(m["name"], m["num_classes"])
+    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
+    model.eval()
+    example = torch.zeros(1, 3, *m["input_size"])
+    if onnx_path is not None:
+        write_bytes(onnx_path, _onnx_bytes(model, example, meta), force=force)
+    if torchscript_path is not None:
+        write_bytes(torchscript_path, _torchscript_bytes(model, example, meta), force=force)
+    return Exported(None if onnx_path is None else str(onnx_path),
+                    None if torchscript_path is None else str(torchscript_path), meta)
+
+
+def _onnx_bytes(model: torch.nn.Module, example: torch.Tensor, meta: dict[str, str]) -> bytes:
+    try:
+        import onnx
+    except ImportError as exc:
+        raise FedrcError("ONNX export needs the onnx extra: pip install 'fedrc-edge[onnx]'"
+                         ) from exc
+    batch = torch.export.Dim("batch", min=1, max=64)
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr):
+        # the exporter narrates on stdout; stdout is --json's
+        path = Path(tmp) / "model.onnx"
+        torch.onnx.export(model, (example,), str(path), input_names=["image"],
+                          output_names=["logits"], dynamic_shapes=({0: batch},),
+                          opset_version=OPSET, dynamo=True, verbose=False)
+        proto = onnx.load(str(path))
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.producer_name = "fedrc-edge"
+    proto.producer_version = __version__
+    data: bytes = proto.SerializeToString()
+    return data
+
+
+def _torchscript_bytes(model: torch.nn.Module, example: torch.Tensor, meta: dict[str, str]
+                       ) -> bytes:
+    with torch.no_grad():
+        traced = torch.jit.trace(model, example)
+    buf = io.BytesIO()
+    torch.jit.save(traced, buf, _extra_files={"fedrc.json": json.dumps(meta)})
+    return buf.getvalue()
