@@ -42,6 +42,10 @@ class AtomicFile:
             self.abort()
             raise
 
+    def tell(self) -> int:
+        """The write position (writers such as MCAP's record offsets with it)."""
+        return os.lseek(self._fd, 0, os.SEEK_CUR)
+
     def size(self) -> int:
         """Bytes written so far."""
         return os.fstat(self._fd).st_size

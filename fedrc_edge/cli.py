@@ -452,6 +452,37 @@ def evaluate(
 
 
 @app.command()
+def predict(
+    checkpoint: Annotated[Path, typer.Argument(help="A .fedrc checkpoint.")],
+    logdirs: Annotated[list[Path], typer.Argument(help="Log folders (or .mcap files).")],
+    out: Annotated[Path, typer.Option("--out", help="The prediction MCAP to write.")],
+    label_space: LabelSpaceOpt = None,
+    image_topic: ImageTopicOpt = "/camera/image",
+    mask_topic: MaskTopicOpt = "/camera/labels",
+    device: DeviceOpt = "auto",
+    max_pixels: MaxPixelsOpt = 64_000_000,
+    max_chunk_bytes: MaxChunkOpt = 1 << 30,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run the model over the logs and write an MCAP that Foxglove opens as is: the camera
+    image, the predicted class ids (mono8), a colour overlay, and where a mask exists the
+    ground truth, an error image (green right, red wrong) and the frame's metrics, on the
+    input's timestamps."""
+    from .predict import PredictOptions
+    from .predict import predict as do_predict
+    from .progress import progress_bar
+
+    opts = PredictOptions(label_space, device, _topics(image_topic, mask_topic),
+                          _limits(max_pixels, max_chunk_bytes), force)
+    with progress_bar("predict", None, not as_json) as advance:
+        res = do_predict(checkpoint, logdirs, out, opts, progress=lambda n: advance(1, n))
+    emit(res.to_json(), as_json, f"wrote {res.path}: {res.frames} frames ({res.labelled} "
+         "with ground truth); open it in Foxglove\n" + "\n".join(
+             f"  {k:<13} {t}" for k, t in res.topics.items()))
+
+
+@app.command()
 def demo(
     out: Annotated[
         Path | None, typer.Option(help="Folder for the demo's files (default: a new "

@@ -34,11 +34,16 @@ def preprocess(image: np.ndarray, mask: np.ndarray, space: LabelSpace,
                size: tuple[int, int]) -> Sample:
     """Resize (image bilinear, mask nearest) and map raw mask values to train ids."""
     h, w = size
+    m = cv2.resize(space.lut[mask], (w, h), interpolation=cv2.INTER_NEAREST)
+    return Sample(preprocess_image(image, size), m)
+
+
+def preprocess_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """An image as the model takes it: RGB (mono replicated), bilinear to ``size`` (H, W)."""
+    h, w = size
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
-    img = cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_LINEAR)
-    m = cv2.resize(space.lut[mask], (w, h), interpolation=cv2.INTER_NEAREST)
-    return Sample(img, m)
+    return cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def to_tensors(samples: Sequence[Sample]) -> tuple[torch.Tensor, torch.Tensor]:

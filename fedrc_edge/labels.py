@@ -102,6 +102,29 @@ SPACES: dict[str, LabelSpace] = {
 }
 
 
+# Colours of the model-side spaces' classes, RGB: Cityscapes' official train-id colours (its
+# labels.py) and the CamVid palette of the SegNet release the 11-class CamVid comes from.
+PALETTES: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "cityscapes-trainid": (
+        (128, 64, 128), (244, 35, 232), (70, 70, 70), (102, 102, 156), (190, 153, 153),
+        (153, 153, 153), (250, 170, 30), (220, 220, 0), (107, 142, 35), (152, 251, 152),
+        (70, 130, 180), (220, 20, 60), (255, 0, 0), (0, 0, 142), (0, 0, 70), (0, 60, 100),
+        (0, 80, 100), (0, 0, 230), (119, 11, 32)),
+    "camvid11": (
+        (128, 128, 128), (128, 0, 0), (192, 192, 128), (128, 64, 128), (60, 40, 222),
+        (128, 128, 0), (192, 128, 128), (64, 64, 128), (64, 0, 128), (64, 64, 0),
+        (0, 128, 192)),
+}
+
+
+def palette(space: str) -> np.ndarray:
+    """uint8[256, 3]: each train id's colour, black for ignore (255) and unused ids."""
+    lut = np.zeros((256, 3), dtype=np.uint8)
+    colours = PALETTES[space]
+    lut[: len(colours)] = np.array(colours, dtype=np.uint8)
+    return lut
+
+
 def label_space(name: str) -> LabelSpace:
     space = SPACES.get(name)
     if space is None:

@@ -14,7 +14,8 @@ from fedrc_edge.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["init", "stats", "ingest", "merge", "evaluate", "inspect", "import", "simulate",
-            "report", "demo", "models", "strategies", "keys new", "keys show"]
+            "report", "demo", "models", "strategies", "keys new", "keys show", "predict",
+            "export"]
 INTRO = """# `fedrc` command reference
 
 All commands read files and write files; none stays running. Every command that reports

@@ -125,6 +125,8 @@ class VehicleLog:
         self.rgb = rgb  # False: images in any channel order (enough for statistics)
         self.report = FileReport(str(self.path))
         self.scan = ScanResult()
+        # called with each image message that found no mask (before it is counted unlabeled)
+        self.on_unlabeled: Callable[[ImageMessage], None] | None = None
 
     def messages(self) -> Iterator[tuple[str, ImageMessage]]:
         """(``"image"`` or ``"mask"``, normalised message), undecodable ones counted."""
@@ -167,20 +169,21 @@ class VehicleLog:
             if partner is None:
                 if msg.stamp in mine:  # duplicate stamp: the earlier one stays unpaired
                     held[kind] -= len(mine[msg.stamp].data)
-                    self._unpaired(kind)
+                    self._unpaired(kind, mine[msg.stamp])
                 mine[msg.stamp] = msg
                 held[kind] += len(msg.data)
                 while len(mine) > MAX_PENDING or held[kind] > MAX_PENDING_BYTES:
                     _, old = mine.popitem(last=False)
                     held[kind] -= len(old.data)
-                    self._unpaired(kind)
+                    self._unpaired(kind, old)
                 continue
             held["mask" if kind == "image" else "image"] -= len(partner.data)
             img, mask = (msg, partner) if kind == "image" else (partner, msg)
             frame = self._frame(img, mask)
             if frame is not None:
                 yield frame
-        rep.unlabeled += len(images)
+        for msg in images.values():
+            self._unpaired("image", msg)
         rep.orphan_masks += len(masks)
         self._finish()
 
@@ -191,9 +194,11 @@ class VehicleLog:
         if reason in reasons or len(reasons) < MAX_REASONS:
             reasons[reason] = reasons.get(reason, 0) + 1
 
-    def _unpaired(self, kind: str) -> None:
+    def _unpaired(self, kind: str, msg: ImageMessage) -> None:
         if kind == "image":
             self.report.unlabeled += 1
+            if self.on_unlabeled is not None:
+                self.on_unlabeled(msg)
         else:
             self.report.orphan_masks += 1
 
