@@ -28,7 +28,7 @@ def _inputs(log: Path) -> dict[int, dict[str, np.ndarray]]:
     """Input images and masks by stamp, decoded with mcap-ros2-support and OpenCV."""
     out: dict[int, dict[str, np.ndarray]] = {}
     with open(log, "rb") as fh:
-        for _, channel, message, ros in make_reader(
+        for _, channel, _message, ros in make_reader(
                 fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             stamp = ros.header.stamp.sec * 10**9 + ros.header.stamp.nanosec
             data = np.frombuffer(bytes(ros.data), np.uint8)
