@@ -437,18 +437,37 @@ def evaluate(
     device: DeviceOpt = "auto",
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
+    confusion: Annotated[
+        Path | None, typer.Option("--confusion", help="Also draw the confusion matrix, "
+                                                      "normalised per ground-truth class, as "
+                                                      "a PNG.")
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --confusion "
+                                                        "PNG.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
     per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures."""
     from .evaluate import evaluate as do_eval
+    from .guards import check_output
     from .progress import progress_bar
+
+    if confusion is not None:
+        check_output(confusion, [checkpoint, *logdirs], force, "--confusion")
 
     with progress_bar("evaluate", None, not as_json) as advance:
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
                       progress=lambda note: advance(1, note),
                       limits=_limits(max_pixels, max_chunk_bytes))
-    emit(doc, as_json, "\n".join(metrics_lines(doc)))
+    lines = metrics_lines(doc)
+    if confusion is not None:
+        from .report import plot_confusion
+
+        plot_confusion(doc["confusion"], doc["classes"], confusion,
+                       f"{checkpoint.name}: confusion over {doc['frames']} frames")
+        doc["confusion_png"] = str(confusion)
+        lines.append(f"confusion matrix: {confusion}")
+    emit(doc, as_json, "\n".join(lines))
 
 
 @app.command()

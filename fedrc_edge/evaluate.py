@@ -67,7 +67,8 @@ def evaluate(
     classes = list(SPACES[m["label_space"]].classes)
     return {"checkpoint": str(checkpoint), "round": header["round"], "frames": metrics.images,
             "skipped": skipped, "classes": classes, "paper": metrics.paper(),
-            "dataset": metrics.dataset()}
+            "dataset": metrics.dataset(),
+            "confusion": metrics.total.tolist()}  # [ground truth][prediction] pixel counts
 
 
 @torch.no_grad()

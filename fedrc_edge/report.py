@@ -5,6 +5,7 @@ paper's Table 2, and the paper's Fig. 6 view of the data's Gaussians."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import statistics
@@ -174,6 +175,61 @@ def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def _confusions(runs: dict[str, Any], out: Path, doc: dict[str, Any]) -> list[str]:
+    """One confusion matrix per algorithm: its runs' final-round matrices summed over
+    seeds."""
+    import numpy as np
+
+    by_strategy: dict[str, Any] = {}
+    for r in runs.values():
+        m = np.asarray(r["matrix"], dtype=np.int64)
+        prev = by_strategy.get(r["strategy"])
+        by_strategy[r["strategy"]] = (m if prev is None else prev[0] + m, r["classes"])
+    md = ["## Confusion matrices (final round, seeds summed; rows: ground truth)", ""]
+    doc["confusion_png"] = {}
+    for strategy, (matrix, classes) in sorted(by_strategy.items()):
+        png = out / f"confusion-{strategy}.png"
+        plot_confusion(matrix.tolist(), classes, png, f"{strategy}: confusion, final round")
+        doc["confusion_png"][strategy] = png.name
+        md += [f"![{strategy}]({png.name})", ""]
+    return md
+
+
+def plot_confusion(matrix: list[list[int]], classes: list[str], path: Path, title: str
+                   ) -> None:
+    """The confusion matrix normalised per ground-truth class (each row sums to 1: the
+    diagonal is the recall), as a PNG with labelled axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    cm = np.asarray(matrix, dtype=np.float64)
+    rows = cm.sum(axis=1, keepdims=True)
+    norm = np.divide(cm, rows, out=np.zeros_like(cm), where=rows > 0)
+    n = len(classes)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.55 * n, 0.8 + 0.5 * n))
+    im = ax.imshow(norm, vmin=0, vmax=1, cmap="Blues")
+    ax.set_xticks(range(n), classes, rotation=60, ha="right")
+    ax.set_yticks(range(n), classes)
+    ax.set_xlabel("predicted class")
+    ax.set_ylabel("ground-truth class")
+    ax.set_title(title)
+    if n <= 20:
+        for i in range(n):
+            for j in range(n):
+                if norm[i, j] >= 0.005:
+                    ax.text(j, i, f"{norm[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                            color="white" if norm[i, j] > 0.5 else "black")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="share of the row's pixels")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    plt.close(fig)
+    write_bytes(path, buf.getvalue(), force=True)  # callers guard an existing file first
+
+
 def _fmt(v: float | None, pct: bool = False) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
@@ -227,6 +283,9 @@ def write_report(out: str | Path) -> dict[str, Any]:
         _plot_gaussians(json.loads(stats_file.read_text()), png)
         doc["gaussians_png"] = png.name
         md += ["## The data as Gaussians (paper Fig. 6)", "", f"![gaussians]({png.name})", ""]
+    confusion_file = out / "confusion.json"
+    if confusion_file.is_file():
+        md += _confusions(json.loads(confusion_file.read_text()), out, doc)
     write_bytes(out / "report.md", "\n".join(md).encode(), force=True)
     write_bytes(out / "report.json", json.dumps(doc, indent=1).encode(), force=True)
     doc["markdown"] = str(out / "report.md")

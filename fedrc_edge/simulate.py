@@ -109,6 +109,14 @@ def _read_metrics(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+def _record_confusion(path: Path, run: str, label: str, rnd: int, ev: dict[str, Any]) -> None:
+    """The newest round's confusion matrix of each run, for the report."""
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    doc[run] = {"strategy": label, "round": rnd, "classes": ev["classes"],
+                "matrix": ev["confusion"]}
+    write_bytes(path, json.dumps(doc).encode(), force=True)
+
+
 def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
@@ -189,6 +197,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
                              "round": rnd, "definition": definition, "seconds": f"{secs:.2f}",
                              **{m: ev[definition][m] for m in METRICS}})
             _write_metrics(metrics_path, rows)
+            _record_confusion(exp.out / "confusion.json", run.dirname, run.label, rnd, ev)
             say(f"{run.label} seed {run.seed} round {rnd}/{exp.rounds}: mIoU "
                 f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
                 f"{secs:.1f} s")

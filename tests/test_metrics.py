@@ -80,3 +80,35 @@ def test_agrees_with_cityscapesscripts(tmp_path: Path) -> None:
     for k, name in enumerate(names):
         assert mine[k] == pytest.approx(theirs[name] * 100, abs=1e-9), name
     assert ours.dataset()["mIoU"] == pytest.approx(res["averageScoreClasses"] * 100, abs=1e-9)
+
+
+def test_evaluate_confusion_rows_are_the_truths_pixels(tmp_path: Path, example_logs: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    """Each row of the confusion matrix sums to the ground-truth pixels of its class, counted
+    here from the test masks decoded by mcap-ros2-support; --confusion draws it as a PNG."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from fedrc_edge.cli import main
+
+    counts = np.zeros(11, dtype=np.int64)
+    for log in sorted((example_logs / "test").glob("*/*.mcap")):
+        with open(log, "rb") as fh:
+            for _, ch, _m, ros in make_reader(fh, decoder_factories=[DecoderFactory()]
+                                              ).iter_decoded_messages(topics=["/camera/labels"]):
+                mask = np.frombuffer(bytes(ros.data), np.uint8)
+                counts += np.bincount(mask[mask < 11], minlength=11)
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(g0)]) == 0
+    png = tmp_path / "cm.png"
+    capsys.readouterr()
+    assert main(["evaluate", str(g0), str(example_logs / "test"), "--device", "cpu",
+                 "--confusion", str(png), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert np.asarray(doc["confusion"]).sum(axis=1).tolist() == counts.tolist()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["evaluate", str(g0), str(example_logs / "test"), "--confusion", str(png)]) == 3

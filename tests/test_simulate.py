@@ -46,8 +46,9 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path) -> Non
     assert len(rows) == 2 * 2 * 2 * 2  # strategies x seeds x rounds x definitions
     assert {r["definition"] for r in rows} == {"paper", "dataset"}
     for name in ("convergence-paper.png", "convergence-dataset.png", "gaussians.png",
-                 "report.md", "report.json"):
+                 "report.md", "report.json", "confusion-fedavg.png", "confusion-fedrc.png"):
         assert (out / name).is_file()
+    assert "![fedrc](confusion-fedrc.png)" in (out / "report.md").read_text()
     assert not (out / "fedrc-seed0" / "r001").exists()  # old edge files cleaned up
     (out / "report.md").unlink()
     assert main(["report", str(out)]) == 0
