@@ -56,9 +56,11 @@ def _roster(path: Path | None) -> Any:
 
 
 def warn(lines: list[str]) -> None:
-    """Warnings go to stderr, one line each, whatever the output format."""
+    """Warnings go to stderr (and a log file), one line each, whatever the output format."""
+    import logging
+
     for line in lines:
-        sys.stderr.write(f"warning: {line}\n")
+        logging.getLogger("fedrc").warning(f"warning: {line}")
 
 
 def emit(doc: Any, as_json: bool, human: str) -> None:
@@ -89,8 +91,26 @@ def _root(
         bool,
         typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
     ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on "
+                                                              "stderr (no progress).")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on "
+                                                                  "stderr too.")] = False,
+    log_file: Annotated[
+        Path | None, typer.Option("--log-file", help="Also write every message and progress "
+                                                     "line, timestamped, to this file "
+                                                     "(FEDRC_LOG_FILE).")
+    ] = None,
 ) -> None:
-    """fedrc: FedRC federated learning from vehicle logs to global checkpoints."""
+    """fedrc: FedRC federated learning from vehicle logs to global checkpoints.
+
+    Progress goes to stderr: a bar on a terminal, a plain line at most every 10 s elsewhere.
+    FEDRC_LOG=DEBUG|INFO|WARNING|ERROR sets the stderr level; FEDRC_DEBUG=1 shows tracebacks.
+    """
+    from .progress import configure_logging
+
+    if quiet and verbose:
+        raise UsageError("--quiet and --verbose contradict each other")
+    configure_logging(quiet, verbose, str(log_file) if log_file else None)
 
 
 def _given(**params: float | None) -> dict[str, float | None]:
@@ -279,7 +299,7 @@ def stats(
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
     would use, with every file's losses."""
     from .labels import label_space as check_space
-    from .progress import progress_bar
+    from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
 
     if label_space:
@@ -290,8 +310,9 @@ def stats(
                        None if no_cache else (cache_dir or default_cache_dir()), workers,
                        _limits(max_pixels, max_chunk_bytes), allow_splits)
     total = len(find_logs(logdirs))
-    with progress_bar("stats", total, not as_json) as advance:
-        fs = fleet_stats(logdirs, opts, progress=lambda f: advance(1, Path(f.path).name))
+    with progress("fedrc stats", not as_json) as sink:
+        sink.phase("statistics", total, "logs")
+        fs = fleet_stats(logdirs, opts, progress=lambda f: sink.advance(1, Path(f.path).name))
     doc = fs.to_json()
     lines = [f"{'vehicle':<16} {'n':>6} {'mean':>9} {'var':>9} {'distance':>10} {'weight':>8} "
              f"{'proportion':>10} {'skipped':>7} {'unlabeled':>9}"]
@@ -392,7 +413,7 @@ def ingest(
     from .ingest import IngestOptions
     from .ingest import ingest as do_ingest
     from .labels import label_space as check_space
-    from .progress import progress_bar
+    from .progress import progress
     from .training import TrainConfig
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
@@ -414,8 +435,8 @@ def ingest(
                                      limits=_limits(max_pixels, max_chunk_bytes),
                                      allow_splits=allow_splits), force,
                          _sign_key(sign_key), _roster(trusted_keys))
-    with progress_bar(f"ingest {edge_id}", None, not as_json) as advance:
-        res = do_ingest(logdirs, base, out, opts, progress=lambda note: advance(0, note))
+    with progress(f"fedrc ingest {edge_id}", not as_json) as sink:
+        res = do_ingest(logdirs, base, out, opts, progress=sink)
     h = res["header"]
     lines = [f"wrote {res['path']} (edge {edge_id}, round {h['round']}, strategy "
              f"{h['strategy']['name']}, weighting {h['strategy']['weighting']})",
@@ -450,14 +471,16 @@ def evaluate(
     per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures."""
     from .evaluate import evaluate as do_eval
     from .guards import check_output
-    from .progress import progress_bar
+    from .progress import progress
+    from .vehicle_logs.fleet import find_logs
 
     if confusion is not None:
         check_output(confusion, [checkpoint, *logdirs], force, "--confusion")
 
-    with progress_bar("evaluate", None, not as_json) as advance:
+    with progress("fedrc evaluate", not as_json) as sink:
+        sink.phase("evaluation", len(find_logs(logdirs)), "logs")
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
-                      progress=lambda note: advance(1, note),
+                      progress=lambda note: sink.advance(1, Path(note).name),
                       limits=_limits(max_pixels, max_chunk_bytes))
     lines = metrics_lines(doc)
     if confusion is not None:
@@ -490,12 +513,15 @@ def predict(
     input's timestamps."""
     from .predict import PredictOptions
     from .predict import predict as do_predict
-    from .progress import progress_bar
+    from .progress import progress
+    from .vehicle_logs.fleet import find_logs
 
     opts = PredictOptions(label_space, device, _topics(image_topic, mask_topic),
                           _limits(max_pixels, max_chunk_bytes), force)
-    with progress_bar("predict", None, not as_json) as advance:
-        res = do_predict(checkpoint, logdirs, out, opts, progress=lambda n: advance(1, n))
+    with progress("fedrc predict", not as_json) as sink:
+        sink.phase("prediction", len(find_logs(logdirs)), "logs")
+        res = do_predict(checkpoint, logdirs, out, opts,
+                         progress=lambda n: sink.advance(1, Path(n).name))
     emit(res.to_json(), as_json, f"wrote {res.path}: {res.frames} frames ({res.labelled} "
          "with ground truth); open it in Foxglove\n" + "\n".join(
              f"  {k:<13} {t}" for k, t in res.topics.items()))

@@ -4,7 +4,7 @@ them with the strategy's weights, tau_2 times; the edge checkpoint records it al
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,14 +24,13 @@ from .frames import VehicleFrames
 from .guards import check_folder_writable, check_output, check_readable
 from .labels import check_compatible, label_space
 from .models import build_model
+from .progress import ProgressSink
 from .provenance import file_input, provenance
 from .signing import Roster, SigningKey, require_valid
 from .state_dir import StateDir
 from .strategies import Aggregate, Strategy
-from .training import ClientTerms, TrainConfig, fedir_weights, train_vehicle
-from .vehicle_logs.fleet import ReadOptions, file_record, fleet_stats
-
-Progress = Callable[[str], None]
+from .training import ClientTerms, TrainConfig, fedir_weights, planned_steps, train_vehicle
+from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
 
 
 @dataclass(frozen=True)
@@ -74,7 +73,7 @@ def ingest(
     base_path: str | Path,
     out: str | Path,
     opts: IngestOptions,
-    progress: Progress | None = None,
+    progress: ProgressSink | None = None,
 ) -> dict[str, Any]:
     """An edge's round: train every vehicle, aggregate, and commit the edge checkpoint and
     the state folder together (a killed ingest leaves the previous round intact)."""
@@ -96,7 +95,7 @@ def _ingest(
     out: Path,
     opts: IngestOptions,
     sd: StateDir | None,
-    progress: Progress | None,
+    progress: ProgressSink | None,
 ) -> dict[str, Any]:
     if out.exists() and not opts.force:
         raise FedrcError(f"{out} exists; pass --force to overwrite it")
@@ -124,7 +123,10 @@ def _ingest(
                          "give --state-dir DIR")
     device = pick_device(opts.device)
 
-    fleet = fleet_stats(logdirs, opts.read)
+    if progress is not None:
+        progress.phase("statistics", len(find_logs(logdirs)), "logs")
+    fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
+        lambda f: progress.advance(1, Path(f.path).name)))
     for v in fleet.vehicles:
         if v.label_space is None:
             raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
@@ -167,12 +169,14 @@ def _ingest(
     dc_sum = {k: torch.zeros_like(edge_w[k], dtype=torch.float64) for k in param_names} \
         if strategy.name == "scaffold" else {}
     effective_steps = 0.0
+    if progress is not None:
+        progress.phase("training", opts.edge_rounds * sum(
+            planned_steps(v.gaussian.n, opts.train) for v in fleet.vehicles), "steps")
     for r2 in range(opts.edge_rounds):
         aggs = {k: Aggregate(strategy) for k in model_keys}
         round_tau = 0.0
         for v, p in zip(fleet.vehicles, weights, strict=True):
-            if progress:
-                progress(f"edge round {r2 + 1}/{opts.edge_rounds}: vehicle {v.id}")
+
             model.load_state_dict(edge_w)
             terms = ClientTerms(start=edge_w)
             vs = veh_state.get(v.id, {})
@@ -184,8 +188,11 @@ def _ingest(
                              for k in param_names}
             if strategy.name == "fedir":
                 terms.class_weights = fedir_weights(parent_hist, v.class_pixels())
+            step = None if progress is None else (
+                lambda vid=v.id, r=r2: progress.advance(1, f"vehicle {vid}, edge round {r + 1}"))
             res = train_vehicle(model, frames[v.id], opts.train, strategy, terms,
-                                _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device)
+                                _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device,
+                                step)
             for k in model_keys:
                 aggs[k].add(res.state[k], p, res.steps, edge_w[k])
             round_tau += p * res.steps

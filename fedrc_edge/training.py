@@ -87,6 +87,17 @@ def fedir_weights(parent: list[int], local: list[int]) -> torch.Tensor:
     return torch.tensor(w, dtype=torch.float32)
 
 
+def planned_steps(frames: int, cfg: TrainConfig) -> int:
+    """Optimizer steps ``batches`` yields for a vehicle of ``frames`` frames (for progress
+    totals): tau_1 steps, or per epoch the full batches, plus the remainder as a batch of its
+    own when it holds two frames or more (one frame joins the batch before it)."""
+    if cfg.local_steps is not None:
+        return cfg.local_steps
+    full, rest = divmod(frames, cfg.batch_size)
+    per_epoch = full + (1 if rest >= 2 or (rest == 1 and full == 0) else 0)
+    return per_epoch * (cfg.local_epochs or 1)
+
+
 def batches(frames: VehicleFrames, cfg: TrainConfig, rng: np.random.Generator,
             ) -> Iterator[list[Sample]]:
     """Batches for tau_1 epochs or tau_1 steps (epochs repeat as needed)."""
@@ -137,6 +148,7 @@ def local_update(
     strategy: Strategy,
     terms: ClientTerms,
     device: torch.device,
+    on_step: Callable[[], None] | None = None,
 ) -> TrainResult:
     """tau_1 optimizer steps of one client, with its strategy's terms, on any model.
 
@@ -170,6 +182,8 @@ def local_update(
                     p.grad.add_(correction[k])
         opt.step()
         steps += 1
+        if on_step is not None:
+            on_step()
         total += float(task.detach())
         if not math.isfinite(total):
             raise FedrcError("training diverged (non-finite loss); lower --lr")
@@ -195,6 +209,7 @@ def train_vehicle(
     terms: ClientTerms,
     seed: int,
     device: torch.device,
+    on_step: Callable[[], None] | None = None,
 ) -> TrainResult:
     """Train a segmentation ``model`` (holding w_start) on one vehicle's frames."""
     torch.manual_seed(seed)
@@ -216,7 +231,7 @@ def train_vehicle(
 
             yield task
 
-    return local_update(model, closures(), cfg, strategy, terms, device)
+    return local_update(model, closures(), cfg, strategy, terms, device, on_step)
 
 
 def task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None

@@ -73,7 +73,10 @@ def test_scenario(scenario: Path, tmp_path: Path, example_logs: Path,
         where = f"{scenario.stem}/{step['name']}"
         assert code == step["exit"], f"{where}: exit {code}, stderr {err.getvalue()}"
         if code in (2, 3) and "stderr" in step:
-            lines = err.getvalue().strip().splitlines()
+            # progress lines may come first (stderr is no terminal here); the failure itself
+            # is one line, the last, and nothing else looks like an error or a traceback
+            lines = [ln for ln in err.getvalue().strip().splitlines()
+                     if not ln.startswith("fedrc ")]
             assert len(lines) == 1, f"{where}: expected one error line, got {lines}"
             assert _normalise(lines[0], subs) == step["stderr"]
         if code == 3:

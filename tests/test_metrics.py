@@ -97,7 +97,7 @@ def test_evaluate_confusion_rows_are_the_truths_pixels(tmp_path: Path, example_l
     counts = np.zeros(11, dtype=np.int64)
     for log in sorted((example_logs / "test").glob("*/*.mcap")):
         with open(log, "rb") as fh:
-            for _, ch, _m, ros in make_reader(fh, decoder_factories=[DecoderFactory()]
+            for _, _ch, _m, ros in make_reader(fh, decoder_factories=[DecoderFactory()]
                                               ).iter_decoded_messages(topics=["/camera/labels"]):
                 mask = np.frombuffer(bytes(ros.data), np.uint8)
                 counts += np.bincount(mask[mask < 11], minlength=11)

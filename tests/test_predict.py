@@ -98,7 +98,8 @@ def test_predictions_open_as_foxglove_images(tmp_path: Path, example_logs: Path,
         img, mask = frame["image"], frame["mask"]
         h, w = mask.shape
 
-        def arr(topic: str, channels: int, stamp: int = stamp) -> np.ndarray:
+        def arr(topic: str, channels: int, stamp: int = stamp, h: int = h, w: int = w
+                ) -> np.ndarray:
             msg = got[topic][stamp]
             assert isinstance(msg, RawImage)
             assert (msg.width, msg.height) == (w, h)
