@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -29,6 +30,13 @@ app = typer.Typer(
 )
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="TOML file setting any of this command's options (keys: "
+                                  "their names with underscores, e.g. local_epochs = 2; paths "
+                                  "relative to the file). Flags on the command line win; "
+                                  "unknown keys are refused."),
+]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
 SignKeyOpt = Annotated[
     Path | None,
@@ -155,6 +163,7 @@ def init(
     ] = None,
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
@@ -205,6 +214,7 @@ def merge(
     ] = False,
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Cloud aggregation: weight edge checkpoints (FedRC or the strategy's weighting) into
@@ -404,6 +414,7 @@ def ingest(
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     force: ForceOpt = False,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Edge round: every vehicle trains from the edge model, the edge aggregates them with
@@ -575,6 +586,10 @@ def import_(
                  "carla": import_carla}
     if dataset not in importers:
         raise UsageError(f"unknown dataset {dataset!r}; choose camvid, cityscapes or carla")
+    if partition is not None:  # a misspelt key is found before any frame is read
+        from .importers import read_partition_file
+
+        read_partition_file(partition)
     if not src.is_dir():
         raise FedrcError(f"{src}: no such folder")
     doc = importers[dataset](src, out, partition, force)
@@ -703,13 +718,48 @@ def keys_show(
     emit({"path": str(file), "fingerprint": f"sha256:{fp}"}, as_json, f"sha256:{fp}  {file}")
 
 
+ROOT_OPTIONS_WITH_VALUE = ("--log-file",)
+CONFIGURABLE = ("init", "ingest", "merge")
+
+
+def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]:
+    """``--config FILE`` of a configurable command, taken out of the arguments and turned
+    into that command's defaults (click's default_map), so that flags still win."""
+    i = 0
+    while i < len(argv) and argv[i].startswith("-"):
+        i += 2 if argv[i] in ROOT_OPTIONS_WITH_VALUE else 1
+    if i >= len(argv) or argv[i] not in CONFIGURABLE:
+        return argv, None
+    command, rest = argv[i], argv[i + 1:]
+    for j, token in enumerate(rest):
+        if token == "--":
+            break
+        if token == "--config" or token.startswith("--config="):
+            path = token.split("=", 1)[1] if "=" in token else (
+                rest[j + 1] if j + 1 < len(rest) else "")
+            if not path:
+                raise UsageError("--config needs a file")
+            drop = 1 if "=" in token else 2
+            from .config_files import command_defaults
+
+            commands: dict[str, Callable[..., Any]] = {"init": init, "ingest": ingest,
+                                                       "merge": merge}
+            fn = commands[command]
+            return argv[: i + 1] + rest[:j] + rest[j + drop:], {
+                command: command_defaults(fn, path)}
+    return argv, None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
     from .provenance import set_command
 
-    set_command(list(sys.argv[1:] if argv is None else argv))
+    args = list(sys.argv[1:] if argv is None else argv)
+    set_command(args)
     try:
-        app(args=argv, prog_name="fedrc")  # standalone: usage errors print and exit 2
+        args, defaults = _config_defaults(args)
+        # standalone: usage errors print and exit 2
+        app(args=args, prog_name="fedrc", default_map=defaults)
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except FedrcError as exc:

@@ -15,13 +15,13 @@ import io
 import json
 import shutil
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
+from .config_files import read_checked
 from .errors import FedrcError
 from .evaluate import evaluate
 from .ingest import IngestOptions, ingest
@@ -83,13 +83,7 @@ class Experiment:
 
 def load_experiment(path: str | Path) -> Experiment:
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise FedrcError(f"{p}: cannot read experiment: {exc}") from exc
-    for key in ("logs", "out", "strategy"):
-        if key not in raw:
-            raise FedrcError(f"{p}: experiment needs '{key}'")
+    raw = read_checked(p, "experiment", "experiment")
     base = p.parent
     logs = (base / raw["logs"]).resolve()
     test = (base / raw.get("test", Path(raw["logs"]) / "test")).resolve()

@@ -3,7 +3,6 @@ vehicle, plus a held-out ``test`` folder). Image bytes are carried over unchange
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,10 +42,10 @@ class Partition:
 
 
 def read_partition_file(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise FedrcError(f"{path}: cannot read partition: {exc}") from exc
+    """A partition file, validated against its schema (unknown keys refused)."""
+    from ..config_files import read_checked
+
+    return read_checked(path, "partition", "partition")
 
 
 def explicit_partition(spec: dict[str, Any], samples: Sequence[Sample]) -> Partition | None:

@@ -1,0 +1,67 @@
+"""`--config FILE.toml` for init, ingest and merge (command-line flags win), and the schemas
+that refuse unknown keys in config, experiment and partition files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fedrc_edge.checkpoint import read_header
+from fedrc_edge.cli import main
+
+
+def _err(capsys: pytest.CaptureFixture[str]) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    return lines[0]
+
+
+def test_config_files_set_options_and_flags_win(tmp_path: Path, example_logs: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "init.toml").write_text('model = "deeplabv3plus-tiny"\nlabel_space = '
+                                        '"camvid11"\ninput_size = "32x48"\nout = "g0.fedrc"\n')
+    assert main(["init", "--config", str(tmp_path / "init.toml")]) == 0
+    assert read_header(tmp_path / "g0.fedrc")["model"]["input_size"] == [32, 48]
+    (tmp_path / "edge.toml").write_text(
+        f'logdirs = ["{example_logs / "city-a"}"]\nbase = "g0.fedrc"\nedge_id = "city-a"\n'
+        'local_steps = 1\nbatch_size = 4\nflip = true\n')
+    out = tmp_path / "e.fedrc"
+    assert main(["ingest", "--config", str(tmp_path / "edge.toml"), "--batch-size", "2",
+                 "--out", str(out)]) == 0
+    h = read_header(out)
+    training = h["provenance"]["config"]["training"]
+    assert (h["id"], training["batch_size"], training["local_steps"], training["flip"]) == (
+        "city-a", 2, 1, True)  # batch size from the command line, the rest from the file
+    (tmp_path / "cloud.toml").write_text('max_update_ratio = 5.0\n')
+    assert main(["merge", str(out), f"--config={tmp_path / 'cloud.toml'}", "--out",
+                 str(tmp_path / "g1.fedrc")]) == 0
+    assert read_header(tmp_path / "g1.fedrc")["provenance"]["config"]["max_update_ratio"] == 5
+    (tmp_path / "bad.toml").write_text("local_step = 1\n")
+    capsys.readouterr()
+    assert main(["ingest", "--config", str(tmp_path / "bad.toml"), "--out", "x"]) == 3
+    assert "unknown key 'local_step' (did you mean 'local_steps'?)" in _err(capsys)
+    (tmp_path / "bad.toml").write_text('local_epochs = "two"\n')
+    assert main(["ingest", "--config", str(tmp_path / "bad.toml"), "--out", "x"]) == 3
+    assert "local_epochs: 'two' is not of type 'integer'" in _err(capsys)
+
+
+def test_experiment_and_partition_files_refuse_unknown_keys(
+        tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    exp = tmp_path / "exp.toml"
+    exp.write_text(f'logs = "{example_logs}"\nout = "out"\nlocal_step = 1\n'
+                   '[[strategy]]\nname = "fedavg"\n')
+    capsys.readouterr()
+    assert main(["simulate", str(exp)]) == 3
+    assert "unknown key 'local_step' (did you mean 'local_steps'?)" in _err(capsys)
+    exp.write_text(f'logs = "{example_logs}"\nout = "out"\n[[strategy]]\nname = "fedavg"\n'
+                   'mu = 0.1\nlable = "x"\n')
+    assert main(["simulate", str(exp)]) == 3
+    assert "unknown key 'strategy.0.lable' (did you mean 'label'?)" in _err(capsys)
+    part = tmp_path / "part.toml"
+    part.write_text("vehicle_per_edge = 2\n")
+    src = tmp_path / "camvid"
+    src.mkdir()
+    assert main(["import", "camvid", str(src), "--out", str(tmp_path / "logs"),
+                 "--partition", str(part)]) == 3
+    assert "unknown key 'vehicle_per_edge' (did you mean 'vehicles_per_edge'?)" in _err(capsys)
