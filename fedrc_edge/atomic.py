@@ -36,8 +36,7 @@ class AtomicFile:
         self._done = False
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if mode is not None:
-                os.fchmod(fd, mode)
+            os.fchmod(fd, mode if mode is not None else 0o666 & ~_umask())
         except BaseException:
             self.abort()
             raise
@@ -60,9 +59,12 @@ class AtomicFile:
 
     def write(self, data: bytes | memoryview) -> None:
         view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
+        try:
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+        except OSError as exc:  # named by the output, never by its temp file
+            raise FedrcError(f"cannot write {self.path}: {exc.strerror}") from exc
 
     def pwrite(self, data: bytes, offset: int) -> None:
         os.pwrite(self._fd, data, offset)
@@ -78,12 +80,18 @@ class AtomicFile:
         its sha256, computed from the page cache on a second thread while fsync waits for
         the disk. The temp file stays locked until ``publish`` or ``abort``."""
         if not digest:
-            os.fsync(self._fd)
+            self._fsync()
             return None
         with ThreadPoolExecutor(max_workers=1) as hashing:
             pending = hashing.submit(_sha256_and_close, open(self._tmp, "rb"))  # noqa: SIM115
-            os.fsync(self._fd)
+            self._fsync()
             return pending.result()
+
+    def _fsync(self) -> None:
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:
+            raise FedrcError(f"cannot write {self.path}: {exc.strerror}") from exc
 
     def publish(self) -> None:
         """Put the sealed file in place: a no-clobber link, or with ``force`` a rename."""
@@ -111,6 +119,13 @@ class AtomicFile:
             os.close(self._fd)
             self._done = True
         self._tmp.unlink(missing_ok=True)
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it, then restoring it)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def sweep_stale_temps(path: Path) -> list[Path]:

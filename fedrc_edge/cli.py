@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -121,6 +122,13 @@ def _root(
     configure_logging(quiet, verbose, str(log_file) if log_file else None)
 
 
+def known_name(kind: str, name: str | None, choices: Any) -> None:
+    """A name typed on the command line that the tool does not know is wrong use (exit 2),
+    as an unknown option is; the same name read from a file is bad input (exit 3)."""
+    if name is not None and name not in choices:
+        raise UsageError(f"unknown {kind} {name!r}; choose one of {', '.join(choices)}")
+
+
 def _given(**params: float | None) -> dict[str, float | None]:
     """Only the parameters the user set, so a strategy can refuse those it does not take."""
     return {k: v for k, v in params.items() if v is not None}
@@ -154,8 +162,11 @@ def init(
     alpha: Annotated[float | None, typer.Option(help="FedDyn alpha (default 0.005).")] = None,
     beta: Annotated[float | None, typer.Option(help="FedAvgM beta (default 0.9).")] = None,
     input_size: Annotated[
-        str, typer.Option(help="Training input size HxW (images resized bilinearly).")
-    ] = "512x1024",
+        str | None, typer.Option(help="Training input size HxW (images resized bilinearly; "
+                                      "masks nearest). Default: the label space's, camvid11 "
+                                      "at its native 360x480, cityscapes-* and carla at "
+                                      "512x1024 (half of Cityscapes' frames).")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the initial weights.")] = 0,
     backbone_weights: Annotated[
         Path | None,
@@ -168,12 +179,18 @@ def init(
 ) -> None:
     """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
     from .init_global import init_global
-    from .strategies import make_strategy
+    from .labels import SPACES
+    from .models import MODELS
+    from .strategies import SPECS, make_strategy
 
+    known_name("model", model, MODELS)
+    known_name("label space", label_space, SPACES)
+    known_name("strategy", strategy, SPECS)
     strat = make_strategy(strategy, weighting, _given(mu=mu, alpha=alpha, beta=beta))
     key = _sign_key(sign_key)
-    res = init_global(out, model, label_space, strat, parse_size(input_size), seed,
-                      backbone_weights, force, key)
+    res = init_global(out, model, label_space, strat,
+                      parse_size(input_size) if input_size else None, seed, backbone_weights,
+                      force, key)
     h = res["header"]
     emit(
         {"path": res["path"], "sha256": res["sha256"], "round": 0, "model": h["model"],
@@ -308,12 +325,11 @@ def stats(
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
     would use, with every file's losses."""
-    from .labels import label_space as check_space
+    from .labels import SPACES
     from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
 
-    if label_space:
-        check_space(label_space)
+    known_name("label space", label_space, SPACES)
     if workers < 1:
         raise UsageError("--workers must be at least 1")
     opts = ReadOptions(_topics(image_topic, mask_topic), label_space,
@@ -423,13 +439,12 @@ def ingest(
     from .checkpoint import read_header
     from .ingest import IngestOptions
     from .ingest import ingest as do_ingest
-    from .labels import label_space as check_space
+    from .labels import SPACES
     from .progress import progress
     from .training import TrainConfig
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
-    if label_space:
-        check_space(label_space)
+    known_name("label space", label_space, SPACES)
     head = read_header(base)
     if strategy is not None and strategy != head["strategy"]["name"]:
         raise UsageError(f"--strategy {strategy} contradicts the base's strategy "
@@ -437,8 +452,8 @@ def ingest(
     if weighting is not None and weighting != head["strategy"]["weighting"]:
         raise UsageError(f"--weighting {weighting} contradicts the base's weighting "
                          f"{head['strategy']['weighting']} (chosen at init)")
-    size = parse_size(input_size) if input_size else tuple(head["model"]["input_size"])
-    cfg = TrainConfig((int(size[0]), int(size[1])), batch_size, lr, (0.9, 0.999), weight_decay,
+    size = parse_size(input_size) if input_size else None  # None: the base's
+    cfg = TrainConfig(size, batch_size, lr, (0.9, 0.999), weight_decay,
                       local_epochs, local_steps, flip, crop, cache_frames, optimizer)
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
@@ -719,6 +734,16 @@ def keys_show(
 
 
 ROOT_OPTIONS_WITH_VALUE = ("--log-file",)
+URL = re.compile(r"^(?:--[\w-]+=)?([A-Za-z][A-Za-z0-9+.-]*://\S*)")
+
+
+def _refuse_urls(argv: list[str]) -> None:
+    """A URL would become a mangled path (``s3://b/x`` -> ``s3:/b/x``); say so as typed."""
+    for token in argv:
+        m = URL.match(token)
+        if m:
+            raise UsageError(f"{m.group(1)}: URLs (object stores) are not supported yet; give "
+                             "a local path")
 CONFIGURABLE = ("init", "ingest", "merge")
 
 
@@ -757,6 +782,7 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)
     try:
+        _refuse_urls(args)
         args, defaults = _config_defaults(args)
         # standalone: usage errors print and exit 2
         app(args=args, prog_name="fedrc", default_map=defaults)

@@ -38,7 +38,7 @@ def run_demo(out: Path | None, rounds: int = 2, say: Callable[[str], None] = pri
     g = root / "global-r0.fedrc"
     init_global(g, "deeplabv3plus-tiny", "camvid11", make_strategy("fedrc"), (64, 96), seed=0)
     say(f"init    -> {g.name} (deeplabv3plus-tiny, strategy fedrc)")
-    cfg = TrainConfig((64, 96), batch_size=8, lr=1e-3, local_epochs=3, flip=True)
+    cfg = TrainConfig(batch_size=8, lr=1e-3, local_epochs=3, flip=True)  # size: the base's
     history = []
     for r in range(1, rounds + 1):
         edges = []

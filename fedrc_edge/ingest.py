@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
 @dataclass(frozen=True)
 class IngestOptions:
     edge_id: str
-    train: TrainConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
     edge_rounds: int = 1
     seed: int = 0
     device: str = "auto"
@@ -117,6 +117,9 @@ def _ingest(
         base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
     strategy = Strategy.from_json(header["strategy"])
     model_info = header["model"]
+    train = opts.train if opts.train.input_size else replace(
+        opts.train, input_size=(int(model_info["input_size"][0]), int(model_info["input_size"][1])))
+    assert train.input_size is not None
     spec = strategy.spec
     if (spec.vehicle_state or spec.node_state) and opts.state_dir is None:
         raise UsageError(f"strategy {strategy.name} keeps state between rounds: "
@@ -131,7 +134,9 @@ def _ingest(
         if v.label_space is None:
             raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
                              "record in its logs); pass --label-space")
-        check_compatible(label_space(v.label_space), model_info["label_space"])
+        check_compatible(label_space(v.label_space), model_info["label_space"],
+                         f"the masks of vehicle {v.id!r}",
+                         header["provenance"]["config"].get("label_space"))
     for v in fleet.vehicles:
         if not any(v.class_pixels()):
             outside = sum(int(f.report["outside_labels"]) for f in v.files)
@@ -162,8 +167,8 @@ def _ingest(
     parent_hist = [sum(col) for col in zip(*(v.class_pixels() for v in fleet.vehicles),
                                            strict=True)]
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
-                                  opts.train.input_size, opts.read.topics,
-                                  opts.train.cache_frames, opts.read.limits)
+                                  train.input_size, opts.read.topics,
+                                  train.cache_frames, opts.read.limits)
               for v in fleet.vehicles}
     records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
     dc_sum = {k: torch.zeros_like(edge_w[k], dtype=torch.float64) for k in param_names} \
@@ -171,7 +176,7 @@ def _ingest(
     effective_steps = 0.0
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(
-            planned_steps(v.gaussian.n, opts.train) for v in fleet.vehicles), "steps")
+            planned_steps(v.gaussian.n, train) for v in fleet.vehicles), "steps")
     for r2 in range(opts.edge_rounds):
         aggs = {k: Aggregate(strategy) for k in model_keys}
         round_tau = 0.0
@@ -190,7 +195,7 @@ def _ingest(
                 terms.class_weights = fedir_weights(parent_hist, v.class_pixels())
             step = None if progress is None else (
                 lambda vid=v.id, r=r2: progress.advance(1, f"vehicle {vid}, edge round {r + 1}"))
-            res = train_vehicle(model, frames[v.id], opts.train, strategy, terms,
+            res = train_vehicle(model, frames[v.id], train, strategy, terms,
                                 _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device,
                                 step)
             for k in model_keys:
@@ -236,7 +241,7 @@ def _ingest(
                                           "damage")} for fr in map(file_record, v.files)],
         })
     config = {"edge_id": opts.edge_id, "edge_rounds": opts.edge_rounds,
-              "training": opts.train.to_json(), "strategy": strategy.to_json(),
+              "training": train.to_json(), "strategy": strategy.to_json(),
               "image_topic": opts.read.topics.image, "mask_topic": opts.read.topics.mask,
               "label_space": opts.read.label_space,
               "logdirs": [str(d) for d in logdirs]}

@@ -9,7 +9,7 @@ import torch
 
 from .checkpoint import FORMAT, STATE_PREFIX, VERSION, write_checkpoint
 from .guards import check_output
-from .labels import target_space
+from .labels import default_input_size, target_space
 from .models import build_model, load_backbone_weights
 from .provenance import file_input, provenance
 from .signing import SigningKey
@@ -21,15 +21,17 @@ def init_global(
     model: str,
     label_space: str,
     strategy: Strategy,
-    input_size: tuple[int, int],
+    input_size: tuple[int, int] | None = None,
     seed: int = 0,
     backbone_weights: str | Path | None = None,
     force: bool = False,
     sign_key: SigningKey | None = None,
 ) -> dict[str, Any]:
-    """Write the round-0 global checkpoint (signed with ``sign_key`` if given)."""
+    """Write the round-0 global checkpoint (signed with ``sign_key`` if given). The input
+    size defaults to the label space's (``labels.DEFAULT_INPUT_SIZE``)."""
     check_output(out, [backbone_weights] if backbone_weights is not None else [], force)
     space = target_space(label_space)
+    input_size = input_size or default_input_size(label_space)
     torch.manual_seed(seed)
     net = build_model(model, space.num_classes)
     inputs = []

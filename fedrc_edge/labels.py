@@ -117,6 +117,16 @@ PALETTES: dict[str, tuple[tuple[int, int, int], ...]] = {
 }
 
 
+# Training input size (H, W) by the model-side space, when none is given: CamVid at its native
+# 360x480; Cityscapes (and CARLA, which follows it) at half of Cityscapes' 1024x2048.
+DEFAULT_INPUT_SIZE = {"camvid11": (360, 480), "cityscapes-trainid": (512, 1024)}
+
+
+def default_input_size(name: str) -> tuple[int, int]:
+    """The input size a mask space trains at by default (see DEFAULT_INPUT_SIZE)."""
+    return DEFAULT_INPUT_SIZE[target_space(name).name]
+
+
 def palette(space: str) -> np.ndarray:
     """uint8[256, 3]: each train id's colour, black for ignore (255) and unused ids."""
     lut = np.zeros((256, 3), dtype=np.uint8)
@@ -137,9 +147,14 @@ def target_space(name: str) -> LabelSpace:
     return SPACES[label_space(name).target]
 
 
-def check_compatible(mask_space: LabelSpace, model_space: str) -> None:
-    if mask_space.target != model_space:
-        raise FedrcError(
-            f"masks in label space {mask_space.name!r} map to {mask_space.target!r}, "
-            f"but the model is trained in {model_space!r}"
-        )
+def check_compatible(mask_space: LabelSpace, model_space: str, whose: str = "the masks",
+                     chosen: str | None = None) -> None:
+    """Masks of ``mask_space`` can train or score a model predicting ``model_space``; else
+    an error naming the space the user chose (``chosen``: init's --label-space) and the fix."""
+    if mask_space.target == model_space:
+        return
+    picked = f" (from `fedrc init --label-space {chosen}`)" if chosen else ""
+    raise FedrcError(
+        f"{whose} are in label space {mask_space.name!r}, but the model{picked} predicts "
+        f"{model_space!r}: start from a checkpoint made with `fedrc init --label-space "
+        f"{mask_space.name}`, or pass --label-space if the logs' metadata is wrong")

@@ -120,7 +120,8 @@ def predict(checkpoint: str | Path, logdirs: Sequence[str | Path], out: str | Pa
             name = opts.label_space or peek_metadata(lf.path, limits=opts.limits).get(
                 "label_space") or m["label_space"]
             space = label_space(name)
-            check_compatible(space, m["label_space"])
+            check_compatible(space, m["label_space"], f"the masks of {lf.path}",
+                             header["provenance"]["config"].get("label_space"))
             for stamp, image, mask in _frames(VehicleLog(lf.path, opts.topics,
                                                          space.red_channel, limits=opts.limits)):
                 pred = _predict(model, image, size, dev)

@@ -24,7 +24,9 @@ from .strategies import Strategy
 
 @dataclass(frozen=True)
 class TrainConfig:
-    input_size: tuple[int, int]
+    """Local training of one vehicle (the paper's recipe by default)."""
+
+    input_size: tuple[int, int] | None = None  # None: the model's, from the base checkpoint
     batch_size: int = 8
     lr: float = 3e-4
     betas: tuple[float, float] = (0.9, 0.999)
@@ -49,7 +51,8 @@ class TrainConfig:
             raise UsageError("--batch-size must be >= 1 and --lr > 0")
 
     def to_json(self) -> dict[str, object]:
-        return {"input_size": list(self.input_size), "batch_size": self.batch_size,
+        return {"input_size": list(self.input_size) if self.input_size else None,
+                "batch_size": self.batch_size,
                 "lr": self.lr, "betas": list(self.betas), "weight_decay": self.weight_decay,
                 "local_epochs": self.local_epochs, "local_steps": self.local_steps,
                 "flip": self.flip, "crop": self.crop, "optimizer": self.optimizer,

@@ -3,14 +3,16 @@ that would count drives twice or train on a held-out split."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import shutil
 from pathlib import Path
 
 import pytest
 
-from fedrc_edge import ingest as ingest_module
 from fedrc_edge.cli import main
+
+ingest_module = importlib.import_module("fedrc_edge.ingest")  # the module, not the function
 
 
 @pytest.fixture

@@ -72,7 +72,7 @@ def test_ingest_refusals(tmp_path: Path, g0: Path, example_logs: Path) -> None:
         _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc")
     with pytest.raises(FedrcError, match="starts from a global checkpoint"):
         _ingest(example_logs / "city-a", Path(edge), tmp_path / "x.fedrc")
-    with pytest.raises(FedrcError, match="model is trained in"):
+    with pytest.raises(FedrcError, match="predicts .camvid11.: start from a checkpoint made"):
         ingest([example_logs / "city-a"], g0, tmp_path / "y.fedrc",
                IngestOptions("a", CFG, read=ReadOptions(label_space="cityscapes-trainid")))
     sg = tmp_path / "scaffold.fedrc"

@@ -1,0 +1,84 @@
+"""Defaults and words that fit: input size by label space, names typed wrong are wrong use
+(exit 2), URLs as typed, messages that name the user's choice and the fix, no temp-file
+names, and files written with the user's umask."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import pytest
+
+from fedrc_edge import atomic
+from fedrc_edge.checkpoint import read_header
+from fedrc_edge.cli import main
+
+
+def _err(capsys: pytest.CaptureFixture[str]) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    return lines[0]
+
+
+def test_the_input_size_follows_the_label_space(tmp_path: Path) -> None:
+    for space, size in (("camvid11", [360, 480]), ("cityscapes-labelid", [512, 1024]),
+                        ("carla", [512, 1024])):
+        out = tmp_path / f"{space}.fedrc"
+        assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", space,
+                     "--out", str(out)]) == 0
+        assert read_header(out)["model"]["input_size"] == size
+
+
+def test_names_typed_wrong_are_wrong_use(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                         ) -> None:
+    capsys.readouterr()
+    for args, word in ((["init", "--model", "unet"], "unknown model 'unet'"),
+                       (["init", "--label-space", "kitti"], "unknown label space 'kitti'"),
+                       (["init", "--strategy", "fedsgd"], "unknown strategy 'fedsgd'"),
+                       (["import", "kitti", str(tmp_path)], "unknown dataset 'kitti'")):
+        assert main([*args, "--out", str(tmp_path / "x")]) == 2, args
+        assert word in _err(capsys)
+    assert main(["stats", "s3://fleet/munich/"]) == 2
+    assert _err(capsys) == ("error: s3://fleet/munich/: URLs (object stores) are not "
+                            "supported yet; give a local path")
+
+
+def test_label_space_mistake_names_the_choice_and_the_fix(
+        tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space",
+                 "cityscapes-labelid", "--input-size", "32x32", "--out", str(g0)]) == 0
+    capsys.readouterr()
+    assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
+                 "--out", str(tmp_path / "e.fedrc")]) == 3
+    err = _err(capsys)
+    assert "`fedrc init --label-space cityscapes-labelid`" in err
+    assert "made with `fedrc init --label-space camvid11`" in err
+
+
+def test_files_follow_the_umask_and_errors_name_the_output(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+        ) -> None:
+    init = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+            "--input-size", "32x32", "--out"]
+    for mask, mode in ((0o022, 0o644), (0o077, 0o600)):
+        old = os.umask(mask)
+        try:
+            out = tmp_path / f"g-{mask:o}.fedrc"
+            assert main([*init, str(out)]) == 0
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(out.stat().st_mode) == mode
+    assert main(["keys", "new", "--out", str(tmp_path / "k")]) == 0
+    assert stat.S_IMODE((tmp_path / "k.key").stat().st_mode) == 0o600
+
+    def full(fd: int, data: object) -> int:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(atomic.os, "write", full)
+    capsys.readouterr()
+    assert main([*init, str(tmp_path / "full.fedrc")]) == 3
+    err = _err(capsys)
+    assert err == f"error: cannot write {tmp_path / 'full.fedrc'}: No space left on device"
+    assert list(tmp_path.glob(".full.fedrc.*")) == []
