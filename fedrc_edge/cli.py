@@ -324,7 +324,7 @@ def stats(
     as_json: JsonOpt = False,
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
-    would use, with every file's losses."""
+    would use, with every file's damage (truncation, lost chunks, skipped frames)."""
     from .labels import SPACES
     from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats

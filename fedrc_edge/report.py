@@ -157,19 +157,26 @@ def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
         ax.plot(x, y, label=label, linewidth=2.5 if bold else 1.2,
                 linestyle="--" if bold else "-")
 
+    def label(c: dict[str, Any]) -> str:
+        return (f"{c['id']}: n={c['n']}, FedRC w={c['weight']:.2f} (by size "
+                f"{c['proportion']:.2f})")
+
     for ax, e in zip(axes, edges, strict=False):
         for v in e["vehicles"]:
-            pdf(ax, v, f"{v['id']}-{v['n']}-{v['proportion']:.2f}-{v['weight']:.2f}")
-        pdf(ax, e["edge"], f"{e['id']}-{e['edge']['n']}", bold=True)
-        ax.set_title(e["id"])
-        ax.legend(fontsize=7)
+            pdf(ax, v, label(v))
+        pdf(ax, e["edge"], f"edge {e['id']}: n={e['edge']['n']} (pooled)", bold=True)
+        ax.set_title(f"edge {e['id']}: its vehicles")
     ax = axes[-1]
     for e in stats["cloud"]["edges"]:
-        pdf(ax, e, f"{e['id']}-{e['n']}-{e['proportion']:.2f}-{e['weight']:.2f}")
-    pdf(ax, stats["cloud"], f"cloud-{stats['cloud']['n']}", bold=True)
-    ax.set_title("cloud")
-    ax.legend(fontsize=7)
-    fig.suptitle("Gaussians of the data (legend: id-n-proportion weight-FedRC weight)")
+        pdf(ax, e, label(e))
+    pdf(ax, stats["cloud"], f"cloud: n={stats['cloud']['n']} (pooled)", bold=True)
+    ax.set_title("cloud: its edges")
+    for ax in axes:
+        ax.set_xlabel("mean pixel value μ (8-bit)")
+        ax.set_ylabel("density of N(μ, δ²)")
+        ax.legend(fontsize=7)
+    fig.suptitle("The data as Gaussians (Eqs. 6-9): FedRC weights each child by 1 / D_B to "
+                 "its parent")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

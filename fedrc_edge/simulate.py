@@ -81,12 +81,25 @@ class Experiment:
                            optimizer=str(r.get("optimizer", "adam")))
 
 
+BUNDLED = "bundled:"  # `bundled:example_logs`: the logs shipped inside the package
+
+
+def _path(base: Path, value: str) -> Path:
+    """A path of an experiment file: relative to the file, or inside the installed package
+    (``bundled:example_logs``), so that the example works wherever the file is copied."""
+    if value.startswith(BUNDLED):
+        from .demo import example_logs
+
+        return (example_logs().parent / value[len(BUNDLED):]).resolve()
+    return (base / value).resolve()
+
+
 def load_experiment(path: str | Path) -> Experiment:
     p = Path(path)
     raw = read_checked(p, "experiment", "experiment")
     base = p.parent
-    logs = (base / raw["logs"]).resolve()
-    test = (base / raw.get("test", Path(raw["logs"]) / "test")).resolve()
+    logs = _path(base, raw["logs"])
+    test = _path(base, raw["test"]) if "test" in raw else logs / "test"
     out = (base / raw["out"]).resolve()
     if not logs.is_dir():
         raise FedrcError(f"{logs}: no such folder (run `fedrc import` first?)")

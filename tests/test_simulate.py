@@ -64,3 +64,16 @@ def test_rounds_to_target_hand_computed() -> None:
     r = rounds_to_target(c)["mIoU"]
     assert r["rounds"]["fedavg"][0] == 5 and r["rounds"]["fedrc"][0] == 3
     assert r["fedrc_reduction"] == pytest.approx([0.4])
+
+
+def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,
+                                                           example_logs: Path) -> None:
+    from fedrc_edge.simulate import load_experiment
+
+    src = Path(__file__).resolve().parents[1] / "examples" / "example-experiment.toml"
+    copy = tmp_path / "elsewhere" / "exp.toml"
+    copy.parent.mkdir()
+    copy.write_text(src.read_text())
+    exp = load_experiment(copy)
+    assert exp.logs == example_logs.resolve() and exp.test == (example_logs / "test").resolve()
+    assert [e.name for e in exp.edges] == ["city-a", "city-b"]

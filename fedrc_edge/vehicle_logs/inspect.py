@@ -27,6 +27,8 @@ def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS,
         lines.append(f"  {topic:<24} {t['count']:>7} msgs  {t['type']} ({t['encoding']})")
     lines.append(f"  pairs {rep.pairs}, unlabeled images {rep.unlabeled}, masks without image "
                  f"{rep.orphan_masks}, undecodable {rep.skipped}")
+    if rep.image_size is not None:
+        lines.append(f"  images {rep.image_size[0]}x{rep.image_size[1]} (width x height)")
     if rep.first_stamp is not None and rep.last_stamp is not None:
         lines.append(f"  stamps {rep.first_stamp} .. {rep.last_stamp} "
                      f"({(rep.last_stamp - rep.first_stamp) / 1e9:.3f} s)")

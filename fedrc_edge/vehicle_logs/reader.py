@@ -56,6 +56,7 @@ class FileReport:
     skipped: int = 0  # frames (image or mask) that failed to decode
     skip_reasons: dict[str, int] = field(default_factory=dict)  # why, with counts
     outside_labels: int = 0  # mask pixels whose value is outside the label space
+    image_size: list[int] | None = None  # [width, height] of the first labelled frame
     first_stamp: int | None = None
     last_stamp: int | None = None
     complete: bool = False
@@ -215,6 +216,8 @@ class VehicleLog:
                        f"{labels.shape[1]}x{labels.shape[0]} differ in size")
             return None
         rep.pairs += 1
+        if rep.image_size is None:
+            rep.image_size = [int(image.shape[1]), int(image.shape[0])]
         rep.first_stamp = img.stamp if rep.first_stamp is None else min(rep.first_stamp, img.stamp)
         rep.last_stamp = img.stamp if rep.last_stamp is None else max(rep.last_stamp, img.stamp)
         return Frame(img.stamp, image, labels)
