@@ -74,6 +74,7 @@ class LineProgress:
         self.name = name
         self.every = LINE_EVERY_S if every is None else every
         self.printed = False
+        self.printed_done = 0
         self.description = ""
         self.total: int | None = None
         self.unit = ""
@@ -94,6 +95,7 @@ class LineProgress:
         if now - self.last >= self.every:
             self.last = now
             self.printed = True
+            self.printed_done = self.done
             LOG.info(self.line(now))
 
     def line(self, now: float) -> str:
@@ -110,9 +112,8 @@ class LineProgress:
         return text + (f" ({self.note})" if self.note else "")
 
     def _flush(self) -> None:
-        now = time.monotonic()
-        if self.printed and now > self.last:
-            LOG.info(self.line(now))
+        if self.printed and self.done != self.printed_done:  # the phase's final count
+            LOG.info(self.line(time.monotonic()))
         self.printed = False
 
     def close(self) -> None:
