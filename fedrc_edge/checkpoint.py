@@ -149,6 +149,7 @@ def open_checkpoint(path: str | Path) -> Checkpoint:
 
 
 def read_header(path: str | Path) -> dict[str, Any]:
+    """A checkpoint's fedrc header (validated against the schema), without its tensors."""
     with open_checkpoint(path) as ck:
         return ck.header
 

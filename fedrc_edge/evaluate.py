@@ -34,6 +34,9 @@ def evaluate(
     progress: Callable[[str], None] | None = None,
     limits: DecodeLimits = DEFAULT_LIMITS,
 ) -> dict[str, Any]:
+    """Score a checkpoint on labelled logs: mIoU, mPrecision, mRecall and mF1 in percent,
+    per class and overall, by the paper's per-image mean (Eq. 17) and the dataset-level
+    confusion matrix (returned too, [truth][prediction])."""
     header, tensors = load_model_tensors(checkpoint)
     m = header["model"]
     model = build_model(m["name"], m["num_classes"])

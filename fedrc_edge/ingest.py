@@ -35,6 +35,9 @@ from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
 
 @dataclass(frozen=True)
 class IngestOptions:
+    """How an edge runs its round: its id, local training, tau_2, seed, device, state
+    folder, how logs are read, and what it signs and trusts."""
+
     edge_id: str
     train: TrainConfig = field(default_factory=TrainConfig)
     edge_rounds: int = 1

@@ -49,6 +49,8 @@ ERROR_COLOURS = np.array([[0, 160, 0], [230, 0, 0], [0, 0, 0]], dtype=np.uint8) 
 
 @dataclass(frozen=True)
 class PredictOptions:
+    """How `predict` reads the logs and where it runs the model."""
+
     label_space: str | None = None
     device: str = "auto"
     topics: Topics = DEFAULT_TOPICS

@@ -89,6 +89,8 @@ def strategy_spec(name: str) -> StrategySpec:
 def make_strategy(
     name: str, weighting: str | None = None, params: Mapping[str, float | None] | None = None
 ) -> Strategy:
+    """A strategy by name (see `fedrc strategies`), with its default weighting and
+    parameters unless given; parameters it does not take are refused."""
     spec = strategy_spec(name)
     given = {k: v for k, v in (params or {}).items() if v is not None}
     extra = sorted(set(given) - set(spec.params))

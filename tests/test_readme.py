@@ -50,3 +50,11 @@ def test_the_python_example_runs(tmp_path: Path, capsys: pytest.CaptureFixture[s
         os.chdir(cwd)
     assert re.search(r"mIoU \d+\.\d%", capsys.readouterr().out)
     assert (tmp_path / "g1.fedrc").is_file()
+
+
+def test_every_api_name_is_documented() -> None:
+    import fedrc_edge
+
+    for name in fedrc_edge.__all__[1:]:
+        doc = getattr(fedrc_edge, name).__doc__ or ""
+        assert doc.strip() and not doc.startswith(name + "("), name  # not a dataclass repr
