@@ -106,7 +106,9 @@ def _check_area(w: int, h: int, max_pixels: int, what: str) -> None:
 
 def compressed_size(data: bytes) -> tuple[int, int]:
     """(width, height) from a PNG's IHDR or a JPEG's SOF marker, read before decoding; any
-    other format is refused (vehicle logs carry png and jpeg)."""
+    other format is refused (vehicle logs carry png and jpeg). Hand-written because OpenCV
+    has no header-only read (imdecode allocates the declared size first) and Pillow, which
+    has one, is not otherwise a dependency; both headers are a few fixed fields."""
     if data[:8] == PNG_MAGIC:
         if len(data) < 24 or data[12:16] != b"IHDR":
             raise FrameError("PNG without an IHDR header")
