@@ -225,6 +225,7 @@ def stage_checkpoint(
     validate_header(header, str(path))
     sha, writer = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
                              signer=sign_key, publish=False)
+    assert sha is not None
     return StagedCheckpoint(Path(path), sha, writer)
 
 

@@ -335,18 +335,18 @@ class StreamWriter:
 
 def write_file(
     path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str], force: bool,
-    signer: SigningKey | None = None, publish: bool = True,
-) -> tuple[str, StreamWriter]:
+    signer: SigningKey | None = None, publish: bool = True, digest: bool = True,
+) -> tuple[str | None, StreamWriter]:
     """Write a whole dict of tensors (in sorted name order) atomically; returns the file's
-    sha256 and its writer (with ``publish=False``, still to be published or aborted)."""
+    sha256 (None without ``digest``) and its writer (with ``publish=False``, still to be
+    published or aborted)."""
     specs = [(n, dtype_name(t.dtype), tuple(t.shape)) for n, t in sorted(tensors.items())]
     writer = StreamWriter(path, specs, metadata, force=force, signer=signer)
     try:
         for name, _, _ in specs:
             writer.write(tensors[name])
-        sha = writer.finish(digest=True, publish=publish)
+        sha = writer.finish(digest=digest, publish=publish)
     except BaseException:
         writer.abort()
         raise
-    assert sha is not None
     return sha, writer

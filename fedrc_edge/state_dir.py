@@ -183,7 +183,7 @@ class StateDir:
             meta = {"model": self.model, "strategy": self.strategy, "base_sha256": base_sha,
                     "round": round_, "kind": kind, "id": ident}
             write_file(new / state_file_name(kind, ident), tensors, {META: json.dumps(meta)},
-                       force=False)
+                       force=False, digest=False)  # nothing records a state file's sha256
         if self.folder is not None:
             for old in sorted(self.folder.glob("*-*.safetensors")):
                 if not (new / old.name).exists():

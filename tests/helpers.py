@@ -45,6 +45,20 @@ def model_tensors(scale: float, classes: int = 11) -> dict[str, torch.Tensor]:
     return out
 
 
+def trained_global(folder: Path, logs: Path, size: str, steps: int) -> Path:
+    """g1.fedrc in ``folder``: the tiny camvid11 model after one ingest of ``logs/city-a``
+    (``steps`` local steps) merged alone: a model that has seen real training."""
+    from fedrc_edge.cli import main
+
+    g0, e, g1 = folder / "g0.fedrc", folder / "e.fedrc", folder / "g1.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", size, "--out", str(g0)]) == 0
+    assert main(["ingest", str(logs / "city-a"), "--base", str(g0), "--edge-id", "a",
+                 "--local-steps", str(steps), "--out", str(e)]) == 0
+    assert main(["merge", str(e), "--out", str(g1)]) == 0
+    return g1
+
+
 def write_edge(path: Path, tensors: dict[str, torch.Tensor], **kw: Any) -> Path:
     write_checkpoint(path, header(**kw), tensors, force=True)
     return path

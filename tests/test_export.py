@@ -18,17 +18,12 @@ from fedrc_edge.cli import main
 from fedrc_edge.models import build_model
 from fedrc_edge.vehicle_logs.reader import VehicleLog
 
+from .helpers import trained_global
+
 
 @pytest.fixture(scope="module")
 def global_ckpt(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> Path:
-    d = tmp_path_factory.mktemp("export")
-    g0, e, g1 = d / "g0.fedrc", d / "e.fedrc", d / "g1.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "72x96", "--out", str(g0)]) == 0
-    assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
-                 "--local-steps", "2", "--out", str(e)]) == 0
-    assert main(["merge", str(e), "--out", str(g1)]) == 0
-    return g1
+    return trained_global(tmp_path_factory.mktemp("export"), example_logs, "72x96", 2)
 
 
 def _inputs(images: list[np.ndarray], meta: dict[str, str]) -> np.ndarray:

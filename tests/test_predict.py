@@ -21,6 +21,8 @@ from fedrc_edge.labels import PALETTES
 from fedrc_edge.models import build_model
 from fedrc_edge.vehicle_logs.writer import LabelledFrame, write_vehicle_log
 
+from .helpers import trained_global
+
 MEAN, STD = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
 
 
@@ -57,12 +59,7 @@ def _expected_prediction(ckpt: Path, image: np.ndarray, size: tuple[int, int]) -
 
 def test_predictions_open_as_foxglove_images(tmp_path: Path, example_logs: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
-    g0, e, g1 = tmp_path / "g0.fedrc", tmp_path / "e.fedrc", tmp_path / "g1.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "48x64", "--out", str(g0)]) == 0
-    assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
-                 "--local-steps", "3", "--out", str(e)]) == 0
-    assert main(["merge", str(e), "--out", str(g1)]) == 0
+    g1 = trained_global(tmp_path, example_logs, "48x64", 3)
     src = next(example_logs.glob("test/city-a/*.mcap"))
     inputs = _inputs(src)
     # one more drive with an image that has no mask

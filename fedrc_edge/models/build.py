@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 from pathlib import Path
 
@@ -61,14 +62,23 @@ def load_backbone_weights(model: DeepLabV3Plus, path: str | Path) -> list[str]:
     return ignored
 
 
+# What torch.load(weights_only=True) raises for a bad file: the weights-only unpickler's
+# refusal of an object (pickle's UnpicklingError, named through torch so that this product
+# never imports pickle itself), RuntimeError for a damaged or truncated archive, and the
+# rest for cut or unreadable files. Anything else is our bug and surfaces as one.
+LOAD_ERRORS = (torch.serialization.pickle.UnpicklingError, RuntimeError, ValueError,
+               EOFError, OSError)
+
+
 def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
     with open(p, "rb") as fh:
         magic = fh.read(2)
     if magic == b"PK" or p.suffix in (".pt", ".pth"):
         try:
             obj = torch.load(p, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises many types for a bad file
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        except LOAD_ERRORS as exc:
+            text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip()  # torch's bold codes
+            first = text.splitlines()[0] if text else type(exc).__name__
             raise FedrcError(f"{p}: not a loadable torch weights file ({first[:200]})"
                              ) from exc
         if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
