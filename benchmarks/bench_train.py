@@ -18,9 +18,9 @@ from common import machine
 from fedrc_edge.frames import VehicleFrames
 from fedrc_edge.labels import SPACES
 from fedrc_edge.models import build_model
-from fedrc_edge.strategies import make_strategy
+from fedrc_edge.strategies import ClientHooks
 from fedrc_edge.synthetic import write_example_logs
-from fedrc_edge.training import ClientTerms, TrainConfig, train_vehicle
+from fedrc_edge.training import TrainConfig, train_vehicle
 
 STEPS = 12
 
@@ -51,13 +51,12 @@ def bare(model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, dev: torch.de
 def product(model: torch.nn.Module, frames: VehicleFrames, size: tuple[int, int], batch: int,
             dev: torch.device) -> float:
     cfg = TrainConfig(size, batch_size=batch, local_steps=STEPS)
-    terms = ClientTerms(start={k: v.detach().clone() for k, v in model.state_dict().items()})
     warm = TrainConfig(size, batch_size=batch, local_steps=2)
-    train_vehicle(model, frames, warm, make_strategy("fedrc"), terms, 0, dev)  # fills cache
+    train_vehicle(model, frames, warm, ClientHooks(), 0, dev)  # fills cache
     if dev.type == "cuda":
         torch.cuda.synchronize()
     t = time.perf_counter()
-    train_vehicle(model, frames, cfg, make_strategy("fedrc"), terms, 1, dev)
+    train_vehicle(model, frames, cfg, ClientHooks(), 1, dev)
     if dev.type == "cuda":
         torch.cuda.synchronize()
     return (time.perf_counter() - t) / STEPS

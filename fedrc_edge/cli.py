@@ -134,6 +134,20 @@ def _given(**params: float | None) -> dict[str, float | None]:
     return {k: v for k, v in params.items() if v is not None}
 
 
+def _key_values(items: list[str]) -> dict[str, float | str]:
+    """``--param KEY=VALUE`` pairs; a VALUE that reads as a number is one."""
+    out: dict[str, float | str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--param wants KEY=VALUE, got {item!r}")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
 def parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -159,8 +173,20 @@ def init(
         typer.Option(help="proportion | fedrc | uniform (default: the strategy's own)."),
     ] = None,
     mu: Annotated[float | None, typer.Option(help="FedProx mu (default 0.005).")] = None,
-    alpha: Annotated[float | None, typer.Option(help="FedDyn alpha (default 0.005).")] = None,
+    alpha: Annotated[float | None, typer.Option(help="FedDyn alpha (default 0.01).")] = None,
     beta: Annotated[float | None, typer.Option(help="FedAvgM beta (default 0.9).")] = None,
+    server_lr: Annotated[
+        float | None, typer.Option(help="FedAvgM / FedAdam server learning rate (Flower's "
+                                        "server_learning_rate; defaults 1.0 / 0.01).")
+    ] = None,
+    tiers: Annotated[
+        str | None, typer.Option(help="Where the server rule acts: cloud | edge | both "
+                                      "(FedAvgM, FedAdam: cloud; FedDyn: edge).")
+    ] = None,
+    param: Annotated[
+        list[str] | None, typer.Option("--param", help="Any other strategy parameter, "
+                                       "KEY=VALUE (repeatable); see `fedrc strategies`.")
+    ] = None,
     input_size: Annotated[
         str | None, typer.Option(help="Training input size HxW (images resized bilinearly; "
                                       "masks nearest). Default: the label space's, camvid11 "
@@ -181,12 +207,14 @@ def init(
     from .init_global import init_global
     from .labels import SPACES
     from .models import MODELS
-    from .strategies import SPECS, make_strategy
+    from .strategies import ALGORITHMS, make_strategy
 
     known_name("model", model, MODELS)
     known_name("label space", label_space, SPACES)
-    known_name("strategy", strategy, SPECS)
-    strat = make_strategy(strategy, weighting, _given(mu=mu, alpha=alpha, beta=beta))
+    known_name("strategy", strategy, ALGORITHMS)
+    strat = make_strategy(strategy, weighting, {
+        **_key_values(param or []), **_given(mu=mu, alpha=alpha, beta=beta,
+                                             server_lr=server_lr)}, tiers)
     key = _sign_key(sign_key)
     res = init_global(out, model, label_space, strat,
                       parse_size(input_size) if input_size else None, seed, backbone_weights,
@@ -374,7 +402,9 @@ def metrics_lines(doc: dict[str, Any]) -> list[str]:
     for key, label in (("paper", "paper Eq.17"), ("dataset", "dataset")):
         d = doc[key]
         lines.append(f"{label:<12} {f(d['mIoU'])} {f(d['mPrecision'])} {f(d['mRecall'])} "
-                     f"{f(d['mF1'])}")
+                     f"{f(d['mF1'])}  over {d['covers']['mIoU']} classes; mPre/mF1 with "
+                     f"never-predicted classes left out: {f(d['mPrecision_literal']).strip()}"
+                     f"/{f(d['mF1_literal']).strip()}")
     lines.append(f"{'class':<16} {'IoU(paper)':>10} {'IoU(data)':>10} {'F1(data)':>9}")
     for i, c in enumerate(doc["classes"]):
         p, d = doc["paper"]["per_class"], doc["dataset"]["per_class"]
@@ -619,16 +649,26 @@ def import_(
 def simulate(
     experiment: Annotated[Path, typer.Argument(help="EXPERIMENT.toml (see examples/).")],
     device: Annotated[str | None, typer.Option(help="Override the experiment's device.")] = None,
+    shard: Annotated[
+        str, typer.Option(help="K/N: run the K-th of every N runs, so that N processes share "
+                               "the machine and the output folder (e.g. 2 one-thread shards "
+                               "on 2 cores, OMP_NUM_THREADS=1).")
+    ] = "1/1",
     as_json: JsonOpt = False,
 ) -> None:
     """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
     the same files and code as those commands; resumable; writes metrics.csv and the report."""
     from .simulate import simulate as run_sim
 
+    try:
+        k, n = (int(v) for v in shard.split("/"))
+    except ValueError as exc:
+        raise UsageError(f"--shard wants K/N, got {shard!r}") from exc
+
     def say(line: str) -> None:
         sys.stderr.write(line + "\n")
 
-    doc = run_sim(experiment, say, device)
+    doc = run_sim(experiment, say, device, (k, n))
     emit(doc, as_json, f"metrics: {doc['metrics']}\nreport: {doc['report']['markdown']}\n"
          f"{doc['seconds']:.0f} s")
 
@@ -660,17 +700,29 @@ def models(as_json: JsonOpt = False) -> None:
 
 @app.command()
 def strategies(as_json: JsonOpt = False) -> None:
-    """List the federated algorithms, their parameters and default weighting."""
-    from .strategies import SPECS
+    """List the federated algorithms: parameters (default and range), default weighting,
+    the tiers their server rule can act at, and the state they keep."""
+    from .strategies import ALGORITHMS
 
-    rows: list[dict[str, Any]] = [{"name": s.name, "summary": s.summary,
-                                   "weighting": s.weighting, "params": s.params}
-                                  for s in SPECS.values()]
-    human = "\n".join(
-        f"{r['name']:<9} {r['summary']}  [weighting {r['weighting']}"
-        + "".join(f", {k}={v}" for k, v in r["params"].items()) + "]"
-        for r in rows
-    )
+    rows: list[dict[str, Any]] = []
+    for cls in ALGORITHMS.values():
+        s = cls()
+        rows.append({
+            "name": cls.name, "summary": cls.summary, "reference": cls.reference,
+            "weighting": cls.default_weighting, "tiers": cls.default_tiers,
+            "tier_choices": list(cls.tier_choices),
+            "params": [{"name": p.name, "default": p.default, "range": p.range_text(),
+                        "help": p.help} for p in cls.params],
+            "state": {"vehicle": list(cls.vehicle_state), "edge": list(s.node_state("edge")),
+                      "cloud": list(s.node_state("cloud")), "upward": list(s.upward())}})
+    lines = []
+    for r in rows:
+        tiers = f", server rule at {r['tiers']} ({' | '.join(r['tier_choices'])})" \
+            if r["tiers"] else ""
+        lines.append(f"{r['name']:<9} {r['summary']}  [weighting {r['weighting']}{tiers}]")
+        lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
+                  for p in r["params"]]
+    human = "\n".join(lines)
     emit({"strategies": rows}, as_json, human)
 
 

@@ -73,12 +73,34 @@ def augment(sample: Sample, rng: np.random.Generator, flip: bool, crop: bool) ->
     return Sample(np.ascontiguousarray(img), np.ascontiguousarray(mask))
 
 
+class FrameCache:
+    """Preprocessed frames kept across ingests in one process (`fedrc simulate` runs every
+    round on the same logs), at most ``max_frames`` in all. A vehicle's entry is keyed by
+    its files' paths, sizes and modification times, the input size, label space and topics,
+    so a changed log is decoded again."""
+
+    def __init__(self, max_frames: int = 20000) -> None:
+        self.max_frames = max_frames
+        self._entries: dict[tuple[object, ...], list[Sample]] = {}
+        self._held = 0
+
+    def get(self, key: tuple[object, ...]) -> list[Sample] | None:
+        return self._entries.get(key)
+
+    def put(self, key: tuple[object, ...], samples: list[Sample]) -> None:
+        if self._held + len(samples) <= self.max_frames:
+            self._entries[key] = samples
+            self._held += len(samples)
+
+
 class VehicleFrames:
     """The labelled frames of one vehicle's logs, as training samples."""
 
     def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
                  topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512,
-                 limits: DecodeLimits = DEFAULT_LIMITS) -> None:
+                 limits: DecodeLimits = DEFAULT_LIMITS, shared: FrameCache | None = None
+                 ) -> None:
+        self.shared = shared
         self.limits = limits
         self.files = list(files)
         self.space = space
@@ -94,7 +116,13 @@ class VehicleFrames:
             for frame in log.frames():
                 yield preprocess(frame.image, frame.mask, self.space, self.size)
 
+    def _key(self) -> tuple[object, ...]:
+        files = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in self.files)
+        return (files, self.size, self.space.name, self.topics, self.limits)
+
     def _cached(self) -> list[Sample] | None:
+        if self._cache is None and self.shared is not None:
+            self._cache = self.shared.get(self._key())
         if self._cache is None:
             kept: list[Sample] = []
             for s in self.stream():
@@ -103,6 +131,8 @@ class VehicleFrames:
                     self._cache = []  # too many: stream every epoch
                     return None
             self._cache = kept
+            if self.shared is not None:
+                self.shared.put(self._key(), kept)
         return self._cache or None
 
     def epoch(self, rng: np.random.Generator) -> Iterator[Sample]:

@@ -13,14 +13,13 @@ import torch
 
 from .checkpoint import (
     FORMAT,
-    STATE_PREFIX,
     VERSION,
     check_model_fit,
     open_checkpoint,
     stage_checkpoint,
 )
 from .errors import FedrcError, UsageError
-from .frames import VehicleFrames
+from .frames import FrameCache, VehicleFrames
 from .guards import check_folder_writable, check_output, check_readable
 from .labels import check_compatible, label_space
 from .models import build_model
@@ -28,8 +27,16 @@ from .progress import ProgressSink
 from .provenance import file_input, provenance
 from .signing import Roster, SigningKey, require_valid
 from .state_dir import StateDir
-from .strategies import Aggregate, Strategy
-from .training import ClientTerms, TrainConfig, fedir_weights, planned_steps, train_vehicle
+from .strategies import (
+    BufferAggregate,
+    Child,
+    ClientContext,
+    WeightedMean,
+    state_name,
+    strategy_from_json,
+)
+from .strategies.base import KeyedTensors
+from .training import TrainConfig, planned_steps, train_vehicle
 from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
 
 
@@ -48,6 +55,7 @@ class IngestOptions:
     force: bool = False
     sign_key: SigningKey | None = None
     roster: Roster | None = None  # when given, the base must be signed by the cloud's key
+    frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
 
 
 def pick_device(name: str) -> torch.device:
@@ -59,11 +67,6 @@ def pick_device(name: str) -> torch.device:
         return torch.device(name)
     except RuntimeError as exc:
         raise UsageError(f"unknown device {name!r}") from exc
-
-
-def edge_state_keys(strategy: Strategy) -> tuple[str, ...]:
-    """Server state an edge keeps itself; SCAFFOLD's c is the cloud's alone."""
-    return () if strategy.name == "scaffold" else strategy.spec.node_state
 
 
 def _seed(*parts: object) -> int:
@@ -118,13 +121,12 @@ def _ingest(
         if opts.roster is not None:
             opts.roster.check(str(base_path), header["id"], check)
         base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
-    strategy = Strategy.from_json(header["strategy"])
+    strategy = strategy_from_json(header["strategy"], f"{base_path}: strategy")
     model_info = header["model"]
     train = opts.train if opts.train.input_size else replace(
         opts.train, input_size=(int(model_info["input_size"][0]), int(model_info["input_size"][1])))
     assert train.input_size is not None
-    spec = strategy.spec
-    if (spec.vehicle_state or spec.node_state) and opts.state_dir is None:
+    if strategy.keeps_state() and opts.state_dir is None:
         raise UsageError(f"strategy {strategy.name} keeps state between rounds: "
                          "give --state-dir DIR")
     device = pick_device(opts.device)
@@ -133,19 +135,7 @@ def _ingest(
         progress.phase("statistics", len(find_logs(logdirs)), "logs")
     fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
         lambda f: progress.advance(1, Path(f.path).name)))
-    for v in fleet.vehicles:
-        if v.label_space is None:
-            raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
-                             "record in its logs); pass --label-space")
-        check_compatible(label_space(v.label_space), model_info["label_space"],
-                         f"the masks of vehicle {v.id!r}",
-                         header["provenance"]["config"].get("label_space"))
-    for v in fleet.vehicles:
-        if not any(v.class_pixels()):
-            outside = sum(int(f.report["outside_labels"]) for f in v.files)
-            raise FedrcError(f"vehicle {v.id!r}: no mask pixel is inside label space "
-                             f"{v.label_space!r} ({outside} outside it); check --label-space "
-                             "or the logs' mask topic")
+    _check_labels(fleet.vehicles, model_info, header)
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)
 
@@ -154,84 +144,70 @@ def _ingest(
     missing = [k for k in model_keys if k not in base_tensors]
     if missing:
         raise FedrcError(f"{base_path}: lacks model tensor {missing[0]!r}")
-    edge_w = {k: base_tensors[k] for k in model_keys}
     param_names = [k for k, _ in model.named_parameters()]
-    shapes = {k: tuple(edge_w[k].shape) for k in param_names}
-    c_global = {k: base_tensors.get(f"{STATE_PREFIX}c.{k}", torch.zeros_like(edge_w[k]))
-                for k in param_names} if strategy.name == "scaffold" else {}
+    shapes = {k: tuple(base_tensors[k].shape) for k in param_names}
+    down = {key: {k: base_tensors.get(state_name(key, k), torch.zeros(shapes[k]))
+                  for k in param_names} for key in strategy.node_state("cloud")}
+    edge_w = {k: base_tensors[k] for k in model_keys}
+    edge_w.update(strategy.start_model({k: edge_w[k] for k in param_names}, down))
 
-    edge_keys = edge_state_keys(strategy)
     if sd is not None:
         sd.resolve(base_sha, header)
-    edge_state = sd.load("edge", opts.edge_id, shapes) if sd and edge_keys else {}
-    veh_state = {v.id: sd.load("vehicle", v.id, shapes) for v in fleet.vehicles} \
-        if sd and spec.vehicle_state else {}
+    edge_state = _nested(sd.load("edge", opts.edge_id, shapes)) \
+        if sd and strategy.node_state("edge") else {}
+    veh_state = {v.id: _nested(sd.load("vehicle", v.id, shapes)) for v in fleet.vehicles} \
+        if sd and strategy.vehicle_state else {}
 
     parent_hist = [sum(col) for col in zip(*(v.class_pixels() for v in fleet.vehicles),
                                            strict=True)]
+    global_hist = _global_label_pixels(header, str(base_path))
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
                                   train.input_size, opts.read.topics,
-                                  train.cache_frames, opts.read.limits)
+                                  train.cache_frames, opts.read.limits, opts.frame_cache)
               for v in fleet.vehicles}
     records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
-    dc_sum = {k: torch.zeros_like(edge_w[k], dtype=torch.float64) for k in param_names} \
-        if strategy.name == "scaffold" else {}
     effective_steps = 0.0
+    carried: KeyedTensors = {}
+    out_w = edge_w
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(
             planned_steps(v.gaussian.n, train) for v in fleet.vehicles), "steps")
     for r2 in range(opts.edge_rounds):
-        aggs = {k: Aggregate(strategy) for k in model_keys}
+        aggs: dict[str, WeightedMean] = {
+            k: strategy.aggregator("edge") if k in shapes else BufferAggregate()
+            for k in model_keys}
         round_tau = 0.0
         for v, p in zip(fleet.vehicles, weights, strict=True):
-
             model.load_state_dict(edge_w)
-            terms = ClientTerms(start=edge_w)
-            vs = veh_state.get(v.id, {})
-            if strategy.name == "feddyn":
-                terms.g = {k: vs.get(f"g.{k}", torch.zeros_like(edge_w[k])) for k in param_names}
-            if strategy.name == "scaffold":
-                terms.c = c_global
-                terms.c_k = {k: vs.get(f"c.{k}", torch.zeros_like(edge_w[k]))
-                             for k in param_names}
-            if strategy.name == "fedir":
-                terms.class_weights = fedir_weights(parent_hist, v.class_pixels())
+            old = veh_state.get(v.id, {})
+            ctx = ClientContext(
+                start={k: edge_w[k] for k in param_names},
+                state={key: {k: old.get(key, {}).get(k, torch.zeros(shapes[k]))
+                             for k in param_names} for key in strategy.vehicle_state},
+                down=down, label_pixels=v.class_pixels(), edge_label_pixels=parent_hist,
+                global_label_pixels=global_hist, lr=train.lr)
             step = None if progress is None else (
                 lambda vid=v.id, r=r2: progress.advance(1, f"vehicle {vid}, edge round {r + 1}"))
-            res = train_vehicle(model, frames[v.id], train, strategy, terms,
+            res = train_vehicle(model, frames[v.id], train, strategy.client(ctx),
                                 _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device,
                                 step)
             for k in model_keys:
-                aggs[k].add(res.state[k], p, res.steps, edge_w[k])
+                aggs[k].add(res.state[k], Child(p, res.steps, {
+                    key: t[k] for key, t in res.client.up.items()} if k in shapes else {}))
             round_tau += p * res.steps
             rec = records[v.id]
             rec["steps"] += res.steps
             rec["loss"] = res.loss
-            if strategy.name == "feddyn":
-                veh_state[v.id] = {f"g.{k}": t for k, t in res.new_g.items()}
-            if strategy.name == "scaffold":
-                old = terms.c_k
-                for k in param_names:
-                    dc_sum[k].add_((res.new_c_k[k] - old[k]).to(torch.float64))
-                veh_state[v.id] = {f"c.{k}": t for k, t in res.new_c_k.items()}
-        new_w: dict[str, torch.Tensor] = {}
-        new_state: dict[str, torch.Tensor] = {}
-        for k in model_keys:
-            state = {key: edge_state[f"{key}.{k}"] for key in edge_keys
-                     if f"{key}.{k}" in edge_state}
-            t, st = aggs[k].finish(k, edge_w[k], state)
-            new_w[k] = t
-            for key, val in st.items():
-                new_state[f"{key}.{k}"] = val
-        edge_w = new_w
-        if new_state:
-            edge_state = new_state
+            if res.client.state:
+                veh_state[v.id] = res.client.state
+        out_w, edge_w, edge_state, carried = _finish_edge_round(
+            aggs, edge_w, edge_state, carried, shapes)
         effective_steps += round_tau
 
-    tensors = dict(edge_w)
-    if strategy.name == "scaffold":
+    tensors = dict(out_w)
+    for key in strategy.upward():
         for k in param_names:
-            tensors[f"{STATE_PREFIX}dc.{k}"] = dc_sum[k].to(torch.float32)
+            tensors[state_name(key, k)] = carried[key][k]
     children: list[dict[str, Any]] = []
     for v, d, w, pr in zip(fleet.vehicles, cw.distances, weights, cw.proportion, strict=True):
         children.append({
@@ -247,22 +223,89 @@ def _ingest(
               "training": train.to_json(), "strategy": strategy.to_json(),
               "image_topic": opts.read.topics.image, "mask_topic": opts.read.topics.mask,
               "label_space": opts.read.label_space,
-              "logdirs": [str(d) for d in logdirs]}
+              "logdirs": [str(d) for d in logdirs],
+              "strategy_notes": strategy.round_notes(global_hist is not None)}
     inputs = [file_input("base", base_path, base_sha)]
     inputs += [file_input("log", f.path, f.sha256) for f in fleet.files]
     out_header: dict[str, Any] = {
         "format": FORMAT, "version": VERSION, "kind": "edge", "id": opts.edge_id,
         "round": int(header["round"]) + 1, "model": model_info, "strategy": header["strategy"],
-        "stats": cw.parent.to_json(), "children": children,
+        "stats": cw.parent.to_json(), "children": children, "label_pixels": parent_hist,
         "base": {"sha256": base_sha, "round": int(header["round"])},
         "steps": effective_steps,
         "provenance": provenance(config, inputs, seed=opts.seed, device=str(device)),
     }
-    states = {("vehicle", vid): st for vid, st in veh_state.items()}
+    states = {("vehicle", vid): _flat(st) for vid, st in veh_state.items()}
     if edge_state:
-        states[("edge", opts.edge_id)] = edge_state
+        states[("edge", opts.edge_id)] = _flat(edge_state)
     sha = _commit(out, out_header, tensors, opts, sd, base_sha, states)
     return {"path": str(out), "sha256": sha, "header": out_header}
+
+
+def _check_labels(vehicles: Sequence[Any], model_info: dict[str, Any],
+                  header: dict[str, Any]) -> None:
+    """Every vehicle's masks are in a label space the model can learn, and some pixel is."""
+    for v in vehicles:
+        if v.label_space is None:
+            raise FedrcError(f"vehicle {v.id!r}: label space unknown (no fedrc metadata "
+                             "record in its logs); pass --label-space")
+        check_compatible(label_space(v.label_space), model_info["label_space"],
+                         f"the masks of vehicle {v.id!r}",
+                         header["provenance"]["config"].get("label_space"))
+    for v in vehicles:
+        if not any(v.class_pixels()):
+            outside = sum(int(f.report["outside_labels"]) for f in v.files)
+            raise FedrcError(f"vehicle {v.id!r}: no mask pixel is inside label space "
+                             f"{v.label_space!r} ({outside} outside it); check --label-space "
+                             "or the logs' mask topic")
+
+
+def _global_label_pixels(header: dict[str, Any], where: str) -> list[int] | None:
+    """The pooled label histogram a global checkpoint carries (none at round 0)."""
+    hist = header.get("label_pixels")
+    if hist is None:
+        return None
+    if len(hist) != int(header["model"]["num_classes"]):
+        raise FedrcError(f"{where}: label_pixels has {len(hist)} classes, the model "
+                         f"{header['model']['num_classes']}")
+    return [int(x) for x in hist]
+
+
+def _finish_edge_round(
+    aggs: dict[str, WeightedMean], start: dict[str, torch.Tensor], state: KeyedTensors,
+    carried: KeyedTensors, params: dict[str, tuple[int, ...]],
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], KeyedTensors, KeyedTensors]:
+    """One edge aggregation: the model written, the model the next edge round starts from,
+    the edge's new state and what goes up to the cloud, all in the model's dtypes."""
+    out: dict[str, torch.Tensor] = {}
+    nxt: dict[str, torch.Tensor] = {}
+    new_state: KeyedTensors = {}
+    up: KeyedTensors = {}
+    for k, agg in aggs.items():
+        mine = {key: t[k] for key, t in state.items()} if k in params else {}
+        fin = agg.finish(start[k], mine, {key: t[k] for key, t in carried.items()}
+                         if k in params else {})
+        dtype = start[k].dtype
+        out[k] = fin.model.to(dtype)
+        nxt[k] = out[k] if fin.next_start is None else fin.next_start.to(dtype)
+        for key, t in fin.state.items():
+            new_state.setdefault(key, {})[k] = t
+        for key, t in fin.up.items():
+            up.setdefault(key, {})[k] = t
+    return out, nxt, new_state or state, up
+
+
+def _nested(flat: dict[str, torch.Tensor]) -> KeyedTensors:
+    """State-folder tensors ``KEY.PARAM`` as KEY -> PARAM -> tensor."""
+    out: KeyedTensors = {}
+    for name, t in flat.items():
+        key, param = name.split(".", 1)
+        out.setdefault(key, {})[param] = t
+    return out
+
+
+def _flat(nested: KeyedTensors) -> dict[str, torch.Tensor]:
+    return {f"{key}.{k}": t for key, ts in nested.items() for k, t in ts.items()}
 
 
 def _commit(out: Path, header: dict[str, Any], tensors: dict[str, torch.Tensor],

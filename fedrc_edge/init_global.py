@@ -7,13 +7,13 @@ from typing import Any
 
 import torch
 
-from .checkpoint import FORMAT, STATE_PREFIX, VERSION, write_checkpoint
+from .checkpoint import FORMAT, VERSION, write_checkpoint
 from .guards import check_output
 from .labels import default_input_size, target_space
 from .models import build_model, load_backbone_weights
 from .provenance import file_input, provenance
 from .signing import SigningKey
-from .strategies import Strategy, is_buffer
+from .strategies import Strategy, is_parameter, state_name
 
 
 def init_global(
@@ -69,9 +69,6 @@ def init_global(
 
 def initial_state(strategy: Strategy, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Cloud state a strategy carries from round 0 (zeros), under the reserved prefix."""
-    out = {}
-    for key in strategy.spec.node_state:
-        for name, t in tensors.items():
-            if t.is_floating_point() and not is_buffer(name):
-                out[f"{STATE_PREFIX}{key}.{name}"] = torch.zeros_like(t, dtype=torch.float32)
-    return out
+    return {state_name(key, name): torch.zeros_like(t, dtype=torch.float32)
+            for name, t in tensors.items() if is_parameter(name, t.is_floating_point())
+            for key in strategy.node_state("cloud")}

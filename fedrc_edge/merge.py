@@ -50,11 +50,19 @@ from .signing import (
     require_valid,
 )
 from .stats import Gaussian
-from .strategies import Aggregate, Strategy, is_buffer, scaffold_control
+from .strategies import (
+    BufferAggregate,
+    Child,
+    Strategy,
+    WeightedMean,
+    is_parameter,
+    state_name,
+    strategy_from_json,
+)
 from .weights import child_weights
 
-NEEDS_BASE = ("fedavgm", "fednova", "feddyn", "scaffold")
 CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
+FLOATS = ("F64", "F32", "F16", "BF16")
 _PLACEHOLDER = "0" * 64
 
 
@@ -140,14 +148,15 @@ def merge(
         edges.sort(key=lambda e: e.header["id"])
         _check_edges(edges, opts.roster, opts.allow_shared_logs)
         head = edges[0].header
-        strategy = Strategy.from_json(head["strategy"])
+        strategy = strategy_from_json(head["strategy"], f"{edges[0].path}: strategy")
+        _check_upward(edges, strategy)
         if opts.base_path is not None:
             base = open_checkpoint(opts.base_path)
             base_sha, base_check = base.hash_and_verify()
             require_valid(str(opts.base_path), base_check)
             if base_sha != head["base"]["sha256"]:
                 raise FedrcError(f"{opts.base_path}: is not the base the edges started from")
-        elif strategy.name in NEEDS_BASE:
+        elif strategy.needs_base():
             raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
                              "the edges started from)")
         # One torch thread: the second core hashes the inputs, and torch's intra-op threads
@@ -213,17 +222,13 @@ def _merge(
     chosen = cw.chosen(strategy.weighting)
     weights = chosen if opts.max_weight is None else cap_weights(chosen, opts.max_weight)
     steps = [float(e.header.get("steps", 0)) for e in edges]
-    order = [t for t in edges[0].file.tensors if t.name != SIGNATURE_TENSOR]
-    node_keys = strategy.spec.node_state
+    order = [t for t in edges[0].file.tensors if not t.name.startswith(STATE_PREFIX)]
+    cloud_keys = strategy.node_state("cloud")
     specs: list[tuple[str, str, tuple[int, ...]]] = []
     for t in order:
-        if not t.name.startswith(STATE_PREFIX):
-            specs.append((t.name, t.dtype, t.shape))
-            if strategy.name in ("fedavgm", "feddyn") and t.dtype in ("F32", "F64", "F16", "BF16") \
-                    and not is_buffer(t.name):
-                specs.append((f"{STATE_PREFIX}{node_keys[0]}.{t.name}", "F32", t.shape))
-        elif strategy.name == "scaffold" and t.name.startswith(f"{STATE_PREFIX}dc."):
-            specs.append((f"{STATE_PREFIX}c.{t.name[len(STATE_PREFIX) + 3:]}", "F32", t.shape))
+        specs.append((t.name, t.dtype, t.shape))
+        if is_parameter(t.name, t.dtype in FLOATS):
+            specs += [(state_name(key, t.name), "F32", t.shape) for key in cloud_keys]
     inline = [_same_layout(e, order) for e in edges]
     hashers = [hashlib.sha256() for _ in edges]
     for e, hs, ok in zip(edges, hashers, inline, strict=True):
@@ -250,6 +255,7 @@ def _merge(
         "strategy": head["strategy"],
         "stats": cw.parent.to_json(),
         "children": children,
+        **_pooled_labels(edges),
         "base": base_ref,
         "provenance": provenance(
             {"weighting": strategy.weighting, "edges": len(edges),
@@ -270,16 +276,16 @@ def _merge(
     try:
         writer = StreamWriter(out, specs, {META_KEY: dumps_header(header)}, force=opts.force,
                               signer=opts.sign_key, reserve=_SCREEN_ROOM * (len(edges) + 2))
-        scaffold_total = sum(len(e.header["children"]) for e in edges)
+        hashed = {i: hashing.submit(e.hash_and_verify)
+                  for i, (e, ok) in enumerate(zip(edges, inline, strict=True)) if not ok}
         for info in order:
-            model_tensor = not info.name.startswith(STATE_PREFIX)
-            is_dc = strategy.name == "scaffold" and info.name.startswith(f"{STATE_PREFIX}dc.")
+            param = is_parameter(info.name, info.dtype in FLOATS)
             item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
             count = _numel(info.shape)
-            state_parts: list[torch.Tensor] = []
+            state_parts: dict[str, list[torch.Tensor]] = {k: [] for k in cloud_keys} \
+                if param else {}
             for a in range(0, max(count, 1), CHUNK):
                 b = min(count, a + CHUNK)
-                last = b >= count
                 parts = []
                 for e, hs, ok in zip(edges, hashers, inline, strict=True):
                     raw = e.file.read_bytes(e.file.by_name[info.name], a * item, b * item)
@@ -289,25 +295,17 @@ def _merge(
                 for f in pending[: -2 * len(edges)]:  # bounded: two pieces an edge in flight
                     f.result()
                 del pending[: -2 * len(edges)]
-                if model_tensor:
-                    _check_buffer_piece(info.name, parts, edges)
-                    new, new_state = _aggregate_piece(strategy, info, parts, weights, steps,
-                                                      base, node_keys, edges, a * item,
-                                                      b * item, norms)
-                    writer.write_part(new, last)
-                    if new_state is not None:
-                        state_parts.append(new_state)
-                elif is_dc:
-                    total = parts[0].to(torch.float64)
-                    for p in parts[1:]:
-                        total.add_(p)
-                    assert base is not None
-                    pname = info.name[len(STATE_PREFIX) + 3:]
-                    c_info = base.file.by_name[f"{STATE_PREFIX}c.{pname}"]
-                    c_old = bytes_to_flat(base.file.read_bytes(c_info, a * 4, b * 4), "F32")
-                    writer.write_part(scaffold_control(c_old, total, scaffold_total), last)
-            if state_parts:
-                writer.write(torch.cat(state_parts).reshape(info.shape))
+                _check_buffer_piece(info.name, parts, edges)
+                piece = _Piece(info, param, a, b, parts, [
+                    {key: _f32_piece(e, state_name(key, info.name), a, b)
+                     for key in strategy.upward()} if param else {} for e in edges])
+                new, new_state = _aggregate_piece(strategy, piece, weights, steps, base,
+                                                  cloud_keys, edges, norms)
+                writer.write_part(new, b >= count)
+                for key, part in new_state.items():
+                    state_parts[key].append(part)
+            for key in cloud_keys if param else ():
+                writer.write(torch.cat(state_parts[key]).reshape(info.shape))
         for i, (e, hs, ok) in enumerate(zip(edges, hashers, inline, strict=True)):
             sig = e.signature()
             if ok and sig is not None:
@@ -322,7 +320,7 @@ def _merge(
                 check = check_signature(e.header, sig, prefix.digest())
                 sha = hs.hexdigest()
             else:
-                sha, check = e.hash_and_verify()
+                sha, check = hashed[i].result()
             require_valid(str(e.path), check)
             digests.append(sha)
         for child, record, dg in zip(children, header["provenance"]["inputs"], digests,
@@ -391,44 +389,93 @@ def _numel(shape: tuple[int, ...]) -> int:
     return n
 
 
+@dataclass(frozen=True)
+class _Piece:
+    """Elements [lo, hi) of one model tensor across the edges, with their upward state."""
+
+    info: TensorInfo
+    param: bool
+    lo: int
+    hi: int
+    parts: list[torch.Tensor]
+    ups: list[dict[str, torch.Tensor]]
+
+
+def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
+    """Elements [lo, hi) of a float32 state tensor (addressed by element, whatever the
+    dtype of the model tensor it belongs to)."""
+    info = ck.file.by_name.get(name)
+    if info is None or info.dtype != "F32":
+        raise FedrcError(f"{ck.path}: lacks float32 state tensor {name!r}")
+    return bytes_to_flat(ck.file.read_bytes(info, lo * 4, hi * 4), "F32")
+
+
 def _aggregate_piece(
-    strategy: Strategy, info: TensorInfo, parts: list[torch.Tensor], weights: list[float],
-    steps: list[float], base: Checkpoint | None, node_keys: tuple[str, ...],
-    edges: list[Checkpoint], lo: int, hi: int, norms: list[float],
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """One piece (bytes [lo, hi)) of one tensor across all edges: its aggregate, and the
-    node state piece where the strategy keeps one for this tensor. Adds each edge's squared
-    update (parameters only) to ``norms``."""
+    strategy: Strategy, piece: _Piece, weights: list[float], steps: list[float],
+    base: Checkpoint | None, cloud_keys: tuple[str, ...], edges: list[Checkpoint],
+    norms: list[float],
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
+    and its new state pieces. Adds each edge's squared update (parameters only) to
+    ``norms``."""
+    info = piece.info
+    item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
     start = None
     state: dict[str, torch.Tensor] = {}
     if base is not None:
-        start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name], lo, hi),
-                              info.dtype)
-        for key in node_keys:
-            sinfo = base.file.by_name.get(f"{STATE_PREFIX}{key}.{info.name}")
-            if sinfo is not None:  # same elements, in the state's own dtype
-                scale = sinfo.nbytes // max(info.nbytes, 1) if info.nbytes else 1
-                num = sinfo.nbytes * lo // info.nbytes if info.nbytes else 0
-                state[key] = bytes_to_flat(
-                    base.file.read_bytes(sinfo, num, num + (hi - lo) * scale), sinfo.dtype)
-    agg = Aggregate(strategy)
-    for p, w, tau in zip(parts, weights, steps, strict=True):
-        agg.add(p, w, tau, start)
-    if start is not None and start.is_floating_point() and not is_buffer(info.name):
+        start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
+                                                   piece.lo * item, piece.hi * item), info.dtype)
+        if piece.param:
+            state = {key: _f32_piece(base, state_name(key, info.name), piece.lo, piece.hi)
+                     for key in cloud_keys}
+    agg: WeightedMean = strategy.aggregator("cloud") if piece.param else BufferAggregate()
+    for p, w, tau, up in zip(piece.parts, weights, steps, piece.ups, strict=True):
+        agg.add(p, Child(w, tau, up))
+    if start is not None and piece.param:
         # in the stored dtype: a screen against a 10x limit needs no float64 sums, and the
         # widening copy doubled the cost of merging (never in place: p's bytes are hashed)
-        for i, p in enumerate(parts):
+        for i, p in enumerate(piece.parts):
             d = p - start
             norms[i] += float(torch.dot(d, d)) if d.dtype in (torch.float32, torch.float64) \
                 else float(torch.dot(d.float(), d.float()))
     _check_finite(agg, info.name, edges)
-    new, new_state = agg.finish(info.name, start, state)
-    if strategy.name in ("fedavgm", "feddyn") and new_state:
-        return new, new_state[node_keys[0]]
-    return new, None
+    fin = agg.finish(start, state, {})
+    return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in cloud_keys} \
+        if piece.param else {}
 
 
-def _check_finite(agg: Aggregate, name: str, edges: list[Checkpoint]) -> None:
+def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:
+    """Each edge carries exactly the state its strategy hands up: float32, one per
+    parameter, of the parameter's shape."""
+    for e in edges:
+        tensors = {t.name: t for t in e.file.tensors if t.name != SIGNATURE_TENSOR}
+        want = {state_name(key, t.name): t.shape for t in tensors.values()
+                if is_parameter(t.name, t.dtype in FLOATS) for key in strategy.upward()}
+        have = {n for n in tensors if n.startswith(STATE_PREFIX)}
+        for name in sorted(have ^ set(want)):
+            raise FedrcError(f"{e.path}: {'unexpected' if name in have else 'missing'} "
+                             f"state tensor {name!r} for strategy {strategy.name}")
+        for name, shape in want.items():
+            if tensors[name].dtype != "F32" or tensors[name].shape != shape:
+                raise FedrcError(f"{e.path}: state tensor {name!r} is not float32 of its "
+                                 "parameter's shape")
+
+
+def _pooled_labels(edges: list[Checkpoint]) -> dict[str, Any]:
+    """The label histogram pooled over the edges (FedIR's global target), when every edge
+    reports one."""
+    hists = [e.header.get("label_pixels") for e in edges]
+    if any(h is None for h in hists):
+        return {}
+    classes = int(edges[0].header["model"]["num_classes"])
+    for e, h in zip(edges, hists, strict=True):
+        if h is not None and len(h) != classes:
+            raise ClaimError(str(e.path), "label_pixels", f"has {len(h)} classes, the model "
+                             f"{classes}")
+    return {"label_pixels": [sum(col) for col in zip(*hists, strict=True)]}
+
+
+def _check_finite(agg: WeightedMean, name: str, edges: list[Checkpoint]) -> None:
     """A NaN or infinity in any child propagates into the float64 sum (even at weight 0), so
     one check of the sum suffices; only then are the children searched for the culprit."""
     if agg.avg is None or not agg.avg.is_floating_point() or math.isfinite(float(agg.avg.sum())):

@@ -5,7 +5,12 @@
   skipped for that class. F1_c = 2 Pre_c Rec_c / (Pre_c + Rec_c) from those means.
 - ``dataset``: the standard figures from one confusion matrix over all pixels (as
   cityscapesScripts computes IoU); F1_c = 2TP / (2TP + FP + FN).
-Means run over the classes where the figure is defined. Values are in percent.
+Means run over the classes where the figure is defined, and say how many they cover
+(``covers``). A class that is in the ground truth but never predicted over the test set has
+no defined precision (0/0); it counts precision 0, and so F1 0, in both definitions, as its
+IoU and recall already count 0: leaving it out would raise mPrecision and mF1 exactly for a
+model that never predicts the hard classes. The literal reading (such classes left out) is
+kept as ``mPrecision_literal`` and ``mF1_literal``. Values are in percent.
 """
 
 from __future__ import annotations
@@ -75,29 +80,46 @@ class SegmentationMetrics:
             self.counts[key][ok] += 1
         self.images += 1
 
+    def missed(self) -> np.ndarray:
+        """Classes in the ground truth that were never predicted (precision 0/0)."""
+        return (self.total.sum(axis=1) > 0) & (self.total.sum(axis=0) == 0)
+
     def paper(self) -> dict[str, Any]:
         per = {k: _ratio(self.sums[k], self.counts[k].astype(np.float64)) for k in self.sums}
-        pre, rec = per["precision"], per["recall"]
-        f1 = np.full(self.num_classes, np.nan)
-        both = ~np.isnan(pre) & ~np.isnan(rec)
-        s = pre + rec
-        f1[both] = np.where(s[both] > 0, 2 * pre[both] * rec[both] / np.where(
-            s[both] > 0, s[both], 1), 0.0)
-        return _summary(per["iou"], pre, rec, f1)
+        literal = per["precision"]
+        pre = np.where(self.missed(), 0.0, literal)
+        return _summary(per["iou"], pre, per["recall"], _f1(pre, per["recall"]), literal,
+                        _f1(literal, per["recall"]))
 
     def dataset(self) -> dict[str, Any]:
         cm = self.total
         tp = np.diag(cm).astype(np.float64)
         fp = cm.sum(axis=0) - tp
         fn = cm.sum(axis=1) - tp
-        return _summary(_ratio(tp, tp + fp + fn), _ratio(tp, tp + fp), _ratio(tp, tp + fn),
-                        _ratio(2 * tp, 2 * tp + fp + fn))
+        literal = _ratio(tp, tp + fp)
+        pre = np.where(self.missed(), 0.0, literal)
+        f1 = _ratio(2 * tp, 2 * tp + fp + fn)
+        # 2TP/(2TP+FP+FN) is defined (0) for a never-predicted class: its literal is itself
+        return _summary(_ratio(tp, tp + fp + fn), pre, _ratio(tp, tp + fn), f1, literal, f1)
 
 
-def _summary(iou: np.ndarray, pre: np.ndarray, rec: np.ndarray, f1: np.ndarray
-             ) -> dict[str, Any]:
+def _f1(pre: np.ndarray, rec: np.ndarray) -> np.ndarray:
+    """2PR/(P+R) where both are defined; 0 where both are 0."""
+    f1 = np.full(pre.shape, np.nan)
+    both = ~np.isnan(pre) & ~np.isnan(rec)
+    s = pre + rec
+    f1[both] = np.where(s[both] > 0, 2 * pre[both] * rec[both] / np.where(
+        s[both] > 0, s[both], 1), 0.0)
+    return f1
+
+
+def _summary(iou: np.ndarray, pre: np.ndarray, rec: np.ndarray, f1: np.ndarray,
+             pre_literal: np.ndarray, f1_literal: np.ndarray) -> dict[str, Any]:
+    means = {"mIoU": iou, "mPrecision": pre, "mRecall": rec, "mF1": f1,
+             "mPrecision_literal": pre_literal, "mF1_literal": f1_literal}
     return {
-        "mIoU": _mean(iou), "mPrecision": _mean(pre), "mRecall": _mean(rec), "mF1": _mean(f1),
+        **{k: _mean(v) for k, v in means.items()},
+        "covers": {k: int((~np.isnan(v)).sum()) for k, v in means.items()},
         "per_class": {"IoU": _pct(iou), "Precision": _pct(pre), "Recall": _pct(rec),
                       "F1": _pct(f1)},
     }

@@ -13,9 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
+from .convergence import Reached, mean_curve, plateau_round, reached, reduction
 from .errors import FedrcError
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
+LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
 TARGET = 0.95
 
 
@@ -43,8 +45,9 @@ def load_rows(out: Path) -> list[dict[str, Any]]:
             row["seed"], row["round"] = int(r["seed"]), int(r["round"])
             if horizon is not None and row["round"] > horizon:
                 continue
-            for m in METRICS:
-                row[m] = float(r[m]) if r[m] not in ("", "None") else math.nan
+            for m in (*METRICS, *LITERAL):
+                value = r.get(m)
+                row[m] = float(value) if value not in (None, "", "None") else math.nan
             rows.append(row)
     return rows
 
@@ -58,54 +61,55 @@ def curves(rows: list[dict[str, Any]], definition: str) -> dict[str, dict[int, d
     return out
 
 
-def first_reaching(series: dict[int, Any], metric: str, target: float) -> int | None:
-    for rnd in sorted(series):
-        if series[rnd][metric] >= target:
-            return rnd
-    return None
+def horizon(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
+            ) -> tuple[int, int | None]:
+    """The comparison's last round: where the baseline's mean mIoU plateaus (under 0.2
+    points a round over 5 rounds), or the last round every run has (the cap); and the
+    plateau round itself (None if the cap came first)."""
+    cap = min(max(series) for seeds in c.values() for series in seeds.values())
+    if baseline not in c:
+        return cap, None
+    mean = mean_curve([{r: row["mIoU"] for r, row in series.items()}
+                       for series in c[baseline].values()])
+    flat = plateau_round({r: v for r, v in mean.items() if r <= cap})
+    return (flat if flat is not None else cap), flat
 
 
 def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
                      ) -> dict[str, Any]:
-    """Per metric and seed: R for every strategy at 95% of the best the baseline reaches."""
+    """Per metric: the target (95% of the best of the baseline's mean curve within the
+    horizon) and every algorithm's rounds-to-target over its seeds (held 3 rounds, censored
+    at the horizon), with FedRC's reduction of the Kaplan-Meier median against FedAvg's."""
     if baseline not in c:
         return {}
-    result: dict[str, Any] = {}
+    h, flat = horizon(c, baseline)
+    result: dict[str, Any] = {"horizon": h, "plateau": flat}
     for m in METRICS:
-        per_strategy: dict[str, dict[int, int | None]] = {}
-        for seed, series in c[baseline].items():
-            target = TARGET * max(r[m] for r in series.values())
-            for strat, seeds in c.items():
-                if seed in seeds:
-                    per_strategy.setdefault(strat, {})[seed] = first_reaching(seeds[seed], m,
-                                                                              target)
-        reductions, censored = [], 0
-        if "fedrc" in per_strategy:
-            for seed, r_avg in per_strategy[baseline].items():
-                if seed not in per_strategy["fedrc"] or r_avg is None:
-                    continue
-                r_rc = per_strategy["fedrc"][seed]
-                if r_rc is None:  # never reached: counted as one round past the last one
-                    r_rc = max(c["fedrc"][seed]) + 1
-                    censored += 1
-                reductions.append((r_avg - r_rc) / r_avg)
-        result[m] = {"rounds": per_strategy, "fedrc_reduction": reductions,
-                     "fedrc_censored": censored,
-                     "fedrc_reduction_mean": statistics.fmean(reductions) if reductions else None,
-                     "fedrc_reduction_std": statistics.stdev(reductions)
-                     if len(reductions) > 1 else None}
+        mean = mean_curve([{r: row[m] for r, row in series.items()}
+                           for series in c[baseline].values()])
+        target = TARGET * max(v for r, v in mean.items() if r <= h)
+        per = {strat: reached({seed: {r: row[m] for r, row in series.items()}
+                               for seed, series in seeds.items()}, target, h)
+               for strat, seeds in c.items()}
+        result[m] = {"target": target, "rounds": per,
+                     "fedrc_reduction": reduction(per[baseline], per["fedrc"])
+                     if "fedrc" in per else None}
     return result
 
 
-def final_table(c: dict[str, dict[int, dict[int, Any]]]) -> dict[str, dict[str, Any]]:
+def final_table(c: dict[str, dict[int, dict[int, Any]]], at: int | None = None
+                ) -> dict[str, dict[str, Any]]:
+    """Per algorithm, mean and std over seeds at round ``at`` (default: each run's last)."""
     table: dict[str, dict[str, Any]] = {}
     for strat, seeds in c.items():
-        last = [series[max(series)] for series in seeds.values()]
+        last = [series[at if at is not None and at in series else max(series)]
+                for series in seeds.values()]
         table[strat] = {m: {"mean": statistics.fmean(r[m] for r in last),
                             "std": statistics.stdev(r[m] for r in last) if len(last) > 1
-                            else 0.0} for m in METRICS}
+                            else 0.0} for m in (*METRICS, *LITERAL)}
         table[strat]["seeds"] = len(last)
-        table[strat]["round"] = max(max(s) for s in seeds.values())
+        table[strat]["round"] = at if at is not None else max(max(s) for s in seeds.values())
+        table[strat]["covers"] = sorted({r.get("covers", "") for r in last})
     return table
 
 
@@ -243,6 +247,58 @@ def _fmt(v: float | None, pct: bool = False) -> str:
     return f"{v * 100:.1f}%" if pct else f"{v:.2f}"
 
 
+def _final_md(table: dict[str, dict[str, Any]]) -> list[str]:
+    md = ["### Final round (mean ± std over seeds), %", "",
+          "| algorithm | seeds | round | mIoU | mF1 | mPrecision | mRecall | mF1 literal | "
+          "mPrecision literal | classes covered (mIoU/mP/mR/mF1/mP lit./mF1 lit.) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for strat, t in sorted(table.items()):
+        cells = " | ".join(f"{t[m]['mean']:.2f} ± {t[m]['std']:.2f}"
+                           for m in ("mIoU", "mF1", "mPrecision", "mRecall", "mF1_literal",
+                                     "mPrecision_literal"))
+        md.append(f"| {strat} | {t['seeds']} | {t['round']} | {cells} | "
+                  f"{', '.join(t['covers'])} |")
+    return md
+
+
+def _rtt_md(rtt: dict[str, Any]) -> list[str]:
+    if not rtt:
+        return []
+    h, flat = rtt["horizon"], rtt["plateau"]
+    md = ["### Rounds to 95% of FedAvg's best, held 3 rounds", "",
+          f"Horizon: round {h} ("
+          + ("FedAvg's mean mIoU plateaued there: under 0.2 points a round over 5 rounds"
+             if flat is not None else "the cap: FedAvg had not plateaued by then")
+          + "). Each cell: Kaplan-Meier median over seeds (observed range; censored seeds, "
+          "\"> H\" = never held the target within the horizon).", "",
+          "| algorithm | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+    for strat in sorted(rtt[METRICS[0]]["rounds"]):
+        cells = []
+        for m in METRICS:
+            r: Reached = rtt[m]["rounds"][strat]
+            obs = r.observed
+            rng = f"{obs[0]}-{obs[-1]}" if obs else "none"
+            cells.append(f"{r.text(r.median())} ({rng}; {r.censored}/{len(r.by_seed)} "
+                         "censored)")
+        md.append(f"| {strat} | " + " | ".join(cells) + " |")
+    md += ["", "| metric | target | FedRC's reduction of the median vs FedAvg |", "|---|---|---|"]
+    for m in METRICS:
+        red = rtt[m]["fedrc_reduction"]
+        md.append(f"| {m} | {rtt[m]['target']:.2f} | "
+                  f"{_fmt(red, True) if red is not None else 'n/a (a median is censored)'} |")
+    return md
+
+
+def _rtt_json(rtt: dict[str, Any]) -> dict[str, Any]:
+    if not rtt:
+        return {}
+    out: dict[str, Any] = {"horizon": rtt["horizon"], "plateau": rtt["plateau"]}
+    for m in METRICS:
+        out[m] = {"target": rtt[m]["target"], "fedrc_reduction": rtt[m]["fedrc_reduction"],
+                  "rounds": {k: v.to_json() for k, v in rtt[m]["rounds"].items()}}
+    return out
+
+
 def write_report(out: str | Path) -> dict[str, Any]:
     out = Path(out)
     rows = load_rows(out)
@@ -255,35 +311,11 @@ def write_report(out: str | Path) -> dict[str, Any]:
         png = out / f"convergence-{definition}.png"
         _plot_curves(c, png, f"Convergence ({definition} definition)")
         rtt = rounds_to_target(c)
-        table = final_table(c)
-        doc["definitions"][definition] = {"rounds_to_target": rtt, "final": table,
-                                          "curves_png": png.name}
-        md += [f"## {definition} definition", "", f"![convergence]({png.name})", "",
-               "### Final round (mean ± std over seeds), %", "",
-               "| algorithm | seeds | round | mIoU | mF1 | mPrecision | mRecall |",
-               "|---|---|---|---|---|---|---|"]
-        for strat, t in sorted(table.items()):
-            cells = " | ".join(f"{t[m]['mean']:.2f} ± {t[m]['std']:.2f}"
-                               for m in ("mIoU", "mF1", "mPrecision", "mRecall"))
-            md.append(f"| {strat} | {t['seeds']} | {t['round']} | {cells} |")
-        if rtt:
-            md += ["", "### Rounds to 95% of FedAvg's best (per seed)", "",
-                   "| metric | algorithm | rounds by seed |", "|---|---|---|"]
-            for m, r in rtt.items():
-                for strat, by_seed in sorted(r["rounds"].items()):
-                    seeds = ", ".join(f"s{s}: {v if v is not None else 'never'}"
-                                      for s, v in sorted(by_seed.items()))
-                    md.append(f"| {m} | {strat} | {seeds} |")
-            md += ["", "| metric | (R_fedavg - R_fedrc) / R_fedavg per seed | mean | std | "
-                   "FedRC never reached |", "|---|---|---|---|---|"]
-            for m, r in rtt.items():
-                per = ", ".join(_fmt(x, True) for x in r["fedrc_reduction"]) or "n/a"
-                md.append(f"| {m} | {per} | {_fmt(r['fedrc_reduction_mean'], True)} | "
-                          f"{_fmt(r['fedrc_reduction_std'], True)} | {r['fedrc_censored']} |")
-            md += ["", "A run that never reaches the target counts as reaching it one round "
-                   "after the last; the target is 95% of the best value the FedAvg run with the "
-                   "same seed reaches."]
-        md.append("")
+        table = final_table(c, rtt.get("horizon"))
+        doc["definitions"][definition] = {
+            "rounds_to_target": _rtt_json(rtt), "final": table, "curves_png": png.name}
+        md += [f"## {definition} definition", "", f"![convergence]({png.name})", ""]
+        md += _final_md(table) + [""] + _rtt_md(rtt) + [""]
     stats_file = out / "stats.json"
     if stats_file.is_file():
         png = out / "gaussians.png"

@@ -10,30 +10,35 @@ default, a round's edge checkpoints are deleted once the next round is done),
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
 from .config_files import read_checked
-from .errors import FedrcError
+from .errors import FedrcError, UsageError
 from .evaluate import evaluate
+from .frames import FrameCache
 from .ingest import IngestOptions, ingest
 from .init_global import init_global
 from .merge import MergeOptions, merge
-from .strategies import make_strategy
+from .strategies import Strategy, make_strategy
 from .training import TrainConfig
 from .vehicle_logs.fleet import ReadOptions, fleet_stats
 from .weights import child_weights
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
-COLUMNS = ("run", "strategy", "seed", "round", "definition", *METRICS, "seconds")
+LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
+COLUMNS = ("run", "strategy", "seed", "round", "definition", *METRICS, *LITERAL, "covers",
+           "seconds")
 
 
 @dataclass(frozen=True)
@@ -62,11 +67,11 @@ class Experiment:
         return int(self.raw.get("rounds", 10))
 
     def runs(self) -> list[RunSpec]:
+        """One run per strategy entry and seed; an entry's seeds may override the file's."""
         out = []
         for s in self.raw["strategy"]:
-            params = {k: v for k, v in s.items() if k not in ("name", "weighting", "label")}
-            label = s.get("label") or (s["name"] + "".join(f"({v})" for v in params.values()))
-            for seed in self.raw.get("seeds", [0]):
+            label = s.get("label") or strategy_of(s).label()
+            for seed in s.get("seeds", self.raw.get("seeds", [0])):
                 out.append(RunSpec(str(label), dict(s), int(seed)))
         return out
 
@@ -79,6 +84,16 @@ class Experiment:
                            local_epochs=r.get("local_epochs"), local_steps=r.get("local_steps"),
                            flip=bool(r.get("flip", False)), crop=bool(r.get("crop", False)),
                            optimizer=str(r.get("optimizer", "adam")))
+
+
+def strategy_of(entry: dict[str, Any]) -> Strategy:
+    """The strategy of an experiment's ``[[strategy]]`` entry (its own keys aside)."""
+    params = {k: v for k, v in entry.items()
+              if k not in ("name", "weighting", "label", "tiers", "seeds")}
+    try:
+        return make_strategy(entry["name"], entry.get("weighting"), params, entry.get("tiers"))
+    except UsageError as exc:  # a bad value in a file is bad input, not wrong use
+        raise FedrcError(f"[[strategy]] {entry['name']!r}: {exc}") from exc
 
 
 BUNDLED = "bundled:"  # `bundled:example_logs`: the logs shipped inside the package
@@ -116,12 +131,30 @@ def _read_metrics(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def _record_confusion(path: Path, run: str, label: str, rnd: int, ev: dict[str, Any]) -> None:
-    """The newest round's confusion matrix of each run, for the report."""
-    doc = json.loads(path.read_text()) if path.is_file() else {}
-    doc[run] = {"strategy": label, "round": rnd, "classes": ev["classes"],
-                "matrix": ev["confusion"]}
-    write_bytes(path, json.dumps(doc).encode(), force=True)
+@contextlib.contextmanager
+def _table_lock(out: Path) -> Iterator[None]:
+    """Shards of one experiment (`--shard`) share metrics.csv and confusion.json: each
+    update re-reads and rewrites them under this lock."""
+    with open(out / ".tables.lock", "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _record_round(out: Path, run: str, label: str, rnd: int, rows: list[dict[str, Any]],
+                  ev: dict[str, Any]) -> None:
+    """A round's metrics rows, and the newest round's confusion matrix of the run."""
+    with _table_lock(out):
+        table = [x for x in _read_metrics(out / "metrics.csv")
+                 if not (x["run"] == run and int(x["round"]) == rnd)]
+        _write_metrics(out / "metrics.csv", table + rows)
+        path = out / "confusion.json"
+        doc = json.loads(path.read_text()) if path.is_file() else {}
+        doc[run] = {"strategy": label, "round": rnd, "classes": ev["classes"],
+                    "matrix": ev["confusion"]}
+        write_bytes(path, json.dumps(doc).encode(), force=True)
 
 
 def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -150,7 +183,12 @@ def data_view(exp: Experiment) -> dict[str, Any]:
 
 
 def simulate(path: str | Path, say: Callable[[str], None] = print,
-             device: str | None = None) -> dict[str, Any]:
+             device: str | None = None, shard: tuple[int, int] = (1, 1)) -> dict[str, Any]:
+    """Run the experiment (or, with ``shard = (k, n)``, its k-th of every n runs, so that n
+    processes can share the machine and the output folder); resumes where it stopped."""
+    k, n = shard
+    if not 1 <= k <= n:
+        raise UsageError(f"--shard {k}/{n}: want K/N with 1 <= K <= N")
     exp = load_experiment(path)
     exp.out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(exp.path, exp.out / "experiment.toml")
@@ -160,20 +198,19 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
     if not stats_file.is_file():
         write_bytes(stats_file, json.dumps(data_view(exp), indent=1).encode(), force=True)
     metrics_path = exp.out / "metrics.csv"
-    rows: list[dict[str, Any]] = list(_read_metrics(metrics_path))
-    done = {(x["run"], int(x["round"])) for x in rows}
+    done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
     cfg = exp.train_config()
+    frames = FrameCache()
     t_start = time.perf_counter()
-    for run in exp.runs():
+    for i, run in enumerate(exp.runs()):
+        if i % n != k - 1:
+            continue
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
-        s = run.strategy
-        params = {k: v for k, v in s.items() if k not in ("name", "weighting", "label")}
         g = rdir / "global-r000.fedrc"
         if not g.is_file():
             init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
-                        str(r.get("label_space", "camvid11")),
-                        make_strategy(s["name"], s.get("weighting"), params),
+                        str(r.get("label_space", "camvid11")), strategy_of(run.strategy),
                         (int(r.get("input_size", [64, 96])[0]),
                          int(r.get("input_size", [64, 96])[1])),
                         seed=run.seed, backbone_weights=r.get("backbone_weights"))
@@ -191,20 +228,21 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
                                      seed=run.seed * 1000 + rnd, device=dev,
                                      state_dir=rdir / "state" / edir.name,
                                      read=ReadOptions(cache_dir=exp.out / "stats-cache"),
-                                     force=True)
+                                     force=True, frame_cache=frames)
                 if not e.is_file():
                     ingest([edir], g, e, opts)
                 edges.append(e)
             merge(edges, nxt, MergeOptions(base_path=g, force=True))
             ev = evaluate(nxt, [exp.test], device=dev)
             secs = time.perf_counter() - t0
-            rows = [x for x in rows if not (x["run"] == run.dirname and int(x["round"]) == rnd)]
+            rows = []
             for definition in ("paper", "dataset"):
                 rows.append({"run": run.dirname, "strategy": run.label, "seed": run.seed,
                              "round": rnd, "definition": definition, "seconds": f"{secs:.2f}",
-                             **{m: ev[definition][m] for m in METRICS}})
-            _write_metrics(metrics_path, rows)
-            _record_confusion(exp.out / "confusion.json", run.dirname, run.label, rnd, ev)
+                             **{m: ev[definition][m] for m in (*METRICS, *LITERAL)},
+                             "covers": "/".join(str(ev[definition]["covers"][m])
+                                                for m in (*METRICS, *LITERAL))})
+            _record_round(exp.out, run.dirname, run.label, rnd, rows, ev)
             say(f"{run.label} seed {run.seed} round {rnd}/{exp.rounds}: mIoU "
                 f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
                 f"{secs:.1f} s")

@@ -1,8 +1,7 @@
-"""Local training of one vehicle (the client side of every strategy).
+"""Local training of one vehicle; each strategy's client side comes in as `ClientHooks`.
 
 Paper recipe by default: cross-entropy ignoring 255, Adam (0.9, 0.999), weight decay 1e-4,
-batch 8, lr 3e-4. Client-side terms: FedProx's proximal term, FedDyn's linear and quadratic
-terms, SCAFFOLD's control-variate correction, FedIR's per-class importance weights.
+batch 8, lr 3e-4.
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from torch import nn
 from .errors import FedrcError, UsageError
 from .frames import Sample, VehicleFrames, augment, to_tensors
 from .labels import IGNORE
-from .strategies import Strategy
+from .strategies import ClientHooks, ClientOutput
 
 
 @dataclass(frozen=True)
@@ -60,34 +59,14 @@ class TrainConfig:
 
 
 @dataclass
-class ClientTerms:
-    """What a strategy adds to one vehicle's training (tensors keyed by parameter name)."""
-
-    start: dict[str, torch.Tensor] = field(default_factory=dict)  # w_start
-    g: dict[str, torch.Tensor] = field(default_factory=dict)  # FedDyn's g_k
-    c: dict[str, torch.Tensor] = field(default_factory=dict)  # SCAFFOLD's server c
-    c_k: dict[str, torch.Tensor] = field(default_factory=dict)  # SCAFFOLD's c_k
-    class_weights: torch.Tensor | None = None  # FedIR: p_parent(y) / p_local(y)
-
-
-@dataclass
 class TrainResult:
+    """A vehicle's trained tensors, its optimizer steps, mean task loss, and what its
+    strategy's client side produced (new state, contributions to the edge)."""
+
     state: dict[str, torch.Tensor]
     steps: int
     loss: float
-    new_g: dict[str, torch.Tensor] = field(default_factory=dict)
-    new_c_k: dict[str, torch.Tensor] = field(default_factory=dict)
-
-
-def fedir_weights(parent: list[int], local: list[int]) -> torch.Tensor:
-    """FedIR (Hsu et al. 2020): w(y) = p_parent(y) / p_local(y); 0 where y is absent locally."""
-    p = np.asarray(parent, dtype=np.float64)
-    q = np.asarray(local, dtype=np.float64)
-    if p.sum() <= 0 or q.sum() <= 0:
-        raise FedrcError("FedIR needs labelled pixels at the vehicle and its parent")
-    p, q = p / p.sum(), q / q.sum()
-    w = np.where(q > 0, p / np.where(q > 0, q, 1.0), 0.0)
-    return torch.tensor(w, dtype=torch.float32)
+    client: ClientOutput = field(default_factory=ClientOutput)
 
 
 def planned_steps(frames: int, cfg: TrainConfig) -> int:
@@ -148,41 +127,24 @@ def local_update(
     model: nn.Module,
     task_losses: Iterable[Callable[[], torch.Tensor]],
     cfg: TrainConfig,
-    strategy: Strategy,
-    terms: ClientTerms,
-    device: torch.device,
+    hooks: ClientHooks,
     on_step: Callable[[], None] | None = None,
 ) -> TrainResult:
-    """tau_1 optimizer steps of one client, with its strategy's terms, on any model.
+    """tau_1 optimizer steps of one client, with its strategy's client hooks, on any model.
 
     ``task_losses`` yields one closure a step, computing that batch's task loss (forward
     pass included). ``model`` holds w_start on entry and w_k on return.
     """
-    params = dict(model.named_parameters())
+    params: dict[str, torch.Tensor] = dict(model.named_parameters())
     opt = make_optimizer(params.values(), cfg)
-    name = strategy.name
-    start = {k: terms.start[k].to(device) for k in params} if name in (
-        "fedprox", "feddyn", "scaffold") else {}
-    g = {k: terms.g[k].to(device) for k in params} if name == "feddyn" else {}
-    correction = ({k: (terms.c[k] - terms.c_k[k]).to(device) for k in params}
-                  if name == "scaffold" else {})
-    mu = strategy.params.get("mu", 0.0)
-    alpha = strategy.params.get("alpha", 0.0)
     steps, total = 0, 0.0
     for task_loss in task_losses:
         task = task_loss()
-        loss = task
-        if name == "fedprox":
-            loss = loss + (mu / 2) * sum((p - start[k]).pow(2).sum() for k, p in params.items())
-        elif name == "feddyn":
-            loss = loss - sum((g[k] * p).sum() for k, p in params.items()) + (alpha / 2) * sum(
-                (p - start[k]).pow(2).sum() for k, p in params.items())
+        extra = hooks.extra_loss(params)
+        loss = task if extra is None else task + extra
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        if correction:  # SCAFFOLD: step on g - c_k + c
-            for k, p in params.items():
-                if p.grad is not None:
-                    p.grad.add_(correction[k])
+        hooks.after_backward(params)
         opt.step()
         steps += 1
         if on_step is not None:
@@ -193,23 +155,15 @@ def local_update(
     if steps == 0:
         raise FedrcError("a client took no training step")
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    result = TrainResult(state, steps, total / steps)
-    if name == "feddyn":  # g_k <- g_k - alpha (w_k - w_start)
-        result.new_g = {k: (terms.g[k] - alpha * (state[k] - terms.start[k])).float()
-                        for k in params}
-    if name == "scaffold":  # option II: c_k+ = c_k - c + (w_start - w_k) / (K eta)
-        scale = 1.0 / (steps * cfg.lr)
-        result.new_c_k = {k: (terms.c_k[k] - terms.c[k]
-                              + scale * (terms.start[k] - state[k])).float() for k in params}
-    return result
+    return TrainResult(state, steps, total / steps,
+                       hooks.finish({k: state[k] for k in params}, steps))
 
 
 def train_vehicle(
     model: nn.Module,
     frames: VehicleFrames,
     cfg: TrainConfig,
-    strategy: Strategy,
-    terms: ClientTerms,
+    hooks: ClientHooks,
     seed: int,
     device: torch.device,
     on_step: Callable[[], None] | None = None,
@@ -218,8 +172,7 @@ def train_vehicle(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model.to(device).train()
-    weight = (terms.class_weights.to(device)
-              if strategy.name == "fedir" and terms.class_weights is not None else None)
+    weight = None if hooks.class_weights is None else hooks.class_weights.to(device)
     use_amp = device.type == "cuda"
 
     def closures() -> Iterator[Callable[[], torch.Tensor]]:
@@ -234,7 +187,7 @@ def train_vehicle(
 
             yield task
 
-    return local_update(model, closures(), cfg, strategy, terms, device, on_step)
+    return local_update(model, closures(), cfg, hooks, on_step)
 
 
 def task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None

@@ -20,3 +20,10 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   fi
 fi
 "$pip" install -q $editable ".$extras"
+if [ -n "$extras" ]; then
+  # Flower's own FedAvg/FedAvgM/FedAdam code is a test oracle. Its server requirements
+  # (fastapi, sqlalchemy, uv, pinned click/typer/cryptography) would change this tool's
+  # own dependencies, so flwr comes without them; pyproject's test extra lists what its
+  # strategy modules import.
+  "$pip" install -q --no-deps "flwr==1.42.0"
+fi

@@ -17,7 +17,8 @@ from fedrc_edge.ingest import IngestOptions, ingest
 from fedrc_edge.init_global import init_global
 from fedrc_edge.labels import SPACES
 from fedrc_edge.strategies import make_strategy
-from fedrc_edge.training import TrainConfig, batches, fedir_weights
+from fedrc_edge.strategies.fedir import importance_weights
+from fedrc_edge.training import TrainConfig, batches
 from fedrc_edge.vehicle_logs.fleet import ReadOptions
 
 CFG = TrainConfig((32, 48), batch_size=4, local_steps=2)
@@ -108,7 +109,7 @@ def test_streaming_beyond_the_cache_sees_every_frame(example_logs: Path) -> None
 
 
 def test_fedir_weights_are_the_ratio_of_distributions() -> None:
-    w = fedir_weights([10, 30, 60, 0], [50, 50, 0, 0])
+    w = importance_weights([10, 30, 60, 0], [50, 50, 0, 0])
     assert w.tolist() == pytest.approx([0.1 / 0.5, 0.3 / 0.5, 0.0, 0.0])
 
 

@@ -13,14 +13,24 @@ from fedrc_edge.atomic import sha256_file
 from fedrc_edge.checkpoint import load_all, read_header
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.merge import MergeOptions, merge
-from fedrc_edge.stats import Gaussian
-from fedrc_edge.weights import child_weights
 
 from .helpers import model_tensors, write_edge
 
 CONV = "classifier.weight"
 RUNNING = "decoder.1.1.running_var"
 COUNTER = "decoder.1.1.num_batches_tracked"
+
+
+def _fedrc_from_the_paper(kids: list[tuple[int, float, float]]
+                          ) -> tuple[list[float], list[float], tuple[int, float, float]]:
+    """Eqs. 9, 14, 15 written out from DESIGN.md, for (n, mu, var) children."""
+    n = sum(k[0] for k in kids)
+    mu = sum(k[0] * k[1] for k in kids) / n
+    var = sum(k[0] ** 2 * k[2] for k in kids) / n ** 2
+    d = [0.25 * (m - mu) ** 2 / (v + var) + 0.5 * math.log((v + var) / (2 * math.sqrt(v * var)))
+         for _, m, v in kids]
+    inv = [1 / x for x in d]
+    return [x / sum(inv) for x in inv], d, (n, mu, var)
 
 
 def _tensors(scale: float) -> dict[str, torch.Tensor]:
@@ -37,17 +47,18 @@ def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
                               ("c", 2.0, 5, 90.0, 80.0)])
     res = merge(edges, tmp_path / "g.fedrc")
     header, tensors = load_all(tmp_path / "g.fedrc")
-    cw = child_weights([Gaussian(10, 100.0, 40.0), Gaussian(30, 60.0, 20.0),
-                        Gaussian(5, 90.0, 80.0)])
-    expect = math.fsum(w * s for w, s in zip(cw.fedrc, [1.0, 3.0, 2.0], strict=True))
+    kids = [(10, 100.0, 40.0), (30, 60.0, 20.0), (5, 90.0, 80.0)]
+    weights, distances, parent = _fedrc_from_the_paper(kids)
+    expect = math.fsum(w * s for w, s in zip(weights, [1.0, 3.0, 2.0], strict=True))
     assert torch.allclose(tensors[CONV], torch.full((11, 64, 1, 1), expect))
     assert torch.allclose(tensors[RUNNING], torch.full((64,), 2 * expect))
     assert int(tensors[COUNTER]) == 30  # counters: maximum, not averaged
-    assert [c["weight"] for c in header["children"]] == cw.fedrc
-    assert [c["proportion"] for c in header["children"]] == cw.proportion
-    assert [c["distance"] for c in header["children"]] == cw.distances
+    assert [c["weight"] for c in header["children"]] == pytest.approx(weights, rel=1e-12)
+    assert [c["proportion"] for c in header["children"]] == [10 / 45, 30 / 45, 5 / 45]
+    assert [c["distance"] for c in header["children"]] == pytest.approx(distances, rel=1e-12)
     assert [c["sha256"] for c in header["children"]] == [sha256_file(p) for p in edges]
-    assert header["stats"] == cw.parent.to_json()
+    assert (header["stats"]["n"], header["stats"]["mean"], header["stats"]["var"]) == \
+        pytest.approx(parent, rel=1e-12)
     assert header["round"] == 1 and header["kind"] == "global"
     assert res["sha256"] == sha256_file(tmp_path / "g.fedrc")
     official = safetensors.torch.load_file(str(tmp_path / "g.fedrc"))
@@ -61,11 +72,11 @@ def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
                     strategy="fedavg", weighting="proportion")
     fb = write_edge(tmp_path / "fb.fedrc", _tensors(5.0), ident="b", n=7, mean=90.0, var=30.0,
                     strategy="fedavg", weighting="proportion")
-    _, t_rc = load_all(merge([a, b], tmp_path / "rc.fedrc")["path"])
-    _, t_avg = load_all(merge([fa, fb], tmp_path / "avg.fedrc")["path"])
-    for k in t_rc:
-        assert torch.equal(t_rc[k], t_avg[k])
-    assert torch.equal(t_rc[CONV], torch.full((11, 64, 1, 1), 3.0))
+    for pair, out in (([a, b], "rc.fedrc"), ([fa, fb], "avg.fedrc")):
+        _, t = load_all(merge(pair, tmp_path / out)["path"])
+        assert torch.equal(t[CONV], torch.full((11, 64, 1, 1), 3.0))  # (1 + 5) / 2
+        assert torch.equal(t[RUNNING], torch.full((64,), 6.0))  # (2 + 10) / 2
+        assert int(t[COUNTER]) == 50  # the maximum of 10 and 50
 
 
 def test_order_of_arguments_does_not_matter(tmp_path: Path) -> None:

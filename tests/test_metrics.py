@@ -112,3 +112,30 @@ def test_evaluate_confusion_rows_are_the_truths_pixels(tmp_path: Path, example_l
     assert np.asarray(doc["confusion"]).sum(axis=1).tolist() == counts.tolist()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["evaluate", str(g0), str(example_logs / "test"), "--confusion", str(png)]) == 3
+
+
+def _never_predicted() -> SegmentationMetrics:
+    """Class 2 is in the ground truth (3 pixels) and never predicted."""
+    m = SegmentationMetrics(3)
+    m.add(np.array([[0, 1], [1, 1]]), np.array([[0, 0], [1, 2]], np.uint8))
+    m.add(np.array([[0, 1], [0, 1]]), np.array([[2, 2], [0, 1]], np.uint8))
+    return m
+
+
+def test_a_never_predicted_class_counts_precision_zero_in_both_definitions() -> None:
+    """By hand: dataset TP [2, 2, 0], FP [1, 3, 0], FN [1, 0, 3]; per image, class 2's
+    precision is 0/0 in both images, its recall 0 in both."""
+    d = _never_predicted().dataset()
+    assert d["per_class"]["Precision"] == pytest.approx([200 / 3, 40.0, 0.0])
+    assert d["mPrecision"] == pytest.approx((200 / 3 + 40) / 3)
+    assert d["mPrecision_literal"] == pytest.approx((200 / 3 + 40) / 2)
+    assert d["mF1"] == pytest.approx((200 / 3 + 400 / 7 + 0) / 3)
+    assert d["mF1_literal"] == d["mF1"]  # 2TP/(2TP+FP+FN) is defined (0) already
+    p = _never_predicted().paper()
+    assert p["per_class"]["Precision"] == pytest.approx([75.0, 500 / 12, 0.0])
+    assert p["per_class"]["F1"] == pytest.approx([75.0, 1000 / 17, 0.0])
+    assert p["mF1"] == pytest.approx((75 + 1000 / 17) / 3)
+    assert p["mF1_literal"] == pytest.approx((75 + 1000 / 17) / 2)  # class 2 left out
+    assert p["mPrecision_literal"] == pytest.approx((75 + 500 / 12) / 2)
+    assert p["covers"] == {"mIoU": 3, "mPrecision": 3, "mRecall": 3, "mF1": 3,
+                           "mPrecision_literal": 2, "mF1_literal": 2}

@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import pytest
-
 from fedrc_edge.cli import main
 from fedrc_edge.report import rounds_to_target
 
@@ -56,14 +54,21 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path) -> Non
 
 
 def test_rounds_to_target_hand_computed() -> None:
-    def run(values: list[float]) -> dict[int, dict[int, dict[str, float]]]:
-        return {0: {i + 1: {m: v for m in ("mIoU", "mPrecision", "mRecall", "mF1")}
-                    for i, v in enumerate(values)}}
+    """Target 95% of FedAvg's best mean (100 -> 95), held 3 rounds, horizon the cap (5)."""
+    def run(*seeds: list[float]) -> dict[int, dict[int, dict[str, float]]]:
+        return {s: {i + 1: {m: v for m in ("mIoU", "mPrecision", "mRecall", "mF1")}
+                    for i, v in enumerate(values)} for s, values in enumerate(seeds)}
 
-    c = {"fedavg": run([10, 40, 60, 80, 100]), "fedrc": run([30, 70, 96, 97, 98])}
-    r = rounds_to_target(c)["mIoU"]
-    assert r["rounds"]["fedavg"][0] == 5 and r["rounds"]["fedrc"][0] == 3
-    assert r["fedrc_reduction"] == pytest.approx([0.4])
+    c = {"fedavg": run([10, 40, 96, 97, 100], [10, 40, 60, 80, 100]),
+         "fedrc": run([96, 97, 98, 97, 99], [30, 96, 94, 99, 99])}
+    r = rounds_to_target(c)
+    assert r["horizon"] == 5 and r["plateau"] is None
+    m = r["mIoU"]
+    assert m["target"] == 95.0
+    assert m["rounds"]["fedavg"].by_seed == {0: 3, 1: None}  # seed 1: only round 5 >= 95
+    assert m["rounds"]["fedrc"].by_seed == {0: 1, 1: None}  # seed 1: 94 breaks the hold
+    assert m["rounds"]["fedavg"].median() == 3 and m["rounds"]["fedrc"].median() == 1
+    assert m["fedrc_reduction"] == (3 - 1) / 3
 
 
 def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,

@@ -12,17 +12,19 @@ import torch
 from fedrc_edge.checkpoint import load_all
 from fedrc_edge.cli import main
 from fedrc_edge.safetensors_io import SafetensorsFile
-from fedrc_edge.strategies import SPECS
+from fedrc_edge.strategies import ALGORITHMS, make_strategy
 
+# written from formats/strategies.md, not read from the classes
 VEHICLE_STATE = {"feddyn": "g.", "scaffold": "c."}
-CLOUD_STATE = {"fedavgm": "v.", "feddyn": "h.", "scaffold": "c."}
+CLOUD_STATE = {"fedavgm": "v.", "feddyn": "hbar.", "scaffold": "c.", "fedadam": "m."}
+EDGE_STATE = {"feddyn": "h."}
 
 
 def _ok(args: list[str]) -> None:
     assert main(args) == 0, args
 
 
-@pytest.mark.parametrize("name", sorted(SPECS))
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
 def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs: Path) -> None:
     g = tmp_path / "g0.fedrc"
     _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
@@ -62,10 +64,12 @@ def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs
                                               "vehicle-veh-a2.safetensors"]
         with SafetensorsFile(vehicles[0]) as f:
             assert all(t.name.startswith(VEHICLE_STATE[name]) for t in f.tensors)
-    if name in ("fedavgm", "feddyn"):
-        assert (folder / "edge-city-a.safetensors").is_file()
-    if not (SPECS[name].vehicle_state or SPECS[name].node_state):
+    if name in EDGE_STATE:
+        with SafetensorsFile(folder / "edge-city-a.safetensors") as f:
+            assert all(t.name.startswith(EDGE_STATE[name]) for t in f.tensors)
+    if name not in VEHICLE_STATE and name not in EDGE_STATE:
         assert state_files == []
+        assert not make_strategy(name).keeps_state()
 
 
 def test_state_is_not_advanced_twice_from_one_base(tmp_path: Path, example_logs: Path,
@@ -94,4 +98,5 @@ def test_merge_needs_the_base_for_server_state(tmp_path: Path, example_logs: Pat
     assert main(["merge", str(e), "--base", str(e), "--out", str(tmp_path / "g1.fedrc")]) == 3
     assert "is not the base the edges started from" in capsys.readouterr().err
     header, _ = load_all(g)
-    assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion", "beta": 0.7}
+    assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion",
+                                  "tiers": "cloud", "beta": 0.7, "server_lr": 1.0}

@@ -45,8 +45,12 @@ def test_single_child_gets_all_weight() -> None:
 
 
 def test_identical_children_are_uniform() -> None:
+    """By hand: the parent of three (7, 120, 300) is (21, 120, 3 * 49 * 300 / 21**2 = 100),
+    so each D_B = 1/2 ln(400 / (2 sqrt(300) sqrt(100))) = 1/2 ln(2 / sqrt 3)."""
     g = Gaussian(7, 120.0, 300.0)
     cw = child_weights([g, g, g])
+    assert (cw.parent.n, cw.parent.mean, cw.parent.var) == (21, 120.0, pytest.approx(100.0))
+    assert cw.distances == pytest.approx([0.5 * math.log(2 / math.sqrt(3))] * 3, rel=1e-12)
     assert cw.fedrc == pytest.approx([1 / 3] * 3, rel=1e-15)
 
 

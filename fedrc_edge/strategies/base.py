@@ -1,0 +1,314 @@
+"""What every algorithm declares and the hooks `ingest`, `training`, `merge` and `init` call.
+
+An algorithm is one subclass of `Strategy` (as Flower's strategies are): its parameters with
+ranges, its client-side loss terms and client-state update (`client`), its server rule per
+tier (`aggregator`), the per-parameter state tensors it keeps and where (`vehicle_state`,
+`node_state`, `upward`), and the tiers its server rule acts at (`tiers`).
+
+Tiers: vehicles train; the **edge** aggregates its vehicles; the **cloud** aggregates the
+edges. State keys name per-parameter float32 tensors of the parameter's shape: a vehicle's
+live in the edge's state folder, an edge's in its state folder, the cloud's in the global
+checkpoint (read by every edge), and `upward` ones ride in the edge checkpoint to the cloud.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar, Literal
+
+from ..checkpoint import STATE_PREFIX
+from ..errors import FedrcError, UsageError
+from ..weights import WEIGHTINGS
+
+if TYPE_CHECKING:
+    import torch
+
+Tier = Literal["edge", "cloud"]
+TIERS: tuple[Tier, Tier] = ("edge", "cloud")
+TIER_CHOICES = ("edge", "cloud", "both")
+BUFFER_SUFFIXES = ("running_mean", "running_var", "num_batches_tracked")
+Tensors = dict[str, "torch.Tensor"]  # parameter name -> tensor
+KeyedTensors = dict[str, Tensors]  # state key -> parameter name -> tensor
+
+
+def is_buffer(name: str) -> bool:
+    """BatchNorm statistics: averaged (floats) or maxed (counters), never given a server
+    rule or state."""
+    return name.rsplit(".", 1)[-1] in BUFFER_SUFFIXES
+
+
+def is_parameter(name: str, floating: bool) -> bool:
+    """The tensors strategies act on and keep state for: floating, not BatchNorm buffers.
+    The one rule for which model tensors have state tensors."""
+    return floating and not is_buffer(name) and not name.startswith(STATE_PREFIX)
+
+
+def state_name(key: str, param: str) -> str:
+    """The file name of state ``key`` of parameter ``param`` (in checkpoints)."""
+    return f"{STATE_PREFIX}{key}.{param}"
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of an algorithm: default, range (or choices) and what it means."""
+
+    name: str
+    default: float | str
+    help: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+
+    def check(self, value: object, owner: str) -> float | str:
+        """The value, checked against the range or the choices; a clear error otherwise."""
+        if self.choices:
+            if value not in self.choices:
+                raise UsageError(f"{owner} parameter {self.name} must be one of "
+                                 f"{', '.join(self.choices)}, not {value!r}")
+            return str(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise UsageError(f"{owner} parameter {self.name} must be a number, not {value!r}")
+        v = float(value)
+        ok = math.isfinite(v)
+        if self.low is not None:
+            ok = ok and (v > self.low if self.low_open else v >= self.low)
+        if self.high is not None:
+            ok = ok and (v < self.high if self.high_open else v <= self.high)
+        if not ok:
+            raise UsageError(f"{owner} parameter {self.name} = {value!r} is outside "
+                             f"{self.range_text()}")
+        return v
+
+    def range_text(self) -> str:
+        if self.choices:
+            return " | ".join(self.choices)
+        lo = "-inf" if self.low is None else f"{self.low:g}"
+        hi = "inf" if self.high is None else f"{self.high:g}"
+        return (f"{'(' if self.low_open or self.low is None else '['}{lo}, {hi}"
+                f"{')' if self.high_open or self.high is None else ']'}")
+
+
+@dataclass
+class ClientContext:
+    """What a vehicle's local training starts from."""
+
+    start: Tensors  # the parameters it starts from (w_start)
+    state: KeyedTensors  # its own state from its last round (zeros when new)
+    down: KeyedTensors  # the cloud's state carried by the global checkpoint
+    label_pixels: list[int]  # its labelled pixels per class
+    edge_label_pixels: list[int]  # pooled over the edge's vehicles this round
+    global_label_pixels: list[int] | None  # pooled over the edges last round (global header)
+    lr: float  # the local learning rate (SCAFFOLD's option II)
+
+
+@dataclass
+class ClientOutput:
+    """After local training: the vehicle's new state and what it hands its edge."""
+
+    state: KeyedTensors = field(default_factory=dict)
+    up: KeyedTensors = field(default_factory=dict)
+
+
+class ClientHooks:
+    """A vehicle's side of an algorithm during local training (plain loss by default)."""
+
+    class_weights: torch.Tensor | None = None  # per-class weights in the cross-entropy
+
+    def extra_loss(self, params: Tensors) -> torch.Tensor | None:
+        """Terms added to the task loss (FedProx, FedDyn)."""
+        return None
+
+    def after_backward(self, params: Tensors) -> None:
+        """Between backward and the optimizer step: change gradients (SCAFFOLD, clipping)."""
+
+    def finish(self, trained: Tensors, steps: int) -> ClientOutput:
+        """The vehicle's new state from its trained parameters and optimizer steps."""
+        return ClientOutput()
+
+
+@dataclass(frozen=True)
+class Child:
+    """One child's contribution to a node's aggregation of one tensor (or piece)."""
+
+    weight: float
+    steps: float = 0.0  # its optimizer steps (an edge's effective steps)
+    up: Mapping[str, torch.Tensor] = field(default_factory=dict)  # its upward tensors
+
+
+@dataclass
+class Finished:
+    """A node's result for one parameter (or piece).
+
+    ``model`` is what the node writes and what is evaluated; ``next_start`` is what the
+    node's children start from next (different only where a correction is kept apart, as
+    FedDyn's client average and server model); ``state`` is the node's new state and ``up``
+    what an edge hands the cloud."""
+
+    model: torch.Tensor
+    state: dict[str, torch.Tensor] = field(default_factory=dict)
+    up: dict[str, torch.Tensor] = field(default_factory=dict)
+    next_start: torch.Tensor | None = None
+
+
+class WeightedMean:
+    """Sum p_k w_k in float64, fed one child at a time (the plain server rule).
+
+    Subclasses add their own sums in ``add`` and their rule in ``finish``."""
+
+    def __init__(self) -> None:
+        self.avg: torch.Tensor | None = None
+        self._wide: torch.Tensor | None = None
+
+    def add(self, w: torch.Tensor, child: Child) -> None:
+        import torch
+
+        # the child is widened into a reused buffer first, several times faster than a
+        # mixed-dtype in-place add
+        if self.avg is None:
+            self.avg = torch.empty(w.shape, dtype=torch.float64).copy_(w).mul_(child.weight)
+        else:
+            if self._wide is None:
+                self._wide = torch.empty_like(self.avg)
+            self.avg.add_(self._wide.copy_(w), alpha=child.weight)
+
+    def mean(self) -> torch.Tensor:
+        if self.avg is None:
+            raise FedrcError("no child delivered this tensor")
+        return self.avg
+
+    def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
+               carried: Mapping[str, torch.Tensor]) -> Finished:
+        """The node's result from the children's sums, the model they started from, the
+        node's state and (edges, over tau_2 edge rounds) what earlier edge rounds handed
+        up."""
+        return Finished(self.mean())
+
+
+class BufferAggregate(WeightedMean):
+    """BatchNorm buffers: weighted mean of floats, element-wise maximum of counters."""
+
+    def add(self, w: torch.Tensor, child: Child) -> None:
+        import torch
+
+        if w.is_floating_point():
+            super().add(w, child)
+        else:
+            self.avg = w.clone() if self.avg is None else torch.maximum(self.avg, w)
+
+
+def wide(t: torch.Tensor) -> torch.Tensor:
+
+    return t.double()
+
+
+def need(start: torch.Tensor | None, who: str) -> torch.Tensor:
+    if start is None:
+        raise FedrcError(f"{who} needs the model the children started from")
+    return wide(start)
+
+
+class Strategy:
+    """One federated algorithm with its parameter values, weighting and tiers.
+
+    Subclasses set the class attributes and override the hooks they need; the defaults are
+    FedAvg's (plain loss, weighted mean at both tiers, no state)."""
+
+    name: ClassVar[str]
+    summary: ClassVar[str]
+    reference: ClassVar[str]
+    default_weighting: ClassVar[str] = "proportion"
+    params: ClassVar[tuple[Param, ...]] = ()
+    tier_choices: ClassVar[tuple[str, ...]] = ()  # where a server rule may act; () none
+    default_tiers: ClassVar[str | None] = None
+    vehicle_state: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, weighting: str | None = None,
+                 values: Mapping[str, object] | None = None, tiers: str | None = None) -> None:
+        given = {k: v for k, v in (values or {}).items() if v is not None}
+        known = {p.name for p in self.params}
+        extra = sorted(set(given) - known)
+        if extra:
+            raise UsageError(f"strategy {self.name} takes no parameter {', '.join(extra)}"
+                             + (f" (it takes {', '.join(sorted(known))})" if known else ""))
+        self.values: dict[str, float | str] = {
+            p.name: p.check(given.get(p.name, p.default), self.name) for p in self.params}
+        self.weighting = weighting or self.default_weighting
+        if self.weighting not in WEIGHTINGS:
+            raise UsageError(f"unknown weighting {self.weighting!r}; choose one of "
+                             f"{', '.join(WEIGHTINGS)}")
+        if tiers is not None and tiers not in self.tier_choices:
+            raise UsageError(f"strategy {self.name} acts at tiers "
+                             f"{' | '.join(self.tier_choices) or '(none: plain averages)'}, "
+                             f"not {tiers!r}")
+        self.tiers = tiers or self.default_tiers
+        self.check()
+
+    def check(self) -> None:
+        """Refuse combinations of values the algorithm cannot run with."""
+
+    def num(self, key: str) -> float:
+        value = self.values[key]
+        assert isinstance(value, float)
+        return value
+
+    def acts_at(self, tier: Tier) -> bool:
+        """Whether the algorithm's own server rule runs at ``tier``'s node."""
+        return self.tiers is not None and self.tiers in (tier, "both")
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {"name": self.name, "weighting": self.weighting}
+        if self.tiers is not None:
+            out["tiers"] = self.tiers
+        out.update(self.values)
+        return out
+
+    def label(self) -> str:
+        """A short name with the values that differ from the defaults, for reports."""
+        diff = [f"{p.name}={self.values[p.name]:g}" if isinstance(self.values[p.name], float)
+                else f"{p.name}={self.values[p.name]}" for p in self.params
+                if self.values[p.name] != p.default]
+        if self.tiers != self.default_tiers:
+            diff.append(f"tiers={self.tiers}")
+        return self.name + (f"({', '.join(diff)})" if diff else "")
+
+    # -- the client side ---------------------------------------------------------------
+    def client(self, ctx: ClientContext) -> ClientHooks:
+        """The hooks of one vehicle's local training."""
+        return ClientHooks()
+
+    def start_model(self, params: Tensors, down: KeyedTensors) -> Tensors:
+        """The parameters an edge's vehicles start from, given the global checkpoint's."""
+        return params
+
+    # -- the server side ---------------------------------------------------------------
+    def node_state(self, tier: Tier) -> tuple[str, ...]:
+        """State keys the node at ``tier`` keeps between rounds."""
+        return ()
+
+    def upward(self) -> tuple[str, ...]:
+        """State keys an edge checkpoint carries to the cloud."""
+        return ()
+
+    def needs_start(self, tier: Tier) -> bool:
+        """Whether the rule at ``tier`` reads the model the children started from."""
+        return False
+
+    def aggregator(self, tier: Tier) -> WeightedMean:
+        """A fresh aggregation of one parameter (or piece) at ``tier``."""
+        return WeightedMean()
+
+    def needs_base(self) -> bool:
+        """Whether `merge` needs the global checkpoint the edges started from."""
+        return self.needs_start("cloud") or bool(self.node_state("cloud"))
+
+    def keeps_state(self) -> bool:
+        """Whether an edge needs a state folder between rounds."""
+        return bool(self.vehicle_state or self.node_state("edge"))
+
+    def round_notes(self, ctx_has_global_labels: bool) -> dict[str, object]:
+        """What an edge records about how it applied the algorithm this round."""
+        return {}

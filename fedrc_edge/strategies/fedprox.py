@@ -1,0 +1,29 @@
+"""FedProx (Li et al. 2020): a proximal term (mu/2)|w - w_start|^2 in every local loss."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .base import ClientContext, ClientHooks, Param, Strategy, Tensors
+
+if TYPE_CHECKING:
+    import torch
+
+
+class _Proximal(ClientHooks):
+    def __init__(self, start: Tensors, mu: float) -> None:
+        self.start, self.mu = start, mu
+
+    def extra_loss(self, params: Tensors) -> torch.Tensor | None:
+        return (self.mu / 2) * sum(  # type: ignore[return-value]
+            (p - self.start[k]).pow(2).sum() for k, p in params.items())
+
+
+class FedProx(Strategy):
+    name = "fedprox"
+    summary = "FedProx: local loss + (mu/2)|w - w_start|^2"
+    reference = "Li et al., MLSys 2020"
+    params = (Param("mu", 0.005, "proximal weight (the FedRC paper's setting)", low=0.0),)
+
+    def client(self, ctx: ClientContext) -> ClientHooks:
+        return _Proximal(ctx.start, self.num("mu"))
