@@ -31,12 +31,13 @@ from .strategies import (
     BufferAggregate,
     Child,
     ClientContext,
+    Strategy,
     WeightedMean,
     state_name,
     strategy_from_json,
 )
 from .strategies.base import KeyedTensors
-from .training import TrainConfig, planned_steps, train_vehicle
+from .training import TrainConfig, TrainResult, planned_steps, train_vehicle
 from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
 
 
@@ -165,44 +166,16 @@ def _ingest(
                                   train.input_size, opts.read.topics,
                                   train.cache_frames, opts.read.limits, opts.frame_cache)
               for v in fleet.vehicles}
-    records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in fleet.vehicles}
-    effective_steps = 0.0
-    carried: KeyedTensors = {}
-    out_w = edge_w
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(
             planned_steps(v.gaussian.n, train) for v in fleet.vehicles), "steps")
-    for r2 in range(opts.edge_rounds):
-        aggs: dict[str, WeightedMean] = {
-            k: strategy.aggregator("edge") if k in shapes else BufferAggregate()
-            for k in model_keys}
-        round_tau = 0.0
-        for v, p in zip(fleet.vehicles, weights, strict=True):
-            model.load_state_dict(edge_w)
-            old = veh_state.get(v.id, {})
-            ctx = ClientContext(
-                start={k: edge_w[k] for k in param_names},
-                state={key: {k: old.get(key, {}).get(k, torch.zeros(shapes[k]))
-                             for k in param_names} for key in strategy.vehicle_state},
-                down=down, label_pixels=v.class_pixels(), edge_label_pixels=parent_hist,
-                global_label_pixels=global_hist, lr=train.lr)
-            step = None if progress is None else (
-                lambda vid=v.id, r=r2: progress.advance(1, f"vehicle {vid}, edge round {r + 1}"))
-            res = train_vehicle(model, frames[v.id], train, strategy.client(ctx),
-                                _seed(opts.seed, header["round"], opts.edge_id, r2, v.id), device,
-                                step)
-            for k in model_keys:
-                aggs[k].add(res.state[k], Child(p, res.steps, {
-                    key: t[k] for key, t in res.client.up.items()} if k in shapes else {}))
-            round_tau += p * res.steps
-            rec = records[v.id]
-            rec["steps"] += res.steps
-            rec["loss"] = res.loss
-            if res.client.state:
-                veh_state[v.id] = res.client.state
-        out_w, edge_w, edge_state, carried = _finish_edge_round(
-            aggs, edge_w, edge_state, carried, shapes)
-        effective_steps += round_tau
+    edge = _Edge(strategy, model, train, device, shapes, down, parent_hist, global_hist,
+                 (opts.seed, header["round"], opts.edge_id), progress)
+    done = _edge_rounds(edge, fleet.vehicles, weights, frames, edge_w, edge_state, veh_state,
+                        opts.edge_rounds)
+    out_w, edge_state, veh_state, carried, records = (
+        done.model, done.edge_state, done.vehicle_state, done.up, done.records)
+    effective_steps = done.effective_steps
 
     tensors = dict(out_w)
     for key in strategy.upward():
@@ -240,6 +213,79 @@ def _ingest(
         states[("edge", opts.edge_id)] = _flat(edge_state)
     sha = _commit(out, out_header, tensors, opts, sd, base_sha, states)
     return {"path": str(out), "sha256": sha, "header": out_header}
+
+
+@dataclass
+class _Edge:
+    """What every vehicle of one edge's round shares."""
+
+    strategy: Strategy
+    model: torch.nn.Module
+    train: TrainConfig
+    device: torch.device
+    shapes: dict[str, tuple[int, ...]]  # the parameters
+    down: KeyedTensors  # the cloud's state, from the global checkpoint
+    edge_hist: list[int]
+    global_hist: list[int] | None
+    seed: tuple[object, ...]  # (seed, round, edge id): each vehicle's seed derives from it
+    progress: ProgressSink | None
+
+    def local_update(self, v: Any, frames: VehicleFrames, start: dict[str, torch.Tensor],
+                     state: KeyedTensors, r2: int) -> TrainResult:
+        """Vehicle ``v``'s local training in edge round ``r2``, from ``start``."""
+        self.model.load_state_dict(start)
+        ctx = ClientContext(
+            start={k: start[k] for k in self.shapes},
+            state={key: {k: state.get(key, {}).get(k, torch.zeros(shape))
+                         for k, shape in self.shapes.items()}
+                   for key in self.strategy.vehicle_state},
+            down=self.down, label_pixels=v.class_pixels(), edge_label_pixels=self.edge_hist,
+            global_label_pixels=self.global_hist, lr=self.train.lr)
+        progress = self.progress
+        step = None if progress is None else (
+            lambda: progress.advance(1, f"vehicle {v.id}, edge round {r2 + 1}"))
+        return train_vehicle(self.model, frames, self.train, self.strategy.client(ctx),
+                             _seed(*self.seed, r2, v.id), self.device, step)
+
+
+@dataclass
+class _Rounds:
+    """An edge's tau_2 aggregations: its model, state, what goes up, per-vehicle records."""
+
+    model: dict[str, torch.Tensor]
+    edge_state: KeyedTensors
+    vehicle_state: dict[str, KeyedTensors]
+    up: KeyedTensors
+    records: dict[str, dict[str, Any]]
+    effective_steps: float
+
+
+def _edge_rounds(edge: _Edge, vehicles: Sequence[Any], weights: Sequence[float],
+                 frames: dict[str, VehicleFrames], start: dict[str, torch.Tensor],
+                 edge_state: KeyedTensors, veh_state: dict[str, KeyedTensors], rounds: int
+                 ) -> _Rounds:
+    """Train every vehicle and aggregate, ``rounds`` times, each round starting from the
+    model the last one hands its children."""
+    records: dict[str, dict[str, Any]] = {v.id: {"steps": 0, "loss": None} for v in vehicles}
+    carried: KeyedTensors = {}
+    out, effective = start, 0.0
+    for r2 in range(rounds):
+        aggs: dict[str, WeightedMean] = {
+            k: edge.strategy.aggregator("edge") if k in edge.shapes else BufferAggregate()
+            for k in start}
+        for v, p in zip(vehicles, weights, strict=True):
+            res = edge.local_update(v, frames[v.id], start, veh_state.get(v.id, {}), r2)
+            for k, agg in aggs.items():
+                agg.add(res.state[k], Child(p, res.steps, {
+                    key: t[k] for key, t in res.client.up.items()} if k in edge.shapes else {}))
+            effective += p * res.steps
+            records[v.id]["steps"] += res.steps
+            records[v.id]["loss"] = res.loss
+            if res.client.state:
+                veh_state[v.id] = res.client.state
+        out, start, edge_state, carried = _finish_edge_round(aggs, start, edge_state, carried,
+                                                             edge.shapes)
+    return _Rounds(out, edge_state, veh_state, carried, records, effective)
 
 
 def _check_labels(vehicles: Sequence[Any], model_info: dict[str, Any],

@@ -65,3 +65,19 @@ def test_experiment_and_partition_files_refuse_unknown_keys(
     assert main(["import", "camvid", str(src), "--out", str(tmp_path / "logs"),
                  "--partition", str(part)]) == 3
     assert "unknown key 'vehicle_per_edge' (did you mean 'vehicles_per_edge'?)" in _err(capsys)
+
+
+def test_the_experiment_schema_names_every_strategy_parameter() -> None:
+    """A new algorithm's parameters must be added to experiment.schema.json (typos in
+    experiment files are caught by the schema, which needs the names)."""
+    import json
+    from importlib import resources
+
+    from fedrc_edge.strategies import ALGORITHMS
+
+    schema = json.loads(resources.files("fedrc_edge").joinpath(
+        "schemas/experiment.schema.json").read_text())
+    props = schema["properties"]["strategy"]["items"]["properties"]
+    params = {p.name for cls in ALGORITHMS.values() for p in cls.params}
+    assert params <= set(props)
+    assert set(props) - params == {"name", "weighting", "label", "tiers", "seeds"}

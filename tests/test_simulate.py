@@ -82,3 +82,16 @@ def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,
     exp = load_experiment(copy)
     assert exp.logs == example_logs.resolve() and exp.test == (example_logs / "test").resolve()
     assert [e.name for e in exp.edges] == ["city-a", "city-b"]
+
+
+def test_shards_share_one_output_folder(tmp_path: Path, example_logs: Path) -> None:
+    exp = _experiment(tmp_path, example_logs, 1)
+    assert main(["simulate", str(exp), "--shard", "1/2"]) == 0
+    assert main(["simulate", str(exp), "--shard", "2/2"]) == 0
+    with open(tmp_path / "out" / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    keys = [(r["run"], r["round"], r["definition"]) for r in rows]
+    assert len(keys) == len(set(keys)) == 2 * 2 * 1 * 2
+    assert {r["run"] for r in rows} == {"fedavg-seed0", "fedavg-seed1", "fedrc-seed0",
+                                        "fedrc-seed1"}
+    assert main(["simulate", str(exp), "--shard", "3/2"]) == 2

@@ -100,3 +100,34 @@ def test_merge_needs_the_base_for_server_state(tmp_path: Path, example_logs: Pat
     header, _ = load_all(g)
     assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion",
                                   "tiers": "cloud", "beta": 0.7, "server_lr": 1.0}
+
+
+def test_fedir_targets_the_global_label_histogram(tmp_path: Path, example_logs: Path) -> None:
+    """Round 1: no global histogram yet, the edge's own; the global checkpoint sums the
+    edges'; round 2 reweights towards it."""
+    from fedrc_edge.strategies import ClientContext
+
+    g = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
+         "32x48", "--strategy", "fedir", "--out", str(g)])
+    notes = []
+    for r in (1, 2):
+        edges = []
+        for city in ("city-a", "city-b"):
+            e = tmp_path / f"{city}-r{r}.fedrc"
+            _ok(["ingest", str(example_logs / city), "--base", str(g), "--edge-id", city,
+                 "--out", str(e), "--local-steps", "1", "--batch-size", "4"])
+            edges.append(e)
+            notes.append(load_all(e)[0]["provenance"]["config"]["strategy_notes"])
+        nxt = tmp_path / f"g{r}.fedrc"
+        _ok(["merge", *map(str, edges), "--out", str(nxt)])
+        hists = [load_all(e)[0]["label_pixels"] for e in edges]
+        assert load_all(nxt)[0]["label_pixels"] == [a + b for a, b in zip(*hists, strict=True)]
+        g = nxt
+    assert [n["fedir_target"].split()[0] for n in notes] == ["edge", "edge", "global", "global"]
+    fedir = make_strategy("fedir")
+    one = torch.ones(2)
+    ctx = ClientContext({"w": one}, {}, {}, [1, 1], [1, 3], [1, 1], 1e-3)
+    assert fedir.client(ctx).class_weights.tolist() == [1.0, 1.0]  # type: ignore[union-attr]
+    ctx.global_label_pixels = None  # round 1: p_edge / p_local = (1/4, 3/4) / (1/2, 1/2)
+    assert fedir.client(ctx).class_weights.tolist() == [0.5, 1.5]  # type: ignore[union-attr]
