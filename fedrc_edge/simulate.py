@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
-from .config_files import read_checked
+from .config_files import packaged_schema, read_toml, validate
 from .errors import FedrcError, UsageError
 from .evaluate import evaluate
 from .frames import FrameCache
@@ -109,9 +109,25 @@ def _path(base: Path, value: str) -> Path:
     return (base / value).resolve()
 
 
+def experiment_schema() -> dict[str, Any]:
+    """experiment.schema.json with every registered algorithm's parameters allowed in a
+    ``[[strategy]]`` entry (so a typo is still an unknown key, and a new algorithm needs no
+    edit here)."""
+    from .strategies import ALGORITHMS
+
+    schema = packaged_schema("experiment")
+    props = schema["properties"]["strategy"]["items"]["properties"]
+    for cls in ALGORITHMS.values():
+        for param in cls.params:
+            props[param.name] = {"enum": list(param.choices)} if param.choices else {
+                "type": "number"}
+    return schema
+
+
 def load_experiment(path: str | Path) -> Experiment:
     p = Path(path)
-    raw = read_checked(p, "experiment", "experiment")
+    raw = read_toml(p, "experiment")
+    validate(raw, experiment_schema(), str(p))
     base = p.parent
     logs = _path(base, raw["logs"])
     test = _path(base, raw["test"]) if "test" in raw else logs / "test"

@@ -67,17 +67,10 @@ def test_experiment_and_partition_files_refuse_unknown_keys(
     assert "unknown key 'vehicle_per_edge' (did you mean 'vehicles_per_edge'?)" in _err(capsys)
 
 
-def test_the_experiment_schema_names_every_strategy_parameter() -> None:
-    """A new algorithm's parameters must be added to experiment.schema.json (typos in
-    experiment files are caught by the schema, which needs the names)."""
-    import json
-    from importlib import resources
+def test_every_algorithms_parameters_are_allowed_in_experiment_files() -> None:
+    from fedrc_edge.simulate import experiment_schema
 
-    from fedrc_edge.strategies import ALGORITHMS
-
-    schema = json.loads(resources.files("fedrc_edge").joinpath(
-        "schemas/experiment.schema.json").read_text())
-    props = schema["properties"]["strategy"]["items"]["properties"]
-    params = {p.name for cls in ALGORITHMS.values() for p in cls.params}
-    assert params <= set(props)
-    assert set(props) - params == {"name", "weighting", "label", "tiers", "seeds"}
+    props = experiment_schema()["properties"]["strategy"]["items"]["properties"]
+    assert {"server_lr", "beta_1", "beta_2", "tau", "mu", "alpha", "beta", "max_grad_norm"} \
+        <= set(props)
+    assert props["control"] == {"enum": ["gradients", "option-ii"]}
