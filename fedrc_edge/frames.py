@@ -7,7 +7,8 @@ the logs again through a bounded shuffle buffer, so memory never grows with the 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +17,8 @@ import numpy as np
 import torch
 
 from .labels import LabelSpace
+from .resizing import resize_image, resize_mask
+from .vehicle_logs.fleet import KeptFrames
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
 
@@ -33,17 +36,8 @@ class Sample:
 def preprocess(image: np.ndarray, mask: np.ndarray, space: LabelSpace,
                size: tuple[int, int]) -> Sample:
     """Resize (image bilinear, mask nearest) and map raw mask values to train ids."""
-    h, w = size
-    m = cv2.resize(space.lut[mask], (w, h), interpolation=cv2.INTER_NEAREST)
-    return Sample(preprocess_image(image, size), m)
+    return Sample(resize_image(image, size), space.lut[resize_mask(mask, size)])
 
-
-def preprocess_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """An image as the model takes it: RGB (mono replicated), bilinear to ``size`` (H, W)."""
-    h, w = size
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    return cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def to_tensors(samples: Sequence[Sample]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,9 +92,11 @@ class VehicleFrames:
 
     def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
                  topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512,
-                 limits: DecodeLimits = DEFAULT_LIMITS, shared: FrameCache | None = None
-                 ) -> None:
+                 limits: DecodeLimits = DEFAULT_LIMITS, shared: FrameCache | None = None,
+                 kept: Mapping[str, KeptFrames] | None = None, decode_threads: int = 1) -> None:
+        self.decode_threads = max(1, decode_threads)
         self.shared = shared
+        self.kept = kept or {}
         self.limits = limits
         self.files = list(files)
         self.space = space
@@ -110,11 +106,27 @@ class VehicleFrames:
         self._cache: list[Sample] | None = None
 
     def stream(self, order: Sequence[int] | None = None) -> Iterator[Sample]:
+        """The samples of the files (in ``order``): those the statistics pass kept from
+        memory, the others decoded."""
         for i in order if order is not None else range(len(self.files)):
+            kept = self.kept.get(str(self.files[i]))
+            if kept is not None and kept.red == self.space.red_channel:
+                for image, mask in zip(kept.images, kept.masks, strict=True):
+                    yield Sample(image, self.space.lut[mask])
+                continue
             log = VehicleLog(self.files[i], self.topics, red_channel_masks=self.space.red_channel,
                              limits=self.limits)
-            for frame in log.frames():
-                yield preprocess(frame.image, frame.mask, self.space, self.size)
+            if self.decode_threads == 1:
+                for frame in log.frames():
+                    yield preprocess(frame.image, frame.mask, self.space, self.size)
+                continue
+            with ThreadPoolExecutor(self.decode_threads) as pool:  # decoded and resized there
+                for frame in log.frames(pool, 2 * self.decode_threads, self._resized):
+                    yield Sample(frame.image, frame.mask)
+
+    def _resized(self, image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = preprocess(image, mask, self.space, self.size)
+        return s.image, s.mask
 
     def _key(self) -> tuple[object, ...]:
         files = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in self.files)

@@ -38,7 +38,7 @@ from .strategies import (
 )
 from .strategies.base import KeyedTensors
 from .training import TrainConfig, TrainResult, planned_steps, train_vehicle
-from .vehicle_logs.fleet import ReadOptions, file_record, find_logs, fleet_stats
+from .vehicle_logs.fleet import KeepFrames, ReadOptions, file_record, find_logs, fleet_stats
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,8 @@ def _ingest(
     if progress is not None:
         progress.phase("statistics", len(find_logs(logdirs)), "logs")
     fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
-        lambda f: progress.advance(1, Path(f.path).name)))
+        lambda f: progress.advance(1, Path(f.path).name)),
+        keep=KeepFrames(train.input_size, train.cache_frames))
     _check_labels(fleet.vehicles, model_info, header)
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)
@@ -164,7 +165,9 @@ def _ingest(
     global_hist = _global_label_pixels(header, str(base_path))
     frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
                                   train.input_size, opts.read.topics,
-                                  train.cache_frames, opts.read.limits, opts.frame_cache)
+                                  train.cache_frames, opts.read.limits, opts.frame_cache,
+                                  {f.path: f.kept for f in v.files if f.kept is not None},
+                                  opts.read.threads())
               for v in fleet.vehicles}
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(

@@ -24,11 +24,12 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from .atomic import AtomicFile
 from .checkpoint import load_model_tensors
 from .errors import FedrcError
-from .frames import Sample, preprocess_image, to_tensors
+from .frames import Sample, to_tensors
 from .guards import check_output
 from .ingest import pick_device
 from .labels import IGNORE, SPACES, check_compatible, label_space, palette
 from .models import build_model
+from .resizing import resize_image
 from .vehicle_logs.fleet import find_logs
 from .vehicle_logs.images import ImageMessage, decode_image
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
@@ -170,7 +171,7 @@ def _decoded(msg: ImageMessage, limits: DecodeLimits
 def _predict(model: torch.nn.Module, image: np.ndarray, size: tuple[int, int],
              dev: torch.device) -> np.ndarray:
     """Train ids at the image's own resolution (logits upsampled as `evaluate` does)."""
-    x, _ = to_tensors([Sample(preprocess_image(image, size), np.zeros(size, np.uint8))])
+    x, _ = to_tensors([Sample(resize_image(image, size), np.zeros(size, np.uint8))])
     logits = model(x.to(dev)).float()
     up = F.interpolate(logits, size=image.shape[:2], mode="bilinear", align_corners=False)
     return up[0].cpu().numpy().argmax(axis=0).astype(np.uint8)

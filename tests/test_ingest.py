@@ -19,7 +19,7 @@ from fedrc_edge.labels import SPACES
 from fedrc_edge.strategies import make_strategy
 from fedrc_edge.strategies.fedir import importance_weights
 from fedrc_edge.training import TrainConfig, batches
-from fedrc_edge.vehicle_logs.fleet import ReadOptions
+from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 
 CFG = TrainConfig((32, 48), batch_size=4, local_steps=2)
 
@@ -125,3 +125,34 @@ def test_evaluate_and_demo_commands(tmp_path: Path, example_logs: Path,
     assert ev["frames"] == 8 and set(ev) >= {"paper", "dataset", "classes"}
     assert ev["paper"]["mIoU"] == pytest.approx(doc["rounds"][0]["paper"]["mIoU"])
     assert main(["demo", "--out", str(out)]) == 3  # not empty: nothing overwritten
+
+
+def test_one_decode_per_frame_cold_or_warm_and_the_same_result(
+        tmp_path: Path, g0: Path, example_logs: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cold ingest decodes each labelled frame's image and mask once (the statistics pass
+    keeps them for training); a warm one (statistics cached) decodes them once in training.
+    Both train on the same samples: the checkpoints' tensors are bit-identical."""
+    import fedrc_edge.vehicle_logs.images as images
+
+    calls = []
+    real = images._imdecode
+
+    def counting(*args: object, **kw: object) -> object:
+        calls.append(1)
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(images, "_imdecode", counting)
+    fleet_stats([example_logs / "city-a"], ReadOptions())  # one pass: every frame once
+    once = len(calls)
+    assert once >= 20  # 20 labelled frames, their compressed images and masks
+    cfg = TrainConfig((32, 48), batch_size=4, local_epochs=2)
+    read = ReadOptions(cache_dir=tmp_path / "cache")
+    results = []
+    for name in ("cold.fedrc", "warm.fedrc"):
+        calls.clear()
+        res = ingest([example_logs / "city-a"], g0, tmp_path / name,
+                     IngestOptions("city-a", cfg, read=read, device="cpu"))
+        assert len(calls) == once, name  # two epochs, one decode
+        results.append(load_all(res["path"])[1])
+    cold, warm = results
+    assert all(torch.equal(cold[k], warm[k]) for k in cold)

@@ -344,3 +344,20 @@ def test_a_vehicle_with_and_without_metadata_is_read_in_its_one_space(
                  "--strategy", "fedir", "--input-size", "32x32", "--out", str(g0)]) == 0
     assert main(["ingest", str(tmp_path / "edge"), "--base", str(g0), "--edge-id", "e",
                  "--local-steps", "1", "--out", str(tmp_path / "e.fedrc")]) == 0
+
+
+def test_decoding_threads_change_nothing(example_logs: Path) -> None:
+    """The same statistics and the same training samples, in the same order, whether a log
+    decodes on one thread or on a pool of three."""
+    from fedrc_edge.frames import VehicleFrames
+    from fedrc_edge.labels import SPACES
+
+    one = fleet_stats([example_logs / "city-b"], ReadOptions(decode_threads=1)).to_json()
+    three = fleet_stats([example_logs / "city-b"], ReadOptions(decode_threads=3)).to_json()
+    assert one == three
+    files = sorted((example_logs / "city-b").rglob("*.mcap"))
+    a, b = (list(VehicleFrames(files, SPACES["camvid11"], (16, 24), decode_threads=n).stream())
+            for n in (1, 3))
+    assert len(a) == len(b) == 20
+    assert all(np.array_equal(x.image, y.image) and np.array_equal(x.mask, y.mask)
+               for x, y in zip(a, b, strict=True))

@@ -19,6 +19,7 @@ from ..errors import FedrcError
 from ..guards import check_distinct_logs, check_log_folders
 from ..labels import SPACES, LabelSpace, raw_histogram
 from ..labels import label_space as get_space
+from ..resizing import resize_image, resize_mask
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..weights import ChildWeights, child_weights
 from .limits import DEFAULT_LIMITS, DecodeLimits
@@ -42,6 +43,34 @@ class ReadOptions:
     workers: int = 1
     limits: DecodeLimits = DEFAULT_LIMITS
     allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
+    decode_threads: int | None = None  # threads decoding each log; None: the cores per worker
+
+    def threads(self) -> int:
+        """Decoding threads per log: as given, or the machine's cores shared by the worker
+        processes."""
+        if self.decode_threads is not None:
+            return max(1, self.decode_threads)
+        return max(1, (os.cpu_count() or 1) // max(1, self.workers))
+
+
+@dataclass(frozen=True)
+class KeepFrames:
+    """Keep the statistics pass's frames, resized to ``size`` (H, W), so that training need
+    not decode them again; a file of more than ``max_frames`` labelled frames is not kept
+    (nor, per vehicle, any file past that many frames in all)."""
+
+    size: tuple[int, int]
+    max_frames: int
+
+
+@dataclass
+class KeptFrames:
+    """One file's labelled frames at the training size: RGB images and raw mask values,
+    read with masks from the red channel or not (``red``)."""
+
+    images: list[np.ndarray]
+    masks: list[np.ndarray]
+    red: bool
 
 
 @dataclass
@@ -53,6 +82,7 @@ class FileStats:
     mask_values: list[int]  # histogram of raw mask values 0..255, whatever the label space
     report: dict[str, Any]
     from_cache: bool = False
+    kept: KeptFrames | None = None  # with KeepFrames and no cache hit: its frames, resized
 
     def class_pixels(self, space: LabelSpace) -> list[int]:
         """Train-id pixel counts (0..C-1) of this file's masks read in ``space``."""
@@ -182,24 +212,36 @@ def _frame_stats(image: np.ndarray, mask: np.ndarray
     return image_moments(image_sums(image)), raw_histogram(mask)
 
 
-def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) -> FileStats:
-    """Decode every labelled frame of one log once: moments, class histogram, losses."""
+def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None,
+                       keep: KeepFrames | None = None) -> FileStats:
+    """Decode every labelled frame of one log once: moments, class histogram, losses; with
+    ``keep``, the frames resized for training as well (the same decode)."""
     hashing = None
     if sha is None:  # hash on a second core while this one decodes
         hashing = ThreadPoolExecutor(max_workers=1)
         pending = hashing.submit(sha256_file, path)
     space_name = opts.label_space or peek_metadata(path, limits=opts.limits).get("label_space")
     space = get_space(space_name) if space_name in SPACES else None
-    log = VehicleLog(path, opts.topics, red_channel_masks=bool(space and space.red_channel),
-                     rgb=False, limits=opts.limits)
+    red = bool(space and space.red_channel)
+    # statistics do not depend on the channel order; kept frames must be RGB
+    log = VehicleLog(path, opts.topics, red_channel_masks=red, rgb=keep is not None,
+                     limits=opts.limits)
     moments: list[tuple[float, float]] = []
     raw = np.zeros(256, dtype=np.int64)
-    # The per-frame sums run on a helper thread (OpenCV releases the GIL) while the next frame
-    # decodes; at most a few decoded frames wait, so memory stays bounded.
-    with ThreadPoolExecutor(max_workers=1) as helper:
+    kept = KeptFrames([], [], red) if keep is not None else None
+    # Frames decode on a pool of threads and the per-frame sums run on a helper thread
+    # (OpenCV releases the GIL); at most a few decoded frames wait, so memory stays bounded.
+    threads = opts.threads()
+    with ThreadPoolExecutor(max_workers=1) as helper, ThreadPoolExecutor(threads) as decoders:
         queue: list[Future[tuple[tuple[float, float], np.ndarray]]] = []
-        for frame in log.frames():
+        for frame in log.frames(decoders if threads > 1 else None, depth=2 * threads):
             queue.append(helper.submit(_frame_stats, frame.image, frame.mask))
+            if kept is not None and keep is not None:
+                if len(kept.images) < keep.max_frames:
+                    kept.images.append(resize_image(frame.image, keep.size))
+                    kept.masks.append(resize_mask(frame.mask, keep.size))
+                else:  # too many to keep: training decodes this file itself
+                    kept = None
             while len(queue) > 3 or (queue and queue[0].done()):
                 m, h = queue.pop(0).result()
                 moments.append(m)
@@ -218,13 +260,14 @@ def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None) ->
         hashing.shutdown()
     assert sha is not None
     return FileStats(str(path), sha, path.stat().st_size, moments, [int(v) for v in raw],
-                     rep.to_json())
+                     rep.to_json(), kept=kept)
 
 
-def file_stats(path: Path, opts: ReadOptions) -> FileStats:
-    """Cached by the file's sha256: an unchanged log is never decoded twice."""
+def file_stats(path: Path, opts: ReadOptions, keep: KeepFrames | None = None) -> FileStats:
+    """Cached by the file's sha256: an unchanged log is never decoded twice (a cache hit
+    keeps no frames: training decodes them, once)."""
     if opts.cache_dir is None:
-        return compute_file_stats(path, opts)
+        return compute_file_stats(path, opts, keep=keep)
     sha = sha256_file(path)
     entry = opts.cache_dir / f"{_cache_key(sha, opts)}.json"
     if entry.is_file():
@@ -236,25 +279,37 @@ def file_stats(path: Path, opts: ReadOptions) -> FileStats:
                              {**obj["report"], "path": str(path)}, from_cache=True)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # a damaged cache entry is recomputed
-    fs = compute_file_stats(path, opts, sha)
+    fs = compute_file_stats(path, opts, sha, keep)
     opts.cache_dir.mkdir(parents=True, exist_ok=True)
     doc = {"moments": fs.moments, "mask_values": fs.mask_values, "report": fs.report}
     write_bytes(entry, json.dumps(doc).encode(), force=True)
     return fs
 
 
-def _one(args: tuple[Path, ReadOptions]) -> FileStats:
+def _one(args: tuple[Path, ReadOptions, KeepFrames | None]) -> FileStats:
     return file_stats(*args)
 
 
+def _bound_kept(files: list[FileStats], max_frames: int) -> None:
+    """A vehicle keeps whole files, in order, up to ``max_frames`` frames in all."""
+    total = 0
+    for f in files:
+        if f.kept is not None:
+            if total + len(f.kept.images) > max_frames:
+                f.kept = None
+            else:
+                total += len(f.kept.images)
+
+
 def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
-                progress: Any = None) -> FleetStats:
+                progress: Any = None, keep: KeepFrames | None = None) -> FleetStats:
     """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
     folders given twice or inside each other, held-out splits (unless
-    ``opts.allow_splits``) and the same log twice by content."""
+    ``opts.allow_splits``) and the same log twice by content. With ``keep``, the decoded
+    frames are kept for training too, at most ``keep.max_frames`` per vehicle."""
     check_log_folders(dirs, opts.allow_splits)
     logs = find_logs(dirs)
-    jobs = [(lf.path, opts) for lf in logs]
+    jobs = [(lf.path, opts, keep) for lf in logs]
     results: list[FileStats] = []
     if opts.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=opts.workers) as pool:
@@ -275,6 +330,8 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
     vehicles = []
     for vid in sorted(groups):
         files = groups[vid]
+        if keep is not None:
+            _bound_kept(files, keep.max_frames)
         moments = [m for f in files for m in f.moments]
         if not moments:
             raise FedrcError(f"vehicle {vid!r} has no labelled frames "

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import struct
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,6 +109,10 @@ class _Decoders:
         return fn
 
 
+Transform = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+_Decoded = tuple[np.ndarray, np.ndarray, tuple[int, int]] | str  # arrays and size, or why not
+
+
 class VehicleLog:
     """Iterate a log's labelled frames; ``report`` is complete once iteration ends."""
 
@@ -158,8 +163,35 @@ class VehicleLog:
                 continue
             yield kind, msg
 
-    def frames(self) -> Iterator[Frame]:
-        """Labelled frames in stamp-pairing order; decoding failures skip the frame."""
+    def frames(self, pool: Executor | None = None, depth: int = 8,
+               transform: Transform | None = None) -> Iterator[Frame]:
+        """Labelled frames in stamp-pairing order; decoding failures skip the frame.
+
+        With ``pool``, frames are decoded (and ``transform``ed, e.g. resized) on its threads,
+        at most ``depth`` ahead of the consumer, and come out in the same order: OpenCV's
+        decoders release the GIL, so decoding uses every core while the consumer works."""
+        pending: deque[tuple[ImageMessage, Future[_Decoded]]] = deque()
+        for img, mask in self._pairs():
+            if pool is None:
+                frame = self._account(img, self._decode(img, mask, transform))
+                if frame is not None:
+                    yield frame
+                continue
+            pending.append((img, pool.submit(self._decode, img, mask, transform)))
+            while len(pending) > depth or (pending and pending[0][1].done()):
+                first, fut = pending.popleft()
+                frame = self._account(first, fut.result())
+                if frame is not None:
+                    yield frame
+        while pending:
+            first, fut = pending.popleft()
+            frame = self._account(first, fut.result())
+            if frame is not None:
+                yield frame
+        self._finish()
+
+    def _pairs(self) -> Iterator[tuple[ImageMessage, ImageMessage]]:
+        """(image, mask) messages paired by stamp; the unpaired are counted."""
         rep = self.report
         images: OrderedDict[int, ImageMessage] = OrderedDict()
         masks: OrderedDict[int, ImageMessage] = OrderedDict()
@@ -179,14 +211,10 @@ class VehicleLog:
                     self._unpaired(kind, old)
                 continue
             held["mask" if kind == "image" else "image"] -= len(partner.data)
-            img, mask = (msg, partner) if kind == "image" else (partner, msg)
-            frame = self._frame(img, mask)
-            if frame is not None:
-                yield frame
+            yield (msg, partner) if kind == "image" else (partner, msg)
         for msg in images.values():
             self._unpaired("image", msg)
         rep.orphan_masks += len(masks)
-        self._finish()
 
     def _skip(self, reason: str) -> None:
         """Count a skipped frame and keep its reason (how many times each reason occurred)."""
@@ -203,21 +231,33 @@ class VehicleLog:
         else:
             self.report.orphan_masks += 1
 
-    def _frame(self, img: ImageMessage, mask: ImageMessage) -> Frame | None:
-        rep = self.report
+    def _decode(self, img: ImageMessage, mask: ImageMessage, transform: Transform | None
+                ) -> _Decoded:
+        """Decode one pair (safe on any thread: touches no shared state): the arrays, or
+        why the frame is skipped."""
         try:
             image = decode_image(img, self.rgb, self.limits.max_pixels)
             labels = decode_mask(mask, self.red, self.limits.max_pixels)
         except FrameError as exc:
-            self._skip(str(exc))
-            return None
+            return str(exc)
         if image.shape[:2] != labels.shape[:2]:
-            self._skip(f"image {image.shape[1]}x{image.shape[0]} and mask "
-                       f"{labels.shape[1]}x{labels.shape[0]} differ in size")
+            return (f"image {image.shape[1]}x{image.shape[0]} and mask "
+                    f"{labels.shape[1]}x{labels.shape[0]} differ in size")
+        size = (int(image.shape[1]), int(image.shape[0]))
+        if transform is not None:
+            image, labels = transform(image, labels)
+        return image, labels, size
+
+    def _account(self, img: ImageMessage, decoded: _Decoded) -> Frame | None:
+        """Count a decoded pair in the report (on the consumer's thread)."""
+        if isinstance(decoded, str):
+            self._skip(decoded)
             return None
+        image, labels, size = decoded
+        rep = self.report
         rep.pairs += 1
         if rep.image_size is None:
-            rep.image_size = [int(image.shape[1]), int(image.shape[0])]
+            rep.image_size = list(size)
         rep.first_stamp = img.stamp if rep.first_stamp is None else min(rep.first_stamp, img.stamp)
         rep.last_stamp = img.stamp if rep.last_stamp is None else max(rep.last_stamp, img.stamp)
         return Frame(img.stamp, image, labels)
