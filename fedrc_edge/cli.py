@@ -10,6 +10,7 @@ import os
 import re
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -349,10 +350,13 @@ def stats(
     allow_splits: AllowSplitsOpt = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
     would use, with every file's damage (truncation, lost chunks, skipped frames)."""
+    from .executors import make_executor
     from .labels import SPACES
     from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
@@ -364,9 +368,14 @@ def stats(
                        None if no_cache else (cache_dir or default_cache_dir()), workers,
                        _limits(max_pixels, max_chunk_bytes), allow_splits)
     total = len(find_logs(logdirs))
-    with progress("fedrc stats", not as_json) as sink:
-        sink.phase("statistics", total, "logs")
-        fs = fleet_stats(logdirs, opts, progress=lambda f: sink.advance(1, Path(f.path).name))
+    ex = make_executor(executor, ray_address)
+    try:
+        with progress("fedrc stats", not as_json) as sink:
+            sink.phase("statistics", total, "logs")
+            fs = fleet_stats(logdirs, opts, progress=lambda f: sink.advance(
+                1, Path(f.path).name), executor=ex)
+    finally:
+        ex.close()
     doc = fs.to_json()
     lines = [f"{'vehicle':<16} {'n':>6} {'mean':>9} {'var':>9} {'distance':>10} {'weight':>8} "
              f"{'proportion':>10} {'skipped':>7} {'unlabeled':>9}"]
@@ -391,6 +400,13 @@ def stats(
 
 
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:N.")]
+ExecutorOpt = Annotated[
+    str, typer.Option(help="local (this process) or ray: vehicles (ingest) and log files "
+                           "(stats) as Ray tasks; needs `pip install 'fedrc-edge[ray]'`.")]
+RayAddressOpt = Annotated[
+    str | None, typer.Option(help="With --executor ray: join this cluster (auto or "
+                                  "HOST:PORT, as ray.init takes it); default: start a local "
+                                  "Ray runtime.")]
 
 
 def metrics_lines(doc: dict[str, Any]) -> list[str]:
@@ -459,6 +475,8 @@ def ingest(
     allow_splits: AllowSplitsOpt = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -467,6 +485,7 @@ def ingest(
     the strategy's weights (FedRC by default), tau_2 times, and writes the edge checkpoint.
     The strategy comes from the base checkpoint (chosen at `fedrc init`)."""
     from .checkpoint import read_header
+    from .executors import make_executor
     from .ingest import IngestOptions
     from .ingest import ingest as do_ingest
     from .labels import SPACES
@@ -491,8 +510,12 @@ def ingest(
                                      limits=_limits(max_pixels, max_chunk_bytes),
                                      allow_splits=allow_splits), force,
                          _sign_key(sign_key), _roster(trusted_keys))
-    with progress(f"fedrc ingest {edge_id}", not as_json) as sink:
-        res = do_ingest(logdirs, base, out, opts, progress=sink)
+    ex = make_executor(executor, ray_address)
+    try:
+        with progress(f"fedrc ingest {edge_id}", not as_json) as sink:
+            res = do_ingest(logdirs, base, out, replace(opts, executor=ex), progress=sink)
+    finally:
+        ex.close()
     h = res["header"]
     lines = [f"wrote {res['path']} (edge {edge_id}, round {h['round']}, strategy "
              f"{h['strategy']['name']}, weighting {h['strategy']['weighting']})",

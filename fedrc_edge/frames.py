@@ -7,6 +7,7 @@ the logs again through a bounded shuffle buffer, so memory never grows with the 
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -127,6 +128,13 @@ class VehicleFrames:
     def _resized(self, image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = preprocess(image, mask, self.space, self.size)
         return s.image, s.mask
+
+    def portable(self) -> VehicleFrames:
+        """A copy to send to another process: what it has decoded or was handed, without
+        this process's cross-call cache."""
+        twin = copy.copy(self)
+        twin.shared = None
+        return twin
 
     def _key(self) -> tuple[object, ...]:
         files = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in self.files)

@@ -4,7 +4,7 @@ them with the strategy's weights, tau_2 times; the edge checkpoint records it al
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -19,6 +19,7 @@ from .checkpoint import (
     stage_checkpoint,
 )
 from .errors import FedrcError, UsageError
+from .executors import Executor, LocalExecutor, VehicleJob
 from .frames import FrameCache, VehicleFrames
 from .guards import check_folder_writable, check_output, check_readable
 from .labels import check_compatible, label_space
@@ -37,7 +38,7 @@ from .strategies import (
     strategy_from_json,
 )
 from .strategies.base import KeyedTensors
-from .training import TrainConfig, TrainResult, planned_steps, train_vehicle
+from .training import TrainConfig, planned_steps
 from .vehicle_logs.fleet import KeepFrames, ReadOptions, file_record, find_logs, fleet_stats
 
 
@@ -57,6 +58,7 @@ class IngestOptions:
     sign_key: SigningKey | None = None
     roster: Roster | None = None  # when given, the base must be signed by the cloud's key
     frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
+    executor: Executor = field(default_factory=LocalExecutor)  # where vehicles train
 
 
 def pick_device(name: str) -> torch.device:
@@ -136,7 +138,7 @@ def _ingest(
         progress.phase("statistics", len(find_logs(logdirs)), "logs")
     fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
         lambda f: progress.advance(1, Path(f.path).name)),
-        keep=KeepFrames(train.input_size, train.cache_frames))
+        keep=KeepFrames(train.input_size, train.cache_frames), executor=opts.executor)
     _check_labels(fleet.vehicles, model_info, header)
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)
@@ -173,7 +175,8 @@ def _ingest(
         progress.phase("training", opts.edge_rounds * sum(
             planned_steps(v.gaussian.n, train) for v in fleet.vehicles), "steps")
     edge = _Edge(strategy, model, train, device, shapes, down, parent_hist, global_hist,
-                 (opts.seed, header["round"], opts.edge_id), progress)
+                 (opts.seed, header["round"], opts.edge_id), progress, opts.executor,
+                 (model_info["name"], int(model_info["num_classes"])))
     done = _edge_rounds(edge, fleet.vehicles, weights, frames, edge_w, edge_state, veh_state,
                         opts.edge_rounds)
     out_w, edge_state, veh_state, carried, records = (
@@ -232,11 +235,19 @@ class _Edge:
     global_hist: list[int] | None
     seed: tuple[object, ...]  # (seed, round, edge id): each vehicle's seed derives from it
     progress: ProgressSink | None
+    executor: Executor
+    model_id: tuple[str, int]  # name, classes
 
-    def local_update(self, v: Any, frames: VehicleFrames, start: dict[str, torch.Tensor],
-                     state: KeyedTensors, r2: int) -> TrainResult:
-        """Vehicle ``v``'s local training in edge round ``r2``, from ``start``."""
-        self.model.load_state_dict(start)
+    def step_reporter(self, r2: int) -> Callable[[str], None] | None:
+        """Progress: one step of vehicle ``vid`` in edge round ``r2``."""
+        progress = self.progress
+        if progress is None:
+            return None
+        return lambda vid: progress.advance(1, f"vehicle {vid}, edge round {r2 + 1}")
+
+    def job(self, v: Any, frames: VehicleFrames, start: dict[str, torch.Tensor],
+            state: KeyedTensors, r2: int) -> VehicleJob:
+        """Vehicle ``v``'s local update in edge round ``r2``, from ``start``, as a job."""
         ctx = ClientContext(
             start={k: start[k] for k in self.shapes},
             state={key: {k: state.get(key, {}).get(k, torch.zeros(shape))
@@ -244,11 +255,9 @@ class _Edge:
                    for key in self.strategy.vehicle_state},
             down=self.down, label_pixels=v.class_pixels(), edge_label_pixels=self.edge_hist,
             global_label_pixels=self.global_hist, lr=self.train.lr)
-        progress = self.progress
-        step = None if progress is None else (
-            lambda: progress.advance(1, f"vehicle {v.id}, edge round {r2 + 1}"))
-        return train_vehicle(self.model, frames, self.train, self.strategy.client(ctx),
-                             _seed(*self.seed, r2, v.id), self.device, step)
+        return VehicleJob(v.id, self.model_id, start, ctx, self.strategy.to_json(), self.train,
+                          frames, _seed(*self.seed, r2, v.id), str(self.device),
+                          torch.get_num_threads())
 
 
 @dataclass
@@ -276,8 +285,9 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[Any], weights: Sequence[float],
         aggs: dict[str, WeightedMean] = {
             k: edge.strategy.aggregator("edge") if k in edge.shapes else BufferAggregate()
             for k in start}
-        for v, p in zip(vehicles, weights, strict=True):
-            res = edge.local_update(v, frames[v.id], start, veh_state.get(v.id, {}), r2)
+        jobs = [edge.job(v, frames[v.id], start, veh_state.get(v.id, {}), r2) for v in vehicles]
+        results = edge.executor.train(jobs, edge.model, edge.step_reporter(r2))
+        for v, p, res in zip(vehicles, weights, results, strict=True):
             for k, agg in aggs.items():
                 agg.add(res.state[k], Child(p, res.steps, {
                     key: t[k] for key, t in res.client.up.items()} if k in edge.shapes else {}))

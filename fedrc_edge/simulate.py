@@ -26,6 +26,7 @@ from .atomic import write_bytes
 from .config_files import packaged_schema, read_toml, validate
 from .errors import FedrcError, UsageError
 from .evaluate import evaluate
+from .executors import Executor, make_executor
 from .frames import FrameCache
 from .ingest import IngestOptions, ingest
 from .init_global import init_global
@@ -213,10 +214,28 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
     stats_file = exp.out / "stats.json"
     if not stats_file.is_file():
         write_bytes(stats_file, json.dumps(data_view(exp), indent=1).encode(), force=True)
-    metrics_path = exp.out / "metrics.csv"
-    done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
     cfg = exp.train_config()
     frames = FrameCache()
+    ex = make_executor(str(r.get("executor", "local")), r.get("ray_address"))
+    try:
+        return _run(exp, shard, dev, cfg, frames, ex, say)
+    finally:
+        ex.close()
+
+
+def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
+    """One edge's round of a simulation (a Ray task with ``executor = "ray"``)."""
+    edir, base, out, opts = job
+    return str(ingest([edir], base, out, opts)["path"])
+
+
+def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
+         frames: FrameCache, ex: Executor, say: Callable[[str], None]) -> dict[str, Any]:
+    """Every run of this shard, round by round, resuming where the files say."""
+    k, n = shard
+    r = exp.raw
+    metrics_path = exp.out / "metrics.csv"
+    done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
     t_start = time.perf_counter()
     for i, run in enumerate(exp.runs()):
         if i % n != k - 1:
@@ -236,7 +255,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
                 g = nxt
                 continue
             t0 = time.perf_counter()
-            edges = []
+            edges, todo = [], []
             for edir in exp.edges:
                 e = rdir / f"r{rnd:03d}" / f"{edir.name}.fedrc"
                 e.parent.mkdir(exist_ok=True)
@@ -244,10 +263,13 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
                                      seed=run.seed * 1000 + rnd, device=dev,
                                      state_dir=rdir / "state" / edir.name,
                                      read=ReadOptions(cache_dir=exp.out / "stats-cache"),
-                                     force=True, frame_cache=frames)
+                                     force=True,
+                                     frame_cache=frames if ex.name == "local" else None)
                 if not e.is_file():
-                    ingest([edir], g, e, opts)
+                    todo.append((edir, g, e, opts))
                 edges.append(e)
+            for _ in ex.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
+                pass
             merge(edges, nxt, MergeOptions(base_path=g, force=True))
             ev = evaluate(nxt, [exp.test], device=dev)
             secs = time.perf_counter() - t0

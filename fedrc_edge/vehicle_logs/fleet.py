@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from ..weights import ChildWeights, child_weights
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 from .records import peek_metadata
+
+if TYPE_CHECKING:
+    from ..executors import Executor
 
 CACHE_VERSION = 2  # 2: raw 256-bin mask histograms instead of train-id counts
 
@@ -302,16 +305,24 @@ def _bound_kept(files: list[FileStats], max_frames: int) -> None:
 
 
 def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
-                progress: Any = None, keep: KeepFrames | None = None) -> FleetStats:
+                progress: Any = None, keep: KeepFrames | None = None,
+                executor: Executor | None = None) -> FleetStats:
     """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
     folders given twice or inside each other, held-out splits (unless
     ``opts.allow_splits``) and the same log twice by content. With ``keep``, the decoded
-    frames are kept for training too, at most ``keep.max_frames`` per vehicle."""
+    frames are kept for training too, at most ``keep.max_frames`` per vehicle. With a
+    (non-local) ``executor`` each file is a task there (pooled by the associative
+    Eqs. 7-9 afterwards, in the files' order)."""
     check_log_folders(dirs, opts.allow_splits)
     logs = find_logs(dirs)
     jobs = [(lf.path, opts, keep) for lf in logs]
     results: list[FileStats] = []
-    if opts.workers > 1 and len(jobs) > 1:
+    if executor is not None and executor.name != "local":  # a task per file
+        for fs in executor.map(_one, jobs):
+            results.append(fs)
+            if progress:
+                progress(fs)
+    elif opts.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=opts.workers) as pool:
             for fs in pool.map(_one, jobs):
                 results.append(fs)

@@ -1,0 +1,199 @@
+"""Where the edge's work runs: in this process (the default, nothing to install) or as Ray
+tasks on a local runtime or a cluster (`pip install fedrc-edge[ray]`).
+
+Both run the same functions on the same inputs: a vehicle's local update is
+`run_vehicle_job` (its seed, its frames, torch's thread count all travel with the job), and
+results are consumed in a fixed order (the vehicles', the files'), so the aggregate does not
+depend on which task finishes first and Ray's results are bit-identical to in-process ones.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+
+from .errors import FedrcError, UsageError
+
+if TYPE_CHECKING:
+    import torch
+
+    from .frames import VehicleFrames
+    from .strategies import ClientContext
+    from .training import TrainConfig, TrainResult
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@dataclass
+class VehicleJob:
+    """Everything one vehicle's local update needs, and nothing shared."""
+
+    vehicle_id: str
+    model: tuple[str, int]  # name, classes
+    start: dict[str, torch.Tensor]  # the full model state it starts from
+    ctx: ClientContext
+    strategy: dict[str, Any]  # as checkpoint headers record it
+    train: TrainConfig
+    frames: VehicleFrames
+    seed: int
+    device: str
+    threads: int  # torch's intra-op threads, as in the process that made the job
+
+
+def run_vehicle_job(job: VehicleJob, model: torch.nn.Module | None = None,
+                    on_step: Callable[[], None] | None = None) -> TrainResult:
+    """A vehicle's local update from its job (``model``: a built model to reuse)."""
+    import torch
+
+    from .models import build_model
+    from .strategies import strategy_from_json
+    from .training import train_vehicle
+
+    torch.set_num_threads(job.threads)
+    net = model if model is not None else build_model(*job.model)
+    net.load_state_dict(job.start)
+    hooks = strategy_from_json(job.strategy).client(job.ctx)
+    return train_vehicle(net, job.frames, job.train, hooks, job.seed, torch.device(job.device),
+                         on_step)
+
+
+class Executor(Protocol):
+    """Runs vehicles' local updates and per-item functions, results in input order."""
+
+    name: str
+
+    def train(self, jobs: Sequence[VehicleJob], model: torch.nn.Module,
+              on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
+        """Each job's result, in the jobs' order; ``on_step(vehicle_id)`` once per
+        optimizer step (as it happens, or when the vehicle's task returns)."""
+        ...
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
+        """``fn`` over the items (a module-level function, for Ray), results in order."""
+        ...
+
+    def close(self) -> None:
+        """Release what the executor started."""
+        ...
+
+
+class LocalExecutor:
+    """In this process, one vehicle after another, reusing one model."""
+
+    name = "local"
+
+    def train(self, jobs: Sequence[VehicleJob], model: torch.nn.Module,
+              on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
+        """One vehicle after another on ``model``."""
+        for job in jobs:
+            step: Callable[[], None] | None = None
+            if on_step is not None:
+                step = functools.partial(on_step, job.vehicle_id)
+            yield run_vehicle_job(job, model, step)
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
+        """``fn`` over the items, here, in order."""
+        return map(fn, items)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class RayExecutor:
+    """Ray tasks: a local runtime started here (``address`` None) or an existing cluster
+    (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). A vehicle task gets one GPU
+    where the cluster has GPUs, else one CPU; a task whose worker dies (killed, out of
+    memory) is retried ``retries`` times, then the whole call fails naming the vehicle."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None,
+                 retries: int = 1, task: Callable[[VehicleJob], TrainResult] = run_vehicle_job
+                 ) -> None:
+        try:
+            import ray
+        except ImportError as exc:
+            raise UsageError("--executor ray needs Ray: pip install 'fedrc-edge[ray]'") from exc
+        self._ray = ray
+        self._started = False
+        if not ray.is_initialized():
+            os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+            try:
+                ray.init(address=address, num_cpus=num_cpus if address is None else None,
+                         include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)
+            except (ConnectionError, ValueError, RuntimeError) as exc:
+                raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
+                                 f"{exc}") from exc
+            self._started = True
+        gpus = ray.cluster_resources().get("GPU", 0) > 0
+        self._vehicle = ray.remote(task).options(
+            max_retries=retries, retry_exceptions=False,
+            **({"num_gpus": 1} if gpus else {"num_cpus": 1}))
+        self._gpus = gpus
+
+    def train(self, jobs: Sequence[VehicleJob], model: torch.nn.Module,
+              on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
+        """All vehicles at once as tasks; results taken as they finish, handed on in order."""
+        ray = self._ray
+        refs = []
+        for job in jobs:
+            shipped = replace(job, frames=job.frames.portable(),
+                              device="cuda" if self._gpus and job.device != "cpu" else "cpu")
+            refs.append(self._vehicle.remote(shipped))
+        index = {ref: i for i, ref in enumerate(refs)}
+        done: dict[int, TrainResult] = {}
+        waiting = list(refs)
+        nxt = 0
+        while nxt < len(refs):
+            ready, waiting = ray.wait(waiting, num_returns=1)
+            i = index[ready[0]]
+            done[i] = self._get(ready[0], f"vehicle {jobs[i].vehicle_id!r}")
+            for _ in range(done[i].steps if on_step is not None else 0):
+                on_step(jobs[i].vehicle_id)  # type: ignore[misc]
+            while nxt in done:  # in the vehicles' order, whatever finished first
+                yield done.pop(nxt)
+                nxt += 1
+
+    def _get(self, ref: Any, what: str) -> Any:
+        """A task's result; our own errors come back as they were raised, a worker that
+        died on every try as one error naming ``what``."""
+        ray = self._ray
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:  # our own error inside the task
+            cause = exc.cause if isinstance(exc.cause, BaseException) else None
+            if isinstance(cause, FedrcError):
+                raise cause from None
+            raise
+        except ray.exceptions.RayError as exc:  # the worker died, twice
+            raise FedrcError(f"{what}: its Ray task failed and its retry failed too "
+                             f"({type(exc).__name__}); nothing was written") from exc
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
+        """One task per item, all submitted at once; results in the items' order."""
+        remote = self._ray.remote(fn).options(max_retries=1, num_cpus=1)
+        refs = [remote.remote(item) for item in items]
+        for i, ref in enumerate(refs):  # later tasks keep running meanwhile
+            yield self._get(ref, f"task {i + 1} of {len(refs)} ({fn.__name__})")
+
+    def close(self) -> None:
+        """Shut the runtime down if this executor started it."""
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
+
+
+def make_executor(name: str, address: str | None = None) -> Executor:
+    """``local`` or ``ray`` (with ``address``: join that cluster)."""
+    if name == "local":
+        if address is not None:
+            raise UsageError("--ray-address needs --executor ray")
+        return LocalExecutor()
+    if name == "ray":
+        return RayExecutor(address)
+    raise UsageError(f"unknown executor {name!r}; choose local or ray")
