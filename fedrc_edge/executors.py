@@ -106,8 +106,10 @@ class LocalExecutor:
 class RayExecutor:
     """Ray tasks: a local runtime started here (``address`` None) or an existing cluster
     (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). A vehicle task gets one GPU
-    where the cluster has GPUs, else one CPU; a task whose worker dies (killed, out of
-    memory) is retried ``retries`` times, then the whole call fails naming the vehicle."""
+    where the cluster has GPUs, else as many CPUs as torch threads it runs with (the
+    submitting process's: CPU results depend on the thread count); a task whose worker dies
+    (killed, out of memory) is retried ``retries`` times, then the whole call fails naming
+    the vehicle."""
 
     name = "ray"
 
@@ -122,6 +124,9 @@ class RayExecutor:
         self._started = False
         if not ray.is_initialized():
             os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+            # Ray runs workers at nice 15 by default; here they are the work itself, and
+            # beside any other busy process they would crawl (we measured 50x)
+            os.environ.setdefault("RAY_worker_niceness", "0")
             try:
                 ray.init(address=address, num_cpus=num_cpus if address is None else None,
                          include_dashboard=False, log_to_driver=False,
@@ -130,11 +135,10 @@ class RayExecutor:
                 raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
                                  f"{exc}") from exc
             self._started = True
-        gpus = ray.cluster_resources().get("GPU", 0) > 0
-        self._vehicle = ray.remote(task).options(
-            max_retries=retries, retry_exceptions=False,
-            **({"num_gpus": 1} if gpus else {"num_cpus": 1}))
-        self._gpus = gpus
+        self._gpus = ray.cluster_resources().get("GPU", 0) > 0
+        self._node_cpus = max(int(n["Resources"].get("CPU", 1)) for n in ray.nodes()
+                              if n.get("Alive"))
+        self._vehicle = ray.remote(max_retries=retries, retry_exceptions=False)(task)
 
     def train(self, jobs: Sequence[VehicleJob], model: torch.nn.Module,
               on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
@@ -144,7 +148,11 @@ class RayExecutor:
         for job in jobs:
             shipped = replace(job, frames=job.frames.portable(),
                               device="cuda" if self._gpus and job.device != "cpu" else "cpu")
-            refs.append(self._vehicle.remote(shipped))
+            # as many CPUs as the job's torch threads: results depend on the thread count,
+            # and more threads than cores would make every task crawl
+            share = {"num_gpus": 1} if self._gpus else {
+                "num_cpus": min(job.threads, self._node_cpus)}
+            refs.append(self._vehicle.options(**share).remote(shipped))
         index = {ref: i for i, ref in enumerate(refs)}
         done: dict[int, TrainResult] = {}
         waiting = list(refs)

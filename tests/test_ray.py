@@ -27,6 +27,7 @@ CFG = TrainConfig((32, 48), batch_size=4, local_steps=2)
 @pytest.fixture(scope="module")
 def runtime() -> Iterator[None]:
     os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+    os.environ.setdefault("RAY_worker_niceness", "0")  # as RayExecutor starts its own
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
