@@ -12,8 +12,6 @@ import pytest
 
 from fedrc_edge.cli import main
 
-ingest_module = importlib.import_module("fedrc_edge.ingest")  # the module, not the function
-
 
 @pytest.fixture
 def g0(tmp_path: Path) -> Path:
@@ -35,7 +33,8 @@ def test_unwritable_outputs_are_found_before_training(
     def no_training(*args: object, **kw: object) -> None:
         raise AssertionError("training started")
 
-    monkeypatch.setattr(ingest_module, "train_vehicle", no_training)
+    monkeypatch.setattr(importlib.import_module("fedrc_edge.executors"), "run_vehicle_job",
+                        no_training)
     base = ["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a"]
     capsys.readouterr()
     assert main([*base, "--out", str(tmp_path / "missing" / "e.fedrc")]) == 3
