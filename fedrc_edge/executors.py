@@ -49,16 +49,28 @@ def run_vehicle_job(job: VehicleJob, model: torch.nn.Module | None = None,
     """A vehicle's local update from its job (``model``: a built model to reuse)."""
     import torch
 
-    from .models import build_model
     from .strategies import strategy_from_json
     from .training import train_vehicle
 
-    torch.set_num_threads(job.threads)
-    net = model if model is not None else build_model(*job.model)
+    if torch.get_num_threads() != job.threads:
+        torch.set_num_threads(job.threads)
+    net = model if model is not None else _worker_model(job.model)
     net.load_state_dict(job.start)
     hooks = strategy_from_json(job.strategy).client(job.ctx)
     return train_vehicle(net, job.frames, job.train, hooks, job.seed, torch.device(job.device),
                          on_step)
+
+
+_BUILT: dict[tuple[str, int], torch.nn.Module] = {}
+
+
+def _worker_model(spec: tuple[str, int]) -> torch.nn.Module:
+    """A model built once per worker process (every job loads its full state into it)."""
+    from .models import build_model
+
+    if spec not in _BUILT:
+        _BUILT[spec] = build_model(*spec)
+    return _BUILT[spec]
 
 
 class Executor(Protocol):
