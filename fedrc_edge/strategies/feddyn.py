@@ -65,6 +65,13 @@ class _Dynamic(ClientHooks):
             for k in self.g}})
 
 
+def _server_correction(alpha: float, avg: torch.Tensor, start: torch.Tensor,
+                       state: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """h <- h - alpha sum_k p_k (w_k - w_start), in float64 (Acar et al., Algorithm 1)."""
+    h = -alpha * (avg - start)
+    return h + wide(state["h"]) if "h" in state else h
+
+
 class EdgeServer(WeightedMean):
     """The server with the clients: h update; the client average written, the server model
     started from."""
@@ -75,11 +82,8 @@ class EdgeServer(WeightedMean):
 
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
                carried: Mapping[str, torch.Tensor]) -> Finished:
-        w0 = need(start, "feddyn")
         avg = self.mean()
-        h = -self.alpha * (avg - w0)
-        if "h" in state:
-            h += wide(state["h"])
+        h = _server_correction(self.alpha, avg, need(start, "feddyn"), state)
         h32 = h.float()
         return Finished(avg, {"h": h32}, {"h": h32}, next_start=avg - h / self.alpha)
 
@@ -114,11 +118,8 @@ class CloudServer(WeightedMean):
 
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
                carried: Mapping[str, torch.Tensor]) -> Finished:
-        w0 = need(start, "feddyn")
         avg = self.mean()
-        h = -self.alpha * (avg - w0)
-        if "h" in state:
-            h += wide(state["h"])
+        h = _server_correction(self.alpha, avg, need(start, "feddyn"), state)
         return Finished(avg - h / self.alpha, {"h": h.float()})
 
 
