@@ -185,8 +185,9 @@ def init(
                                       "(FedAvgM, FedAdam: cloud; FedDyn: edge).")
     ] = None,
     param: Annotated[
-        list[str] | None, typer.Option("--param", help="Any other strategy parameter, "
-                                       "KEY=VALUE (repeatable); see `fedrc strategies`.")
+        list[str] | None, typer.Option("--param", metavar="KEY=VALUE",
+                                       help="Any other strategy parameter (repeatable); see "
+                                            "`fedrc strategies`.")
     ] = None,
     input_size: Annotated[
         str | None, typer.Option(help="Training input size HxW (images resized bilinearly; "

@@ -131,3 +131,20 @@ def test_fedir_targets_the_global_label_histogram(tmp_path: Path, example_logs: 
     assert fedir.client(ctx).class_weights.tolist() == [1.0, 1.0]  # type: ignore[union-attr]
     ctx.global_label_pixels = None  # round 1: p_edge / p_local = (1/4, 3/4) / (1/2, 1/2)
     assert fedir.client(ctx).class_weights.tolist() == [0.5, 1.5]  # type: ignore[union-attr]
+
+
+def test_init_takes_parameters_and_tiers(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11"]
+    g = tmp_path / "g.fedrc"
+    _ok([*base, "--strategy", "fedadam", "--server-lr", "0.05", "--param", "tau=1e-4",
+         "--tiers", "both", "--out", str(g)])
+    assert load_all(g)[0]["strategy"] == {"name": "fedadam", "weighting": "proportion",
+                                          "tiers": "both", "server_lr": 0.05, "beta_1": 0.9,
+                                          "beta_2": 0.99, "tau": 1e-4}
+    capsys.readouterr()
+    for args, why in ((["--strategy", "fedavg", "--param", "beta=0.5"], "takes no parameter"),
+                      (["--strategy", "feddyn", "--tiers", "cloud"], "acts at tiers"),
+                      (["--strategy", "scaffold", "--param", "control"], "KEY=VALUE")):
+        assert main([*base, *args, "--out", str(tmp_path / "x.fedrc")]) == 2
+        assert why in capsys.readouterr().err
