@@ -12,8 +12,6 @@ from collections.abc import Mapping
 from ..errors import FedrcError, UsageError
 from .base import (
     STATE_PREFIX,
-    TIER_CHOICES,
-    TIERS,
     BufferAggregate,
     Child,
     ClientContext,
@@ -44,7 +42,7 @@ ALGORITHMS: dict[str, type[Strategy]] = {
 }
 
 __all__ = [
-    "ALGORITHMS", "STATE_PREFIX", "TIERS", "TIER_CHOICES", "BufferAggregate", "Child",
+    "ALGORITHMS", "STATE_PREFIX", "BufferAggregate", "Child",
     "ClientContext", "ClientHooks", "ClientOutput", "Finished", "Param", "Strategy", "Tier",
     "WeightedMean", "algorithm", "is_buffer", "is_parameter", "make_strategy", "state_name",
     "strategy_from_json",

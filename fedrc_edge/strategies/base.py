@@ -26,8 +26,6 @@ if TYPE_CHECKING:
     import torch
 
 Tier = Literal["edge", "cloud"]
-TIERS: tuple[Tier, Tier] = ("edge", "cloud")
-TIER_CHOICES = ("edge", "cloud", "both")
 BUFFER_SUFFIXES = ("running_mean", "running_var", "num_batches_tracked")
 Tensors = dict[str, "torch.Tensor"]  # parameter name -> tensor
 KeyedTensors = dict[str, Tensors]  # state key -> parameter name -> tensor
@@ -245,10 +243,6 @@ class Strategy:
                              f"{' | '.join(self.tier_choices) or '(none: plain averages)'}, "
                              f"not {tiers!r}")
         self.tiers = tiers or self.default_tiers
-        self.check()
-
-    def check(self) -> None:
-        """Refuse combinations of values the algorithm cannot run with."""
 
     def num(self, key: str) -> float:
         value = self.values[key]
@@ -309,6 +303,6 @@ class Strategy:
         """Whether an edge needs a state folder between rounds."""
         return bool(self.vehicle_state or self.node_state("edge"))
 
-    def round_notes(self, ctx_has_global_labels: bool) -> dict[str, object]:
+    def round_notes(self, has_global_labels: bool) -> dict[str, object]:
         """What an edge records about how it applied the algorithm this round."""
         return {}

@@ -45,6 +45,6 @@ class FedIR(Strategy):
         target = ctx.global_label_pixels or ctx.edge_label_pixels
         return _Weighted(importance_weights(target, ctx.label_pixels))
 
-    def round_notes(self, ctx_has_global_labels: bool) -> dict[str, object]:
-        return {"fedir_target": "global" if ctx_has_global_labels else
+    def round_notes(self, has_global_labels: bool) -> dict[str, object]:
+        return {"fedir_target": "global" if has_global_labels else
                 "edge (no global label histogram yet: round 1)"}
