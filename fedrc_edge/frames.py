@@ -137,12 +137,15 @@ class VehicleFrames:
         return twin
 
     def _key(self) -> tuple[object, ...]:
-        files = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in self.files)
+        stats = [p.stat() for p in self.files]
+        files = tuple((str(p), st.st_size, st.st_mtime_ns)
+                      for p, st in zip(self.files, stats, strict=True))
         return (files, self.size, self.space.name, self.topics, self.limits)
 
     def _cached(self) -> list[Sample] | None:
-        if self._cache is None and self.shared is not None:
-            self._cache = self.shared.get(self._key())
+        key = self._key() if self._cache is None and self.shared is not None else None
+        if key is not None and self.shared is not None:
+            self._cache = self.shared.get(key)
         if self._cache is None:
             kept: list[Sample] = []
             for s in self.stream():
@@ -151,8 +154,8 @@ class VehicleFrames:
                     self._cache = []  # too many: stream every epoch
                     return None
             self._cache = kept
-            if self.shared is not None:
-                self.shared.put(self._key(), kept)
+            if key is not None and self.shared is not None:
+                self.shared.put(key, kept)
         return self._cache or None
 
     def epoch(self, rng: np.random.Generator) -> Iterator[Sample]:

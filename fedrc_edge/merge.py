@@ -296,7 +296,7 @@ def _merge(
                     f.result()
                 del pending[: -2 * len(edges)]
                 _check_buffer_piece(info.name, parts, edges)
-                piece = _Piece(info, param, a, b, parts, [
+                piece = _Piece(info, param, item, a, b, parts, [
                     {key: _f32_piece(e, state_name(key, info.name), a, b)
                      for key in strategy.upward()} if param else {} for e in edges])
                 new, new_state = _aggregate_piece(strategy, piece, weights, steps, base,
@@ -395,6 +395,7 @@ class _Piece:
 
     info: TensorInfo
     param: bool
+    item: int  # bytes an element
     lo: int
     hi: int
     parts: list[torch.Tensor]
@@ -418,8 +419,7 @@ def _aggregate_piece(
     """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
     and its new state pieces. Adds each edge's squared update (parameters only) to
     ``norms``."""
-    info = piece.info
-    item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
+    info, item = piece.info, piece.item
     start = None
     state: dict[str, torch.Tensor] = {}
     if base is not None:
