@@ -23,6 +23,7 @@ class AtomicFile:
 
     def __init__(self, path: str | Path, force: bool = False, mode: int | None = None) -> None:
         self.path = Path(path)
+        self.where = str(self.path)
         self.force = force
         if self.path.exists() and not force:
             raise FedrcError(f"{self.path} exists; pass --force to overwrite it")
@@ -64,7 +65,7 @@ class AtomicFile:
                 n = os.write(self._fd, view)
                 view = view[n:]
         except OSError as exc:  # named by the output, never by its temp file
-            raise FedrcError(f"cannot write {self.path}: {exc.strerror}") from exc
+            raise FedrcError(f"cannot write {self.where}: {exc.strerror}") from exc
 
     def pwrite(self, data: bytes, offset: int) -> None:
         os.pwrite(self._fd, data, offset)
@@ -91,7 +92,7 @@ class AtomicFile:
         try:
             os.fsync(self._fd)
         except OSError as exc:
-            raise FedrcError(f"cannot write {self.path}: {exc.strerror}") from exc
+            raise FedrcError(f"cannot write {self.where}: {exc.strerror}") from exc
 
     def publish(self) -> None:
         """Put the sealed file in place: a no-clobber link, or with ``force`` a rename."""

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -18,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import jsonschema
 
-from . import bounded_json
+from . import bounded_json, storage
 from .errors import FedrcError
 from .safetensors_io import SafetensorsFile, StreamWriter, write_file
 
@@ -79,7 +78,7 @@ def dumps_header(header: dict[str, Any]) -> str:
 class Checkpoint:
     """An opened .fedrc file: its header and a bounded, streaming tensor reader."""
 
-    path: Path
+    path: storage.Location
     header: dict[str, Any]
     file: SafetensorsFile
 
@@ -106,14 +105,8 @@ class Checkpoint:
         sig = self.signature()
         signed_end = self.file.size - (SIGNATURE_BYTES if sig is not None else 0)
         h = hashlib.sha256()
-        fd = self.file.fileno()
-        pos = 0
-        while pos < signed_end:
-            piece = os.pread(fd, min(1 << 20, signed_end - pos), pos)
-            if not piece:
-                raise FedrcError(f"{self.path}: file changed while reading")
+        for piece in self.file.source.chunks(signed_end):
             h.update(piece)
-            pos += len(piece)
         check = check_signature(self.header, sig, h.digest())
         if sig is not None:
             h.update(sig)
@@ -133,8 +126,9 @@ class Checkpoint:
 
 
 def open_checkpoint(path: str | Path) -> Checkpoint:
-    p = Path(path)
-    if not p.is_file():
+    """Open a checkpoint (a local path or a URL) and validate its header."""
+    p = storage.location(path)
+    if not storage.is_file(p):
         raise FedrcError(f"{p}: no such file")
     f = SafetensorsFile(p)
     try:
@@ -202,7 +196,7 @@ def load_all(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
 class StagedCheckpoint:
     """A checkpoint written and fsynced but not yet in place (see ``stage_checkpoint``)."""
 
-    path: Path
+    path: storage.Location
     sha256: str
     writer: StreamWriter
 
@@ -226,7 +220,7 @@ def stage_checkpoint(
     sha, writer = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
                              signer=sign_key, publish=False)
     assert sha is not None
-    return StagedCheckpoint(Path(path), sha, writer)
+    return StagedCheckpoint(storage.location(path), sha, writer)
 
 
 def write_checkpoint(

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -16,8 +15,9 @@ from typing import Annotated, Any
 
 import typer
 
-from . import __version__
+from . import __version__, storage
 from .errors import FedrcError, UsageError
+from .storage import PathOrURL
 
 app = typer.Typer(
     add_completion=True,
@@ -31,10 +31,23 @@ app = typer.Typer(
     "checkpoint. Every command reads files and writes files.",
 )
 
+def local_path(text: str) -> Path:
+    """A command-line path that must be local (keys, configs, experiment folders): a URL
+    here would silently become a mangled path (``s3://b/x`` -> ``s3:/b/x``)."""
+    if storage.is_url(text):
+        raise typer.BadParameter(f"{text}: give a local path (URLs are taken for logs and "
+                                 "checkpoints only)")
+    return Path(text)
+
+
+LOCAL: dict[str, Any] = {"parser": local_path, "metavar": "<path>"}
+LOCALS: dict[str, Any] = {"parser": local_path}  # arguments: named by their parameter
+LOC: dict[str, Any] = {"parser": PathOrURL, "metavar": "<path|url>"}  # a path or a URL
+LOCS: dict[str, Any] = {"parser": PathOrURL}  # arguments: named by their parameter
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
 ConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", help="TOML file setting any of this command's options (keys: "
+    typer.Option("--config", **LOCAL, help="TOML file setting any of this command's options (keys: "
                                   "their names with underscores, e.g. local_epochs = 2; paths "
                                   "relative to the file). Flags on the command line win; "
                                   "unknown keys are refused."),
@@ -42,12 +55,12 @@ ConfigOpt = Annotated[
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
 SignKeyOpt = Annotated[
     Path | None,
-    typer.Option("--sign-key", help="Sign the checkpoint with this Ed25519 private key "
+    typer.Option("--sign-key", **LOCAL, help="Sign the checkpoint with this Ed25519 private key "
                                     "(from `fedrc keys new`)."),
 ]
 TrustedKeysOpt = Annotated[
     Path | None,
-    typer.Option("--trusted-keys", help="Roster of trusted keys: a TOML file of ID = "
+    typer.Option("--trusted-keys", **LOCAL, help="Roster of trusted keys: a TOML file of ID = "
                                         "\"KEY.pub\" | \"sha256:HEX\", or a folder of ID.pub "
                                         "files. Unsigned or misattributed inputs are refused."),
 ]
@@ -106,9 +119,17 @@ def _root(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on "
                                                                   "stderr too.")] = False,
     log_file: Annotated[
-        Path | None, typer.Option("--log-file", help="Also write every message and progress "
-                                                     "line, timestamped, to this file "
-                                                     "(FEDRC_LOG_FILE).")
+        Path | None, typer.Option("--log-file", **LOCAL,
+                                  help="Also write every message and progress line, "
+                                       "timestamped, to this file (FEDRC_LOG_FILE).")
+    ] = None,
+    storage_option: Annotated[
+        list[str] | None,
+        typer.Option("--storage-option", metavar="KEY=VALUE",
+                     help="Option of the object store behind URL arguments (repeatable), as "
+                          "its fsspec backend takes it, e.g. endpoint_url=http://host:9000 or "
+                          "profile=NAME for s3://. Credentials also come from the standard "
+                          "places (AWS_ACCESS_KEY_ID, AWS_ENDPOINT_URL, profiles).")
     ] = None,
 ) -> None:
     """fedrc: FedRC federated learning from vehicle logs to global checkpoints.
@@ -121,6 +142,23 @@ def _root(
     if quiet and verbose:
         raise UsageError("--quiet and --verbose contradict each other")
     configure_logging(quiet, verbose, str(log_file) if log_file else None)
+    if storage_option:
+        storage.configure(_storage_options(storage_option))
+
+
+def _storage_options(items: list[str]) -> dict[str, Any]:
+    """KEY=VALUE pairs; values that read as JSON (true, 3, {...}) are taken as such, for
+    backends that want a bool, a number or a nested mapping (client_kwargs)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--storage-option {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
 
 
 def known_name(kind: str, name: str | None, choices: Any) -> None:
@@ -161,7 +199,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 @app.command()
 def init(
-    out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write (G0).")],
+    out: Annotated[PathOrURL, typer.Option("--out", **LOC,
+                                           help="The global checkpoint to write (G0).")],
     model: Annotated[str, typer.Option(help="Model name; see `fedrc models`.")] = (
         "deeplabv3plus-resnet50"
     ),
@@ -198,7 +237,8 @@ def init(
     seed: Annotated[int, typer.Option(help="Seed of the initial weights.")] = 0,
     backbone_weights: Annotated[
         Path | None,
-        typer.Option(help="Local torchvision-format ResNet state dict (.safetensors or .pth)."),
+        typer.Option(**LOCAL, help="Local torchvision-format ResNet state dict (.safetensors "
+                                   "or .pth)."),
     ] = None,
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
@@ -234,13 +274,14 @@ def init(
 
 @app.command()
 def merge(
-    edges: Annotated[list[Path], typer.Argument(help="Edge checkpoints of one round.")],
-    out: Annotated[Path, typer.Option("--out", help="The global checkpoint to write.")],
+    edges: Annotated[list[PathOrURL], typer.Argument(**LOCS,
+                                                     help="Edge checkpoints of one round.")],
+    out: Annotated[PathOrURL, typer.Option("--out", **LOC, help="The global checkpoint to write.")],
     base: Annotated[
-        Path | None,
-        typer.Option(help="The global checkpoint the edges started from: checked by sha256, "
-                          "needed by fedavgm, fednova, feddyn and scaffold, and what the "
-                          "update screen measures each edge's update against."),
+        PathOrURL | None,
+        typer.Option(**LOC, help="The global checkpoint the edges started from: checked by "
+                                 "sha256, needed by fedavgm, fednova, feddyn and scaffold, and "
+                                 "what the update screen measures each edge's update against."),
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     max_update_ratio: Annotated[
@@ -289,7 +330,8 @@ def merge(
 
 @app.command()
 def inspect(
-    file: Annotated[Path, typer.Argument(help="A .fedrc checkpoint or an .mcap vehicle log.")],
+    file: Annotated[PathOrURL, typer.Argument(**LOCS,
+                                              help="A .fedrc checkpoint or an .mcap vehicle log.")],
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     as_json: JsonOpt = False,
@@ -339,13 +381,15 @@ LabelSpaceOpt = Annotated[
 
 @app.command()
 def stats(
-    logdirs: Annotated[list[Path], typer.Argument(help="Log folders (one subfolder a vehicle).")],
+    logdirs: Annotated[list[PathOrURL], typer.Argument(
+        **LOCS, help="Log folders (one subfolder a vehicle).")],
     label_space: LabelSpaceOpt = None,
     image_topic: ImageTopicOpt = "/camera/image",
     mask_topic: MaskTopicOpt = "/camera/labels",
     workers: Annotated[int, typer.Option(help="Processes decoding logs in parallel.")] = 1,
     cache_dir: Annotated[
-        Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+        PathOrURL | None, typer.Option(**LOC,
+                                       help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
     allow_splits: AllowSplitsOpt = False,
@@ -374,7 +418,7 @@ def stats(
         with progress("fedrc stats", not as_json) as sink:
             sink.phase("statistics", total, "logs")
             fs = fleet_stats(logdirs, opts, progress=lambda f: sink.advance(
-                1, Path(f.path).name), executor=ex)
+                1, storage.name(f.path)), executor=ex)
     finally:
         ex.close()
     doc = fs.to_json()
@@ -431,11 +475,12 @@ def metrics_lines(doc: dict[str, Any]) -> list[str]:
 
 @app.command()
 def ingest(
-    logdirs: Annotated[list[Path], typer.Argument(help="This edge's log folders "
+    logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS, help="This edge's log folders "
                                                        "(one subfolder a vehicle).")],
-    base: Annotated[Path, typer.Option("--base", help="Global checkpoint to start from.")],
+    base: Annotated[PathOrURL, typer.Option("--base", **LOC,
+                                            help="Global checkpoint to start from.")],
     edge_id: Annotated[str, typer.Option("--edge-id", help="This edge's id (e.g. the city).")],
-    out: Annotated[Path, typer.Option("--out", help="Edge checkpoint to write.")],
+    out: Annotated[PathOrURL, typer.Option("--out", **LOC, help="Edge checkpoint to write.")],
     local_epochs: Annotated[
         int | None, typer.Option(help="tau_1 as epochs over each vehicle's frames.")
     ] = None,
@@ -446,7 +491,8 @@ def ingest(
                                       "init); images bilinear, masks nearest.")
     ] = None,
     state_dir: Annotated[
-        Path | None, typer.Option(help="Per-vehicle and edge strategy state between rounds.")
+        PathOrURL | None, typer.Option(**LOC,
+                                       help="Per-vehicle and edge strategy state between rounds.")
     ] = None,
     label_space: LabelSpaceOpt = None,
     image_topic: ImageTopicOpt = "/camera/image",
@@ -469,7 +515,8 @@ def ingest(
     seed: Annotated[int, typer.Option(help="Seed of shuffling, augmentation, dropout.")] = 0,
     device: DeviceOpt = "auto",
     stats_cache: Annotated[
-        Path | None, typer.Option(help="Statistics cache (default ~/.cache/fedrc-edge).")
+        PathOrURL | None, typer.Option(**LOC,
+                                       help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     sign_key: SignKeyOpt = None,
@@ -530,8 +577,8 @@ def ingest(
 
 @app.command()
 def evaluate(
-    checkpoint: Annotated[Path, typer.Argument(help="A .fedrc checkpoint.")],
-    logdirs: Annotated[list[Path], typer.Argument(help="Labelled test log folders.")],
+    checkpoint: Annotated[PathOrURL, typer.Argument(**LOCS, help="A .fedrc checkpoint.")],
+    logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS, help="Labelled test log folders.")],
     label_space: LabelSpaceOpt = None,
     image_topic: ImageTopicOpt = "/camera/image",
     mask_topic: MaskTopicOpt = "/camera/labels",
@@ -539,7 +586,7 @@ def evaluate(
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     confusion: Annotated[
-        Path | None, typer.Option("--confusion", help="Also draw the confusion matrix, "
+        Path | None, typer.Option("--confusion", **LOCAL, help="Also draw the confusion matrix, "
                                                       "normalised per ground-truth class, as "
                                                       "a PNG.")
     ] = None,
@@ -560,14 +607,15 @@ def evaluate(
     with progress("fedrc evaluate", not as_json) as sink:
         sink.phase("evaluation", len(find_logs(logdirs)), "logs")
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
-                      progress=lambda note: sink.advance(1, Path(note).name),
+                      progress=lambda note: sink.advance(1, storage.name(note)),
                       limits=_limits(max_pixels, max_chunk_bytes))
     lines = metrics_lines(doc)
     if confusion is not None:
         from .report import plot_confusion
 
         plot_confusion(doc["confusion"], doc["classes"], confusion,
-                       f"{checkpoint.name}: confusion over {doc['frames']} frames")
+                       f"{storage.name(storage.location(checkpoint))}: confusion over "
+                       f"{doc['frames']} frames")
         doc["confusion_png"] = str(confusion)
         lines.append(f"confusion matrix: {confusion}")
     emit(doc, as_json, "\n".join(lines))
@@ -575,9 +623,10 @@ def evaluate(
 
 @app.command()
 def predict(
-    checkpoint: Annotated[Path, typer.Argument(help="A .fedrc checkpoint.")],
-    logdirs: Annotated[list[Path], typer.Argument(help="Log folders (or .mcap files).")],
-    out: Annotated[Path, typer.Option("--out", help="The prediction MCAP to write.")],
+    checkpoint: Annotated[PathOrURL, typer.Argument(**LOCS, help="A .fedrc checkpoint.")],
+    logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS,
+                                                       help="Log folders (or .mcap files).")],
+    out: Annotated[PathOrURL, typer.Option("--out", **LOC, help="The prediction MCAP to write.")],
     label_space: LabelSpaceOpt = None,
     image_topic: ImageTopicOpt = "/camera/image",
     mask_topic: MaskTopicOpt = "/camera/labels",
@@ -601,7 +650,7 @@ def predict(
     with progress("fedrc predict", not as_json) as sink:
         sink.phase("prediction", len(find_logs(logdirs)), "logs")
         res = do_predict(checkpoint, logdirs, out, opts,
-                         progress=lambda n: sink.advance(1, Path(n).name))
+                         progress=lambda n: sink.advance(1, storage.name(n)))
     emit(res.to_json(), as_json, f"wrote {res.path}: {res.frames} frames ({res.labelled} "
          "with ground truth); open it in Foxglove\n" + "\n".join(
              f"  {k:<13} {t}" for k, t in res.topics.items()))
@@ -610,7 +659,7 @@ def predict(
 @app.command()
 def demo(
     out: Annotated[
-        Path | None, typer.Option(help="Folder for the demo's files (default: a new "
+        Path | None, typer.Option(**LOCAL, help="Folder for the demo's files (default: a new "
                                           "temporary folder).")
     ] = None,
     rounds: Annotated[int, typer.Option(help="Rounds of ingest + merge.")] = 3,
@@ -637,10 +686,11 @@ def demo(
 @app.command("import")
 def import_(
     dataset: Annotated[str, typer.Argument(help="camvid | cityscapes | carla")],
-    src: Annotated[Path, typer.Argument(help="The dataset's folder, in its released layout.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for the vehicle logs.")],
+    src: Annotated[Path, typer.Argument(**LOCALS, help="The dataset's folder, in its released "
+                                                      "layout.")],
+    out: Annotated[Path, typer.Option("--out", **LOCAL, help="Folder for the vehicle logs.")],
     partition: Annotated[
-        Path | None, typer.Option(help="TOML partition overriding the default one.")
+        Path | None, typer.Option(**LOCAL, help="TOML partition overriding the default one.")
     ] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -671,7 +721,7 @@ def import_(
 
 @app.command()
 def simulate(
-    experiment: Annotated[Path, typer.Argument(help="EXPERIMENT.toml (see examples/).")],
+    experiment: Annotated[Path, typer.Argument(**LOCALS, help="EXPERIMENT.toml (see examples/).")],
     device: Annotated[str | None, typer.Option(help="Override the experiment's device.")] = None,
     shard: Annotated[
         str, typer.Option(help="K/N: run the K-th of every N runs, so that N processes share "
@@ -699,7 +749,7 @@ def simulate(
 
 @app.command()
 def report(
-    out: Annotated[Path, typer.Argument(help="A simulate output folder.")],
+    out: Annotated[Path, typer.Argument(**LOCALS, help="A simulate output folder.")],
     as_json: JsonOpt = False,
 ) -> None:
     """Rebuild the report (curves, rounds-to-target, final table, Gaussians) from
@@ -752,13 +802,16 @@ def strategies(as_json: JsonOpt = False) -> None:
 
 @app.command()
 def export(
-    checkpoint: Annotated[Path, typer.Argument(help="A global (or edge) .fedrc checkpoint.")],
+    checkpoint: Annotated[PathOrURL, typer.Argument(**LOCS,
+                                                    help="A global (or edge) .fedrc checkpoint.")],
     onnx: Annotated[
-        Path | None, typer.Option("--onnx", help="Write the model as ONNX (needs the onnx "
+        PathOrURL | None, typer.Option("--onnx", **LOC,
+                                       help="Write the model as ONNX (needs the onnx "
                                                  "extra).")
     ] = None,
     torchscript: Annotated[
-        Path | None, typer.Option("--torchscript", help="Write the model as TorchScript.")
+        PathOrURL | None, typer.Option("--torchscript", **LOC,
+                                       help="Write the model as TorchScript.")
     ] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -783,7 +836,7 @@ app.add_typer(keys_app, name="keys")
 
 @keys_app.command("new")
 def keys_new(
-    out: Annotated[Path, typer.Option("--out", help="DIR/NAME: writes NAME.key (private, "
+    out: Annotated[Path, typer.Option("--out", **LOCAL, help="DIR/NAME: writes NAME.key (private, "
                                                     "mode 0600) and NAME.pub.")],
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -799,7 +852,7 @@ def keys_new(
 
 @keys_app.command("show")
 def keys_show(
-    file: Annotated[Path, typer.Argument(help="A .pub or .key file.")],
+    file: Annotated[Path, typer.Argument(**LOCALS, help="A .pub or .key file.")],
     as_json: JsonOpt = False,
 ) -> None:
     """Print a key's fingerprint (what `inspect` shows for a signed checkpoint)."""
@@ -809,17 +862,7 @@ def keys_show(
     emit({"path": str(file), "fingerprint": f"sha256:{fp}"}, as_json, f"sha256:{fp}  {file}")
 
 
-ROOT_OPTIONS_WITH_VALUE = ("--log-file",)
-URL = re.compile(r"^(?:--[\w-]+=)?([A-Za-z][A-Za-z0-9+.-]*://\S*)")
-
-
-def _refuse_urls(argv: list[str]) -> None:
-    """A URL would become a mangled path (``s3://b/x`` -> ``s3:/b/x``); say so as typed."""
-    for token in argv:
-        m = URL.match(token)
-        if m:
-            raise UsageError(f"{m.group(1)}: URLs (object stores) are not supported yet; give "
-                             "a local path")
+ROOT_OPTIONS_WITH_VALUE = ("--log-file", "--storage-option")
 CONFIGURABLE = ("init", "ingest", "merge")
 
 
@@ -858,7 +901,6 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)
     try:
-        _refuse_urls(args)
         args, defaults = _config_defaults(args)
         # standalone: usage errors print and exit 2
         app(args=args, prog_name="fedrc", default_map=defaults)
@@ -877,6 +919,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # anything unexpected: one line, traceback on request
         if os.environ.get("FEDRC_DEBUG"):
             raise
+        store = storage.backend_error(exc)
+        if store is not None:  # credentials, endpoint, permissions: the user's to fix
+            sys.stderr.write(f"error: {store}\n")
+            return 3
         sys.stderr.write(f"error: internal error ({type(exc).__name__}: {exc}); "
                          "set FEDRC_DEBUG=1 for a traceback\n")
         return 1

@@ -17,6 +17,7 @@ from typing import Any
 
 from . import bounded_json
 from .errors import FedrcError
+from .storage import PathOrURL, is_url
 
 
 @lru_cache(maxsize=4)
@@ -65,7 +66,9 @@ def read_checked(path: str | Path, schema: str, what: str) -> dict[str, Any]:
 # --- `--config FILE.toml` for commands -----------------------------------------------------
 
 _JSON_TYPES = {int: {"type": "integer"}, float: {"type": "number"},
-               bool: {"type": "boolean"}, str: {"type": "string"}, Path: {"type": "string"}}
+               bool: {"type": "boolean"}, str: {"type": "string"}, Path: {"type": "string"},
+               PathOrURL: {"type": "string"}}
+_PATHS = (Path, PathOrURL)
 NOT_CONFIGURABLE = ("config", "as_json")
 
 
@@ -85,11 +88,16 @@ def command_schema(fn: Callable[..., Any]) -> tuple[dict[str, Any], set[str]]:
         if typing.get_origin(base) is list:
             item = typing.get_args(base)[0]
             props[name] = {"type": "array", "items": _JSON_TYPES[item]}
-            paths |= {name} if item is Path else set()
+            paths |= {name} if item in _PATHS else set()
         else:
             props[name] = _JSON_TYPES[base]
-            paths |= {name} if base is Path else set()
+            paths |= {name} if base in _PATHS else set()
     return {"type": "object", "additionalProperties": False, "properties": props}, paths
+
+
+def _beside(base: Path, value: str) -> str:
+    """A config file's path value, relative to the file's folder; URLs as written."""
+    return value if is_url(value) else str(base / value)
 
 
 def command_defaults(fn: Callable[..., Any], path: str | Path) -> dict[str, Any]:
@@ -102,6 +110,7 @@ def command_defaults(fn: Callable[..., Any], path: str | Path) -> dict[str, Any]
     out: dict[str, Any] = {}
     for key, value in doc.items():
         if key in paths:
-            value = [str(base / v) for v in value] if isinstance(value, list) else str(base / value)
+            value = [_beside(base, v) for v in value] if isinstance(value, list) \
+                else _beside(base, value)
         out[key] = value
     return out

@@ -20,8 +20,7 @@ from typing import Any
 
 import torch
 
-from . import __version__
-from .atomic import write_bytes
+from . import __version__, storage
 from .checkpoint import load_model_tensors
 from .errors import FedrcError
 from .frames import IMAGENET_MEAN, IMAGENET_STD
@@ -71,18 +70,18 @@ def export(checkpoint: str | Path, onnx_path: str | Path | None = None,
         if out is not None:
             check_output(out, [checkpoint], force)
     header, tensors = load_model_tensors(checkpoint)
-    from .atomic import sha256_file
-
-    meta = preprocessing_metadata(header, sha256_file(checkpoint))
+    meta = preprocessing_metadata(header, storage.sha256(storage.location(checkpoint)))
     m = header["model"]
     model = build_model(m["name"], m["num_classes"])
     model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
     model.eval()
     example = torch.zeros(1, 3, *m["input_size"])
     if onnx_path is not None:
-        write_bytes(onnx_path, _onnx_bytes(model, example, meta), force=force)
+        storage.write_bytes(storage.location(onnx_path), _onnx_bytes(model, example, meta),
+                            force=force)
     if torchscript_path is not None:
-        write_bytes(torchscript_path, _torchscript_bytes(model, example, meta), force=force)
+        storage.write_bytes(storage.location(torchscript_path),
+                            _torchscript_bytes(model, example, meta), force=force)
     return Exported(None if onnx_path is None else str(onnx_path),
                     None if torchscript_path is None else str(torchscript_path), meta)
 

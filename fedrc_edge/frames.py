@@ -11,14 +11,15 @@ import copy
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from . import storage
 from .labels import LabelSpace
 from .resizing import resize_image, resize_mask
+from .storage import Location
 from .vehicle_logs.fleet import KeptFrames
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
@@ -91,7 +92,7 @@ class FrameCache:
 class VehicleFrames:
     """The labelled frames of one vehicle's logs, as training samples."""
 
-    def __init__(self, files: Sequence[Path], space: LabelSpace, size: tuple[int, int],
+    def __init__(self, files: Sequence[Location], space: LabelSpace, size: tuple[int, int],
                  topics: Topics = DEFAULT_TOPICS, cache_frames: int = 512,
                  limits: DecodeLimits = DEFAULT_LIMITS, shared: FrameCache | None = None,
                  kept: Mapping[str, KeptFrames] | None = None, decode_threads: int = 1) -> None:
@@ -137,9 +138,9 @@ class VehicleFrames:
         return twin
 
     def _key(self) -> tuple[object, ...]:
-        stats = [p.stat() for p in self.files]
-        files = tuple((str(p), st.st_size, st.st_mtime_ns)
-                      for p, st in zip(self.files, stats, strict=True))
+        facts = [storage.info(p) for p in self.files]
+        files = tuple((str(p), None if st is None else (st.size, st.mtime_ns, st.etag))
+                      for p, st in zip(self.files, facts, strict=True))
         return (files, self.size, self.space.name, self.topics, self.limits)
 
     def _cached(self) -> list[Sample] | None:

@@ -8,19 +8,28 @@ import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from . import storage
 from .errors import FedrcError, UsageError
+from .storage import Location, location
 
 SPLIT_NAMES = ("test", "val", "valid", "validation", "holdout", "eval")
 
 
 def check_output(out: str | Path, inputs: Iterable[str | Path], force: bool,
-                 what: str = "--out") -> Path:
+                 what: str = "--out") -> Location:
     """``out`` can be written (its folder exists and is writable; it is no folder itself;
-    it does not exist unless ``force``) and is none of ``inputs``, even with ``force``."""
-    p = Path(out)
+    it does not exist unless ``force``) and is none of ``inputs``, even with ``force``. An
+    object store has no folders to check: there, only the object itself is."""
+    p = location(out)
     for inp in inputs:
-        if _same(p, Path(inp)):
+        if _same(p, location(inp)):
             raise UsageError(f"{what} {p} is also an input; write the output to another file")
+    if isinstance(p, str):
+        if storage.is_file(p) and not force:
+            raise FedrcError(f"{p} exists; pass --force to overwrite it")
+        if storage.is_dir(p):
+            raise FedrcError(f"{what} {p} is a folder; give a file name inside it")
+        return p
     if p.is_dir():
         raise FedrcError(f"{what} {p} is a folder; give a file name inside it")
     if p.exists() and not force:
@@ -34,8 +43,11 @@ def check_output(out: str | Path, inputs: Iterable[str | Path], force: bool,
 
 
 def check_folder_writable(folder: str | Path, what: str) -> None:
-    """A folder that will be written into (created if absent, under a writable parent)."""
-    p = Path(folder)
+    """A folder that will be written into (created if absent, under a writable parent); an
+    object store's prefix needs no creating, and its permissions show at the first write."""
+    p = location(folder)
+    if isinstance(p, str):
+        return
     probe = p
     while not probe.exists():
         probe = probe.parent
@@ -44,7 +56,12 @@ def check_folder_writable(folder: str | Path, what: str) -> None:
 
 
 def check_readable(paths: Iterable[str | Path], what: str) -> None:
-    for p in map(Path, paths):
+    """Every input exists (a file, folder, object or prefix) and, locally, is readable."""
+    for p in map(location, paths):
+        if isinstance(p, str):
+            if not storage.exists(p):
+                raise FedrcError(f"{what} {p}: no such file or folder")
+            continue
         if not p.exists():
             raise FedrcError(f"{what} {p}: no such file or folder")
         if not os.access(p, os.R_OK):
@@ -55,22 +72,22 @@ def check_log_folders(dirs: Sequence[str | Path], allow_splits: bool = False) ->
     """No log folder inside another given one (its drives would count twice), and no
     vehicle folder named like a held-out split (``test/`` of `fedrc import`) unless
     ``allow_splits``."""
-    roots = [Path(d).resolve() for d in dirs]
+    roots = [storage.canonical(location(d)) + "/" for d in dirs]
     for i, a in enumerate(roots):
         for j, b in enumerate(roots):
-            if i != j and (a == b or b in a.parents):
+            if i != j and a.startswith(b):
                 raise FedrcError(f"log folder {dirs[i]} is inside (or is) {dirs[j]}: its "
                                  "drives would count twice; give each folder once")
     if allow_splits:
         return
     for d in dirs:
-        root = Path(d)
-        if root.name.lower() in SPLIT_NAMES:
+        root = location(d)
+        if storage.name(root).lower() in SPLIT_NAMES:
             raise FedrcError(f"{root} looks like a held-out split, not vehicle logs; pass "
                              "--allow-splits to train on it anyway")
-        if root.is_dir():
-            for sub in sorted(root.iterdir()):
-                if sub.is_dir() and sub.name.lower() in SPLIT_NAMES:
+        if storage.is_dir(root):
+            for sub in storage.subfolders(root):
+                if storage.name(sub).lower() in SPLIT_NAMES:
                     raise FedrcError(f"{sub} looks like a held-out split, not a vehicle "
                                      f"folder; give the edge's own folders (not {root}), or "
                                      "pass --allow-splits to train on it anyway")
@@ -86,7 +103,9 @@ def check_distinct_logs(files: Iterable[tuple[str, str]]) -> None:
                              " each drive must count once")
 
 
-def _same(a: Path, b: Path) -> bool:
+def _same(a: Location, b: Location) -> bool:
+    if isinstance(a, str) or isinstance(b, str):
+        return storage.canonical(a) == storage.canonical(b)
     if a.resolve() == b.resolve():
         return True
     try:

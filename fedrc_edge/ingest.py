@@ -11,6 +11,7 @@ from typing import Any
 
 import torch
 
+from . import storage
 from .checkpoint import (
     FORMAT,
     VERSION,
@@ -28,6 +29,7 @@ from .progress import ProgressSink
 from .provenance import file_input, provenance
 from .signing import Roster, SigningKey, require_valid
 from .state_dir import StateDir
+from .storage import Location, location
 from .strategies import (
     BufferAggregate,
     Child,
@@ -52,7 +54,7 @@ class IngestOptions:
     edge_rounds: int = 1
     seed: int = 0
     device: str = "auto"
-    state_dir: Path | None = None
+    state_dir: Location | None = None
     read: ReadOptions = field(default_factory=ReadOptions)
     force: bool = False
     sign_key: SigningKey | None = None
@@ -91,22 +93,22 @@ def ingest(
     if opts.state_dir is not None:
         check_folder_writable(opts.state_dir, "--state-dir")
     if opts.state_dir is None:
-        return _ingest(logdirs, base_path, Path(out), opts, None, progress)
+        return _ingest(logdirs, base_path, location(out), opts, None, progress)
     with open_checkpoint(base_path) as base:
         head = base.header
     with StateDir(opts.state_dir, head["model"]["name"], head["strategy"]["name"]) as sd:
-        return _ingest(logdirs, base_path, Path(out), opts, sd, progress)
+        return _ingest(logdirs, base_path, location(out), opts, sd, progress)
 
 
 def _ingest(
     logdirs: Sequence[str | Path],
     base_path: str | Path,
-    out: Path,
+    out: Location,
     opts: IngestOptions,
     sd: StateDir | None,
     progress: ProgressSink | None,
 ) -> dict[str, Any]:
-    if out.exists() and not opts.force:
+    if storage.info(out) is not None and not opts.force:
         raise FedrcError(f"{out} exists; pass --force to overwrite it")
     if opts.edge_rounds < 1:
         raise UsageError("--edge-rounds must be at least 1")
@@ -137,7 +139,7 @@ def _ingest(
     if progress is not None:
         progress.phase("statistics", len(find_logs(logdirs)), "logs")
     fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
-        lambda f: progress.advance(1, Path(f.path).name)),
+        lambda f: progress.advance(1, storage.name(f.path))),
         keep=KeepFrames(train.input_size, train.cache_frames), executor=opts.executor)
     _check_labels(fleet.vehicles, model_info, header)
     cw = fleet.weights
@@ -165,7 +167,8 @@ def _ingest(
     parent_hist = [sum(col) for col in zip(*(v.class_pixels() for v in fleet.vehicles),
                                            strict=True)]
     global_hist = _global_label_pixels(header, str(base_path))
-    frames = {v.id: VehicleFrames([Path(f.path) for f in v.files], label_space(v.label_space or ""),
+    frames = {v.id: VehicleFrames([location(f.path) for f in v.files],
+                                  label_space(v.label_space or ""),
                                   train.input_size, opts.read.topics,
                                   train.cache_frames, opts.read.limits, opts.frame_cache,
                                   {f.path: f.kept for f in v.files if f.kept is not None},
@@ -367,7 +370,7 @@ def _flat(nested: KeyedTensors) -> dict[str, torch.Tensor]:
     return {f"{key}.{k}": t for key, ts in nested.items() for k, t in ts.items()}
 
 
-def _commit(out: Path, header: dict[str, Any], tensors: dict[str, torch.Tensor],
+def _commit(out: Location, header: dict[str, Any], tensors: dict[str, torch.Tensor],
             opts: IngestOptions, sd: StateDir | None, base_sha: str,
             states: dict[tuple[str, str], dict[str, torch.Tensor]]) -> str:
     """Checkpoint to its temp file, state folder and pointer, then the checkpoint in place:

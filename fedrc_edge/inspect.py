@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from . import storage
 from .checkpoint import open_checkpoint
 from .errors import FedrcError
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
@@ -12,15 +13,17 @@ from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def inspect_file(path: Path, limits: DecodeLimits = DEFAULT_LIMITS
+def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
                  ) -> tuple[dict[str, Any], str]:
-    """Describe a checkpoint or a vehicle log, told apart by their first bytes."""
-    if path.is_dir():
-        raise FedrcError(f"{path}: is a folder; inspect takes one .fedrc or .mcap file")
-    if not path.is_file():
+    """Describe a checkpoint or a vehicle log (a local path or a URL), told apart by their
+    first bytes."""
+    path = storage.location(file)
+    if not storage.is_file(path):
+        if storage.is_dir(path):
+            raise FedrcError(f"{path}: is a folder; inspect takes one .fedrc or .mcap file")
         raise FedrcError(f"{path}: no such file")
-    with open(path, "rb") as fh:
-        magic = fh.read(8)
+    with storage.Source(path) as src:
+        magic = src.pread(8, 0)
     if magic == MCAP_MAGIC:
         from .vehicle_logs.inspect import inspect_log
 
@@ -30,14 +33,15 @@ def inspect_file(path: Path, limits: DecodeLimits = DEFAULT_LIMITS
     return inspect_checkpoint(path)
 
 
-def inspect_checkpoint(path: Path) -> tuple[dict[str, Any], str]:
+def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
     with open_checkpoint(path) as ck:
         h = ck.header
         model_tensors = ck.model_names
         state_tensors = ck.state_names
         params = sum(_numel(ck.file.by_name[n].shape) for n in model_tensors)
         sha, sig = ck.hash_and_verify()
-    doc = {"path": str(path), "sha256": sha, "bytes": path.stat().st_size,
+        size = ck.file.size
+    doc = {"path": str(path), "sha256": sha, "bytes": size,
            "tensors": len(model_tensors), "state_tensors": len(state_tensors),
            "values": params, "signature": sig.to_json(), "header": h}
     m, s = h["model"], h["strategy"]

@@ -21,6 +21,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from . import storage
 from .atomic import AtomicFile
 from .checkpoint import load_model_tensors
 from .errors import FedrcError
@@ -116,7 +117,7 @@ def predict(checkpoint: str | Path, logdirs: Sequence[str | Path], out: str | Pa
     colours = palette(m["label_space"])
     classes = SPACES[m["label_space"]].classes
     summary = PredictSummary(str(out))
-    stream = AtomicFile(out, force=opts.force)
+    stream = storage.output(storage.location(out), force=opts.force)
     try:
         writer = _Out(stream)
         for lf in find_logs(logdirs):

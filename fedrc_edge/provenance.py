@@ -9,8 +9,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .atomic import sha256_file
+from . import __version__, storage
+from .errors import FedrcError
 
 _command: list[str] | None = None
 
@@ -33,12 +33,17 @@ def created_at() -> str:
 
 
 def file_input(role: str, path: str | Path, sha256: str | None = None) -> dict[str, Any]:
-    p = Path(path)
+    """One input of a command as provenance records it: its path or URL as given, the
+    sha256 of the bytes read and their count."""
+    p = storage.location(path)
+    found = storage.info(p)
+    if found is None:
+        raise FedrcError(f"{p}: no such file")
     return {
         "role": role,
         "path": str(p),
-        "sha256": sha256 or sha256_file(p),
-        "bytes": p.stat().st_size,
+        "sha256": sha256 or storage.sha256(p),
+        "bytes": found.size,
     }
 
 

@@ -10,7 +10,6 @@ the tests check both directions against the official package.
 from __future__ import annotations
 
 import json
-import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -18,8 +17,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING
 
-from . import bounded_json
-from .atomic import AtomicFile
+from . import bounded_json, storage
 from .errors import FedrcError
 from .signing import SIGNATURE_BYTES, SIGNATURE_TENSOR, SigningKey
 
@@ -77,29 +75,26 @@ class SafetensorsFile:
     """An open safetensors file whose header has been checked against the file's real size."""
 
     def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+        self.path = storage.location(path)
+        self.source = storage.Source(self.path)
         try:
-            self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise FedrcError(f"{path}: cannot open: {exc.strerror}") from exc
-        try:
-            self.size = os.fstat(self._fh.fileno()).st_size
+            self.size = self.source.size
             self.header_bytes, self.metadata, self.tensors = self._parse()
         except BaseException:
-            self._fh.close()
+            self.source.close()
             raise
         self.data_offset = 8 + len(self.header_bytes)
         self.by_name = {t.name: t for t in self.tensors}
 
     def _parse(self) -> tuple[bytes, dict[str, str], list[TensorInfo]]:
         where = str(self.path)
-        head = self._fh.read(8)
+        head = self.source.pread(8, 0)
         if len(head) < 8:
             raise FedrcError(f"{where}: not a safetensors file (too short)")
         (hlen,) = struct.unpack("<Q", head)
         if hlen < 2 or hlen > MAX_HEADER_BYTES or 8 + hlen > self.size:
             raise FedrcError(f"{where}: not a safetensors file (header length {hlen} is invalid)")
-        raw = self._fh.read(hlen)
+        raw = self.source.pread(hlen, 8)
         if len(raw) != hlen or not raw.startswith(b"{"):
             raise FedrcError(f"{where}: not a safetensors file (bad header)")
         try:
@@ -136,10 +131,15 @@ class SafetensorsFile:
         if not 0 <= start <= stop <= info.nbytes:
             raise FedrcError(f"{self.path}: byte range outside tensor {info.name!r}")
         data = bytearray(stop - start)
-        got = os.preadv(self._fh.fileno(), [data], self.data_offset + info.start + start) \
-            if data else 0
-        if got != len(data):
-            raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
+        view = memoryview(data)
+        pos = self.data_offset + info.start + start
+        while view:
+            got = self.source.pread(len(view), pos)
+            if not got:
+                raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
+            view[: len(got)] = got
+            view = view[len(got):]
+            pos += len(got)
         return data
 
     def read(self, name: str) -> torch.Tensor:
@@ -152,11 +152,8 @@ class SafetensorsFile:
         for info in self.tensors:
             yield info.name, bytes_to_tensor(self.read_bytes(info), info)
 
-    def fileno(self) -> int:
-        return self._fh.fileno()
-
     def close(self) -> None:
-        self._fh.close()
+        self.source.close()
 
     def __enter__(self) -> SafetensorsFile:
         return self
@@ -268,7 +265,7 @@ class StreamWriter:
         self._next = 0
         self._partial = 0
         self._header = plan(self.specs, metadata, reserve)
-        self._out = AtomicFile(path, force=force)
+        self._out = storage.output(storage.location(path), force=force)
         try:
             self._out.write(struct.pack("<Q", len(self._header)) + self._header)
         except BaseException:

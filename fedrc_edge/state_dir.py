@@ -3,7 +3,8 @@ together with the edge checkpoint (formats/strategies.md, "State folders").
 
 Layout::
 
-    DIR/LOCK                     flock'd by the one ingest using the folder
+    DIR/LOCK                     flock'd by the one ingest using the folder (in an object
+                                 store: created with If-None-Match by it, deleted at its end)
     DIR/CURRENT                  JSON pointer to the newest state, replaced atomically
     DIR/rounds/R-SHA/            one folder per round: vehicle-ID.safetensors (FedDyn g_k,
                                  SCAFFOLD c_k), edge-ID.safetensors (FedAvgM v, FedDyn h)
@@ -25,6 +26,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,10 +35,11 @@ from typing import Any
 
 import torch
 
-from . import bounded_json
-from .atomic import sha256_file, write_bytes
+from . import bounded_json, storage
 from .errors import FedrcError
+from .provenance import created_at
 from .safetensors_io import SafetensorsFile, write_file
+from .storage import Location, location
 
 META = "fedrc-state"
 POINTER = "CURRENT"
@@ -81,14 +84,18 @@ class StateDir:
     holds the lock."""
 
     def __init__(self, root: str | Path, model: str, strategy: str) -> None:
-        self.root = Path(root)
+        self.root = location(root)
         self.model = model
         self.strategy = strategy
-        self.folder: Path | None = None  # the state to read; None: first round
+        self.folder: Location | None = None  # the state to read; None: first round
+        self._folder_name: str | None = None  # the same, relative to the root
         self._lock_fd: int | None = None
+        self._lock_url: str | None = None
         self._pointer: Pointer | None = None
 
     def __enter__(self) -> StateDir:
+        if isinstance(self.root, str):
+            return self._lock_remote(self.root)
         try:
             self.root.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
@@ -104,22 +111,37 @@ class StateDir:
         self._lock_fd = fd
         return self
 
+    def _lock_remote(self, root: str) -> StateDir:
+        """An object store has no flock: the lock is an object created only if absent."""
+        url = str(storage.join(root, LOCK))
+        holder = json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
+                             "since": created_at()}).encode()
+        if not storage.create_exclusive(url, holder):
+            raise FedrcError(f"{root}: another ingest is using this state folder ({url} "
+                             "exists); wait for it to finish, or delete that object if the "
+                             "ingest holding it died")
+        self._lock_url = url
+        return self
+
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        if self._lock_url is not None:
+            storage.remove(self._lock_url)
+            self._lock_url = None
         if self._lock_fd is not None:
             os.close(self._lock_fd)  # closing releases the flock
             self._lock_fd = None
 
     def _read_pointer(self) -> Pointer | None:
-        p = self.root / POINTER
-        if not p.is_file():
+        p = storage.join(self.root, POINTER)
+        if not storage.is_file(p):
             return None
         try:
-            doc = bounded_json.loads(p.read_bytes()[: 1 << 16])
+            doc = bounded_json.loads(storage.read_bytes(p, 1 << 16))
             return Pointer(int(doc["round"]), str(doc["folder"]), str(doc["base_sha256"]),
                            str(doc["checkpoint_path"]), str(doc["checkpoint_sha256"]),
                            None if doc["previous"] is None else str(doc["previous"]))
-        except (ValueError, KeyError, TypeError) as exc:
+        except (FedrcError, ValueError, KeyError, TypeError) as exc:
             raise FedrcError(f"{p}: state pointer is damaged ({exc})") from exc
 
     def resolve(self, base_sha: str, base_header: dict[str, Any]) -> None:
@@ -127,9 +149,9 @@ class StateDir:
         this folder already advanced from (a round must not be ingested twice)."""
         ptr = self._read_pointer()
         self._pointer = ptr
-        if ptr is None:
-            legacy = any(self.root.glob("*-*.safetensors"))
-            self.folder = self.root if legacy else None  # 0.1's flat layout is still read
+        if ptr is None:  # 0.1's flat layout (local folders only) is still read
+            legacy = isinstance(self.root, Path) and any(self.root.glob("*-*.safetensors"))
+            self._use("." if legacy else None)
             self._sweep(keep=set())
             return
         if _completed(ptr, base_header):
@@ -137,18 +159,23 @@ class StateDir:
                 raise FedrcError(f"{self.root}: state was already advanced from this base "
                                  f"(round {ptr.round}, {ptr.checkpoint_path}); a round must "
                                  "not be ingested twice into one state folder")
-            self.folder = self.root / ptr.folder
+            self._use(ptr.folder)
         else:  # that round never published its checkpoint: it is redone from the one before
-            self.folder = self.root / ptr.previous if ptr.previous else None
+            self._use(ptr.previous or None)
         self._sweep(keep={p for p in (ptr.folder, ptr.previous) if p})
+
+    def _use(self, name: str | None) -> None:
+        self._folder_name = name
+        self.folder = None if name is None else (
+            self.root if name == "." else storage.join(self.root, *name.split("/")))
 
     def load(self, kind: str, ident: str, shapes: dict[str, tuple[int, ...]]
              ) -> dict[str, torch.Tensor]:
         """A vehicle's or edge's state; empty when it is seen for the first time."""
         if self.folder is None:
             return {}
-        p = self.folder / state_file_name(kind, ident)
-        if not p.is_file():
+        p = storage.join(self.folder, state_file_name(kind, ident))
+        if not storage.is_file(p):
             return {}
         with SafetensorsFile(p) as f:
             try:
@@ -169,44 +196,44 @@ class StateDir:
                 raise FedrcError(f"{p}: tensor {name!r} does not fit model {self.model!r}")
         return tensors
 
-    def commit(self, round_: int, base_sha: str, checkpoint: Path, checkpoint_sha: str,
+    def commit(self, round_: int, base_sha: str, checkpoint: Location, checkpoint_sha: str,
                states: dict[tuple[str, str], dict[str, torch.Tensor]]) -> None:
         """Write the new state folder (the new states, plus every state this round did not
         touch, carried over by hard link) and switch ``CURRENT`` to it. The caller publishes
         the checkpoint afterwards; until then the round counts as not done."""
         name = f"{ROUNDS}/{round_:06d}-{checkpoint_sha[:16]}"
-        new = self.root / name
-        if new.exists():
-            shutil.rmtree(new)
-        new.mkdir(parents=True)
+        new = storage.join(self.root, ROUNDS, name.split("/")[1])
+        _remove_tree(new)
+        if isinstance(new, Path):
+            new.mkdir(parents=True)
+        written = set()
         for (kind, ident), tensors in states.items():
             meta = {"model": self.model, "strategy": self.strategy, "base_sha256": base_sha,
                     "round": round_, "kind": kind, "id": ident}
-            write_file(new / state_file_name(kind, ident), tensors, {META: json.dumps(meta)},
-                       force=False, digest=False)  # nothing records a state file's sha256
+            written.add(state_file_name(kind, ident))
+            write_file(storage.join(new, state_file_name(kind, ident)), tensors,
+                       {META: json.dumps(meta)}, force=False, digest=False)
+            # (nothing records a state file's sha256)
         if self.folder is not None:
-            for old in sorted(self.folder.glob("*-*.safetensors")):
-                if not (new / old.name).exists():
-                    os.link(old, new / old.name)
-        _fsync_dir(new)
-        previous = None
-        if self.folder is not None:
-            previous = str(self.folder.relative_to(self.root)) if self.folder != self.root \
-                else "."
-        ptr = Pointer(round_, name, base_sha, str(Path(checkpoint).resolve()), checkpoint_sha,
-                      previous)
-        write_bytes(self.root / POINTER, json.dumps(ptr.to_json(), indent=1).encode(),
-                    force=True)
+            for old in _state_files(self.folder):
+                if storage.name(old) not in written:
+                    _carry(old, storage.join(new, storage.name(old)))
+        if isinstance(new, Path):
+            _fsync_dir(new)
+        where = checkpoint if isinstance(checkpoint, str) else str(Path(checkpoint).resolve())
+        ptr = Pointer(round_, name, base_sha, where, checkpoint_sha, self._folder_name)
+        storage.write_bytes(storage.join(self.root, POINTER),
+                            json.dumps(ptr.to_json(), indent=1).encode(), force=True)
         self._pointer = ptr
 
     def _sweep(self, keep: set[str]) -> None:
         """Remove round folders that no pointer can reach (left by killed rounds)."""
-        rounds = self.root / ROUNDS
-        if not rounds.is_dir():
+        rounds = storage.join(self.root, ROUNDS)
+        if not storage.is_dir(rounds):
             return
-        for d in rounds.iterdir():
-            if f"{ROUNDS}/{d.name}" not in keep and d.is_dir():
-                shutil.rmtree(d, ignore_errors=True)
+        for d in storage.subfolders(rounds):
+            if f"{ROUNDS}/{storage.name(d)}" not in keep:
+                _remove_tree(d)
 
     def tidy(self) -> None:
         """After the checkpoint is published: keep the newest and the previous folder."""
@@ -220,8 +247,31 @@ def _completed(ptr: Pointer, base_header: dict[str, Any]) -> bool:
     the base being ingested was merged from it."""
     if any(c.get("sha256") == ptr.checkpoint_sha256 for c in base_header.get("children", [])):
         return True
-    p = Path(ptr.checkpoint_path)
-    return p.is_file() and sha256_file(p) == ptr.checkpoint_sha256
+    p = location(ptr.checkpoint_path)
+    return storage.is_file(p) and storage.sha256(p) == ptr.checkpoint_sha256
+
+
+def _state_files(folder: Location) -> list[Location]:
+    if isinstance(folder, Path):
+        return sorted(folder.glob("*-*.safetensors"))
+    return [f for f in storage.find(folder, ".safetensors")
+            if "/" not in str(f)[len(folder.rstrip("/")) + 1:]]
+
+
+def _carry(old: Location, new: Location) -> None:
+    """A state this round did not touch, into the new folder: a hard link, or in an object
+    store a server-side copy."""
+    if isinstance(old, Path) and isinstance(new, Path):
+        os.link(old, new)
+    else:
+        storage.copy(str(old), str(new))
+
+
+def _remove_tree(folder: Location) -> None:
+    if isinstance(folder, Path):
+        shutil.rmtree(folder, ignore_errors=True)
+    else:
+        storage.remove(folder, recursive=True)
 
 
 def _fsync_dir(path: Path) -> None:

@@ -39,9 +39,22 @@ def test_names_typed_wrong_are_wrong_use(tmp_path: Path, capsys: pytest.CaptureF
                        (["import", "kitti", str(tmp_path)], "unknown dataset 'kitti'")):
         assert main([*args, "--out", str(tmp_path / "x")]) == 2, args
         assert word in _err(capsys)
-    assert main(["stats", "s3://fleet/munich/"]) == 2
-    assert _err(capsys) == ("error: s3://fleet/munich/: URLs (object stores) are not "
-                            "supported yet; give a local path")
+    assert main(["keys", "show", "s3://fleet/cloud.pub"]) == 2
+    assert "s3://fleet/cloud.pub: give a local path (URLs are taken for logs and " \
+        "checkpoints only)" in capsys.readouterr().err
+
+
+def test_unreachable_object_store_is_one_line(monkeypatch: pytest.MonkeyPatch,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "x")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "y")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+    assert main(["stats", "s3://fleet/munich/"]) == 3
+    err = _err(capsys)
+    assert err.startswith("error: object store: EndpointConnectionError: Could not connect")
+    assert "\n" not in err.strip()
 
 
 def test_label_space_mistake_names_the_choice_and_the_fix(

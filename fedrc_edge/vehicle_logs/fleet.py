@@ -14,13 +14,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..atomic import sha256_file, write_bytes
+from .. import storage
 from ..errors import FedrcError
 from ..guards import check_distinct_logs, check_log_folders
 from ..labels import SPACES, LabelSpace, raw_histogram
 from ..labels import label_space as get_space
 from ..resizing import resize_image, resize_mask
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
+from ..storage import Location, location
 from ..weights import ChildWeights, child_weights
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
@@ -29,12 +30,13 @@ from .records import peek_metadata
 if TYPE_CHECKING:
     from ..executors import Executor
 
+MAX_CACHE_ENTRY = 64 << 20  # a cache entry holds two numbers a frame and a short report
 CACHE_VERSION = 2  # 2: raw 256-bin mask histograms instead of train-id counts
 
 
 @dataclass(frozen=True)
 class LogFile:
-    path: Path
+    path: Location  # a local path or an object's URL
     folder_vehicle: str  # the first folder under the ingested folder (fallback id)
 
 
@@ -42,7 +44,7 @@ class LogFile:
 class ReadOptions:
     topics: Topics = DEFAULT_TOPICS
     label_space: str | None = None  # overrides the logs' own metadata
-    cache_dir: Path | None = None
+    cache_dir: Location | None = None  # a local folder or a URL prefix
     workers: int = 1
     limits: DecodeLimits = DEFAULT_LIMITS
     allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
@@ -165,7 +167,10 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
     Symlinked folders are followed (a folder reached twice is read once)."""
     out: list[LogFile] = []
     for d in dirs:
-        root = Path(d)
+        root = location(d)
+        if isinstance(root, str):
+            out += _remote_logs(root)
+            continue
         if root.is_file():
             out.append(LogFile(root, root.parent.name or root.stem))
             continue
@@ -176,6 +181,22 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
             out.append(LogFile(p, rel.parts[0] if len(rel.parts) > 1 else p.stem))
     if not out:
         raise FedrcError(f"no .mcap logs under {', '.join(str(d) for d in dirs)}")
+    return out
+
+
+def _remote_logs(root: str) -> list[LogFile]:
+    """The logs under a URL: the object itself, or every .mcap under the prefix (the first
+    folder under it names the vehicle, as for local folders)."""
+    if storage.is_file(root):
+        return [LogFile(root, storage.name(storage.parent(root)) or "vehicle")]
+    found = storage.find(root, ".mcap")
+    if not found and not storage.is_dir(root):
+        raise FedrcError(f"{root}: no such folder")
+    out = []
+    for url in found:
+        assert isinstance(url, str)
+        parts = url[len(root.rstrip("/")) + 1:].split("/")
+        out.append(LogFile(url, parts[0] if len(parts) > 1 else parts[0][: -len(".mcap")]))
     return out
 
 
@@ -215,14 +236,14 @@ def _frame_stats(image: np.ndarray, mask: np.ndarray
     return image_moments(image_sums(image)), raw_histogram(mask)
 
 
-def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None,
+def compute_file_stats(path: Location, opts: ReadOptions, sha: str | None = None,
                        keep: KeepFrames | None = None) -> FileStats:
     """Decode every labelled frame of one log once: moments, class histogram, losses; with
     ``keep``, the frames resized for training as well (the same decode)."""
     hashing = None
     if sha is None:  # hash on a second core while this one decodes
         hashing = ThreadPoolExecutor(max_workers=1)
-        pending = hashing.submit(sha256_file, path)
+        pending = hashing.submit(storage.sha256, path)
     space_name = opts.label_space or peek_metadata(path, limits=opts.limits).get("label_space")
     space = get_space(space_name) if space_name in SPACES else None
     red = bool(space and space.red_channel)
@@ -262,34 +283,83 @@ def compute_file_stats(path: Path, opts: ReadOptions, sha: str | None = None,
         sha = pending.result()
         hashing.shutdown()
     assert sha is not None
-    return FileStats(str(path), sha, path.stat().st_size, moments, [int(v) for v in raw],
+    return FileStats(str(path), sha, _size(path), moments, [int(v) for v in raw],
                      rep.to_json(), kept=kept)
 
 
-def file_stats(path: Path, opts: ReadOptions, keep: KeepFrames | None = None) -> FileStats:
+def _size(path: Location) -> int:
+    found = storage.info(path)
+    if found is None:
+        raise FedrcError(f"{path}: no such file")
+    return found.size
+
+
+def file_stats(path: Location, opts: ReadOptions, keep: KeepFrames | None = None
+               ) -> FileStats:
     """Cached by the file's sha256: an unchanged log is never decoded twice (a cache hit
-    keeps no frames: training decodes them, once)."""
+    keeps no frames: training decodes them, once). A remote log's sha256 is itself
+    remembered by its ETag and size, so an unchanged object is not even read again."""
     if opts.cache_dir is None:
         return compute_file_stats(path, opts, keep=keep)
-    sha = sha256_file(path)
-    entry = opts.cache_dir / f"{_cache_key(sha, opts)}.json"
-    if entry.is_file():
-        try:
-            obj = json.loads(entry.read_text())
-            return FileStats(str(path), sha, path.stat().st_size,
-                             [(float(a), float(b)) for a, b in obj["moments"]],
-                             [int(v) for v in obj["mask_values"]],
-                             {**obj["report"], "path": str(path)}, from_cache=True)
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # a damaged cache entry is recomputed
+    cache = location(opts.cache_dir)
+    tag, etag = _tag_entry(cache, path)
+    sha = _cached_sha(tag) if tag is not None else None
+    if sha is None:
+        sha = storage.sha256(path, etag)
+    entry = storage.join(cache, f"{_cache_key(sha, opts)}.json")
+    hit = _cached_stats(entry, path, sha)
+    if hit is not None:
+        return hit
     fs = compute_file_stats(path, opts, sha, keep)
-    opts.cache_dir.mkdir(parents=True, exist_ok=True)
+    if isinstance(cache, Path):
+        cache.mkdir(parents=True, exist_ok=True)
     doc = {"moments": fs.moments, "mask_values": fs.mask_values, "report": fs.report}
-    write_bytes(entry, json.dumps(doc).encode(), force=True)
+    storage.write_bytes(entry, json.dumps(doc).encode(), force=True)
+    if tag is not None:
+        storage.write_bytes(tag, json.dumps({"sha256": sha}).encode(), force=True)
     return fs
 
 
-def _one(args: tuple[Path, ReadOptions, KeepFrames | None]) -> FileStats:
+def _tag_entry(cache: Location, path: Location) -> tuple[Location | None, str | None]:
+    """Where a remote object's sha256 is remembered: keyed by its ETag and size (None for
+    local files, which are hashed: reading the page cache is cheaper than trusting
+    mtimes)."""
+    if not isinstance(location(path), str):
+        return None, None
+    found = storage.info(path)
+    if found is None:
+        raise FedrcError(f"{path}: no such file")
+    if found.etag is None:
+        return None, None
+    key = hashlib.sha256(json.dumps([CACHE_VERSION, found.etag, found.size]).encode())
+    return storage.join(cache, "etags", f"{key.hexdigest()}.json"), found.etag
+
+
+def _cached_sha(tag: Location) -> str | None:
+    try:
+        doc = json.loads(storage.read_bytes(tag, MAX_CACHE_ENTRY))
+        sha = str(doc["sha256"])
+    except (FedrcError, OSError, ValueError, KeyError, TypeError):
+        return None
+    return sha if len(sha) == 64 else None
+
+
+def _cached_stats(entry: Location, path: Location, sha: str) -> FileStats | None:
+    """A cache entry's statistics, or None when there is none (a damaged entry counts as
+    none and is recomputed)."""
+    if not storage.is_file(entry):
+        return None
+    try:
+        obj = json.loads(storage.read_bytes(entry, MAX_CACHE_ENTRY))
+        return FileStats(str(path), sha, _size(path),
+                         [(float(a), float(b)) for a, b in obj["moments"]],
+                         [int(v) for v in obj["mask_values"]],
+                         {**obj["report"], "path": str(path)}, from_cache=True)
+    except (FedrcError, OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _one(args: tuple[Location, ReadOptions, KeepFrames | None]) -> FileStats:
     return file_stats(*args)
 
 

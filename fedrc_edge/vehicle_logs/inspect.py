@@ -2,23 +2,25 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
-from ..atomic import sha256_file
+from .. import storage
+from ..storage import Location
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 
-def inspect_log(path: Path, topics: Topics = DEFAULT_TOPICS,
+def inspect_log(path: Location, topics: Topics = DEFAULT_TOPICS,
                 limits: DecodeLimits = DEFAULT_LIMITS) -> tuple[dict[str, Any], str]:
     """Read the whole log as training would, and describe what it holds and lost."""
     log = VehicleLog(path, topics, limits=limits)
     for _ in log.frames():
         pass
     rep = log.report
-    vehicle = rep.vehicle_id or path.parent.name
-    doc = {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size,
+    vehicle = rep.vehicle_id or storage.name(storage.parent(path))
+    found = storage.info(path)
+    doc = {"path": str(path), "sha256": storage.sha256(path),
+           "bytes": found.size if found is not None else 0,
            "vehicle_id": vehicle, "vehicle_id_from": "metadata" if rep.vehicle_id else "folder",
            **{k: v for k, v in rep.to_json().items() if k not in ("path", "vehicle_id")}}
     lines = [f"{path}: vehicle {vehicle} (from {doc['vehicle_id_from']}), "

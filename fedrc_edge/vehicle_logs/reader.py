@@ -17,6 +17,7 @@ from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
+from ..storage import location
 from .images import FrameError, ImageMessage, decode_image, decode_mask, from_decoded, from_json
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .records import ScanResult, scan
@@ -124,7 +125,7 @@ class VehicleLog:
         rgb: bool = True,
         limits: DecodeLimits = DEFAULT_LIMITS,
     ) -> None:
-        self.path = Path(path)
+        self.path = location(path)
         self.limits = limits
         self.topics = topics
         self.red = red_channel_masks

@@ -19,6 +19,7 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import lz4.frame
 import zstandard
@@ -28,6 +29,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from ..errors import FedrcError
+from ..storage import Source, location
 from .limits import DEFAULT_LIMITS, DecodeLimits
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -163,7 +165,7 @@ def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
     return compression, body[start:], size
 
 
-def _summary_chunk_offsets(fh: io.BufferedReader, size: int) -> list[int]:
+def _summary_chunk_offsets(fh: IO[bytes], size: int) -> list[int]:
     """Chunk start offsets from the summary's chunk indexes; empty when there is no usable
     summary. Walked here with every length checked against the file: the mcap package's
     summary reader reads a record's declared length in one allocation (a damaged length of
@@ -199,9 +201,9 @@ def _summary_chunk_offsets(fh: io.BufferedReader, size: int) -> list[int]:
 def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS
          ) -> Iterator[tuple[Channel, Message]]:
     """Yield (channel, message) in file order, filling ``result`` as it goes."""
-    p = Path(path)
-    size = p.stat().st_size
-    with open(p, "rb") as fh:
+    p = location(path)
+    with Source(p) as src:
+        fh, size = src.stream, src.size
         if fh.read(8) != MAGIC:
             raise FedrcError(f"{p}: not an MCAP file")
         indexed: list[int] | None = None
@@ -316,9 +318,8 @@ def peek_metadata(path: str | Path, name: str = "fedrc",
                   limits: DecodeLimits = DEFAULT_LIMITS) -> dict[str, str]:
     """The first metadata record called ``name``, found by walking top-level records only
     (no chunk is decompressed); empty when absent or past broken framing."""
-    p = Path(path)
-    size = p.stat().st_size
-    with open(p, "rb") as fh:
+    with Source(location(path)) as src:
+        fh, size = src.stream, src.size
         if fh.read(8) != MAGIC:
             return {}
         pos = 8

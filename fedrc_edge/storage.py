@@ -1,0 +1,456 @@
+"""Where logs, checkpoints and state live: a local path or an fsspec URL (``s3://``, ``gs://``,
+``file://``, ...), behind one small set of operations (formats/storage.md).
+
+A location is a :class:`pathlib.Path` for local files and a ``str`` URL for an object
+store; ``file://`` URLs become paths. Reading an object streams it with range requests
+(:class:`Source`, memory bounded by one read block); writing one goes to a local spill file
+first and is uploaded only when complete (:class:`RemoteOutput`): a multipart upload that
+is completed at the end, with ``If-None-Match: *`` unless ``--force``, and aborted on any
+failure. Storage options (endpoint, profile, anything the fsspec backend takes) come from
+the backend's own standard places (``AWS_*`` variables, profiles) and from
+:func:`configure` (``fedrc --storage-option KEY=VALUE``), which also hands them to worker
+processes through ``FEDRC_STORAGE_OPTIONS``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import posixpath
+import tempfile
+import threading
+import urllib.parse
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from .atomic import HASH_CHUNK, AtomicFile
+from .errors import FedrcError
+
+Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
+OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
+READ_BLOCK = 8 << 20  # bytes fetched per range request when streaming
+PART_BYTES = 16 << 20  # multipart upload part size (S3 needs >= 5 MiB)
+
+
+class PathOrURL(str):
+    """A command-line argument naming a local path or a URL (kept as typed; see
+    :func:`location`)."""
+
+
+def is_url(text: str | Path) -> bool:
+    """Whether ``text`` names an object in a store rather than a local path."""
+    if isinstance(text, Path):
+        return False
+    scheme, sep, _ = text.partition("://")
+    return bool(sep) and scheme.replace("+", "").replace("-", "").replace(".", "").isalnum() \
+        and scheme.lower() != "file"
+
+
+def location(text: str | Path) -> Location:
+    """A location from a user's argument: URLs stay strings, ``file://`` and paths become
+    paths."""
+    if isinstance(text, Path):
+        return text
+    if text.startswith("file://"):
+        return Path(urllib.parse.unquote(text[len("file://"):]))
+    return text if is_url(text) else Path(text)
+
+
+def join(loc: Location, *names: str) -> Location:
+    """``loc`` / names, for a path or a URL."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return loc.joinpath(*names)
+    return posixpath.join(loc.rstrip("/"), *names)
+
+
+def name(loc: Location) -> str:
+    """The last component (a file's name)."""
+    loc = location(loc)
+    return loc.name if isinstance(loc, Path) else posixpath.basename(loc.rstrip("/"))
+
+
+def parent(loc: Location) -> Location:
+    """The folder holding ``loc``."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return loc.parent
+    return posixpath.dirname(loc.rstrip("/"))
+
+
+def canonical(loc: Location) -> str:
+    """One spelling per location (absolute path, or the URL without trailing slash), to
+    compare locations and to record them in provenance."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return str(loc.resolve())
+    return loc.rstrip("/")
+
+
+# -- options ------------------------------------------------------------------------------
+
+def configure(options: Mapping[str, Any]) -> None:
+    """Storage options for every store this process (and the workers it starts) opens."""
+    os.environ[OPTIONS_ENV] = json.dumps(dict(options), sort_keys=True)
+
+
+def options() -> dict[str, Any]:
+    """The configured storage options (empty unless :func:`configure` or the environment
+    set them)."""
+    text = os.environ.get(OPTIONS_ENV)
+    if not text:
+        return {}
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise FedrcError(f"{OPTIONS_ENV} is not a JSON object ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise FedrcError(f"{OPTIONS_ENV} is not a JSON object")
+    return doc
+
+
+def _filesystem_for(url: str) -> tuple[Any, str]:
+    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, "")), \
+        _strip(url)
+
+
+def _strip(url: str) -> str:
+    import fsspec
+
+    scheme = url.partition("://")[0]
+    cls = fsspec.get_filesystem_class(scheme)
+    return str(cls._strip_protocol(url))
+
+
+@lru_cache(maxsize=16)
+def _filesystem(scheme: str, options_text: str) -> Any:
+    try:
+        import fsspec
+    except ImportError as exc:  # pragma: no cover - fsspec is a core dependency
+        raise FedrcError("object stores need fsspec (pip install fsspec)") from exc
+    try:
+        cls = fsspec.get_filesystem_class(scheme)
+    except (ImportError, ValueError) as exc:
+        extra = " (pip install 'fedrc-edge[s3]')" if scheme in ("s3", "s3a") else ""
+        raise FedrcError(f"{scheme}:// URLs need a storage backend that is not installed"
+                         f"{extra}: {exc}") from exc
+    return cls(**options(), skip_instance_cache=True)
+
+
+def filesystem(url: str) -> tuple[Any, str]:
+    """The fsspec filesystem for ``url`` (with the configured options) and the path inside
+    it."""
+    return _filesystem_for(url)
+
+
+BACKEND_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "google",
+                   "adlfs", "azure", "urllib3", "requests")
+
+
+def backend_error(exc: BaseException) -> str | None:
+    """A one-line description when ``exc`` came from an object store's client library (no
+    credentials, endpoint unreachable, access denied, ...); None for anything else."""
+    module = type(exc).__module__ or ""
+    if module.split(".")[0] not in BACKEND_MODULES:
+        return None
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return f"object store: {type(exc).__name__}: {text}"
+
+
+# -- facts --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """What a store says of one object without reading it."""
+
+    size: int
+    etag: str | None  # the store's version tag (S3 ETag); None for local files
+    mtime_ns: int | None  # local files only
+
+
+def info(loc: Location) -> ObjectInfo | None:
+    """Size and version tag of a file or object; None when there is none (or it is a
+    folder)."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        try:
+            st = loc.stat()
+        except OSError:
+            return None
+        import stat
+
+        return ObjectInfo(st.st_size, None, st.st_mtime_ns) if stat.S_ISREG(st.st_mode) \
+            else None
+    fs, path = filesystem(loc)
+    fs.invalidate_cache(path)  # a listing cached earlier may predate a new version
+    try:
+        doc = fs.info(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise FedrcError(f"{loc}: {exc}") from exc
+    if doc.get("type") != "file":
+        return None
+    etag = doc.get("ETag") or doc.get("etag") or doc.get("md5Hash")
+    return ObjectInfo(int(doc["size"]), None if etag is None else str(etag).strip('"'), None)
+
+
+def is_file(loc: Location) -> bool:
+    return info(loc) is not None
+
+
+def is_dir(loc: Location) -> bool:
+    """A local folder, or a prefix with at least one object under it."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return loc.is_dir()
+    fs, path = filesystem(loc)
+    try:
+        return bool(fs.isdir(path))
+    except OSError as exc:
+        raise FedrcError(f"{loc}: {exc}") from exc
+
+
+def exists(loc: Location) -> bool:
+    return is_file(loc) or is_dir(loc)
+
+
+def find(loc: str, suffix: str) -> list[Location]:
+    """Every object under a prefix whose name ends with ``suffix``, sorted (object stores
+    have no links, so each object is listed once)."""
+    fs, path = filesystem(loc)
+    scheme = loc.partition("://")[0]
+    try:
+        found = fs.find(path)
+    except OSError as exc:
+        raise FedrcError(f"{loc}: {exc}") from exc
+    return sorted(f"{scheme}://{p}" for p in found if str(p).endswith(suffix))
+
+
+def subfolders(loc: Location) -> list[Location]:
+    """The folders (prefixes) directly under ``loc``, sorted."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return sorted(p for p in loc.iterdir() if p.is_dir())
+    fs, path = filesystem(loc)
+    scheme = loc.partition("://")[0]
+    return sorted(f"{scheme}://{e['name']}" for e in fs.ls(path, detail=True)
+                  if e.get("type") == "directory")
+
+
+# -- reading ------------------------------------------------------------------------------
+
+class Source:
+    """One opened input: its size, positional reads (thread-safe) and a seekable stream.
+    A remote object is read with range requests of at most ``block`` bytes ahead, pinned
+    to the version (ETag) seen at open, so a file replaced while it is read is an error,
+    not a mix of two versions."""
+
+    def __init__(self, loc: Location, block: int = READ_BLOCK) -> None:
+        loc = location(loc)
+        self.loc = loc
+        self._lock = threading.Lock()
+        try:
+            if isinstance(loc, Path):
+                self.stream: IO[bytes] = open(loc, "rb")  # noqa: SIM115 - closed in close()
+                self.size = os.fstat(self.stream.fileno()).st_size
+                self.etag: str | None = None
+            else:
+                fs, path = filesystem(loc)
+                fs.invalidate_cache(path)
+                remote: Any = fs.open(path, "rb", block_size=block, cache_type="readahead")
+                self.stream = remote
+                self.size = int(remote.size)
+                details = getattr(remote, "details", {}) or {}
+                etag = details.get("ETag")
+                self.etag = None if etag is None else str(etag).strip('"')
+        except FileNotFoundError as exc:
+            raise FedrcError(f"{loc}: no such file") from exc
+        except IsADirectoryError as exc:
+            raise FedrcError(f"{loc}: is a folder, not a file") from exc
+        except OSError as exc:
+            raise FedrcError(f"{loc}: cannot open: {exc.strerror or exc}") from exc
+
+    def pread(self, n: int, offset: int) -> bytes:
+        """Up to ``n`` bytes at ``offset`` (fewer only at the end of the file)."""
+        if isinstance(self.loc, Path):
+            return os.pread(self.stream.fileno(), n, offset)
+        with self._lock:
+            self.stream.seek(offset)
+            try:
+                return self.stream.read(n)
+            except OSError as exc:
+                raise FedrcError(f"{self.loc}: changed or failed while reading: {exc}"
+                                 ) from exc
+
+    def chunks(self, end: int | None = None, piece: int = HASH_CHUNK) -> Iterator[bytes]:
+        """The bytes [0, end) in order, ``piece`` bytes at a time."""
+        stop = self.size if end is None else end
+        pos = 0
+        while pos < stop:
+            data = self.pread(min(piece, stop - pos), pos)
+            if not data:
+                raise FedrcError(f"{self.loc}: file changed while reading")
+            yield data
+            pos += len(data)
+
+    def close(self) -> None:
+        self.stream.close()
+
+    def __enter__(self) -> Source:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def sha256(loc: Location, etag: str | None = None) -> str:
+    """SHA-256 of a file's or object's bytes, streamed; with ``etag``, of that version of
+    the object only (another is an error)."""
+    h = hashlib.sha256()
+    with Source(loc) as src:
+        if etag is not None and src.etag is not None and src.etag != etag:
+            raise FedrcError(f"{loc}: changed while being read (ETag {src.etag}, was {etag})")
+        for data in src.chunks():
+            h.update(data)
+    return h.hexdigest()
+
+
+def read_bytes(loc: Location, limit: int) -> bytes:
+    """A small file's bytes; refused past ``limit`` bytes."""
+    with Source(loc) as src:
+        if src.size > limit:
+            raise FedrcError(f"{loc}: {src.size} bytes, more than the {limit} allowed")
+        return b"".join(src.chunks())
+
+
+# -- writing ------------------------------------------------------------------------------
+
+class RemoteOutput(AtomicFile):
+    """An output object being written: the bytes go to a local spill file (in the system
+    temp folder, as large as the output), then :meth:`publish` uploads them as one
+    multipart upload completed only at the end, so readers see the whole object or none.
+    Without ``force`` the upload completes only if no object of that name exists
+    (``If-None-Match: *``, where the store takes it; elsewhere a check just before)."""
+
+    def __init__(self, url: str, force: bool = False, mode: int | None = None) -> None:
+        self.url = url
+        self.path = Path(name(url))
+        self.where = url
+        self.force = force
+        if not force and info(url) is not None:
+            raise FedrcError(f"{url} exists; pass --force to overwrite it")
+        fd, tmp = tempfile.mkstemp(prefix=f".{name(url)}.", suffix=".spill")
+        self._fd = fd
+        self._tmp = Path(tmp)
+        self._done = False
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+    def publish(self) -> None:
+        """Upload the sealed spill file; abort the upload on any failure."""
+        try:
+            upload(self._tmp, self.url, self.force)
+        finally:
+            self._tmp.unlink(missing_ok=True)
+            os.close(self._fd)
+            self._done = True
+
+
+def upload(local: Path, url: str, force: bool) -> None:
+    """Copy a local file to ``url`` in parts, completing the upload only at the end."""
+    fs, path = filesystem(url)
+    conditional = not force and _takes_if_none_match(fs)
+    if not force and not conditional and fs.exists(path):
+        raise FedrcError(f"{url} exists; pass --force to overwrite it")
+    try:
+        out = fs.open(path, "xb" if conditional else "wb", block_size=PART_BYTES,
+                      autocommit=False)
+    except OSError as exc:
+        raise FedrcError(f"cannot write {url}: {exc}") from exc
+    try:
+        with open(local, "rb") as fh:
+            while data := fh.read(PART_BYTES):
+                out.write(data)
+        out.commit()
+    except FileExistsError as exc:
+        _discard(out)
+        raise FedrcError(f"{url} exists (written by someone else meanwhile); pass --force "
+                         "to overwrite it") from exc
+    except BaseException as exc:
+        _discard(out)
+        if isinstance(exc, OSError):
+            raise FedrcError(f"cannot write {url}: {exc}") from exc
+        raise
+    finally:
+        out.closed = True  # committed or discarded: nothing is left to flush
+
+
+def _discard(out: Any) -> None:
+    try:
+        out.discard()
+    except Exception:  # noqa: BLE001 - the first failure is the one to report
+        pass
+
+
+def _takes_if_none_match(fs: Any) -> bool:
+    """Stores whose writer completes an upload with ``If-None-Match: *`` (S3 and its
+    compatibles, through s3fs's ``xb`` mode)."""
+    protocol = fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
+    return protocol in ("s3", "s3a")
+
+
+def output(loc: Location, force: bool = False, mode: int | None = None) -> AtomicFile:
+    """The atomic writer of an output file or object."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return AtomicFile(loc, force=force, mode=mode)
+    return RemoteOutput(loc, force=force, mode=mode)
+
+
+def write_bytes(loc: Location, data: bytes, force: bool = False) -> None:
+    """Write a whole small output atomically."""
+    out = output(loc, force=force)
+    try:
+        out.write(data)
+        out.commit()
+    except BaseException:
+        out.abort()
+        raise
+
+
+def create_exclusive(url: str, data: bytes) -> bool:
+    """Create a small object only if there is none (one conditional put); False when one
+    exists."""
+    fs, path = filesystem(url)
+    try:
+        with fs.open(path, "xb" if _takes_if_none_match(fs) else "wb") as out:
+            out.write(data)
+    except FileExistsError:
+        return False
+    return True
+
+
+def remove(loc: Location, recursive: bool = False) -> None:
+    """Delete an object (or with ``recursive`` everything under a prefix); absent is fine."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        raise TypeError("storage.remove is for objects")
+    fs, path = filesystem(loc)
+    try:
+        fs.rm(path, recursive=recursive)
+    except FileNotFoundError:
+        pass
+
+
+def copy(src: str, dst: str) -> None:
+    """Server-side copy of one object."""
+    fs, a = filesystem(src)
+    _, b = filesystem(dst)
+    fs.copy(a, b)

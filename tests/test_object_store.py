@@ -1,0 +1,236 @@
+"""Logs, checkpoints, state and the statistics cache on ``s3://``, against a real S3 server
+on localhost (moto's standalone server, spoken to over HTTP): the whole loop gives the same
+tensors and metrics as on local files, outputs appear whole or not at all and are never
+overwritten without --force, and an unchanged remote log is not read again."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from fedrc_edge import storage
+from fedrc_edge.checkpoint import load_all
+from fedrc_edge.cli import main
+from fedrc_edge.errors import FedrcError
+
+from .s3_server import CREDENTIALS, S3Server, s3_server
+
+pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+pytest.importorskip("moto", reason="moto[server] is in the test extras")
+BUCKET = "fleet"
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[S3Server]:
+    with s3_server() as srv:
+        yield srv
+
+
+@pytest.fixture
+def s3(server: S3Server, monkeypatch: pytest.MonkeyPatch, example_logs: Path
+       ) -> Iterator[S3Server]:
+    """A fresh bucket holding the example logs (uploaded with boto3), credentials and the
+    endpoint in the standard AWS variables."""
+    for k, v in CREDENTIALS.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("AWS_ENDPOINT_URL", server.endpoint)
+    monkeypatch.delenv(storage.OPTIONS_ENV, raising=False)
+    c = server.client()
+    c.create_bucket(Bucket=BUCKET)
+    server.upload_tree(example_logs, BUCKET, "logs")
+    yield server
+    for page in c.get_paginator("list_objects_v2").paginate(Bucket=BUCKET):
+        for o in page.get("Contents", []):
+            c.delete_object(Bucket=BUCKET, Key=o["Key"])
+    for u in c.list_multipart_uploads(Bucket=BUCKET).get("Uploads", []):
+        c.abort_multipart_upload(Bucket=BUCKET, Key=u["Key"], UploadId=u["UploadId"])
+    c.delete_bucket(Bucket=BUCKET)
+
+
+def _loop(logs: str, root: str, cache: str) -> dict[str, Any]:
+    """init -> ingest (two edges, SCAFFOLD state in --state-dir) -> merge -> evaluate, all
+    through the command line, with every location under ``root``."""
+    def at(name: str) -> str:
+        return f"{root.rstrip('/')}/{name}"
+
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x48", "--strategy", "scaffold", "--out", at("g0.fedrc")]) == 0
+    for city in ("city-a", "city-b"):
+        assert main(["ingest", f"{logs}/{city}", "--base", at("g0.fedrc"), "--edge-id", city,
+                     "--out", at(f"{city}.fedrc"), "--local-steps", "2", "--device", "cpu",
+                     "--state-dir", at(f"state/{city}"), "--stats-cache", cache]) == 0
+    assert main(["merge", at("city-a.fedrc"), at("city-b.fedrc"), "--base", at("g0.fedrc"),
+                 "--out", at("g1.fedrc")]) == 0
+    return {}
+
+
+def _evaluate(capsys: pytest.CaptureFixture[str], checkpoint: str, logs: str
+              ) -> dict[str, Any]:
+    capsys.readouterr()
+    assert main(["evaluate", checkpoint, logs, "--device", "cpu", "--json"]) == 0
+    doc: dict[str, Any] = json.loads(capsys.readouterr().out)
+    return doc
+
+
+def _fetch(server: S3Server, key: str, dest: Path) -> Path:
+    server.client().download_file(BUCKET, key, str(dest))
+    return dest
+
+
+def _without_paths(children: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Children as both runs must agree on: not where their files were, nor (for edges) the
+    edge file's sha256, which covers its provenance and so its paths."""
+    return [{**{k: v for k, v in c.items() if not (k == "sha256" and c["kind"] == "edge")},
+             "files": [{k: v for k, v in f.items() if k != "path"}
+                       for f in c.get("files", [])]} for c in children]
+
+
+def test_whole_loop_on_s3_is_bit_identical_to_local(
+        s3: S3Server, tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    local = tmp_path / "local"
+    local.mkdir()
+    _loop(str(example_logs), str(local), str(tmp_path / "cache"))
+    _loop(f"s3://{BUCKET}/logs", f"s3://{BUCKET}/run", f"s3://{BUCKET}/cache")
+
+    keys = {o["Key"] for o in s3.client().list_objects_v2(Bucket=BUCKET)["Contents"]}
+    assert {"run/g0.fedrc", "run/city-a.fedrc", "run/city-b.fedrc", "run/g1.fedrc",
+            "run/state/city-a/CURRENT", "run/state/city-b/CURRENT"} <= keys
+    assert not any(k.endswith("/LOCK") for k in keys)  # released at the end
+    assert any(k.startswith("run/state/city-a/rounds/") for k in keys)
+    assert any(k.startswith("cache/etags/") for k in keys)
+    for name in ("city-a.fedrc", "g1.fedrc"):
+        h_local, t_local = load_all(local / name)
+        h_s3, t_s3 = load_all(_fetch(s3, f"run/{name}", tmp_path / f"s3-{name}"))
+        assert t_local.keys() == t_s3.keys()
+        assert all(torch.equal(t_local[k], t_s3[k]) for k in t_local), name
+        assert _without_paths(h_local["children"]) == _without_paths(h_s3["children"])
+        # provenance names each input by its URL, with the sha256 of the bytes read
+        def logs(h: dict[str, Any]) -> list[tuple[str, int]]:
+            return sorted((i["sha256"], i["bytes"]) for i in h["provenance"]["inputs"]
+                          if i["role"] == "log")
+
+        assert logs(h_s3) == logs(h_local)
+        assert all(i["path"].startswith(f"s3://{BUCKET}/")
+                   for i in h_s3["provenance"]["inputs"])
+    m_local = _evaluate(capsys, str(local / "g1.fedrc"), str(example_logs / "test"))
+    m_s3 = _evaluate(capsys, f"s3://{BUCKET}/run/g1.fedrc", f"s3://{BUCKET}/logs/test")
+    assert m_local["confusion"] == m_s3["confusion"]
+    assert m_local["paper"] == m_s3["paper"]
+
+
+def test_s3_output_is_never_overwritten_without_force(
+        s3: S3Server, capsys: pytest.CaptureFixture[str]) -> None:
+    out = f"s3://{BUCKET}/g0.fedrc"
+    args = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+            "--input-size", "32x48", "--out", out]
+    assert main(args) == 0
+    first = s3.client().head_object(Bucket=BUCKET, Key="g0.fedrc")["ETag"]
+    capsys.readouterr()
+    assert main([*args, "--seed", "1"]) == 3
+    assert "exists; pass --force" in capsys.readouterr().err
+    assert s3.client().head_object(Bucket=BUCKET, Key="g0.fedrc")["ETag"] == first
+    assert main([*args, "--seed", "1", "--force"]) == 0
+    assert s3.client().head_object(Bucket=BUCKET, Key="g0.fedrc")["ETag"] != first
+
+
+def test_object_written_meanwhile_by_another_writer_is_kept(s3: S3Server) -> None:
+    """The check before writing passes; another writer puts the object during the upload;
+    completing with If-None-Match: * then fails on the server, and the other object stays."""
+    out = storage.output(f"s3://{BUCKET}/edge.fedrc")
+    out.write(b"ours" * 1000)
+    s3.client().put_object(Bucket=BUCKET, Key="edge.fedrc", Body=b"theirs")
+    out.seal()
+    with pytest.raises(FedrcError, match="written by someone else meanwhile"):
+        out.publish()
+    body = s3.client().get_object(Bucket=BUCKET, Key="edge.fedrc")["Body"].read()
+    assert body == b"theirs"
+
+
+def test_failed_upload_leaves_no_object_and_no_open_upload(
+        s3: S3Server, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Three parts are uploaded, then completing the upload fails (as a dropped connection
+    would): the multipart upload is aborted, and no object of that name appears."""
+    import s3fs
+
+    monkeypatch.setattr(storage, "PART_BYTES", 5 << 20)
+    def broken(self: Any) -> None:
+        raise OSError("connection reset by peer")
+
+    monkeypatch.setattr(s3fs.core.S3File, "commit", broken)
+    out = storage.output(f"s3://{BUCKET}/big.fedrc")
+    out.write(os.urandom(12 << 20))
+    out.seal()
+    with pytest.raises(FedrcError, match="cannot write s3://fleet/big.fedrc"):
+        out.publish()
+    c = s3.client()
+    assert "Contents" not in c.list_objects_v2(Bucket=BUCKET, Prefix="big")
+    assert c.list_multipart_uploads(Bucket=BUCKET).get("Uploads", []) == []
+
+
+def test_unchanged_remote_log_is_not_read_again(
+        s3: S3Server, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+        ) -> None:
+    """The stats cache keys a remote log by ETag and size: a warm run opens no log at all;
+    a log replaced by other bytes is read and recomputed."""
+    opened: list[str] = []
+    real = storage.Source.__init__
+
+    def counting(self: storage.Source, loc: storage.Location, *a: Any, **k: Any) -> None:
+        opened.append(str(loc))
+        real(self, loc, *a, **k)
+
+    monkeypatch.setattr(storage.Source, "__init__", counting)
+    args = ["stats", f"s3://{BUCKET}/logs/city-a", "--cache-dir", f"s3://{BUCKET}/cache",
+            "--json"]
+    assert main(args) == 0
+    cold = json.loads(capsys.readouterr().out)
+    assert sum(u.endswith(".mcap") for u in opened) >= 2
+    opened.clear()
+    assert main(args) == 0
+    warm = json.loads(capsys.readouterr().out)
+    assert not [u for u in opened if u.endswith(".mcap")]
+    assert warm == cold
+    # another drive's bytes under the same key: a new ETag, read and recomputed
+    c = s3.client()
+    key = "logs/city-a/veh-a1/drive-01.mcap"
+    other = c.get_object(Bucket=BUCKET, Key="logs/city-b/veh-b1/drive-01.mcap")["Body"].read()
+    c.put_object(Bucket=BUCKET, Key=key, Body=other)
+    assert main(args) == 0
+    changed = json.loads(capsys.readouterr().out)
+    assert f"s3://{BUCKET}/{key}" in opened
+    files = {f["path"]: f for v in changed["vehicles"] for f in v["files"]}
+    assert files[f"s3://{BUCKET}/{key}"]["sha256"] == hashlib.sha256(other).hexdigest()
+    assert changed["vehicles"][0]["mean"] != cold["vehicles"][0]["mean"]
+
+
+def test_storage_option_names_the_endpoint(
+        s3: S3Server, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+        ) -> None:
+    monkeypatch.delenv("AWS_ENDPOINT_URL")
+    assert main(["--storage-option", f"endpoint_url={s3.endpoint}", "inspect",
+                 f"s3://{BUCKET}/logs/city-a/veh-a1/drive-01.mcap", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["pairs"] == 10 and doc["vehicle_id"]
+    assert main(["--storage-option", "endpoint_url", "inspect", "s3://x/y"]) == 2
+
+
+def test_remote_reads_are_ranged_and_bounded(s3: S3Server) -> None:
+    """A read far into a 24 MiB object fetches one block there, not the object."""
+    c = s3.client()
+    blob = os.urandom(24 << 20)
+    c.put_object(Bucket=BUCKET, Key="blob", Body=blob)
+    with storage.Source(f"s3://{BUCKET}/blob", block=1 << 20) as src:
+        assert src.pread(100, 20 << 20) == blob[20 << 20: (20 << 20) + 100]
+        cache: Any = src.stream.cache  # type: ignore[attr-defined]
+        assert len(cache.cache) <= (1 << 20) + 100
+        assert b"".join(src.chunks()) == blob
+    assert storage.sha256(f"s3://{BUCKET}/blob") == hashlib.sha256(blob).hexdigest()
