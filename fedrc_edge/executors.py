@@ -115,6 +115,15 @@ class LocalExecutor:
         """Nothing to release."""
 
 
+def _runtime_env() -> dict[str, Any] | None:
+    """What every worker needs from this process's environment: the storage options of
+    `fedrc --storage-option` (credentials stay in each node's standard places)."""
+    from .storage import OPTIONS_ENV
+
+    value = os.environ.get(OPTIONS_ENV)
+    return {"env_vars": {OPTIONS_ENV: value}} if value else None
+
+
 class RayExecutor:
     """Ray tasks: a local runtime started here (``address`` None) or an existing cluster
     (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). A vehicle task gets one GPU
@@ -142,7 +151,7 @@ class RayExecutor:
             try:
                 ray.init(address=address, num_cpus=num_cpus if address is None else None,
                          include_dashboard=False, log_to_driver=False,
-                         configure_logging=False)
+                         configure_logging=False, runtime_env=_runtime_env())
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
                                  f"{exc}") from exc

@@ -116,8 +116,9 @@ def options() -> dict[str, Any]:
 
 
 def _filesystem_for(url: str) -> tuple[Any, str]:
-    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, "")), \
-        _strip(url)
+    # keyed by process too: a forked worker must not reuse its parent's event loop
+    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, ""),
+                       os.getpid()), _strip(url)
 
 
 def _strip(url: str) -> str:
@@ -129,7 +130,7 @@ def _strip(url: str) -> str:
 
 
 @lru_cache(maxsize=16)
-def _filesystem(scheme: str, options_text: str) -> Any:
+def _filesystem(scheme: str, options_text: str, pid: int) -> Any:
     try:
         import fsspec
     except ImportError as exc:  # pragma: no cover - fsspec is a core dependency

@@ -234,3 +234,34 @@ def test_remote_reads_are_ranged_and_bounded(s3: S3Server) -> None:
         assert len(cache.cache) <= (1 << 20) + 100
         assert b"".join(src.chunks()) == blob
     assert storage.sha256(f"s3://{BUCKET}/blob") == hashlib.sha256(blob).hexdigest()
+
+
+def test_readme_object_store_commands_run_as_written(
+        s3: S3Server, example_logs: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The README's object-store block, against the test server: its endpoints become the
+    server's, its bucket holds the example logs where the block expects them."""
+    import contextlib
+    import io
+    import re
+    import shlex
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme[readme.index("## An edge on a Ray cluster and an object store"):]
+    block = block[: block.index("\n## ")]
+    text = block.replace("\\\n", " ")
+    lines = [ln.strip() for ln in text.splitlines() if ln.startswith("    fedrc ")
+             and "s3://" in ln]
+    assert len(lines) == 5
+    endpoint = re.search(r"export AWS_ENDPOINT_URL=(\S+)", block)
+    assert endpoint is not None
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3.endpoint)
+    for city in ("city-a", "city-b"):
+        s3.upload_tree(example_logs / city, BUCKET, f"{city}/logs")
+    s3.upload_tree(example_logs / "test", BUCKET, "test-logs")
+    for line in lines:
+        argv = shlex.split(re.sub(r"http://minio\.\S+", s3.endpoint, line.split("#")[0]))[1:]
+        with contextlib.redirect_stdout(io.StringIO()):
+            assert main(argv) == 0, line
+    keys = {o["Key"] for o in s3.client().list_objects_v2(Bucket=BUCKET)["Contents"]}
+    assert {"global/g0.fedrc", "round-1/city-a.fedrc", "round-1/city-b.fedrc",
+            "global/g1.fedrc"} <= keys
