@@ -51,15 +51,19 @@ def main() -> None:
         fleet_stats(remote, opts)  # warm: imports, the workers' first connections
         rows = []
         for _ in range(3):  # interleaved, best of three each: the machine is noisy
-            rows.append((timed(lambda: fleet_stats(local, opts)),
-                         timed(lambda: fleet_stats(remote, opts))))
+            lo = timed(lambda: fleet_stats(local, opts))
+            cpu = srv.cpu_seconds()
+            s3 = timed(lambda: fleet_stats(remote, opts))
+            rows.append((lo, s3, srv.cpu_seconds() - cpu))
         cached = ReadOptions(workers=2, cache_dir="s3://bench/cache")
         fleet_stats(remote, cached)  # fills the cache
         warm = min(timed(lambda: fleet_stats(remote, cached)) for _ in range(3))
-    lo, s3 = (min(r[k] for r in rows) for k in range(2))
+    lo, s3, server = (min(r[k] for r in rows) for k in range(3))
     print(f"stats --no-cache --workers 2 over {len(edges)} edges: local {lo:.2f} s, "
           f"s3:// {s3:.2f} s -> s3:// at {lo / s3:.2f}x the throughput "
           f"({frames_bytes / 2**20 / s3:.0f} MiB/s read)")
+    print(f"  the S3 server itself used {server:.2f} s of CPU per s3:// run, on the same 2 "
+          "cores as the two decoding workers (a remote store would not)")
     print(f"stats on s3:// with the statistics cache on s3:// (warm): {warm:.2f} s")
 
 

@@ -3,7 +3,7 @@
 
 A location is a :class:`pathlib.Path` for local files and a ``str`` URL for an object
 store; ``file://`` URLs become paths. Reading an object streams it with range requests
-(:class:`Source`, memory bounded by one read block); writing one goes to a local spill file
+(:class:`Source`, memory bounded by two read blocks); writing one goes to a local spill file
 first and is uploaded only when complete (:class:`RemoteOutput`): a multipart upload that
 is completed at the end, with ``If-None-Match: *`` unless ``--force``, and aborted on any
 failure. Storage options (endpoint, profile, anything the fsspec backend takes) come from
@@ -34,7 +34,9 @@ from .errors import FedrcError
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
 OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
-READ_BLOCK = 8 << 20  # bytes fetched per range request when streaming
+READ_BLOCK = 32 << 20  # bytes fetched per range request when streaming
+READ_BLOCKS = 2  # blocks held per streamed object: the one being read and the next
+PEEK_BLOCK = 256 << 10  # bytes per range request for a reader that only peeks
 PART_BYTES = 16 << 20  # multipart upload part size (S3 needs >= 5 MiB)
 
 
@@ -141,7 +143,20 @@ def _filesystem(scheme: str, options_text: str, pid: int) -> Any:
         extra = " (pip install 'fedrc-edge[s3]')" if scheme in ("s3", "s3a") else ""
         raise FedrcError(f"{scheme}:// URLs need a storage backend that is not installed"
                          f"{extra}: {exc}") from exc
-    return cls(**options(), skip_instance_cache=True)
+    opts = options()
+    if scheme in ("s3", "s3a") and "session" not in opts:
+        opts["session"] = _aws_session()
+    return cls(**opts, skip_instance_cache=True)
+
+
+@lru_cache(maxsize=1)
+def _aws_session() -> Any:
+    """One botocore session for every S3 filesystem of this process and of the workers it
+    forks: a session holds only configuration and the parsed service models (no sockets,
+    no event loop), and parsing those again cost each worker a tenth of a second."""
+    from aiobotocore.session import AioSession
+
+    return AioSession()
 
 
 def filesystem(url: str) -> tuple[Any, str]:
@@ -249,11 +264,14 @@ def subfolders(loc: Location) -> list[Location]:
 
 class Source:
     """One opened input: its size, positional reads (thread-safe) and a seekable stream.
-    A remote object is read with range requests of at most ``block`` bytes ahead, pinned
+    A remote object is read with range requests of ``block`` bytes, pinned
     to the version (ETag) seen at open, so a file replaced while it is read is an error,
     not a mix of two versions."""
 
-    def __init__(self, loc: Location, block: int = READ_BLOCK) -> None:
+    def __init__(self, loc: Location, block: int = READ_BLOCK, prefetch: bool = True) -> None:
+        """``block``: bytes per range request; ``prefetch``: fetch the next block on a
+        thread while this one is read (for streaming through an object; a reader that
+        only peeks wants small blocks and no prefetch)."""
         loc = location(loc)
         self.loc = loc
         self._lock = threading.Lock()
@@ -265,7 +283,11 @@ class Source:
             else:
                 fs, path = filesystem(loc)
                 fs.invalidate_cache(path)
-                remote: Any = fs.open(path, "rb", block_size=block, cache_type="readahead")
+                # at most READ_BLOCKS blocks held (the one being read and the next)
+                remote: Any = fs.open(path, "rb", block_size=block,
+                                      cache_type="background" if prefetch else "readahead",
+                                      cache_options={"maxblocks": READ_BLOCKS}
+                                      if prefetch else None)
                 self.stream = remote
                 self.size = int(remote.size)
                 details = getattr(remote, "details", {}) or {}
@@ -310,6 +332,45 @@ class Source:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+class DigestingReader:
+    """A seekable stream that feeds its bytes, in file order, to a hash as a reader reads
+    them, so that one pass over an object both decodes and hashes it. Bytes the reader
+    skips or reaches out of order are read again by :meth:`finish`."""
+
+    def __init__(self, stream: IO[bytes], digest: Any, size: int) -> None:
+        self._raw = stream
+        self.digest = digest
+        self._size = size
+        self._pos = 0
+        self._done = 0  # bytes [0, _done) are hashed
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._raw.read(n)
+        end = self._pos + len(data)
+        if self._pos <= self._done < end:
+            self.digest.update(memoryview(data)[self._done - self._pos:])
+            self._done = end
+        self._pos = end
+        return data
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self._pos = self._raw.seek(offset, whence)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def finish(self) -> None:
+        """Hash the bytes the reader did not read in order, up to the end."""
+        self._raw.seek(self._done)
+        while self._done < self._size:
+            data = self._raw.read(min(HASH_CHUNK, self._size - self._done))
+            if not data:
+                raise FedrcError("file changed while reading")
+            self.digest.update(data)
+            self._done += len(data)
 
 
 def sha256(loc: Location, etag: str | None = None) -> str:

@@ -23,6 +23,12 @@ CREDENTIALS = {"AWS_ACCESS_KEY_ID": "fedrc-test", "AWS_SECRET_ACCESS_KEY": "fedr
 @dataclass(frozen=True)
 class S3Server:
     endpoint: str
+    pid: int
+
+    def cpu_seconds(self) -> float:
+        """CPU time the server process has used so far (user + system)."""
+        fields = Path(f"/proc/{self.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def client(self) -> Any:
         """An independent client (boto3) to set up and check what the tool wrote."""
@@ -64,7 +70,7 @@ def s3_server() -> Iterator[S3Server]:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("moto's S3 server did not start") from None
                 time.sleep(0.1)
-        yield S3Server(endpoint)
+        yield S3Server(endpoint, proc.pid)
     finally:
         proc.terminate()
         proc.wait(timeout=10)

@@ -223,16 +223,32 @@ def test_storage_option_names_the_endpoint(
     assert main(["--storage-option", "endpoint_url", "inspect", "s3://x/y"]) == 2
 
 
-def test_remote_reads_are_ranged_and_bounded(s3: S3Server) -> None:
-    """A read far into a 24 MiB object fetches one block there, not the object."""
+def test_remote_reads_are_ranged_and_bounded(s3: S3Server, monkeypatch: pytest.MonkeyPatch
+                                            ) -> None:
+    """A read far into a 24 MiB object fetches the block there (and the next, ahead), not
+    the object; streaming it whole fetches each byte once, in blocks."""
+    import s3fs
+
+    fetched: list[tuple[int, int]] = []
+    real = s3fs.core.S3File._fetch_range
+
+    def recording(self: Any, start: int, end: int) -> bytes:
+        fetched.append((start, end))
+        data: bytes = real(self, start, end)
+        return data
+
+    monkeypatch.setattr(s3fs.core.S3File, "_fetch_range", recording)
     c = s3.client()
     blob = os.urandom(24 << 20)
     c.put_object(Bucket=BUCKET, Key="blob", Body=blob)
     with storage.Source(f"s3://{BUCKET}/blob", block=1 << 20) as src:
         assert src.pread(100, 20 << 20) == blob[20 << 20: (20 << 20) + 100]
-        cache: Any = src.stream.cache  # type: ignore[attr-defined]
-        assert len(cache.cache) <= (1 << 20) + 100
+        assert sum(b - a for a, b in fetched) <= 2 << 20
+        assert all(b - a <= 1 << 20 for a, b in fetched)
+    fetched.clear()
+    with storage.Source(f"s3://{BUCKET}/blob", block=4 << 20) as src:
         assert b"".join(src.chunks()) == blob
+    assert sorted(fetched) == [(i << 22, (i + 1) << 22) for i in range(6)]
     assert storage.sha256(f"s3://{BUCKET}/blob") == hashlib.sha256(blob).hexdigest()
 
 

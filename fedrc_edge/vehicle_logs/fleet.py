@@ -25,7 +25,6 @@ from ..storage import Location, location
 from ..weights import ChildWeights, child_weights
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
-from .records import peek_metadata
 
 if TYPE_CHECKING:
     from ..executors import Executor
@@ -187,9 +186,9 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
 def _remote_logs(root: str) -> list[LogFile]:
     """The logs under a URL: the object itself, or every .mcap under the prefix (the first
     folder under it names the vehicle, as for local folders)."""
-    if storage.is_file(root):
+    found = storage.find(root, ".mcap")  # one listing; an object itself lists nothing
+    if not found and storage.is_file(root):
         return [LogFile(root, storage.name(storage.parent(root)) or "vehicle")]
-    found = storage.find(root, ".mcap")
     if not found and not storage.is_dir(root):
         raise FedrcError(f"{root}: no such folder")
     out = []
@@ -240,19 +239,15 @@ def compute_file_stats(path: Location, opts: ReadOptions, sha: str | None = None
                        keep: KeepFrames | None = None) -> FileStats:
     """Decode every labelled frame of one log once: moments, class histogram, losses; with
     ``keep``, the frames resized for training as well (the same decode)."""
-    hashing = None
-    if sha is None:  # hash on a second core while this one decodes
-        hashing = ThreadPoolExecutor(max_workers=1)
-        pending = hashing.submit(storage.sha256, path)
-    space_name = opts.label_space or peek_metadata(path, limits=opts.limits).get("label_space")
-    space = get_space(space_name) if space_name in SPACES else None
-    red = bool(space and space.red_channel)
-    # statistics do not depend on the channel order; kept frames must be RGB
-    log = VehicleLog(path, opts.topics, red_channel_masks=red, rgb=keep is not None,
-                     limits=opts.limits)
+    digest = hashlib.sha256() if sha is None else None  # hashed by the decoding pass
+    # statistics do not depend on the channel order; kept frames must be RGB. Without
+    # --label-space, the log's own record says whether masks are in the red channel.
+    log = VehicleLog(path, opts.topics, red_channel_masks=_red_channel(opts.label_space)
+                     if opts.label_space else _red_channel, rgb=keep is not None,
+                     limits=opts.limits, digest=digest)
     moments: list[tuple[float, float]] = []
     raw = np.zeros(256, dtype=np.int64)
-    kept = KeptFrames([], [], red) if keep is not None else None
+    kept = KeptFrames([], [], False) if keep is not None else None
     # Frames decode on a pool of threads and the per-frame sums run on a helper thread
     # (OpenCV releases the GIL); at most a few decoded frames wait, so memory stays bounded.
     threads = opts.threads()
@@ -274,17 +269,25 @@ def compute_file_stats(path: Location, opts: ReadOptions, sha: str | None = None
             m, h = fut.result()
             moments.append(m)
             raw += h
+    space_name = opts.label_space or log.declared_space()
+    space = get_space(space_name) if space_name in SPACES else None
+    if kept is not None:
+        kept.red = log.red
     rep = log.report
     if opts.label_space:
         rep.label_space = opts.label_space
     if space is not None:
         _, rep.outside_labels = space.train_histogram(raw)
-    if hashing is not None:
-        sha = pending.result()
-        hashing.shutdown()
+    if digest is not None:
+        sha = digest.hexdigest()
     assert sha is not None
-    return FileStats(str(path), sha, _size(path), moments, [int(v) for v in raw],
+    return FileStats(str(path), sha, log.scan.size, moments, [int(v) for v in raw],
                      rep.to_json(), kept=kept)
+
+
+def _red_channel(space_name: str | None) -> bool:
+    """Whether masks of that label space are stored in the red channel."""
+    return bool(space_name in SPACES and get_space(space_name or "").red_channel)
 
 
 def _size(path: Location) -> int:
@@ -303,21 +306,32 @@ def file_stats(path: Location, opts: ReadOptions, keep: KeepFrames | None = None
         return compute_file_stats(path, opts, keep=keep)
     cache = location(opts.cache_dir)
     tag, etag = _tag_entry(cache, path)
-    sha = _cached_sha(tag) if tag is not None else None
-    if sha is None:
-        sha = storage.sha256(path, etag)
-    entry = storage.join(cache, f"{_cache_key(sha, opts)}.json")
-    hit = _cached_stats(entry, path, sha)
+    if tag is not None:
+        sha = _cached_sha(tag)
+        if sha is None:  # an object not seen before: one read decodes and hashes it
+            fs = compute_file_stats(path, opts, None, keep)
+            _store(cache, fs, opts)
+            found = storage.info(path)
+            if found is not None and found.etag == etag:  # not replaced meanwhile
+                storage.write_bytes(tag, json.dumps({"sha256": fs.sha256}).encode(),
+                                    force=True)
+            return fs
+    else:
+        sha = storage.sha256(path)  # local: reading the page cache beats decoding
+    hit = _cached_stats(storage.join(cache, f"{_cache_key(sha, opts)}.json"), path, sha)
     if hit is not None:
         return hit
     fs = compute_file_stats(path, opts, sha, keep)
+    _store(cache, fs, opts)
+    return fs
+
+
+def _store(cache: Location, fs: FileStats, opts: ReadOptions) -> None:
     if isinstance(cache, Path):
         cache.mkdir(parents=True, exist_ok=True)
     doc = {"moments": fs.moments, "mask_values": fs.mask_values, "report": fs.report}
-    storage.write_bytes(entry, json.dumps(doc).encode(), force=True)
-    if tag is not None:
-        storage.write_bytes(tag, json.dumps({"sha256": sha}).encode(), force=True)
-    return fs
+    storage.write_bytes(storage.join(cache, f"{_cache_key(fs.sha256, opts)}.json"),
+                        json.dumps(doc).encode(), force=True)
 
 
 def _tag_entry(cache: Location, path: Location) -> tuple[Location | None, str | None]:

@@ -20,7 +20,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 from ..storage import location
 from .images import FrameError, ImageMessage, decode_image, decode_mask, from_decoded, from_json
 from .limits import DEFAULT_LIMITS, DecodeLimits
-from .records import ScanResult, scan
+from .records import ScanResult, peek_metadata, scan
 
 IMAGE_TOPIC = "/camera/image"
 MASK_TOPIC = "/camera/labels"
@@ -121,14 +121,24 @@ class VehicleLog:
         self,
         path: str | Path,
         topics: Topics = DEFAULT_TOPICS,
-        red_channel_masks: bool = False,
+        red_channel_masks: bool | Callable[[str | None], bool] = False,
         rgb: bool = True,
         limits: DecodeLimits = DEFAULT_LIMITS,
+        digest: Any = None,
     ) -> None:
+        """``red_channel_masks``: read masks from the red channel; or a function of the
+        log's own label space (its fedrc metadata record), asked once that is known, so
+        that no separate pass looks for the record. ``digest``: a hashlib object fed the
+        file's bytes as they are read (complete once the frames are exhausted), so that
+        hashing costs no second read."""
+        self.digest = digest
+        self._red_for = red_channel_masks if callable(red_channel_masks) else None
+        self._declared: str | None = None
+        self._declared_known = False
         self.path = location(path)
         self.limits = limits
         self.topics = topics
-        self.red = red_channel_masks
+        self.red = red_channel_masks if isinstance(red_channel_masks, bool) else False
         self.rgb = rgb  # False: images in any channel order (enough for statistics)
         self.report = FileReport(str(self.path))
         self.scan = ScanResult()
@@ -139,7 +149,7 @@ class VehicleLog:
         """(``"image"`` or ``"mask"``, normalised message), undecodable ones counted."""
         decoders = _Decoders()
         rep = self.report
-        for channel, message in scan(self.path, self.scan, self.limits):
+        for channel, message in scan(self.path, self.scan, self.limits, self.digest):
             topic = channel.topic
             t = rep.topics.setdefault(topic, {"count": 0, "type": None, "encoding":
                                               channel.message_encoding})
@@ -173,6 +183,8 @@ class VehicleLog:
         decoders release the GIL, so decoding uses every core while the consumer works."""
         pending: deque[tuple[ImageMessage, Future[_Decoded]]] = deque()
         for img, mask in self._pairs():
+            if self._red_for is not None and not self._declared_known:
+                self.red = self._red_for(self.declared_space())
             if pool is None:
                 frame = self._account(img, self._decode(img, mask, transform))
                 if frame is not None:
@@ -190,6 +202,18 @@ class VehicleLog:
             if frame is not None:
                 yield frame
         self._finish()
+
+    def declared_space(self) -> str | None:
+        """The label space the log's first fedrc metadata record names (None: none): from
+        the records read so far when it came before them, else by peeking at the file
+        (``peek_metadata``, the same record)."""
+        if not self._declared_known:
+            meta = self.scan.first_metadata.get(META_NAME)
+            if meta is None:
+                meta = peek_metadata(self.path, META_NAME, self.limits)
+            self._declared = meta.get("label_space") or None
+            self._declared_known = True
+        return self._declared
 
     def _pairs(self) -> Iterator[tuple[ImageMessage, ImageMessage]]:
         """(image, mask) messages paired by stamp; the unpaired are counted."""

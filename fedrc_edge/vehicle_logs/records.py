@@ -19,7 +19,7 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import lz4.frame
 import zstandard
@@ -29,7 +29,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from ..errors import FedrcError
-from ..storage import Source, location
+from ..storage import PEEK_BLOCK, DigestingReader, Location, Source, location
 from .limits import DEFAULT_LIMITS, DecodeLimits
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -55,7 +55,11 @@ class ScanResult:
 
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # the last of a name
+    # the first of each name met before any broken framing: what peek_metadata returns
+    first_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    framing_broken: bool = False
+    size: int = 0  # of the file, in bytes
     damage: list[Damage] = field(default_factory=list)
     chunks: int = 0
     chunks_lost: int = 0
@@ -165,7 +169,7 @@ def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
     return compression, body[start:], size
 
 
-def _summary_chunk_offsets(fh: IO[bytes], size: int) -> list[int]:
+def _summary_chunk_offsets(fh: IO[bytes] | DigestingReader, size: int) -> list[int]:
     """Chunk start offsets from the summary's chunk indexes; empty when there is no usable
     summary. Walked here with every length checked against the file: the mcap package's
     summary reader reads a record's declared length in one allocation (a damaged length of
@@ -198,61 +202,75 @@ def _summary_chunk_offsets(fh: IO[bytes], size: int) -> list[int]:
     return sorted(offsets)
 
 
-def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS
-         ) -> Iterator[tuple[Channel, Message]]:
-    """Yield (channel, message) in file order, filling ``result`` as it goes."""
+def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS,
+         digest: Any = None) -> Iterator[tuple[Channel, Message]]:
+    """Yield (channel, message) in file order, filling ``result`` as it goes; with
+    ``digest`` (a hashlib object), the file's bytes are hashed in the same pass, complete
+    once the iteration ends."""
     p = location(path)
     with Source(p) as src:
-        fh, size = src.stream, src.size
-        if fh.read(8) != MAGIC:
-            raise FedrcError(f"{p}: not an MCAP file")
-        indexed: list[int] | None = None
-        pos = 8
-        while True:
-            fh.seek(pos)
-            head = fh.read(9)
-            if len(head) == 0:
-                result.damage.append(Damage(pos, "file ends without a footer (truncated)"))
+        result.size = src.size
+        if digest is None:
+            yield from _walk(src.stream, src.size, p, result, limits)
+            return
+        reader = DigestingReader(src.stream, digest, src.size)
+        yield from _walk(reader, src.size, p, result, limits)
+        reader.finish()
+
+
+def _walk(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanResult,
+          limits: DecodeLimits) -> Iterator[tuple[Channel, Message]]:
+    """The records of an opened log, in file order (see the module's rules)."""
+    if fh.read(8) != MAGIC:
+        raise FedrcError(f"{p}: not an MCAP file")
+    indexed: list[int] | None = None
+    pos = 8
+    while True:
+        fh.seek(pos)
+        head = fh.read(9)
+        if len(head) == 0:
+            result.damage.append(Damage(pos, "file ends without a footer (truncated)"))
+            return
+        broken = ""
+        if len(head) < 9:
+            broken = "file cut inside a record header (truncated)"
+        else:
+            opcode = head[0]
+            (length,) = struct.unpack_from("<Q", head, 1)
+            if length > limits.max_chunk_bytes:
+                broken = (f"record length {length} above the limit of "
+                          f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
+            elif pos + 9 + length > size:
+                broken = "file cut inside a record (truncated)"
+                if opcode == Opcode.CHUNK:
+                    yield from _salvage(fh.read(size - pos - 9), result, pos, limits)
+        if broken:
+            result.framing_broken = True
+            if indexed is None:
+                indexed = _summary_chunk_offsets(fh, size)
+            nxt = [o for o in indexed if o > pos]
+            result.damage.append(Damage(pos, broken + (
+                f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
+            if not nxt:
                 return
-            broken = ""
-            if len(head) < 9:
-                broken = "file cut inside a record header (truncated)"
-            else:
-                opcode = head[0]
-                (length,) = struct.unpack_from("<Q", head, 1)
-                if length > limits.max_chunk_bytes:
-                    broken = (f"record length {length} above the limit of "
-                              f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
-                elif pos + 9 + length > size:
-                    broken = "file cut inside a record (truncated)"
-                    if opcode == Opcode.CHUNK:
-                        yield from _salvage(fh.read(size - pos - 9), result, pos, limits)
-            if broken:
-                if indexed is None:
-                    indexed = _summary_chunk_offsets(fh, size)
-                nxt = [o for o in indexed if o > pos]
-                result.damage.append(Damage(pos, broken + (
-                    f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
-                if not nxt:
-                    return
-                pos = nxt[0]
-                continue
-            body = fh.read(length)
-            pos += 9 + length
-            if opcode == Opcode.FOOTER:
-                result.complete = True
-                return
-            if opcode == Opcode.DATA_END:
-                continue
-            try:
-                record = _parse(opcode, body)
-            except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-                result.damage.append(Damage(pos - 9 - length, f"unreadable record: {exc}"))
-                continue
-            if isinstance(record, Chunk):
-                yield from _chunk(record, result, pos - 9 - length, limits)
-            else:
-                yield from _record(record, result)
+            pos = nxt[0]
+            continue
+        body = fh.read(length)
+        pos += 9 + length
+        if opcode == Opcode.FOOTER:
+            result.complete = True
+            return
+        if opcode == Opcode.DATA_END:
+            continue
+        try:
+            record = _parse(opcode, body)
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+            result.damage.append(Damage(pos - 9 - length, f"unreadable record: {exc}"))
+            continue
+        if isinstance(record, Chunk):
+            yield from _chunk(record, result, pos - 9 - length, limits)
+        else:
+            yield from _record(record, result)
 
 
 def _record(record: object, result: ScanResult) -> Iterator[tuple[Channel, Message]]:
@@ -262,6 +280,8 @@ def _record(record: object, result: ScanResult) -> Iterator[tuple[Channel, Messa
         result.channels[record.id] = record
     elif isinstance(record, Metadata):
         result.metadata[record.name] = dict(record.metadata)
+        if not result.framing_broken:
+            result.first_metadata.setdefault(record.name, dict(record.metadata))
     elif isinstance(record, Message):
         channel = result.channels.get(record.channel_id)
         if channel is not None:
@@ -318,7 +338,7 @@ def peek_metadata(path: str | Path, name: str = "fedrc",
                   limits: DecodeLimits = DEFAULT_LIMITS) -> dict[str, str]:
     """The first metadata record called ``name``, found by walking top-level records only
     (no chunk is decompressed); empty when absent or past broken framing."""
-    with Source(location(path)) as src:
+    with Source(location(path), block=PEEK_BLOCK, prefetch=False) as src:
         fh, size = src.stream, src.size
         if fh.read(8) != MAGIC:
             return {}
