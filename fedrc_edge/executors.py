@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -124,13 +125,26 @@ def _runtime_env() -> dict[str, Any] | None:
     return {"env_vars": {OPTIONS_ENV: value}} if value else None
 
 
+class _Trainer:
+    """A Ray actor that trains vehicles one after another, keeping its process (torch, the
+    built model, oneDNN's warm kernels) between them: Ray replaces idle task workers
+    freely, and a fresh worker paid torch's import and first steps for every ingest."""
+
+    def __init__(self, task: Callable[[VehicleJob], TrainResult]) -> None:
+        self._task = task
+
+    def run(self, job: VehicleJob) -> TrainResult:
+        return self._task(job)
+
+
 class RayExecutor:
     """Ray tasks: a local runtime started here (``address`` None) or an existing cluster
-    (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). A vehicle task gets one GPU
-    where the cluster has GPUs, else as many CPUs as torch threads it runs with (the
-    submitting process's: CPU results depend on the thread count); a task whose worker dies
-    (killed, out of memory) is retried ``retries`` times, then the whole call fails naming
-    the vehicle."""
+    (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). Vehicles train on a pool of
+    trainer actors: one per GPU where the cluster has GPUs, else as many per node as it has
+    cores for the torch threads a vehicle runs with (the submitting process's: CPU results
+    depend on the thread count). An actor whose process dies (killed, out of memory) is
+    restarted and its vehicle retried ``retries`` times, then the whole call fails naming
+    the vehicle. Per-item work (log statistics) runs as plain 1-CPU tasks."""
 
     name = "ray"
 
@@ -156,37 +170,82 @@ class RayExecutor:
                 raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
                                  f"{exc}") from exc
             self._started = True
-        self._gpus = ray.cluster_resources().get("GPU", 0) > 0
-        self._node_cpus = max(int(n["Resources"].get("CPU", 1)) for n in ray.nodes()
-                              if n.get("Alive"))
-        self._vehicle = ray.remote(max_retries=retries, retry_exceptions=False)(task)
+        self._gpus = int(ray.cluster_resources().get("GPU", 0))
+        self._retries = retries
+        self._task = task
+        # the actor class, the thread count its actors were made for, and the actors
+        self._trainer_cls = ray.remote(max_restarts=retries, max_task_retries=retries)(_Trainer)
+        self._trainers: list[Any] = []
+        self._trainer_threads = 0
+
+    def _pool(self, wanted: int, threads: int) -> list[Any]:
+        """The trainer actors, made on first use: as many as can train side by side without
+        sharing a core (or a GPU), at most ``wanted``. They reserve no Ray resources, so
+        that statistics tasks may use every core between trainings; placing them one slot
+        per node's cores is what bounds the load."""
+        if self._trainers and self._trainer_threads == threads:
+            return self._trainers[:wanted]
+        self._kill_trainers()
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        options: list[dict[str, Any]] = []
+        if self._gpus:
+            options = [{"num_cpus": 0, "num_gpus": 1}] * self._gpus
+        else:
+            for node in self._ray.nodes():
+                if not node.get("Alive"):
+                    continue
+                cores = int(node["Resources"].get("CPU", 0))
+                slots = max(1, cores // max(1, threads)) if cores else 0
+                options += [{"num_cpus": 0, "scheduling_strategy":
+                             NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)}] * slots
+        self._trainers = [self._trainer_cls.options(**o).remote(self._task)
+                          for o in options[: max(1, wanted)]]
+        self._trainer_threads = threads
+        return self._trainers
 
     def train(self, jobs: Sequence[VehicleJob], model: torch.nn.Module,
               on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
-        """All vehicles at once as tasks; results taken as they finish, handed on in order."""
+        """Every vehicle on the trainer actors, each actor one vehicle at a time; results
+        taken as they finish, handed on in the vehicles' order."""
         ray = self._ray
-        refs = []
-        for job in jobs:
-            shipped = replace(job, frames=job.frames.portable(),
-                              device="cuda" if self._gpus and job.device != "cpu" else "cpu")
-            # as many CPUs as the job's torch threads: results depend on the thread count,
-            # and more threads than cores would make every task crawl
-            share = {"num_gpus": 1} if self._gpus else {
-                "num_cpus": min(job.threads, self._node_cpus)}
-            refs.append(self._vehicle.options(**share).remote(shipped))
-        index = {ref: i for i, ref in enumerate(refs)}
+        if not jobs:
+            return
+        shipped = [replace(job, frames=job.frames.portable(),
+                           device="cuda" if self._gpus and job.device != "cpu" else "cpu")
+                   for job in jobs]
+        pool = self._pool(len(jobs), jobs[0].threads)
+        queue = deque(range(len(jobs)))
+        running: dict[Any, tuple[int, Any]] = {}
+
+        def start(actor: Any) -> None:
+            if queue:
+                i = queue.popleft()
+                running[actor.run.remote(shipped[i])] = (i, actor)
+
+        for actor in pool:
+            start(actor)
         done: dict[int, TrainResult] = {}
-        waiting = list(refs)
         nxt = 0
-        while nxt < len(refs):
-            ready, waiting = ray.wait(waiting, num_returns=1)
-            i = index[ready[0]]
-            done[i] = self._get(ready[0], f"vehicle {jobs[i].vehicle_id!r}")
+        while nxt < len(jobs):
+            ready, _ = ray.wait(list(running), num_returns=1)
+            i, actor = running.pop(ready[0])
+            try:
+                done[i] = self._get(ready[0], f"vehicle {jobs[i].vehicle_id!r}")
+            except BaseException:
+                self._kill_trainers()  # a dead actor stays dead; the next call makes new ones
+                raise
+            start(actor)
             for _ in range(done[i].steps if on_step is not None else 0):
                 on_step(jobs[i].vehicle_id)  # type: ignore[misc]
             while nxt in done:  # in the vehicles' order, whatever finished first
                 yield done.pop(nxt)
                 nxt += 1
+
+    def _kill_trainers(self) -> None:
+        for actor in self._trainers:
+            self._ray.kill(actor)
+        self._trainers = []
 
     def _get(self, ref: Any, what: str) -> Any:
         """A task's result; our own errors come back as they were raised, a worker that
@@ -211,7 +270,8 @@ class RayExecutor:
             yield self._get(ref, f"task {i + 1} of {len(refs)} ({fn.__name__})")
 
     def close(self) -> None:
-        """Shut the runtime down if this executor started it."""
+        """Release the trainer actors; shut the runtime down if this executor started it."""
+        self._kill_trainers()
         if self._started:
             self._ray.shutdown()
             self._started = False
