@@ -125,12 +125,43 @@ def _runtime_env() -> dict[str, Any] | None:
     return {"env_vars": {OPTIONS_ENV: value}} if value else None
 
 
+def _tensor_out(t: torch.Tensor) -> tuple[str, tuple[int, ...], Any]:
+    """A tensor as its dtype, shape and raw bytes in a numpy array, which Ray moves without
+    a copy; pickling a tensor goes through torch.save, which cost about 70 ms a vehicle for
+    a 4 MB model, each way."""
+    import torch
+
+    flat = t.detach().cpu().contiguous().reshape(-1)
+    return str(flat.dtype).removeprefix("torch."), tuple(t.shape), flat.view(torch.uint8).numpy()
+
+
+def _tensor_in(packed: tuple[str, tuple[int, ...], Any]) -> torch.Tensor:
+    """The tensor back, bit for bit, in memory of its own (Ray's arrays are read-only)."""
+    import numpy as np
+    import torch
+
+    dtype, shape, raw = packed
+    return torch.from_numpy(np.array(raw)).view(getattr(torch, dtype)).reshape(shape)
+
+
+def _register_tensor_transport(ray: Any) -> None:
+    """Ray serializes tensors with :func:`_tensor_out` in this process (each process that
+    sends or receives them registers it)."""
+    import torch
+
+    ray.util.register_serializer(torch.Tensor, serializer=_tensor_out,
+                                 deserializer=_tensor_in)
+
+
 class _Trainer:
     """A Ray actor that trains vehicles one after another, keeping its process (torch, the
     built model, oneDNN's warm kernels) between them: Ray replaces idle task workers
     freely, and a fresh worker paid torch's import and first steps for every ingest."""
 
     def __init__(self, task: Callable[[VehicleJob], TrainResult]) -> None:
+        import ray
+
+        _register_tensor_transport(ray)
         self._task = task
 
     def run(self, job: VehicleJob) -> TrainResult:
@@ -170,6 +201,7 @@ class RayExecutor:
                 raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
                                  f"{exc}") from exc
             self._started = True
+        _register_tensor_transport(ray)
         self._gpus = int(ray.cluster_resources().get("GPU", 0))
         self._retries = retries
         self._task = task
