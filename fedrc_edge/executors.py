@@ -116,13 +116,14 @@ class LocalExecutor:
         """Nothing to release."""
 
 
-def _runtime_env() -> dict[str, Any] | None:
-    """What every worker needs from this process's environment: the storage options of
-    `fedrc --storage-option` (credentials stay in each node's standard places)."""
+def _env_options() -> dict[str, Any]:
+    """Ray options that hand a task or actor what it needs of this process's environment:
+    the storage options of `fedrc --storage-option` (credentials otherwise come from each
+    node's own standard places). Given per task, they reach a cluster's workers too."""
     from .storage import OPTIONS_ENV
 
     value = os.environ.get(OPTIONS_ENV)
-    return {"env_vars": {OPTIONS_ENV: value}} if value else None
+    return {"runtime_env": {"env_vars": {OPTIONS_ENV: value}}} if value else {}
 
 
 def _tensor_out(t: torch.Tensor) -> tuple[str, tuple[int, ...], Any]:
@@ -196,7 +197,7 @@ class RayExecutor:
             try:
                 ray.init(address=address, num_cpus=num_cpus if address is None else None,
                          include_dashboard=False, log_to_driver=False,
-                         configure_logging=False, runtime_env=_runtime_env())
+                         configure_logging=False)
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
                                  f"{exc}") from exc
@@ -231,7 +232,7 @@ class RayExecutor:
                 slots = max(1, cores // max(1, threads)) if cores else 0
                 options += [{"num_cpus": 0, "scheduling_strategy":
                              NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)}] * slots
-        self._trainers = [self._trainer_cls.options(**o).remote(self._task)
+        self._trainers = [self._trainer_cls.options(**o, **_env_options()).remote(self._task)
                           for o in options[: max(1, wanted)]]
         self._trainer_threads = threads
         return self._trainers
@@ -296,7 +297,7 @@ class RayExecutor:
 
     def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
         """One task per item, all submitted at once; results in the items' order."""
-        remote = self._ray.remote(fn).options(max_retries=1, num_cpus=1)
+        remote = self._ray.remote(fn).options(max_retries=1, num_cpus=1, **_env_options())
         refs = [remote.remote(item) for item in items]
         for i, ref in enumerate(refs):  # later tasks keep running meanwhile
             yield self._get(ref, f"task {i + 1} of {len(refs)} ({fn.__name__})")

@@ -281,3 +281,23 @@ def test_readme_object_store_commands_run_as_written(
     keys = {o["Key"] for o in s3.client().list_objects_v2(Bucket=BUCKET)["Contents"]}
     assert {"global/g0.fedrc", "round-1/city-a.fedrc", "round-1/city-b.fedrc",
             "global/g1.fedrc"} <= keys
+
+
+def test_predictions_written_to_s3_open_in_the_mcap_reader(
+        s3: S3Server, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`predict --out s3://...` uploads a whole MCAP (read back with the official reader)."""
+    from mcap.reader import make_reader
+
+    g0 = f"s3://{BUCKET}/g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x48", "--out", g0]) == 0
+    capsys.readouterr()
+    out = f"s3://{BUCKET}/predictions/city-a.mcap"
+    assert main(["predict", g0, f"s3://{BUCKET}/logs/test/city-a", "--out", out,
+                 "--device", "cpu", "--json"]) == 0
+    frames = json.loads(capsys.readouterr().out)["frames"]
+    local = _fetch(s3, "predictions/city-a.mcap", tmp_path / "p.mcap")
+    with open(local, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert frames > 0 and summary.statistics.message_count >= frames

@@ -66,6 +66,30 @@ def test_ray_stats_equal_local_stats(runtime: None, example_logs: Path) -> None:
     assert here == there
 
 
+def test_ray_tasks_read_logs_from_s3_with_the_storage_options(
+        runtime: None, example_logs: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Workers of a runtime that was already up get `--storage-option`s with each task (the
+    endpoint and keys here are nowhere else: not in the workers' environment)."""
+    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    from fedrc_edge import storage
+
+    from .s3_server import CREDENTIALS, s3_server
+
+    with s3_server() as srv:
+        c = srv.client()
+        c.create_bucket(Bucket="fleet")
+        srv.upload_tree(example_logs / "city-a", "fleet", "city-a")
+        monkeypatch.delenv("AWS_ENDPOINT_URL", raising=False)
+        monkeypatch.setenv(storage.OPTIONS_ENV, "")
+        storage.configure({"endpoint_url": srv.endpoint,
+                           "key": CREDENTIALS["AWS_ACCESS_KEY_ID"],
+                           "secret": CREDENTIALS["AWS_SECRET_ACCESS_KEY"]})
+        there = fleet_stats(["s3://fleet/city-a"], ReadOptions(), executor=RayExecutor())
+    here = fleet_stats([example_logs / "city-a"], ReadOptions())
+    assert [f.sha256 for f in there.files] == [f.sha256 for f in here.files]
+    assert there.to_json()["edge"] == here.to_json()["edge"]
+
+
 def _dying(marker: Path, always: bool):  # type: ignore[no-untyped-def]
     def task(job: VehicleJob) -> TrainResult:
         if job.vehicle_id == "veh-a1" and (always or not marker.exists()):
