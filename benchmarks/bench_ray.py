@@ -16,11 +16,10 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import ray
-from common import machine
+from common import machine, timed
 
 from fedrc_edge.executors import LocalExecutor, RayExecutor
 from fedrc_edge.ingest import IngestOptions, ingest
@@ -30,12 +29,6 @@ from fedrc_edge.training import TrainConfig
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 
 SIZE = (72, 96)
-
-
-def timed(fn: object) -> float:
-    t = time.perf_counter()
-    fn()  # type: ignore[operator]
-    return time.perf_counter() - t
 
 
 def main() -> None:

@@ -15,21 +15,14 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 from pathlib import Path
 
-from common import machine
+from common import machine, timed
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from s3_server import CREDENTIALS, s3_server  # noqa: E402
 
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats  # noqa: E402
-
-
-def timed(fn: object) -> float:
-    t = time.perf_counter()
-    fn()  # type: ignore[operator]
-    return time.perf_counter() - t
 
 
 def main() -> None:

@@ -19,6 +19,13 @@ def best(fn: Callable[[], object], repeat: int = 5) -> float:
     return min(times)
 
 
+def timed(fn: Callable[[], object]) -> float:
+    """Wall time of one call."""
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
 def machine() -> str:
     return (f"{platform.machine()}, {torch.get_num_threads()} torch threads, "
             f"Python {platform.python_version()}, torch {torch.__version__}, "

@@ -157,7 +157,12 @@ def _glob_escape(name: str) -> str:
 def write_bytes(path: str | Path, data: bytes, force: bool = False, mode: int | None = None
                 ) -> None:
     """Write ``data`` to ``path`` atomically (optionally with a file mode)."""
-    out = AtomicFile(path, force=force, mode=mode)
+    write_all(AtomicFile(path, force=force, mode=mode), data)
+
+
+def write_all(out: AtomicFile, data: bytes) -> None:
+    """All of ``data`` into an output being written, then commit it (or abort it on any
+    failure)."""
     try:
         out.write(data)
         out.commit()

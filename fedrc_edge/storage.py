@@ -29,12 +29,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-from .atomic import HASH_CHUNK, AtomicFile
+from .atomic import HASH_CHUNK, AtomicFile, write_all
 from .errors import FedrcError
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
 OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
-READ_BLOCK = 32 << 20  # bytes fetched per range request when streaming
+READ_BLOCK = 16 << 20  # bytes fetched per range request when streaming
 READ_BLOCKS = 2  # blocks held per streamed object: the one being read and the next
 PEEK_BLOCK = 256 << 10  # bytes per range request for a reader that only peeks
 PART_BYTES = 16 << 20  # multipart upload part size (S3 needs >= 5 MiB)
@@ -455,10 +455,13 @@ def upload(local: Path, url: str, force: bool) -> None:
 
 
 def _discard(out: Any) -> None:
+    """Abort an upload after a failure; the store failing again here is not reported (the
+    first failure is the one to report), anything else is."""
     try:
         out.discard()
-    except Exception:  # noqa: BLE001 - the first failure is the one to report
-        pass
+    except Exception as exc:
+        if not isinstance(exc, OSError) and backend_error(exc) is None:
+            raise
 
 
 def _takes_if_none_match(fs: Any) -> bool:
@@ -478,13 +481,7 @@ def output(loc: Location, force: bool = False, mode: int | None = None) -> Atomi
 
 def write_bytes(loc: Location, data: bytes, force: bool = False) -> None:
     """Write a whole small output atomically."""
-    out = output(loc, force=force)
-    try:
-        out.write(data)
-        out.commit()
-    except BaseException:
-        out.abort()
-        raise
+    write_all(output(loc, force=force), data)
 
 
 def create_exclusive(url: str, data: bytes) -> bool:
