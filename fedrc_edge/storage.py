@@ -117,12 +117,6 @@ def options() -> dict[str, Any]:
     return doc
 
 
-def _filesystem_for(url: str) -> tuple[Any, str]:
-    # keyed by process too: a forked worker must not reuse its parent's event loop
-    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, ""),
-                       os.getpid()), _strip(url)
-
-
 def _strip(url: str) -> str:
     import fsspec
 
@@ -161,8 +155,10 @@ def _aws_session() -> Any:
 
 def filesystem(url: str) -> tuple[Any, str]:
     """The fsspec filesystem for ``url`` (with the configured options) and the path inside
-    it."""
-    return _filesystem_for(url)
+    it. One per process and options: a forked worker must not reuse its parent's event
+    loop."""
+    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, ""),
+                       os.getpid()), _strip(url)
 
 
 BACKEND_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "google",
@@ -218,6 +214,7 @@ def info(loc: Location) -> ObjectInfo | None:
 
 
 def is_file(loc: Location) -> bool:
+    """Whether ``loc`` is a file (an object, for a URL)."""
     return info(loc) is not None
 
 
@@ -227,6 +224,7 @@ def is_dir(loc: Location) -> bool:
     if isinstance(loc, Path):
         return loc.is_dir()
     fs, path = filesystem(loc)
+    fs.invalidate_cache(path)
     try:
         return bool(fs.isdir(path))
     except OSError as exc:
@@ -234,6 +232,7 @@ def is_dir(loc: Location) -> bool:
 
 
 def exists(loc: Location) -> bool:
+    """Whether ``loc`` is a file or a folder (an object or a prefix with objects)."""
     return is_file(loc) or is_dir(loc)
 
 
@@ -242,6 +241,7 @@ def find(loc: str, suffix: str) -> list[Location]:
     have no links, so each object is listed once)."""
     fs, path = filesystem(loc)
     scheme = loc.partition("://")[0]
+    fs.invalidate_cache(path)  # objects written elsewhere since a listing was cached
     try:
         found = fs.find(path)
     except OSError as exc:
@@ -256,6 +256,7 @@ def subfolders(loc: Location) -> list[Location]:
         return sorted(p for p in loc.iterdir() if p.is_dir())
     fs, path = filesystem(loc)
     scheme = loc.partition("://")[0]
+    fs.invalidate_cache(path)
     return sorted(f"{scheme}://{e['name']}" for e in fs.ls(path, detail=True)
                   if e.get("type") == "directory")
 
@@ -324,6 +325,7 @@ class Source:
             pos += len(data)
 
     def close(self) -> None:
+        """Release the file or the object's buffers."""
         self.stream.close()
 
     def __enter__(self) -> Source:

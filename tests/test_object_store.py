@@ -301,3 +301,14 @@ def test_predictions_written_to_s3_open_in_the_mcap_reader(
         summary = make_reader(fh).get_summary()
     assert summary is not None and summary.statistics is not None
     assert frames > 0 and summary.statistics.message_count >= frames
+
+
+def test_object_replaced_while_read_is_an_error_not_a_mix(s3: S3Server) -> None:
+    """Reads of one opened object are pinned to the ETag seen at open (If-Match)."""
+    c = s3.client()
+    c.put_object(Bucket=BUCKET, Key="log.mcap", Body=b"a" * (3 << 20))
+    with storage.Source(f"s3://{BUCKET}/log.mcap", block=1 << 20, prefetch=False) as src:
+        assert src.pread(4, 0) == b"aaaa"
+        c.put_object(Bucket=BUCKET, Key="log.mcap", Body=b"b" * (3 << 20))
+        with pytest.raises(FedrcError, match="changed or failed while reading"):
+            src.pread(4, 2 << 20)
