@@ -46,7 +46,8 @@ def test_names_typed_wrong_are_wrong_use(tmp_path: Path, capsys: pytest.CaptureF
 
 def test_unreachable_object_store_is_one_line(monkeypatch: pytest.MonkeyPatch,
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    s3fs = pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    monkeypatch.setattr(s3fs.S3FileSystem, "retries", 1)  # s3fs retries 5 times, ~12 s
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "x")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "y")
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
