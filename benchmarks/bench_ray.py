@@ -5,7 +5,8 @@
 - an ingest of one CamVid edge's 3 vehicles with the Ray executor against in-process:
   throughput ratio, at least 0.9x.
 
-The runtime is started once before timing (its start-up is printed apart).
+The runtime is started and its workers and trainer actor warmed once before timing (the
+runtime's start-up is printed apart).
 
     fedrc import camvid ../shared/datasets/camvid --out out/camvid-logs
     python benchmarks/bench_ray.py out/camvid-logs
@@ -54,6 +55,7 @@ def main() -> None:
 
         edge_ingest(LocalExecutor(), "warm.fedrc")  # statistics cached: training only
         fleet_stats(edges, ReadOptions(), executor=ex)  # warm the workers' imports
+        edge_ingest(ex, "warm-ray.fedrc")  # start the trainer actor (imports torch)
         rows = []
         for i in range(3):  # interleaved, best of three each: the machine is noisy
             w2 = timed(lambda: fleet_stats(edges, ReadOptions(workers=2)))
