@@ -389,7 +389,7 @@ def sha256(loc: Location, etag: str | None = None) -> str:
 
 def read_bytes(loc: Location, limit: int) -> bytes:
     """A small file's bytes; refused past ``limit`` bytes."""
-    with Source(loc) as src:
+    with Source(loc, prefetch=False) as src:
         if src.size > limit:
             raise FedrcError(f"{loc}: {src.size} bytes, more than the {limit} allowed")
         return b"".join(src.chunks())
@@ -457,13 +457,12 @@ def upload(local: Path, url: str, force: bool) -> None:
 
 
 def _discard(out: Any) -> None:
-    """Abort an upload after a failure; the store failing again here is not reported (the
-    first failure is the one to report), anything else is."""
+    """Abort an upload after a failure; the store failing again here (s3fs raises its
+    errors as OSError) is not reported: the first failure is the one to report."""
     try:
         out.discard()
-    except Exception as exc:
-        if not isinstance(exc, OSError) and backend_error(exc) is None:
-            raise
+    except OSError:
+        pass
 
 
 def _takes_if_none_match(fs: Any) -> bool:

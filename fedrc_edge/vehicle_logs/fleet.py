@@ -305,20 +305,24 @@ def file_stats(path: Location, opts: ReadOptions, keep: KeepFrames | None = None
     if opts.cache_dir is None:
         return compute_file_stats(path, opts, keep=keep)
     cache = location(opts.cache_dir)
-    tag, etag = _tag_entry(cache, path)
+    found = storage.info(path)
+    if found is None:
+        raise FedrcError(f"{path}: no such file")
+    tag = _tag_entry(cache, path, found)
     if tag is not None:
         sha = _cached_sha(tag)
         if sha is None:  # an object not seen before: one read decodes and hashes it
             fs = compute_file_stats(path, opts, None, keep)
             _store(cache, fs, opts)
-            found = storage.info(path)
-            if found is not None and found.etag == etag:  # not replaced meanwhile
+            now = storage.info(path)
+            if now is not None and now.etag == found.etag:  # not replaced meanwhile
                 storage.write_bytes(tag, json.dumps({"sha256": fs.sha256}).encode(),
                                     force=True)
             return fs
     else:
         sha = storage.sha256(path)  # local: reading the page cache beats decoding
-    hit = _cached_stats(storage.join(cache, f"{_cache_key(sha, opts)}.json"), path, sha)
+    hit = _cached_stats(storage.join(cache, f"{_cache_key(sha, opts)}.json"), path, sha,
+                        found.size)
     if hit is not None:
         return hit
     fs = compute_file_stats(path, opts, sha, keep)
@@ -334,19 +338,14 @@ def _store(cache: Location, fs: FileStats, opts: ReadOptions) -> None:
                         json.dumps(doc).encode(), force=True)
 
 
-def _tag_entry(cache: Location, path: Location) -> tuple[Location | None, str | None]:
+def _tag_entry(cache: Location, path: Location, found: storage.ObjectInfo) -> Location | None:
     """Where a remote object's sha256 is remembered: keyed by its ETag and size (None for
     local files, which are hashed: reading the page cache is cheaper than trusting
     mtimes)."""
-    if not isinstance(location(path), str):
-        return None, None
-    found = storage.info(path)
-    if found is None:
-        raise FedrcError(f"{path}: no such file")
-    if found.etag is None:
-        return None, None
+    if not isinstance(location(path), str) or found.etag is None:
+        return None
     key = hashlib.sha256(json.dumps([CACHE_VERSION, found.etag, found.size]).encode())
-    return storage.join(cache, "etags", f"{key.hexdigest()}.json"), found.etag
+    return storage.join(cache, "etags", f"{key.hexdigest()}.json")
 
 
 def _cached_sha(tag: Location) -> str | None:
@@ -358,14 +357,12 @@ def _cached_sha(tag: Location) -> str | None:
     return sha if len(sha) == 64 else None
 
 
-def _cached_stats(entry: Location, path: Location, sha: str) -> FileStats | None:
-    """A cache entry's statistics, or None when there is none (a damaged entry counts as
-    none and is recomputed)."""
-    if not storage.is_file(entry):
-        return None
+def _cached_stats(entry: Location, path: Location, sha: str, size: int) -> FileStats | None:
+    """A cache entry's statistics, or None when there is none (a missing or damaged entry
+    counts as none and is recomputed)."""
     try:
         obj = json.loads(storage.read_bytes(entry, MAX_CACHE_ENTRY))
-        return FileStats(str(path), sha, _size(path),
+        return FileStats(str(path), sha, size,
                          [(float(a), float(b)) for a, b in obj["moments"]],
                          [int(v) for v in obj["mask_values"]],
                          {**obj["report"], "path": str(path)}, from_cache=True)
