@@ -38,10 +38,10 @@ def main() -> None:
         decode_only(root)
         t_dec = time.perf_counter() - t
         t = time.perf_counter()
-        fleet_stats([root], ReadOptions(cache_dir=None, workers=1, allow_splits=True))
+        fleet_stats([root], ReadOptions(cache_dir=None, workers=1))
         t_one = time.perf_counter() - t
         t = time.perf_counter()
-        fleet_stats([root], ReadOptions(cache_dir=None, workers=2, allow_splits=True))
+        fleet_stats([root], ReadOptions(cache_dir=None, workers=2))
         t_two = time.perf_counter() - t
         rows.append((t_dec, t_one, t_two))
     t_dec, t_one, t_two = (min(r[i] for r in rows) for i in range(3))

@@ -6,20 +6,20 @@ prefix ``__fedrc__.``. The safetensors metadata has one key, ``fedrc``, holding 
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import jsonschema
-
 from . import bounded_json, storage
 from .errors import FedrcError
-from .safetensors_io import SafetensorsFile, StreamWriter, write_file
+from .safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, StreamWriter, write_file
 
 if TYPE_CHECKING:
     import torch
@@ -38,6 +38,28 @@ STATE_PREFIX = "__fedrc__."
 META_KEY = "fedrc"
 
 
+@dataclass(frozen=True)
+class HeaderLimits:
+    """Work bounds on one checkpoint header, checked before the schema (formats/checkpoint.md
+    §3a). The defaults admit an edge that honestly lists a million vehicles (a header of
+    several hundred MB is refused by ``max_header_bytes`` first); every check after them is
+    linear in the header's size."""
+
+    max_header_bytes: int = MAX_HEADER_BYTES
+    max_children: int = 1_000_000
+    max_files_per_child: int = 100_000
+
+    def __post_init__(self) -> None:
+        for name in ("max_header_bytes", "max_children", "max_files_per_child"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"HeaderLimits.{name} must be a positive integer, "
+                                 f"got {value!r}")
+
+
+DEFAULT_HEADER_LIMITS = HeaderLimits()
+
+
 @lru_cache(maxsize=1)
 def schema() -> dict[str, Any]:
     text = resources.files("fedrc_edge").joinpath("schemas/checkpoint.schema.json").read_text()
@@ -45,24 +67,63 @@ def schema() -> dict[str, Any]:
     return loaded
 
 
-def parse_header(text: str, where: str) -> dict[str, Any]:
-    """The fedrc header from its JSON text: bounded parsing, then the schema, before any
-    field is used."""
+@lru_cache(maxsize=1)
+def _compiled_schema() -> Callable[[Any], Any]:
+    """The schema compiled to Python by fastjsonschema: about 20 µs a child where
+    jsonschema's interpreter took 200-400 µs (a 250,000-vehicle edge took minutes)."""
+    import fastjsonschema
+
+    # a copy: compiling rewrites the $refs of the dict it is given
+    validate: Callable[[Any], Any] = fastjsonschema.compile(copy.deepcopy(schema()))
+    return validate
+
+
+def parse_header(text: str, where: str,
+                 limits: HeaderLimits = DEFAULT_HEADER_LIMITS) -> dict[str, Any]:
+    """The fedrc header from its JSON text: bounded parsing, the work bounds, then the
+    schema, before any field is used."""
+    if len(text) > limits.max_header_bytes:
+        raise FedrcError(f"{where}: checkpoint header of {len(text)} characters is over the "
+                         f"limit of {limits.max_header_bytes}")
     try:
         header = bounded_json.loads(text)
     except ValueError as exc:
         raise FedrcError(f"{where}: checkpoint header is not valid JSON ({exc})") from exc
+    check_header_limits(header, where, limits)
     validate_header(header, where)
     return header
 
 
+def check_header_limits(header: Any, where: str, limits: HeaderLimits) -> None:
+    """Counts bounded before the schema walks them: children, and files per child."""
+    if not isinstance(header, dict):
+        return  # the schema says what is wrong
+    children = header.get("children")
+    if not isinstance(children, list):
+        return
+    if len(children) > limits.max_children:
+        raise FedrcError(f"{where}: header lists {len(children)} children, over the limit of "
+                         f"{limits.max_children}")
+    for i, child in enumerate(children):
+        files = child.get("files") if isinstance(child, dict) else None
+        if isinstance(files, list) and len(files) > limits.max_files_per_child:
+            raise FedrcError(f"{where}: children[{i}].files lists {len(files)} files, over "
+                             f"the limit of {limits.max_files_per_child}")
+
+
 def validate_header(header: Any, where: str) -> None:
-    validator = jsonschema.Draft202012Validator(schema())
-    errors = sorted(validator.iter_errors(header), key=lambda e: list(e.absolute_path))
-    if errors:
-        err = errors[0]
-        loc = "/".join(str(p) for p in err.absolute_path) or "(top)"
-        raise FedrcError(f"{where}: checkpoint header fails the schema at {loc}: {err.message}")
+    """The header against formats/checkpoint.schema.json, then finiteness of every child's
+    numbers (the schema's number type admits no NaN from our parser, but a caller may
+    build a header in memory)."""
+    import fastjsonschema
+
+    try:
+        _compiled_schema()(header)
+    except fastjsonschema.JsonSchemaValueException as err:
+        loc = "/".join(str(p) for p in (err.path or [])[1:]) or "(top)"
+        message = (err.message or "").removeprefix(err.name or "").strip()
+        raise FedrcError(f"{where}: checkpoint header fails the schema at "
+                         f"{loc}: {message}") from None
     for child in header["children"]:
         for key in ("mean", "var", "distance", "weight", "proportion"):
             if not math.isfinite(child[key]):
@@ -125,8 +186,10 @@ class Checkpoint:
         self.close()
 
 
-def open_checkpoint(path: str | Path) -> Checkpoint:
-    """Open a checkpoint (a local path or a URL) and validate its header."""
+def open_checkpoint(path: str | Path, limits: HeaderLimits = DEFAULT_HEADER_LIMITS
+                    ) -> Checkpoint:
+    """Open a checkpoint (a local path or a URL) and validate its header within
+    ``limits``."""
     p = storage.location(path)
     if not storage.is_file(p):
         raise FedrcError(f"{p}: no such file")
@@ -135,7 +198,7 @@ def open_checkpoint(path: str | Path) -> Checkpoint:
         text = f.metadata.get(META_KEY)
         if text is None:
             raise FedrcError(f"{p}: not a .fedrc checkpoint (no 'fedrc' metadata key)")
-        header = parse_header(text, str(p))
+        header = parse_header(text, str(p), limits)
     except BaseException:
         f.close()
         raise

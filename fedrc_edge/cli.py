@@ -87,10 +87,26 @@ def warn(lines: list[str]) -> None:
 
 
 def emit(doc: Any, as_json: bool, human: str) -> None:
+    """A command's report on stdout: JSON for scripts, else the human text."""
     if as_json:
-        sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        sys.stdout.write(json_text(doc) + "\n")
     else:
         sys.stdout.write(human.rstrip("\n") + "\n")
+
+
+def json_text(doc: Any, depth: int = 3, indent: str = "") -> str:
+    """JSON indented for the first ``depth`` levels and compact below, one element a line:
+    json's indenting encoder is pure Python (40 us an element; a 250,000-vehicle header
+    took 10 s), its compact one is C."""
+    if depth == 0 or not isinstance(doc, (dict, list)) or not doc:
+        return json.dumps(doc, allow_nan=False, separators=(", ", ": "))
+    inner = indent + "  "
+    if isinstance(doc, dict):
+        items = [f"{inner}{json.dumps(str(k))}: {json_text(v, depth - 1, inner)}"
+                 for k, v in doc.items()]
+        return "{\n" + ",\n".join(items) + "\n" + indent + "}"
+    return "[\n" + ",\n".join(inner + json_text(v, depth - 1, inner) for v in doc) \
+        + "\n" + indent + "]"
 
 
 def emit_written(res: dict[str, Any], node: str, lines: list[str], as_json: bool) -> None:
@@ -392,7 +408,6 @@ def stats(
                                        help="Statistics cache (default ~/.cache/fedrc-edge).")
     ] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Decode every log.")] = False,
-    allow_splits: AllowSplitsOpt = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     executor: ExecutorOpt = "local",
@@ -411,7 +426,7 @@ def stats(
         raise UsageError("--workers must be at least 1")
     opts = ReadOptions(_topics(image_topic, mask_topic), label_space,
                        None if no_cache else (cache_dir or default_cache_dir()), workers,
-                       _limits(max_pixels, max_chunk_bytes), allow_splits)
+                       _limits(max_pixels, max_chunk_bytes))
     total = len(find_logs(logdirs))
     ex = make_executor(executor, ray_address)
     try:
@@ -555,9 +570,8 @@ def ingest(
     opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
                                      stats_cache or default_cache_dir(),
-                                     limits=_limits(max_pixels, max_chunk_bytes),
-                                     allow_splits=allow_splits), force,
-                         _sign_key(sign_key), _roster(trusted_keys))
+                                     limits=_limits(max_pixels, max_chunk_bytes)), force,
+                         _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits)
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:

@@ -1,6 +1,6 @@
 """Checks made before any work starts, so that a mistake costs seconds, not a training run:
 outputs that cannot be written, outputs that are inputs, inputs that cannot be read, and log
-folders that would count drives twice or train on a held-out split."""
+folders that would count drives twice or (for commands that train) a held-out split."""
 
 from __future__ import annotations
 
@@ -68,18 +68,21 @@ def check_readable(paths: Iterable[str | Path], what: str) -> None:
             raise FedrcError(f"{what} {p}: not readable")
 
 
-def check_log_folders(dirs: Sequence[str | Path], allow_splits: bool = False) -> None:
-    """No log folder inside another given one (its drives would count twice), and no
-    vehicle folder named like a held-out split (``test/`` of `fedrc import`) unless
-    ``allow_splits``."""
+def check_log_folders(dirs: Sequence[str | Path]) -> None:
+    """No log folder inside another given one: its drives would count twice. Every command
+    that reads log folders applies this."""
     roots = [storage.canonical(location(d)) + "/" for d in dirs]
     for i, a in enumerate(roots):
         for j, b in enumerate(roots):
             if i != j and a.startswith(b):
                 raise FedrcError(f"log folder {dirs[i]} is inside (or is) {dirs[j]}: its "
                                  "drives would count twice; give each folder once")
-    if allow_splits:
-        return
+
+
+def check_not_splits(dirs: Sequence[str | Path]) -> None:
+    """No log folder, and no vehicle folder in it, named like a held-out split (``test/``
+    of `fedrc import`). Only commands that train apply this (``--allow-splits`` lifts it):
+    reading a test split for a report or a score is what it is for."""
     for d in dirs:
         root = location(d)
         if storage.name(root).lower() in SPLIT_NAMES:

@@ -22,7 +22,7 @@ from .checkpoint import (
 from .errors import FedrcError, UsageError
 from .executors import Executor, LocalExecutor, VehicleJob
 from .frames import FrameCache, VehicleFrames
-from .guards import check_folder_writable, check_output, check_readable
+from .guards import check_folder_writable, check_not_splits, check_output, check_readable
 from .labels import check_compatible, label_space
 from .models import build_model
 from .progress import ProgressSink
@@ -61,6 +61,7 @@ class IngestOptions:
     roster: Roster | None = None  # when given, the base must be signed by the cloud's key
     frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
     executor: Executor = field(default_factory=LocalExecutor)  # where vehicles train
+    allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
 
 
 def pick_device(name: str) -> torch.device:
@@ -90,6 +91,8 @@ def ingest(
     the state folder together (a killed ingest leaves the previous round intact)."""
     check_readable([base_path, *logdirs], "input")
     check_output(out, [base_path, *logdirs], opts.force)
+    if not opts.allow_splits:
+        check_not_splits(logdirs)
     if opts.state_dir is not None:
         check_folder_writable(opts.state_dir, "--state-dir")
     if opts.state_dir is None:

@@ -183,9 +183,10 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
     if opts.roster is None and unsigned:
         warnings.append(f"accepted {len(unsigned)} unsigned edge(s) without a roster "
                         f"({', '.join(unsigned)}); pass --trusted-keys to require signatures")
-    if base is None:
-        warnings.append("update screening skipped: it needs --base (the global checkpoint "
-                        "the edges started from)")
+    if base is None and len(edges) > 1:
+        warnings.append("no --base: screened each edge's parameter norm |edge| against the "
+                        "median of the others' (catches a scaled model, not a poisoned update "
+                        "of normal size); pass --base to screen updates |edge - base|")
     res = _merge(edges, base, strategy, out, opts, None)
     screen = res.pop("screening")
     if screen is None or not screen.outliers:
@@ -194,7 +195,8 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
     if not opts.drop_outliers:
         worst = max(screen.outliers, key=lambda i: screen.ratios[i])
         path = next(e.path for e in edges if e.header["id"] == worst)
-        raise ClaimError(str(path), "update", f"norm {screen.norms[worst]:.6g} is "
+        what = "update" if screen.measure == "update" else "parameters"
+        raise ClaimError(str(path), what, f"norm {screen.norms[worst]:.6g} is "
                          f"{screen.ratios[worst]:.3g}x the median of the other edges' (limit "
                          f"{screen.ratio_limit:g}, --max-update-ratio); pass --drop-outliers "
                          "to leave it out")
@@ -327,14 +329,14 @@ def _merge(
                                      strict=False):
             child["sha256"] = dg
             record["sha256"] = dg
-        screen = None
-        if base is not None:
-            ids = [e.header["id"] for e in edges]
-            screen = screen_updates(dict(zip(ids, (math.sqrt(n) for n in norms), strict=True)),
-                                    opts.max_update_ratio)
-            if screen.outliers and screened is None:
-                writer.abort()
-                return {"screening": screen}
+        ids = [e.header["id"] for e in edges]
+        screen = screen_updates(dict(zip(ids, (math.sqrt(n) for n in norms), strict=True)),
+                                opts.max_update_ratio,
+                                "update" if base is not None else "parameters")
+        if screen.outliers and screened is None:
+            writer.abort()
+            return {"screening": screen}
+        if base is not None or len(edges) > 1:
             header["screening"] = _screening_record(screened or screen, opts, weights, chosen)
         validate_header(header, str(out))
         out_sha = writer.finish({META_KEY: dumps_header(header)}, digest=True)
@@ -431,11 +433,12 @@ def _aggregate_piece(
     agg: WeightedMean = strategy.aggregator("cloud") if piece.param else BufferAggregate()
     for p, w, tau, up in zip(piece.parts, weights, steps, piece.ups, strict=True):
         agg.add(p, Child(w, tau, up))
-    if start is not None and piece.param:
+    if piece.param:
         # in the stored dtype: a screen against a 10x limit needs no float64 sums, and the
-        # widening copy doubled the cost of merging (never in place: p's bytes are hashed)
+        # widening copy doubled the cost of merging (never in place: p's bytes are hashed).
+        # Without a base, the parameters' own norm is what can be screened.
         for i, p in enumerate(piece.parts):
-            d = p - start
+            d = p - start if start is not None else p
             norms[i] += float(torch.dot(d, d)) if d.dtype in (torch.float32, torch.float64) \
                 else float(torch.dot(d.float(), d.float()))
     _check_finite(agg, info.name, edges)

@@ -76,8 +76,8 @@ def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
             raise ClaimError(where, f"{name}.id", f"vehicle {c['id']!r} is listed twice")
         seen.add(c["id"])
         g = check_gaussian(where, name, c)
-        frames = c.get("frames")
-        if frames != g.n:
+        frames = c.get("frames")  # optional for other writers (formats/checkpoint.md §3)
+        if frames is not None and frames != g.n:
             raise ClaimError(where, f"{name}.frames", f"{frames!r} frames trained, but n = "
                              f"{g.n}")
         files = c.get("files")
@@ -169,24 +169,28 @@ def cap_weights(weights: Sequence[float], cap: float) -> list[float]:
 
 @dataclass
 class Screening:
-    """The update-norm screen over one merge: ‖edge − base‖ against the others' median."""
+    """The norm screen over one merge: ‖edge − base‖ (``measure`` "update") or, without a
+    base, ‖edge‖ ("parameters"), each against the other edges' median."""
 
     ratio_limit: float
     norms: dict[str, float]
+    measure: str = "update"
     ratios: dict[str, float] = field(default_factory=dict)
     outliers: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"max_update_ratio": self.ratio_limit, "update_norms": self.norms,
-                "ratios_to_median_of_others": self.ratios, "outliers": self.outliers}
+        return {"measure": self.measure, "max_update_ratio": self.ratio_limit,
+                "update_norms": self.norms, "ratios_to_median_of_others": self.ratios,
+                "outliers": self.outliers}
 
 
-def screen_updates(norms: Mapping[str, float], ratio_limit: float) -> Screening:
-    """Flag every edge whose update norm exceeds ``ratio_limit`` times the median norm of the
+def screen_updates(norms: Mapping[str, float], ratio_limit: float,
+                   measure: str = "update") -> Screening:
+    """Flag every edge whose norm exceeds ``ratio_limit`` times the median norm of the
     other edges. One edge alone has nothing to be compared with and is never flagged."""
     if not ratio_limit > 0:
         raise FedrcError(f"--max-update-ratio must be positive, got {ratio_limit}")
-    out = Screening(ratio_limit, dict(norms))
+    out = Screening(ratio_limit, dict(norms), measure)
     ids = list(norms)
     for ident in ids:
         others = [norms[o] for o in ids if o != ident]

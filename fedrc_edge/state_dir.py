@@ -154,15 +154,27 @@ class StateDir:
             self._use("." if legacy else None)
             self._sweep(keep=set())
             return
+        new_round = int(base_header["round"]) + 1
         if _completed(ptr, base_header):
             if ptr.base_sha256 == base_sha:
                 raise FedrcError(f"{self.root}: state was already advanced from this base "
                                  f"(round {ptr.round}, {ptr.checkpoint_path}); a round must "
                                  "not be ingested twice into one state folder")
+            self._refuse_older(ptr.round, new_round)
             self._use(ptr.folder)
         else:  # that round never published its checkpoint: it is redone from the one before
+            self._refuse_older(ptr.round - 1, new_round)
             self._use(ptr.previous or None)
         self._sweep(keep={p for p in (ptr.folder, ptr.previous) if p})
+
+    def _refuse_older(self, state_round: int, new_round: int) -> None:
+        """A state folder only moves forward: a base older than its newest complete round
+        would restart SCAFFOLD's or FedDyn's state from an older one."""
+        if new_round <= state_round:
+            raise FedrcError(f"{self.root}: its state is at round {state_round}, but the base "
+                             f"is round {new_round - 1} (this ingest would write round "
+                             f"{new_round}); ingest from the newest global, or give a new "
+                             "--state-dir to start a separate line of state")
 
     def _use(self, name: str | None) -> None:
         self._folder_name = name

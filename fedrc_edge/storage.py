@@ -480,6 +480,13 @@ def output(loc: Location, force: bool = False, mode: int | None = None) -> Atomi
     return RemoteOutput(loc, force=force, mode=mode)
 
 
+def ensure_folder(loc: Location) -> None:
+    """A local folder is created with its parents; an object store's prefix needs none."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        loc.mkdir(parents=True, exist_ok=True)
+
+
 def write_bytes(loc: Location, data: bytes, force: bool = False) -> None:
     """Write a whole small output atomically."""
     write_all(output(loc, force=force), data)

@@ -87,6 +87,25 @@ def test_a_held_out_split_is_not_a_vehicle(g0: Path, tmp_path: Path, example_log
     assert main(["ingest", str(example_logs), "--base", str(g0), "--edge-id", "all",
                  "--out", str(tmp_path / "e.fedrc")]) == 3
     assert "test looks like a held-out split" in _err(capsys)
-    assert main(["stats", str(example_logs / "test"), "--no-cache"]) == 3
+    test = example_logs / "test"
+    assert main(["ingest", str(test), "--base", str(g0), "--edge-id", "t",
+                 "--out", str(tmp_path / "t.fedrc")]) == 3
     assert "--allow-splits" in _err(capsys)
-    assert main(["stats", str(example_logs / "test"), "--no-cache", "--allow-splits"]) == 0
+    assert not (tmp_path / "t.fedrc").exists()
+
+
+def test_read_only_commands_take_a_held_out_split(g0: Path, tmp_path: Path,
+                                                  example_logs: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """The split guard belongs to training: reports and scores read test/ as it is."""
+    test = example_logs / "test"
+    log = sorted(test.rglob("*.mcap"))[0]
+    for argv in (["stats", str(test), "--no-cache"], ["inspect", str(log)],
+                 ["evaluate", str(g0), str(test)],
+                 ["predict", str(g0), str(test), "--out", str(tmp_path / "p.mcap")]):
+        capsys.readouterr()
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 0, (argv, err)
+        assert "held-out split" not in err
+    assert main(["stats", str(test), "--allow-splits"]) == 2  # it trains nothing: no such flag

@@ -243,3 +243,33 @@ def test_max_weight_caps_and_records(tmp_path: Path) -> None:
     _, t = load_all(tmp_path / "g.fedrc")
     expect = math.fsum([w_a * 1.0, (1 - w_a) * 3.0])
     assert torch.allclose(t["classifier.weight"], torch.full((11, 64, 1, 1), expect))
+
+
+def test_merge_without_a_base_screens_parameter_norms(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """Without --base the update cannot be measured, so each edge's own parameter norm is
+    screened against the others' median: x1e6 is refused (by hand: every parameter of an
+    edge is its scale, so the ratio is 1e6 / median(1, 1.5) = 8e5), and says which screen
+    ran on stderr."""
+    a = _write(tmp_path, "a.fedrc", header(ident="a", n=10, mean=100.0, var=40.0),
+               model_tensors(1.0))
+    b = _write(tmp_path, "b.fedrc", header(ident="b", n=30, mean=60.0, var=20.0),
+               model_tensors(1.5))
+    c = _write(tmp_path, "c.fedrc", header(ident="c", n=20, mean=80.0, var=30.0),
+               model_tensors(1e6))
+    out = tmp_path / "g.fedrc"
+    _refused_cli(["merge", str(a), str(b), str(c), "--out", str(out)], capsys, str(c),
+                 "parameters", "--drop-outliers")
+    assert not out.exists()
+    assert main(["merge", str(a), str(b), str(c), "--out", str(out), "--drop-outliers"]) == 0
+    err = capsys.readouterr().err
+    assert "no --base: screened each edge's parameter norm" in err
+    rec = read_header(out)["screening"]
+    assert rec["measure"] == "parameters" and rec["dropped"] == ["c"]
+    assert rec["ratios_to_median_of_others"]["c"] == pytest.approx(8e5, rel=1e-4)  # f32 sums
+    assert [k["id"] for k in read_header(out)["children"]] == ["a", "b"]
+    capsys.readouterr()
+    assert main(["merge", str(a), str(b), "--out", str(tmp_path / "g2.fedrc")]) == 0
+    rec = read_header(tmp_path / "g2.fedrc")["screening"]
+    assert rec["outliers"] == [] and rec["ratios_to_median_of_others"] == pytest.approx(
+        {"a": 1 / 1.5, "b": 1.5}, rel=1e-4)

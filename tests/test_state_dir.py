@@ -46,39 +46,39 @@ def _commit(sd: StateDir, round_: int, base: str, ckpt: Path, text: str, value: 
 def test_a_round_counts_once_its_checkpoint_is_published(tmp_path: Path) -> None:
     root, c1, c2 = tmp_path / "s", tmp_path / "e1.fedrc", tmp_path / "e2.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b0", {"children": []})
+        sd.resolve("b0", {"round": 0, "children": []})
         assert sd.load("vehicle", "a/b", SHAPES) == {}
         _commit(sd, 1, "b0", c1, "r1", 1.0)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"children": []})
+        sd.resolve("b1", {"round": 1, "children": []})
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
         # round 2 switches the pointer, then dies before its checkpoint is published
         sha2 = _commit(sd, 2, "b1", c2, "r2", 2.0, publish=False)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"children": []})  # the same base again: round 2 is redone ...
+        sd.resolve("b1", {"round": 1, "children": []})  # the same base again: round 2 is redone ...
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
     with StateDir(root, "m", "scaffold") as sd:  # ... or it was merged and the file moved
-        sd.resolve("b2", {"children": [{"sha256": sha2}]})
+        sd.resolve("b2", {"round": 2, "children": [{"sha256": sha2}]})
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 2.0))
     c2.write_text("r2")
     with StateDir(root, "m", "scaffold") as sd, pytest.raises(FedrcError, match="already"):
-        sd.resolve("b1", {"children": []})  # round 2 done: its base cannot be ingested again
+        sd.resolve("b1", {"round": 1, "children": []})  # round 2 done: not its base again
 
 
 def test_load_checks_the_id_model_and_strategy(tmp_path: Path) -> None:
     root, c1 = tmp_path / "s", tmp_path / "e1.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b0", {"children": []})
+        sd.resolve("b0", {"round": 0, "children": []})
         _commit(sd, 1, "b0", c1, "x", 1.0)
     folder = root / json.loads((root / "CURRENT").read_text())["folder"]
     shutil.copy(folder / state_file_name("vehicle", "a/b"),
                 folder / state_file_name("vehicle", "a_b"))
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"children": []})
+        sd.resolve("b1", {"round": 1, "children": []})
         with pytest.raises(FedrcError, match="holds the state of vehicle 'a/b', not vehicle"):
             sd.load("vehicle", "a_b", SHAPES)
     with StateDir(root, "other-model", "scaffold") as sd:
-        sd.resolve("b1", {"children": []})
+        sd.resolve("b1", {"round": 1, "children": []})
         with pytest.raises(FedrcError, match="state of model 'm'"):
             sd.load("vehicle", "a/b", SHAPES)
 
@@ -97,3 +97,29 @@ def test_a_second_ingest_on_one_state_folder_is_refused(
         assert "another ingest is using this state folder" in capsys.readouterr().err
     assert not (tmp_path / "e.fedrc").exists()
     assert main(args) == 0  # once it is free
+
+
+def test_an_older_base_never_moves_the_state_back(
+        tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A folder at round 2 refuses round 0's global (it would write round 1 and point
+    CURRENT back at it); nothing in the folder changes."""
+    g0, g1 = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
+    state = tmp_path / "s"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--strategy", "scaffold", "--input-size", "32x32", "--out", str(g0)]) == 0
+
+    def ingest(base: Path, out: Path) -> list[str]:
+        return ["ingest", str(example_logs / "city-a"), "--base", str(base), "--edge-id", "a",
+                "--local-steps", "1", "--state-dir", str(state), "--out", str(out)]
+
+    assert main(ingest(g0, tmp_path / "e1.fedrc")) == 0
+    assert main(["merge", str(tmp_path / "e1.fedrc"), "--base", str(g0), "--out", str(g1)]) == 0
+    assert main(ingest(g1, tmp_path / "e2.fedrc")) == 0
+    before = {p: p.read_bytes() for p in state.rglob("*") if p.is_file()}
+    assert json.loads((state / "CURRENT").read_text())["round"] == 2
+    capsys.readouterr()
+    assert main(ingest(g0, tmp_path / "old.fedrc")) == 3
+    err = capsys.readouterr().err
+    assert "state is at round 2" in err and "base is round 0" in err, err
+    assert {p: p.read_bytes() for p in state.rglob("*") if p.is_file()} == before
+    assert not (tmp_path / "old.fedrc").exists()

@@ -46,7 +46,6 @@ class ReadOptions:
     cache_dir: Location | None = None  # a local folder or a URL prefix
     workers: int = 1
     limits: DecodeLimits = DEFAULT_LIMITS
-    allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
     decode_threads: int | None = None  # threads decoding each log; None: the cores per worker
 
     def threads(self) -> int:
@@ -316,6 +315,7 @@ def file_stats(path: Location, opts: ReadOptions, keep: KeepFrames | None = None
             _store(cache, fs, opts)
             now = storage.info(path)
             if now is not None and now.etag == found.etag:  # not replaced meanwhile
+                storage.ensure_folder(storage.parent(tag))  # a local cache, remote logs
                 storage.write_bytes(tag, json.dumps({"sha256": fs.sha256}).encode(),
                                     force=True)
             return fs
@@ -331,8 +331,7 @@ def file_stats(path: Location, opts: ReadOptions, keep: KeepFrames | None = None
 
 
 def _store(cache: Location, fs: FileStats, opts: ReadOptions) -> None:
-    if isinstance(cache, Path):
-        cache.mkdir(parents=True, exist_ok=True)
+    storage.ensure_folder(cache)
     doc = {"moments": fs.moments, "mask_values": fs.mask_values, "report": fs.report}
     storage.write_bytes(storage.join(cache, f"{_cache_key(fs.sha256, opts)}.json"),
                         json.dumps(doc).encode(), force=True)
@@ -389,12 +388,13 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
                 progress: Any = None, keep: KeepFrames | None = None,
                 executor: Executor | None = None) -> FleetStats:
     """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
-    folders given twice or inside each other, held-out splits (unless
-    ``opts.allow_splits``) and the same log twice by content. With ``keep``, the decoded
-    frames are kept for training too, at most ``keep.max_frames`` per vehicle. With a
+    folders given twice or inside each other and the same log twice by content (held-out
+    splits are the training commands' guard: ``guards.check_not_splits``). With ``keep``,
+    the decoded frames are kept for training too, at most ``keep.max_frames`` per vehicle.
+    With a
     (non-local) ``executor`` each file is a task there (pooled by the associative
     Eqs. 7-9 afterwards, in the files' order)."""
-    check_log_folders(dirs, opts.allow_splits)
+    check_log_folders(dirs)
     logs = find_logs(dirs)
     jobs = [(lf.path, opts, keep) for lf in logs]
     results: list[FileStats] = []
