@@ -212,6 +212,101 @@ CHECKPOINT_MUTATORS: dict[str, Callable[[bytes, random.Random], bytes]] = {
 }
 
 
+# --- schema and message-definition text: a log whose messages are valid but whose schema is
+# mutated, written with the official mcap writer --------------------------------------------
+
+DEFINITION_TOKENS = ["uint8", "uint32", "string", "int64", "float64", "bool", "[]", "[3]",
+                     "[<=2]", "<=", "=", "#", "/", "MSG:", "std_msgs/Header", "Time", "::",
+                     "x" * 300, "\x00", "\u00e9", "=" * 80, "8", "-1", "foo/msg/Bar", " "]
+
+
+def mutate_text(text: str, rng: random.Random) -> str:
+    """Line-level edits of a ROS 2 message definition: drop, repeat, swap or rewrite lines,
+    splice in tokens the parser gives meaning to."""
+    lines = text.split("\n")
+    for _ in range(rng.randint(1, 4)):
+        i = rng.randrange(len(lines))
+        op = rng.choice(["drop", "repeat", "swap", "token", "words"])
+        if op == "drop" and len(lines) > 1:
+            del lines[i]
+        elif op == "repeat":
+            lines.insert(i, lines[i])
+        elif op == "swap":
+            j = rng.randrange(len(lines))
+            lines[i], lines[j] = lines[j], lines[i]
+        elif op == "token":
+            words = lines[i].split(" ")
+            words[rng.randrange(len(words))] = rng.choice(DEFINITION_TOKENS)
+            lines[i] = " ".join(words)
+        else:
+            lines[i] = " ".join(rng.choice(DEFINITION_TOKENS)
+                                for _ in range(rng.randint(1, 4)))
+    return "\n".join(lines)
+
+
+def _ros2_messages() -> tuple[bytes, bytes]:
+    """A valid CDR CompressedImage (a PNG image) and its mask, by mcap-ros2's encoder."""
+    import cv2
+    import numpy as np
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from fedrc_edge.vehicle_logs.writer import COMPRESSED_MSGDEF
+
+    enc = serialize_dynamic("sensor_msgs/msg/CompressedImage", COMPRESSED_MSGDEF)
+    encode = enc["sensor_msgs/msg/CompressedImage"]
+    hdr = {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "cam"}
+    png = cv2.imencode(".png", np.full((8, 8, 3), 7, np.uint8))[1].tobytes()
+    mask = cv2.imencode(".png", np.ones((8, 8), np.uint8))[1].tobytes()
+    return (encode({"header": hdr, "format": "png", "data": png}),
+            encode({"header": hdr, "format": "png", "data": mask}))
+
+
+def schema_log(path: Path, name: str, encoding: str, schema: bytes, message_encoding: str,
+               image: bytes, mask: bytes) -> Path:
+    """One labelled frame on a schema given as bytes (the official writer stores it as is)."""
+    from mcap.writer import Writer
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name, encoding, schema)
+        for topic, data in (("/camera/image", image), ("/camera/labels", mask)):
+            ch = w.register_channel(topic, message_encoding, sid)
+            w.add_message(ch, log_time=1, data=data, publish_time=1)
+        w.finish()
+    return path
+
+
+def run_schema_text(worker: Worker, corpus: Corpus, campaign: Campaign,
+                    rng: random.Random) -> None:
+    """A log whose ROS 2 message definition (or protobuf descriptor) is mutated: `inspect`
+    and `stats` must treat it as damage (exit 0 or 3), never fail."""
+    from fedrc_edge.vehicle_logs.writer import COMPRESSED_MSGDEF
+
+    target = corpus.work / "schema-logs" / "veh-s" / "drive.mcap"
+    if rng.random() < 0.75:
+        image, mask = _ros2_messages()
+        schema_log(target, "sensor_msgs/msg/CompressedImage", "ros2msg",
+                   mutate_text(COMPRESSED_MSGDEF, rng).encode(), "cdr", image, mask)
+        what = "schema/ros2msg"
+    else:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        fds = bytearray(build_file_descriptor_set(CompressedImage).SerializeToString())
+        for _ in range(rng.randint(1, 8)):
+            fds[rng.randrange(len(fds))] = rng.randrange(256)
+        msg = CompressedImage(format="png", data=b"\x89PNG").SerializeToString()
+        schema_log(target, "foxglove.CompressedImage", "protobuf", bytes(fds), "protobuf",
+                   msg, msg)
+        what = "schema/protobuf"
+    for argv in (["inspect", str(target)],
+                 ["stats", str(target.parent.parent), "--no-cache", "--label-space",
+                  "camvid11"]):
+        campaign.add(argv, worker.run(argv), what)
+
+
 @dataclass
 class Campaign:
     """Counts over a campaign: inputs, exit codes, the worst memory and time."""

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from .fuzzing import Campaign, Corpus, Worker, build_corpus, run_one
+from .fuzzing import Campaign, Corpus, Worker, build_corpus, run_one, run_schema_text
 
 EXAMPLES = int(os.environ.get("FEDRC_FUZZ_EXAMPLES", "250"))
 
@@ -39,6 +39,18 @@ def test_mutated_inputs_exit_0_or_3(rng: random.Random, corpus: Corpus, worker: 
     run_one(worker, corpus, campaign, rng)
     assert campaign.failures == [], campaign.failures
     assert campaign.peak_rss_kb < 3 << 20  # KiB: the worker runs under a 4 GiB limit
+
+
+@settings(max_examples=max(EXAMPLES // 5, 10), deadline=None, derandomize=True,
+          database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(rng=st.randoms(use_true_random=False))
+def test_mutated_schema_text_is_damage(rng: random.Random, corpus: Corpus, worker: Worker
+                                       ) -> None:
+    """Mutated ROS 2 message definitions and protobuf descriptors on valid messages."""
+    campaign = Campaign()
+    run_schema_text(worker, corpus, campaign, rng)
+    assert campaign.failures == [], campaign.failures
 
 
 def test_worker_reports_what_a_bug_would_look_like(corpus: Corpus, worker: Worker,

@@ -273,3 +273,28 @@ def test_edge_ids_cannot_forge_table_lines(tmp_path: Path, example_logs: Path,
     assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id",
                  "a\ncity-z  999", "--out", str(tmp_path / "e.fedrc")]) == 2
     assert "without control characters" in capsys.readouterr().err
+
+
+def test_a_bogus_message_definition_is_damage(tmp_path: Path, worker: Worker,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A ROS 2 schema whose field definition the parser refuses: every frame on it is
+    skipped and counted with the reason (inspect exit 0), and a vehicle left without
+    labelled frames is one error line (stats exit 3), never an internal error."""
+    from .fuzzing import _ros2_messages, schema_log
+
+    image, mask = _ros2_messages()
+    bogus = COMPRESSED_MSGDEF.replace("string format", "stringformat")
+    p = schema_log(tmp_path / "bogus" / "veh-1" / "drive.mcap",
+                   "sensor_msgs/msg/CompressedImage", "ros2msg", bogus.encode(), "cdr",
+                   image, mask)
+    log = VehicleLog(p)
+    assert list(log.frames()) == []
+    assert log.report.skipped == 2
+    reasons = " ".join(log.report.skip_reasons)
+    assert "cannot be parsed (InvalidFieldDefinition)" in reasons, reasons
+    assert _run(worker, "inspect", str(p))["code"] == 0
+    res = _run(worker, "stats", str(p.parent.parent), "--no-cache")
+    assert res["code"] == 3 and "no labelled frames" in res["error"], res
+    capsys.readouterr()
+    assert main(["inspect", str(p)]) == 0
+    assert capsys.readouterr().err == ""  # the parser's own complaint is not printed

@@ -48,26 +48,46 @@ class ImageMessage:
         return bool(self.format) or not self.encoding
 
 
-def _stamp_ros(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+def _field(msg: Any, name: str, kind: type) -> Any:
+    """A decoded message's field, of the kind its standard type has. A message decoded by a
+    schema that only borrows the type's name may lack it or hold another kind (an integer
+    ``data`` would make ``bytes()`` allocate that many bytes): that frame is damage."""
+    value = getattr(msg, name, None)
+    if kind is bytes and isinstance(value, (bytes, bytearray, memoryview)):
+        return bytes(value)
+    if kind is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if kind is str and isinstance(value, str):
+        return value
+    if kind is object and value is not None:
+        return value
+    raise FrameError(f"message without the standard field {name!r} "
+                     f"(a {type(value).__name__}; its schema is not the standard one)")
+
+
+def _stamp_ros(msg: Any) -> int:
+    stamp = _field(_field(msg, "header", object), "stamp", object)
+    return _field(stamp, "sec", int) * 1_000_000_000 + _field(stamp, "nanosec", int)
+
+
+def _stamp_foxglove(msg: Any) -> int:
+    ts = _field(msg, "timestamp", object)
+    return _field(ts, "seconds", int) * 1_000_000_000 + _field(ts, "nanos", int)
 
 
 def from_decoded(schema_name: str, msg: Any) -> ImageMessage:
     """Normalise a decoded ROS 2 or protobuf message."""
     name = schema_name.replace("/msg/", "/")
-    if name == "sensor_msgs/Image":
-        return ImageMessage(_stamp_ros(msg.header), bytes(msg.data), str(msg.encoding),
-                            int(msg.width), int(msg.height), int(msg.step))
-    if name == "sensor_msgs/CompressedImage":
-        return ImageMessage(_stamp_ros(msg.header), bytes(msg.data), format=str(msg.format))
-    if name == "foxglove.RawImage":
-        ts = msg.timestamp
-        return ImageMessage(int(ts.seconds) * 1_000_000_000 + int(ts.nanos), bytes(msg.data),
-                            str(msg.encoding), int(msg.width), int(msg.height), int(msg.step))
-    if name == "foxglove.CompressedImage":
-        ts = msg.timestamp
-        return ImageMessage(int(ts.seconds) * 1_000_000_000 + int(ts.nanos), bytes(msg.data),
-                            format=str(msg.format))
+    if name in ("sensor_msgs/Image", "foxglove.RawImage"):
+        stamp = _stamp_ros(msg) if name == "sensor_msgs/Image" else _stamp_foxglove(msg)
+        return ImageMessage(stamp, _field(msg, "data", bytes), _field(msg, "encoding", str),
+                            _field(msg, "width", int), _field(msg, "height", int),
+                            _field(msg, "step", int))
+    if name in ("sensor_msgs/CompressedImage", "foxglove.CompressedImage"):
+        stamp = _stamp_ros(msg) if name == "sensor_msgs/CompressedImage" \
+            else _stamp_foxglove(msg)
+        return ImageMessage(stamp, _field(msg, "data", bytes),
+                            format=_field(msg, "format", str))
     raise FrameError(f"unsupported message type {schema_name}")
 
 

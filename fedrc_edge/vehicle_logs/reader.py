@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import struct
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
@@ -15,6 +17,7 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification, InvalidValue
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
 from ..storage import location
@@ -31,6 +34,14 @@ MAX_PENDING_BYTES = 256 << 20  # ... and their bytes; beyond either, the oldest 
 # IndexError, ValueError, RuntimeError for seeks outside the data), protobuf's DecodeError,
 # the mcap package's own errors. Anything else is our bug and is not swallowed.
 DECODER_ERRORS = (struct.error, IndexError, ValueError, RuntimeError, DecodeError, McapError)
+# What building a decoder from a schema raises on bad schema text: mcap-ros2's message
+# definition parser (InvalidSpecification and its subclasses, InvalidValue for a constant or
+# default of the wrong type, NameError for a name against its pattern, TypeError for a
+# constant of a non-primitive type, NotImplementedError for types it does not know), and
+# the decoders' errors above; the kinds come from the schema-text fuzz target
+# (tests/fuzzing.py, run_schema_text).
+SCHEMA_ERRORS = (InvalidSpecification, InvalidValue, NameError, NotImplementedError, TypeError,
+                 *DECODER_ERRORS)
 
 
 @dataclass(frozen=True)
@@ -96,18 +107,36 @@ class _Decoders:
         if channel.message_encoding == "json":
             fn = lambda data, _n=name: from_json(_n, data)  # noqa: E731
         else:
-            decoder = None
-            for f in self._factories:
-                decoder = f.decoder_for(channel.message_encoding, schema)
-                if decoder is not None:
-                    break
-            if decoder is None:
-                raise FrameError(
-                    f"no decoder for {channel.message_encoding}/{schema.encoding} ({name})"
-                )
-            fn = lambda data, _d=decoder, _n=name: from_decoded(_n, _d(data))  # noqa: E731
+            fn = self._decoder(channel, schema)
         self._cache[channel.id] = fn
         return fn
+
+    def _decoder(self, channel: Channel, schema: Schema) -> Callable[[bytes], ImageMessage]:
+        """The channel's decoder; a schema the decoder libraries cannot parse (a bogus ROS 2
+        field definition, a damaged protobuf descriptor) is damage of that channel: each
+        of its messages is skipped and counted with the reason."""
+        name = schema.name
+        try:
+            decoder = None
+            # mcap-ros2's vendored parser prints its complaints to stderr before raising;
+            # the reason is recorded as damage instead
+            with contextlib.redirect_stderr(io.StringIO()):
+                for f in self._factories:
+                    decoder = f.decoder_for(channel.message_encoding, schema)
+                    if decoder is not None:
+                        break
+        except SCHEMA_ERRORS as exc:
+            reason = f"schema {name[:80]!r} cannot be parsed ({type(exc).__name__})"
+
+            def refuse(data: bytes) -> ImageMessage:
+                raise FrameError(reason)
+
+            return refuse
+        if decoder is None:
+            raise FrameError(
+                f"no decoder for {channel.message_encoding}/{schema.encoding} ({name})"
+            )
+        return lambda data, _d=decoder, _n=name: from_decoded(_n, _d(data))
 
 
 Transform = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
