@@ -136,7 +136,12 @@ class _Decoders:
             raise FrameError(
                 f"no decoder for {channel.message_encoding}/{schema.encoding} ({name})"
             )
-        return lambda data, _d=decoder, _n=name: from_decoded(_n, _d(data))
+        decode = decoder
+
+        def normalised(data: bytes) -> ImageMessage:
+            return from_decoded(name, decode(data))
+
+        return normalised
 
 
 Transform = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
