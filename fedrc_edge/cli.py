@@ -919,13 +919,12 @@ def main(argv: list[str] | None = None) -> int:
         # standalone: usage errors print and exit 2
         app(args=args, prog_name="fedrc", default_map=defaults)
     except SystemExit as exc:
+        if _interrupted(exc):  # typer turns Ctrl-C into a silent exit 130
+            raise KeyboardInterrupt from None
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except FedrcError as exc:
         sys.stderr.write(f"error: {exc}\n")
         return exc.exit_code
-    except KeyboardInterrupt:
-        sys.stderr.write("error: interrupted\n")
-        return 1
     except OSError as exc:
         where = f": {exc.filename}" if exc.filename else ""
         sys.stderr.write(f"error: {exc.strerror or exc}{where}\n")
@@ -943,8 +942,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """The exception was caused, at any depth, by a KeyboardInterrupt."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+INTERRUPTED = {
+    "simulate": "interrupted: the rounds finished so far are kept; run the same command "
+                "again to resume",
+}
+
+
 def run() -> None:
-    sys.exit(main())
+    """The console script: ``main``, with Ctrl-C as one line and exit 130. (``main`` itself
+    re-raises KeyboardInterrupt, so a caller's own Ctrl-C, pytest's say, is not swallowed.)"""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        said = next((INTERRUPTED[a] for a in sys.argv[1:] if a in INTERRUPTED),
+                    "interrupted: nothing written; run the same command again to start over")
+        sys.stderr.write(said + "\n")
+        code = 130
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -170,13 +170,16 @@ class _Trainer:
 
 
 class RayExecutor:
-    """Ray tasks: a local runtime started here (``address`` None) or an existing cluster
-    (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). Vehicles train on a pool of
-    trainer actors: one per GPU where the cluster has GPUs, else as many per node as it has
-    cores for the torch threads a vehicle runs with (the submitting process's: CPU results
-    depend on the thread count). An actor whose process dies (killed, out of memory) is
-    restarted and its vehicle retried ``retries`` times, then the whole call fails naming
-    the vehicle. Per-item work (log statistics) runs as plain 1-CPU tasks."""
+    """Ray tasks: a fresh local runtime of its own (``address`` None: never a cluster that
+    ``RAY_ADDRESS`` or Ray's recorded-cluster file names, which may be long dead) or an
+    existing cluster (``"auto"`` or ``"HOST:PORT"``, as `ray.init` takes them). Ray starts
+    at the first piece of work, so a command checks its inputs and outputs before it pays
+    for Ray. Vehicles train on a pool of trainer actors: one per GPU where the cluster has
+    GPUs, else as many per node as it has cores for the torch threads a vehicle runs with
+    (the submitting process's: CPU results depend on the thread count). An actor whose
+    process dies (killed, out of memory) is restarted and its vehicle retried ``retries``
+    times, then the whole call fails naming the vehicle. Per-item work (log statistics)
+    runs as plain 1-CPU tasks."""
 
     name = "ray"
 
@@ -188,28 +191,43 @@ class RayExecutor:
         except ImportError as exc:
             raise UsageError("--executor ray needs Ray: pip install 'fedrc-edge[ray]'") from exc
         self._ray = ray
+        self._address = address
+        self._num_cpus = num_cpus
+        self._connected = False
         self._started = False
+        self._gpus = 0
+        self._retries = retries
+        self._task = task
+        self._trainer_cls: Any = None
+        self._trainers: list[Any] = []
+        self._trainer_threads = 0  # the thread count the actors were made for
+
+    def _connect(self) -> Any:
+        """Ray, started (or joined) on first use."""
+        ray = self._ray
+        if self._connected:
+            return ray
         if not ray.is_initialized():
             os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
             # Ray runs workers at nice 15 by default; here they are the work itself, and
             # beside any other busy process they would crawl (we measured 50x)
             os.environ.setdefault("RAY_worker_niceness", "0")
+            local = self._address is None
             try:
-                ray.init(address=address, num_cpus=num_cpus if address is None else None,
+                ray.init(address="local" if local else self._address,
+                         num_cpus=self._num_cpus if local else None,
                          include_dashboard=False, log_to_driver=False,
                          configure_logging=False)
             except (ConnectionError, ValueError, RuntimeError) as exc:
-                raise FedrcError(f"cannot start or join Ray at {address or 'a local runtime'}: "
-                                 f"{exc}") from exc
+                raise FedrcError(f"cannot start or join Ray at "
+                                 f"{self._address or 'a local runtime'}: {exc}") from exc
             self._started = True
         _register_tensor_transport(ray)
         self._gpus = int(ray.cluster_resources().get("GPU", 0))
-        self._retries = retries
-        self._task = task
-        # the actor class, the thread count its actors were made for, and the actors
-        self._trainer_cls = ray.remote(max_restarts=retries, max_task_retries=retries)(_Trainer)
-        self._trainers: list[Any] = []
-        self._trainer_threads = 0
+        self._trainer_cls = ray.remote(max_restarts=self._retries,
+                                       max_task_retries=self._retries)(_Trainer)
+        self._connected = True
+        return ray
 
     def _pool(self, wanted: int, threads: int) -> list[Any]:
         """The trainer actors, made on first use: as many as can train side by side without
@@ -241,9 +259,9 @@ class RayExecutor:
               on_step: Callable[[str], None] | None = None) -> Iterator[TrainResult]:
         """Every vehicle on the trainer actors, each actor one vehicle at a time; results
         taken as they finish, handed on in the vehicles' order."""
-        ray = self._ray
         if not jobs:
             return
+        ray = self._connect()
         shipped = [replace(job, frames=job.frames.portable(),
                            device="cuda" if self._gpus and job.device != "cpu" else "cpu")
                    for job in jobs]
@@ -297,7 +315,8 @@ class RayExecutor:
 
     def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
         """One task per item, all submitted at once; results in the items' order."""
-        remote = self._ray.remote(fn).options(max_retries=1, num_cpus=1, **_env_options())
+        remote = self._connect().remote(fn).options(max_retries=1, num_cpus=1,
+                                                    **_env_options())
         refs = [remote.remote(item) for item in items]
         for i, ref in enumerate(refs):  # later tasks keep running meanwhile
             yield self._get(ref, f"task {i + 1} of {len(refs)} ({fn.__name__})")
@@ -308,6 +327,7 @@ class RayExecutor:
         if self._started:
             self._ray.shutdown()
             self._started = False
+        self._connected = False
 
 
 def make_executor(name: str, address: str | None = None) -> Executor:

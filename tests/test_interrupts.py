@@ -1,0 +1,135 @@
+"""Ctrl-C and Ray's start: one line and exit 130 from the console script, KeyboardInterrupt
+from ``main`` in-process (a test's own Ctrl-C is never swallowed), and ``--executor ray``
+without an address always on a fresh local runtime of its own, whatever cluster Ray's
+recorded-cluster file names, started only after the inputs are checked."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from fedrc_edge import inspect as inspect_module
+from fedrc_edge.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+HANG = 120  # seconds after which a run counts as hung: a bound, not a measurement
+
+
+def _fedrc(args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "fedrc_edge", *args], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, **(env or {})})
+
+
+def _wait_for(proc: subprocess.Popen[str], ready: object) -> None:
+    """Poll until ``ready()`` (or the process ended, which the caller's asserts report)."""
+    import time
+
+    for _ in range(HANG * 10):
+        if ready() or proc.poll() is not None:  # type: ignore[operator]
+            return
+        time.sleep(0.1)
+
+
+def _interrupt(proc: subprocess.Popen[str]) -> tuple[int, str]:
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=HANG)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("Ctrl-C did not stop the command") from None
+    return proc.returncode, err
+
+
+@pytest.fixture
+def g0(tmp_path: Path) -> Path:
+    g = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(g)]) == 0
+    return g
+
+
+@pytest.fixture
+def stale_ray() -> Iterator[dict[str, str]]:
+    """A Ray temp folder (short: Ray's socket paths must fit 107 bytes) whose
+    recorded-cluster file names a cluster that is long dead."""
+    with tempfile.TemporaryDirectory(prefix="r", dir="/tmp") as d:
+        (Path(d) / "ray").mkdir()
+        (Path(d) / "ray" / "ray_current_cluster").write_text("127.0.0.1:9")
+        yield {"RAY_TMPDIR": d, "RAY_ADDRESS": ""}
+
+
+def _sessions(env: dict[str, str]) -> list[Path]:
+    return sorted((Path(env["RAY_TMPDIR"]) / "ray").glob("session_2*"))
+
+
+def test_main_re_raises_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, g0: Path) -> None:
+    def interrupted(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(inspect_module, "inspect_file", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        main(["inspect", str(g0)])
+
+
+def test_ctrl_c_during_ingest_is_one_line_and_exit_130(tmp_path: Path, g0: Path,
+                                                       example_logs: Path) -> None:
+    out, cache = tmp_path / "e.fedrc", tmp_path / "cache"
+    proc = _fedrc(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id",
+                   "a", "--local-steps", "100000", "--stats-cache", str(cache), "--out",
+                   str(out)])
+    _wait_for(proc, lambda: any(cache.glob("*.json")))  # statistics done: training now
+    code, err = _interrupt(proc)
+    assert code == 130, err
+    lines = err.strip().splitlines()
+    assert lines[-1] == ("interrupted: nothing written; run the same command again to "
+                         "start over"), lines
+    assert "Traceback" not in err
+    assert not out.exists() and list(tmp_path.glob(".e.fedrc*")) == []
+
+
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                               reason="Ray is in the test extras")
+
+
+@needs_ray
+def test_ray_without_an_address_never_joins_a_recorded_cluster(
+        tmp_path: Path, g0: Path, example_logs: Path, stale_ray: dict[str, str]) -> None:
+    """A mistyped folder is refused before Ray starts (no session made); a good run starts
+    a fresh runtime of its own beside the stale record and gives the in-process result."""
+    proc = _fedrc(["ingest", str(tmp_path / "nosuch"), "--base", str(g0), "--edge-id", "a",
+                   "--out", str(tmp_path / "e.fedrc"), "--executor", "ray"], stale_ray)
+    _, err = proc.communicate(timeout=HANG)
+    assert proc.returncode == 3 and "nosuch: no such file or folder" in err, err
+    assert _sessions(stale_ray) == []
+    logs = str(example_logs / "city-a")
+    proc = _fedrc(["stats", logs, "--executor", "ray", "--no-cache", "--json"], stale_ray)
+    out, err = proc.communicate(timeout=HANG)
+    assert proc.returncode == 0, err
+    assert len(_sessions(stale_ray)) == 1
+    assert "GCS" not in err and "127.0.0.1:9" not in err
+    here = _fedrc(["stats", logs, "--no-cache", "--json"]).communicate(timeout=HANG)[0]
+    assert json.loads(out) == json.loads(here)
+
+
+@needs_ray
+def test_ctrl_c_while_ray_runs_is_one_line_and_exit_130(
+        tmp_path: Path, g0: Path, example_logs: Path, stale_ray: dict[str, str]) -> None:
+    out = tmp_path / "e.fedrc"
+    proc = _fedrc(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id",
+                   "a", "--local-steps", "100000", "--executor", "ray", "--stats-cache",
+                   str(tmp_path / "cache"), "--out", str(out)], stale_ray)
+    _wait_for(proc, lambda: bool(_sessions(stale_ray)))
+    code, err = _interrupt(proc)
+    assert code == 130, err
+    assert err.strip().splitlines()[-1].startswith("interrupted: nothing written"), err
+    assert not out.exists()
