@@ -53,10 +53,18 @@ def _temps(*folders: Path) -> list[Path]:
     return [p for f in folders for p in f.rglob("*.tmp")]
 
 
-def _kill_times(rng: random.Random, duration: float) -> list[float]:
-    """Half uniform over the whole run, half over its last 40% (where files are written)."""
-    return [rng.uniform(0, duration) if i % 2 else rng.uniform(0.6 * duration, duration)
-            for i in range(TRIALS)]
+def _kill_times(rng: random.Random, duration: float, outcomes: dict[str, int]
+                ) -> Iterator[float]:
+    """Half uniform over the whole run, half over its last 40% (where files are written);
+    then, while fewer than a third of the kills landed before publishing (a loaded machine
+    runs slower than the reference run was), up to as many again from its first 30%: the
+    coverage does not depend on how fast this machine is today."""
+    for i in range(TRIALS):
+        yield rng.uniform(0, duration) if i % 2 else rng.uniform(0.6 * duration, duration)
+    for _ in range(TRIALS):
+        if outcomes["killed before publishing"] >= TRIALS // 3:
+            return
+        yield rng.uniform(0, 0.3 * duration)
 
 
 def test_killed_ingest_leaves_the_last_completed_round(tmp_path: Path, example_logs: Path,
@@ -84,7 +92,7 @@ def test_killed_ingest_leaves_the_last_completed_round(tmp_path: Path, example_l
 
     rng = random.Random(10)
     outcomes = {"killed before publishing": 0, "killed after publishing": 0, "finished": 0}
-    for i, delay in enumerate(_kill_times(rng, run["seconds"])):
+    for i, delay in enumerate(_kill_times(rng, run["seconds"], outcomes)):
         state, out = tmp_path / f"state-{i}", tmp_path / f"t{i}" / "e2.fedrc"
         out.parent.mkdir()
         shutil.copytree(s0, state)
@@ -125,7 +133,7 @@ def test_killed_merge_leaves_no_partial_output(tmp_path: Path, example_logs: Pat
     _, ref_tensors = load_all(ref)
     rng = random.Random(11)
     outcomes = {"killed before publishing": 0, "killed after publishing": 0, "finished": 0}
-    for i, delay in enumerate(_kill_times(rng, run["seconds"])):
+    for i, delay in enumerate(_kill_times(rng, run["seconds"], outcomes)):
         out = tmp_path / f"m{i}" / "g1.fedrc"
         out.parent.mkdir()
         res = server.run([*merge, str(out)], kill_after=delay)

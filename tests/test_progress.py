@@ -68,8 +68,9 @@ def test_quiet_verbose_and_log_files(tmp_path: Path, example_logs: Path,
     ingest = ["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
               "--local-steps", "2"]
     capsys.readouterr()
+    monkeypatch.setattr(progress_module, "LINE_EVERY_S", 1e9)  # never due: no line at all
     assert main([*ingest, "--out", str(tmp_path / "e0.fedrc")]) == 0
-    assert capsys.readouterr().err == ""  # done within 10 s: no line at all
+    assert capsys.readouterr().err == ""
     monkeypatch.setattr(progress_module, "LINE_EVERY_S", 0.0)  # a line every step
     assert main([*ingest, "--out", str(tmp_path / "e1.fedrc")]) == 0
     err = capsys.readouterr().err  # stderr is no terminal here: plain lines
