@@ -82,9 +82,9 @@ def parse_header(text: str, where: str,
                  limits: HeaderLimits = DEFAULT_HEADER_LIMITS) -> dict[str, Any]:
     """The fedrc header from its JSON text: bounded parsing, the work bounds, then the
     schema, before any field is used."""
-    if len(text) > limits.max_header_bytes:
-        raise FedrcError(f"{where}: checkpoint header of {len(text)} characters is over the "
-                         f"limit of {limits.max_header_bytes}")
+    if len(text) > limits.max_header_bytes:  # the file's header bounds it already
+        raise FedrcError(f"{where}: header of {len(text)} characters is over the limit of "
+                         f"{limits.max_header_bytes}")
     try:
         header = bounded_json.loads(text)
     except ValueError as exc:
@@ -193,7 +193,7 @@ def open_checkpoint(path: str | Path, limits: HeaderLimits = DEFAULT_HEADER_LIMI
     p = storage.location(path)
     if not storage.is_file(p):
         raise FedrcError(f"{p}: no such file")
-    f = SafetensorsFile(p)
+    f = SafetensorsFile(p, limits.max_header_bytes)
     try:
         text = f.metadata.get(META_KEY)
         if text is None:

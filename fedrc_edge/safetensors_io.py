@@ -74,8 +74,9 @@ def _itemsize(dtype: str) -> int:
 class SafetensorsFile:
     """An open safetensors file whose header has been checked against the file's real size."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, max_header_bytes: int = MAX_HEADER_BYTES) -> None:
         self.path = storage.location(path)
+        self.max_header_bytes = max_header_bytes
         self.source = storage.Source(self.path)
         try:
             self.size = self.source.size
@@ -92,7 +93,10 @@ class SafetensorsFile:
         if len(head) < 8:
             raise FedrcError(f"{where}: not a safetensors file (too short)")
         (hlen,) = struct.unpack("<Q", head)
-        if hlen < 2 or hlen > MAX_HEADER_BYTES or 8 + hlen > self.size:
+        if hlen > self.max_header_bytes and 8 + hlen <= self.size:
+            raise FedrcError(f"{where}: header of {hlen} bytes is over the limit of "
+                             f"{self.max_header_bytes}")
+        if hlen < 2 or hlen > self.max_header_bytes or 8 + hlen > self.size:
             raise FedrcError(f"{where}: not a safetensors file (header length {hlen} is invalid)")
         raw = self.source.pread(hlen, 8)
         if len(raw) != hlen or not raw.startswith(b"{"):

@@ -62,3 +62,28 @@ def trained_global(folder: Path, logs: Path, size: str, steps: int) -> Path:
 def write_edge(path: Path, tensors: dict[str, torch.Tensor], **kw: Any) -> Path:
     write_checkpoint(path, header(**kw), tensors, force=True)
     return path
+
+
+def many_vehicles_edge(path: Path, vehicles: int, files: bool = False) -> Path:
+    """An edge that honestly lists ``vehicles`` vehicles of one frame each (ids, Gaussians
+    and, with ``files``, one log per vehicle), its stats their pooling by Eq. 8 (n_k = 1:
+    n = N, mu = mean of the means, delta^2 = sum of the variances / N^2), written with
+    safetensors itself: the header of a large fleet's edge."""
+    import json
+    import math
+
+    import safetensors.torch
+
+    means = [100.0 + (i % 7) for i in range(vehicles)]
+    kids = [{"id": f"veh-{i:07d}", "kind": "vehicle", "n": 1, "mean": m, "var": 50.0,
+             "distance": 0.0, "weight": 1.0 / vehicles, "proportion": 1.0 / vehicles,
+             "frames": 1,
+             **({"files": [{"path": f"s3://fleet/veh-{i:07d}/drive.mcap",
+                            "sha256": f"{i:064x}", "bytes": 4096, "frames": 1,
+                            "skipped": 0}]} if files else {})}
+            for i, m in enumerate(means)]
+    h = header(n=vehicles, mean=math.fsum(means) / vehicles, var=50.0 * vehicles / vehicles**2)
+    h["children"] = kids
+    safetensors.torch.save_file(model_tensors(1.0), str(path),
+                                metadata={"fedrc": json.dumps(h)})
+    return path
