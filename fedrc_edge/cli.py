@@ -301,8 +301,9 @@ def merge(
     ] = None,
     trusted_keys: TrustedKeysOpt = None,
     max_update_ratio: Annotated[
-        float, typer.Option(help="Refuse an edge whose update norm |edge - base| exceeds this "
-                                 "many times the median of the other edges' (needs --base).")
+        float, typer.Option(help="Refuse an edge whose update norm |edge - base| (without "
+                                 "--base: its parameter norm |edge|) exceeds this many times "
+                                 "the median of the other edges'.")
     ] = 10.0,
     drop_outliers: Annotated[
         bool, typer.Option("--drop-outliers", help="Leave screened edges out (recorded in the "
@@ -323,9 +324,9 @@ def merge(
 ) -> None:
     """Cloud aggregation: weight edge checkpoints (FedRC or the strategy's weighting) into
     the next global checkpoint. Each edge's claims are checked first (its statistics against
-    its vehicles, its tensors against its model), and with --base each edge's update is
-    screened against the others'; with --trusted-keys every edge must be signed by its own
-    registered key."""
+    its vehicles, its tensors against its model), and each edge's update (without --base:
+    its parameters) is screened against the others'; with --trusted-keys every edge must be
+    signed by its own registered key."""
     from .merge import MergeOptions
     from .merge import merge as do_merge
 
@@ -465,8 +466,9 @@ ExecutorOpt = Annotated[
                            "(stats) as Ray tasks; needs `pip install 'fedrc-edge[ray]'`.")]
 RayAddressOpt = Annotated[
     str | None, typer.Option(help="With --executor ray: join this cluster (auto or "
-                                  "HOST:PORT, as ray.init takes it); default: start a local "
-                                  "Ray runtime.")]
+                                  "HOST:PORT, as ray.init takes it); default: a fresh local "
+                                  "Ray runtime of this command's own (never a cluster that "
+                                  "RAY_ADDRESS or Ray's recorded-cluster file names).")]
 
 
 def metrics_lines(doc: dict[str, Any]) -> list[str]:

@@ -23,8 +23,9 @@ takes `--json` (one JSON document on stdout; progress bars go to stderr). Output
 atomically and never replace an existing file without `--force`.
 
 Exit status: `0` ok, `2` wrong use (unknown option, contradicting flags), `3` bad or
-inconsistent input (one line `error: ...`, no traceback), `1` anything else (set
-`FEDRC_DEBUG=1` for a traceback).
+inconsistent input (one line `error: ...`, no traceback), `130` interrupted (Ctrl-C: one
+line `interrupted: ...`; outputs are atomic, so nothing is left half-written), `1` anything
+else (set `FEDRC_DEBUG=1` for a traceback).
 
 The golden scenarios in `scenarios/` are replayed by `tests/test_cli_scenarios.py`; their
 expected outputs are in `golden/` (volatile fields such as times and hashes are masked).
