@@ -448,9 +448,15 @@ def _aggregate_piece(
 
 
 def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:
-    """Each edge carries exactly the state its strategy hands up: float32, one per
-    parameter, of the parameter's shape."""
+    """Each edge carries exactly the state its strategy hands up (float32, one per
+    parameter, of the parameter's shape) and the header fields its cloud rule needs."""
     for e in edges:
+        for name in strategy.edge_fields:
+            value = e.header.get(name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+                raise ClaimError(str(e.path), name, f"{value!r}: strategy {strategy.name} "
+                                 f"needs it (> 0) in every edge header (formats/checkpoint.md "
+                                 "§3)")
         tensors = {t.name: t for t in e.file.tensors if t.name != SIGNATURE_TENSOR}
         want = {state_name(key, t.name): t.shape for t in tensors.values()
                 if is_parameter(t.name, t.dtype in FLOATS) for key in strategy.upward()}

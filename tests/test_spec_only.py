@@ -255,3 +255,35 @@ def test_a_spec_only_predictions_file_reads_back(tmp_path: Path) -> None:
     _, doc = _run("inspect", str(path), "--json")
     assert set(doc["topics"]) == {"/camera/image", "/fedrc/prediction", "/fedrc/overlay"}
     assert doc["topics"]["/fedrc/prediction"]["type"] == "foxglove.RawImage"
+
+
+def test_a_field_a_check_needs_is_required_by_the_spec(tmp_path: Path) -> None:
+    """`steps` is optional, except in FedNova edges (formats/checkpoint.md §3): a FedNova
+    edge without it is refused with one line naming the file and the field."""
+    import contextlib
+    import io
+
+    g0 = tmp_path / "g0.fedrc"
+    _checkpoint(g0, {
+        "format": "fedrc-checkpoint", "version": 1, "kind": "global", "id": "cloud",
+        "round": 0, "model": MODEL, "strategy": {"name": "fednova", "weighting": "proportion",
+                                                "tiers": "both"},
+        "stats": None, "children": [], "base": None, "provenance": PROVENANCE}, _weights())
+    edges = []
+    for ident, kids in (("a", [(4, 90.0, 10.0)]), ("b", [(6, 95.0, 12.0)])):
+        e = _edge(tmp_path / f"{ident}.fedrc", ident, g0, kids, 0.01)
+        with safetensors.safe_open(str(e), "pt") as f:
+            header = json.loads(f.metadata()["fedrc"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        header["strategy"] = {"name": "fednova", "weighting": "proportion", "tiers": "both"}
+        if ident == "a":
+            header["steps"] = 3.0
+        edges.append(_checkpoint(e, header, tensors))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["merge", *map(str, edges), "--base", str(g0), "--out",
+                     str(tmp_path / "g1.fedrc")])
+    assert code == 3
+    assert err.getvalue().strip() == (f"error: {edges[1]}: steps: None: strategy fednova "
+                                      "needs it (> 0) in every edge header "
+                                      "(formats/checkpoint.md §3)")

@@ -223,6 +223,9 @@ class Strategy:
     tier_choices: ClassVar[tuple[str, ...]] = ()  # where a server rule may act; () none
     default_tiers: ClassVar[str | None] = None
     vehicle_state: ClassVar[tuple[str, ...]] = ()
+    # optional edge-header fields (formats/checkpoint.md §3) the cloud's rule cannot do
+    # without; an edge lacking one (or holding a value <= 0) is refused at merge
+    edge_fields: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, weighting: str | None = None,
                  values: Mapping[str, object] | None = None, tiers: str | None = None) -> None:

@@ -45,6 +45,7 @@ class FedNova(Strategy):
     reference = "Wang et al., NeurIPS 2020"
     tier_choices = ("both",)
     default_tiers = "both"
+    edge_fields = ("steps",)  # tau_k of an edge at the cloud tier
 
     def needs_start(self, tier: Tier) -> bool:
         return True
