@@ -125,8 +125,15 @@ def _strip(url: str) -> str:
     return str(cls._strip_protocol(url))
 
 
+# the standard variables a store's client reads when it is made: a filesystem made before
+# one of them changed (a long-lived process, a test with another server) is not reused
+CLIENT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID",
+              "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_DEFAULT_REGION")
+
+
 @lru_cache(maxsize=16)
-def _filesystem(scheme: str, options_text: str, pid: int) -> Any:
+def _filesystem(scheme: str, options_text: str, env: tuple[str | None, ...], pid: int
+                ) -> Any:
     try:
         import fsspec
     except ImportError as exc:  # pragma: no cover - fsspec is a core dependency
@@ -158,7 +165,7 @@ def filesystem(url: str) -> tuple[Any, str]:
     it. One per process and options: a forked worker must not reuse its parent's event
     loop."""
     return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, ""),
-                       os.getpid()), _strip(url)
+                       tuple(os.environ.get(k) for k in CLIENT_ENV), os.getpid()), _strip(url)
 
 
 BACKEND_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "google",
