@@ -169,6 +169,11 @@ class Checkpoint:
         for piece in self.file.source.chunks(signed_end):
             h.update(piece)
         check = check_signature(self.header, sig, h.digest())
+        if sig is None and SIGNATURE_TENSOR in self.file.by_name and not check.signed \
+                and not check.reason:
+            # a signature tensor the format does not place: never read as "unsigned"
+            check = SignatureCheck(False, None, False, "the signature tensor is not the last "
+                                   "tensor ending at the end of the file")
         if sig is not None:
             h.update(sig)
         return h.hexdigest(), check
@@ -231,23 +236,6 @@ def check_model_fit(ck: Checkpoint) -> None:
     check_model_tensors(str(ck.path), m["name"], tensor_specs(m["name"], m["num_classes"]),
                         {n: (ck.file.by_name[n].dtype, ck.file.by_name[n].shape)
                          for n in ck.model_names})
-
-
-def load_model_tensors(path: str | Path, finite: bool = True
-                       ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """Header and every tensor of a checkpoint whose model tensors fit its model, refusing
-    non-finite model tensors (a diverged or forged model) unless ``finite`` is False."""
-    with open_checkpoint(path) as ck:
-        check_model_fit(ck)
-        tensors = {t.name: ck.read(t.name) for t in ck.file.tensors}
-    if finite:
-        import torch
-
-        for name in ck.model_names:
-            t = tensors[name]
-            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-                raise FedrcError(f"{path}: tensor {name!r} has non-finite values")
-    return ck.header, tensors
 
 
 def load_all(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:

@@ -608,10 +608,12 @@ def evaluate(
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --confusion "
                                                         "PNG.")] = False,
+    trusted_keys: TrustedKeysOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
-    per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures."""
+    per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures. A
+    signed checkpoint whose signature fails is refused."""
     from .evaluate import evaluate as do_eval
     from .guards import check_output
     from .progress import progress
@@ -624,7 +626,7 @@ def evaluate(
         sink.phase("evaluation", len(find_logs(logdirs)), "logs")
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
                       progress=lambda note: sink.advance(1, storage.name(note)),
-                      limits=_limits(max_pixels, max_chunk_bytes))
+                      limits=_limits(max_pixels, max_chunk_bytes), roster=_roster(trusted_keys))
     lines = metrics_lines(doc)
     if confusion is not None:
         from .report import plot_confusion
@@ -650,6 +652,7 @@ def predict(
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     force: ForceOpt = False,
+    trusted_keys: TrustedKeysOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run the model over the logs and write an MCAP that Foxglove opens as is: the camera
@@ -662,7 +665,8 @@ def predict(
     from .vehicle_logs.fleet import find_logs
 
     opts = PredictOptions(label_space, device, _topics(image_topic, mask_topic),
-                          _limits(max_pixels, max_chunk_bytes), force)
+                          _limits(max_pixels, max_chunk_bytes), force,
+                          _roster(trusted_keys))
     with progress("fedrc predict", not as_json) as sink:
         sink.phase("prediction", len(find_logs(logdirs)), "logs")
         res = do_predict(checkpoint, logdirs, out, opts,
@@ -830,14 +834,16 @@ def export(
                                        help="Write the model as TorchScript.")
     ] = None,
     force: ForceOpt = False,
+    trusted_keys: TrustedKeysOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """The model a vehicle runs: ONNX (or TorchScript) with its preprocessing (input size,
     mean/std, label space and classes) recorded in the file's metadata. This is how the
-    global model goes back to the fleet."""
+    global model goes back to the fleet; a signed checkpoint whose signature fails is
+    refused."""
     from .export import export as do_export
 
-    res = do_export(checkpoint, onnx, torchscript, force)
+    res = do_export(checkpoint, onnx, torchscript, force, _roster(trusted_keys))
     m = res.metadata
     lines = [f"wrote {p}" for p in (res.onnx, res.torchscript) if p]
     lines.append(f"  {m['fedrc.model']}, input {m['fedrc.input_size']} RGB, mean "

@@ -10,13 +10,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import load_model_tensors
 from .errors import FedrcError
 from .frames import preprocess, to_tensors
-from .ingest import pick_device
 from .labels import SPACES, check_compatible, label_space
 from .metrics import SegmentationMetrics
-from .models import build_model
+from .models.device import pick_device
+from .models.from_checkpoint import load_checkpoint_model
+from .signing import Roster
 from .vehicle_logs.fleet import find_logs
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
@@ -33,14 +33,16 @@ def evaluate(
     topics: Topics = DEFAULT_TOPICS,
     progress: Callable[[str], None] | None = None,
     limits: DecodeLimits = DEFAULT_LIMITS,
+    roster: Roster | None = None,
 ) -> dict[str, Any]:
     """Score a checkpoint on labelled logs: mIoU, mPrecision, mRecall and mF1 in percent,
     per class and overall, by the paper's per-image mean (Eq. 17) and the dataset-level
-    confusion matrix (returned too, [truth][prediction])."""
-    header, tensors = load_model_tensors(checkpoint)
+    confusion matrix (returned too, [truth][prediction]). The checkpoint's signature is
+    verified (a changed byte is refused); with ``roster``, its signer must be registered
+    for its id."""
+    loaded = load_checkpoint_model(checkpoint, roster)
+    header, model = loaded.header, loaded.model
     m = header["model"]
-    model = build_model(m["name"], m["num_classes"])
-    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
     dev = pick_device(device)
     model.to(dev).eval()
     size = (int(m["input_size"][0]), int(m["input_size"][1]))

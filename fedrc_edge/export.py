@@ -21,12 +21,12 @@ from typing import Any
 import torch
 
 from . import __version__, storage
-from .checkpoint import load_model_tensors
 from .errors import FedrcError
 from .frames import IMAGENET_MEAN, IMAGENET_STD
 from .guards import check_output
 from .labels import SPACES
-from .models import build_model
+from .models.from_checkpoint import load_checkpoint_model
+from .signing import Roster
 
 OPSET = 18
 
@@ -62,18 +62,20 @@ def preprocessing_metadata(header: dict[str, Any], sha256: str) -> dict[str, str
 
 
 def export(checkpoint: str | Path, onnx_path: str | Path | None = None,
-           torchscript_path: str | Path | None = None, force: bool = False) -> Exported:
-    """Write the checkpoint's model as ONNX and/or TorchScript (atomic, no clobber)."""
+           torchscript_path: str | Path | None = None, force: bool = False,
+           roster: Roster | None = None) -> Exported:
+    """Write the checkpoint's model as ONNX and/or TorchScript (atomic, no clobber). The
+    checkpoint's signature is verified first; with ``roster``, its signer must be the key
+    registered for its id."""
     if onnx_path is None and torchscript_path is None:
         raise FedrcError("nothing to export: give --onnx and/or --torchscript")
     for out in (onnx_path, torchscript_path):
         if out is not None:
             check_output(out, [checkpoint], force)
-    header, tensors = load_model_tensors(checkpoint)
-    meta = preprocessing_metadata(header, storage.sha256(storage.location(checkpoint)))
+    loaded = load_checkpoint_model(checkpoint, roster)
+    header, model = loaded.header, loaded.model
+    meta = preprocessing_metadata(header, loaded.sha256)
     m = header["model"]
-    model = build_model(m["name"], m["num_classes"])
-    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
     model.eval()
     example = torch.zeros(1, 3, *m["input_size"])
     if onnx_path is not None:

@@ -25,9 +25,10 @@ from .frames import FrameCache, VehicleFrames
 from .guards import check_folder_writable, check_not_splits, check_output, check_readable
 from .labels import check_compatible, label_space
 from .models import build_model
+from .models.device import pick_device
 from .progress import ProgressSink
 from .provenance import file_input, provenance
-from .signing import Roster, SigningKey, require_valid
+from .signing import CLOUD_ID, Roster, SigningKey, require_valid
 from .state_dir import StateDir
 from .storage import Location, location
 from .strategies import (
@@ -62,17 +63,6 @@ class IngestOptions:
     frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
     executor: Executor = field(default_factory=LocalExecutor)  # where vehicles train
     allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise FedrcError("--device cuda asked for, but no CUDA device is available")
-    try:
-        return torch.device(name)
-    except RuntimeError as exc:
-        raise UsageError(f"unknown device {name!r}") from exc
 
 
 def _seed(*parts: object) -> int:
@@ -126,8 +116,8 @@ def _ingest(
         check_model_fit(base)
         base_sha, check = base.hash_and_verify()
         require_valid(str(base_path), check)
-        if opts.roster is not None:
-            opts.roster.check(str(base_path), header["id"], check)
+        if opts.roster is not None:  # a base is the cloud's: signed by the key for `cloud`
+            opts.roster.check(str(base_path), CLOUD_ID, check)
         base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
     strategy = strategy_from_json(header["strategy"], f"{base_path}: strategy")
     model_info = header["model"]

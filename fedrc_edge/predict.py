@@ -23,14 +23,14 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from . import storage
 from .atomic import AtomicFile
-from .checkpoint import load_model_tensors
 from .errors import FedrcError
 from .frames import Sample, to_tensors
 from .guards import check_output
-from .ingest import pick_device
 from .labels import IGNORE, SPACES, check_compatible, label_space, palette
-from .models import build_model
+from .models.device import pick_device
+from .models.from_checkpoint import load_checkpoint_model
 from .resizing import resize_image
+from .signing import Roster
 from .vehicle_logs.fleet import find_logs
 from .vehicle_logs.images import ImageMessage, decode_image
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
@@ -58,6 +58,7 @@ class PredictOptions:
     topics: Topics = DEFAULT_TOPICS
     limits: DecodeLimits = DEFAULT_LIMITS
     force: bool = False
+    roster: Roster | None = None  # the checkpoint's signer must be registered for its id
 
 
 @dataclass
@@ -107,10 +108,9 @@ def predict(checkpoint: str | Path, logdirs: Sequence[str | Path], out: str | Pa
     atomically."""
     opts = opts or PredictOptions()
     check_output(out, [checkpoint, *logdirs], opts.force)
-    header, tensors = load_model_tensors(checkpoint)
+    loaded = load_checkpoint_model(checkpoint, opts.roster)
+    header, model = loaded.header, loaded.model
     m = header["model"]
-    model = build_model(m["name"], m["num_classes"])
-    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("__fedrc__.")})
     dev = pick_device(opts.device)
     model.to(dev).eval()
     size = (int(m["input_size"][0]), int(m["input_size"][1]))

@@ -29,6 +29,7 @@ DOMAIN = b"fedrc-checkpoint-signature-v1\x00"
 SIGNATURE_TENSOR = "__fedrc__.signature"
 SIGNATURE_BYTES = 64
 ALGORITHM = "ed25519"
+CLOUD_ID = "cloud"  # the id global checkpoints carry, and the roster entry of the cloud's key
 _HASH_PIECE = 1 << 20
 
 
@@ -178,6 +179,12 @@ def load_roster(path: str | Path) -> Roster:
         raise FedrcError(f"{p}: no such roster file or folder")
     if not fps:
         raise FedrcError(f"{p}: the roster names no keys")
+    owners: dict[str, str] = {}
+    for ident, fp in sorted(fps.items()):
+        first = owners.setdefault(fp, ident)
+        if first != ident:  # one key for two ids would let one signer speak as both
+            raise FedrcError(f"{p}: key sha256:{fp} is registered for both {first!r} and "
+                             f"{ident!r}; give every id its own key")
     return Roster(str(p), fps)
 
 

@@ -186,3 +186,87 @@ def test_signed_flow_end_to_end(tmp_path: Path, keys: dict[str, Path], example_l
     (tmp_path / "bad.fedrc").write_bytes(bytes(bad))
     assert main(["inspect", str(tmp_path / "bad.fedrc")]) == 0
     assert "INVALID (the signature does not match the file's bytes)" in capsys.readouterr().out
+
+
+def _snapshot(folder: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_tampered_signed_global_is_refused_wherever_it_is_read(
+        tmp_path: Path, keys: dict[str, Path], example_logs: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """One byte flipped in a cloud-signed global: `inspect` reports it, and evaluate,
+    predict, export and ingest refuse it (exit 3, one line naming the file), writing
+    nothing."""
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x48", "--out", str(g0), "--sign-key",
+                 str(keys["cloud"])]) == 0
+    bad = bytearray(g0.read_bytes())
+    bad[-200] ^= 0x01  # a tensor byte
+    tampered = tmp_path / "tampered.fedrc"
+    tampered.write_bytes(bytes(bad))
+    before = _snapshot(tmp_path)
+    test = str(example_logs / "test")
+    for argv in (["evaluate", str(tampered), test],
+                 ["predict", str(tampered), test, "--out", str(tmp_path / "p.mcap")],
+                 ["export", str(tampered), "--torchscript", str(tmp_path / "m.pt")],
+                 ["ingest", str(example_logs / "city-a"), "--base", str(tampered),
+                  "--edge-id", "a", "--out", str(tmp_path / "e.fedrc")]):
+        capsys.readouterr()
+        assert main(argv) == 3, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"error: {tampered}: signature check failed: the signature does not "
+                       "match the file's bytes"], (argv, err)
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_base_must_be_signed_by_the_cloud_key(
+        tmp_path: Path, keys: dict[str, Path], example_logs: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """An edge's key signing a `kind: global, id: city-a` file with zeroed weights: ingest,
+    evaluate, predict and export with the roster refuse it as the wrong signer."""
+    roster = tmp_path / "roster.toml"
+    roster.write_text('cloud = "keys/cloud.pub"\ncity-a = "keys/a.pub"\ncity-b = "keys/b.pub"\n')
+    forged = tmp_path / "forged.fedrc"
+    h = header(kind="global", ident="city-a", round_=0, n=10)
+    h["stats"], h["children"], h["base"] = None, [], None
+    write_checkpoint(forged, h, model_tensors(0.0), force=True,
+                     sign_key=load_signing_key(keys["a"]))
+    test = str(example_logs / "test")
+    for argv in (["ingest", str(example_logs / "city-b"), "--base", str(forged), "--edge-id",
+                  "city-b", "--out", str(tmp_path / "e.fedrc")],
+                 ["evaluate", str(forged), test],
+                 ["predict", str(forged), test, "--out", str(tmp_path / "p.mcap")],
+                 ["export", str(forged), "--torchscript", str(tmp_path / "m.pt")]):
+        capsys.readouterr()
+        assert main([*argv, "--trusted-keys", str(roster)]) == 3, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "claims id 'cloud' but is signed with the key of 'city-a'" \
+            in err[0] and str(forged) in err[0], (argv, err)
+    assert not any((tmp_path / n).exists() for n in ("e.fedrc", "p.mcap", "m.pt"))
+
+
+def test_one_key_for_two_ids_is_refused(tmp_path: Path, keys: dict[str, Path]) -> None:
+    roster = tmp_path / "roster.toml"
+    roster.write_text('cloud = "keys/cloud.pub"\ncity-a = "keys/a.pub"\ncity-b = "keys/a.pub"\n')
+    with pytest.raises(FedrcError, match="is registered for both 'city-a' and 'city-b'"):
+        load_roster(roster)
+
+
+def test_a_misplaced_signature_tensor_is_not_unsigned(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    """A `__fedrc__.signature` tensor that is not last (written by safetensors itself, which
+    orders tensors by name) is refused, never read as an unsigned file."""
+    tensors = model_tensors(1.0)
+    # 64 bytes as float32: safetensors lays it out among the model's float tensors
+    tensors["__fedrc__.signature"] = torch.zeros(16)
+    e = tmp_path / "e.fedrc"
+    safetensors.torch.save_file(tensors, str(e), metadata={"fedrc": json.dumps(header())})
+    capsys.readouterr()
+    assert main(["merge", str(e), "--out", str(tmp_path / "g.fedrc")]) == 3
+    err = capsys.readouterr().err
+    assert "the signature tensor is not the last tensor" in err, err
+    assert main(["inspect", str(e)]) == 0  # a report says so, and refuses nothing
+    assert "signed    no (the signature tensor is not the last" in capsys.readouterr().out
