@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import os
+import stat
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -130,12 +131,17 @@ def _umask() -> int:
 
 
 def sweep_stale_temps(path: Path) -> list[Path]:
-    """Remove temp files of ``path`` left by writers that died (their lock is gone)."""
+    """Remove temp files of ``path`` left by writers that died (their lock is gone). Only
+    regular files are ours: a FIFO, a device or a link planted under such a name is left
+    alone (opened without blocking or following, never read)."""
     removed = []
     for tmp in path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"):
         try:
-            fd = os.open(tmp, os.O_RDONLY)
+            fd = os.open(tmp, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_NOCTTY)
         except OSError:
+            continue
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
             continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

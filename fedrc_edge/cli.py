@@ -897,6 +897,10 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
     if i >= len(argv) or argv[i] not in CONFIGURABLE:
         return argv, None
     command, rest = argv[i], argv[i + 1:]
+    ends = rest.index("--") if "--" in rest else len(rest)
+    given = [t for t in rest[:ends] if t == "--config" or t.startswith("--config=")]
+    if len(given) > 1:
+        raise UsageError("--config is given more than once; give one config file")
     for j, token in enumerate(rest):
         if token == "--":
             break
@@ -931,7 +935,7 @@ def main(argv: list[str] | None = None) -> int:
             raise KeyboardInterrupt from None
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except FedrcError as exc:
-        sys.stderr.write(f"error: {exc}\n")
+        sys.stderr.write(f"error: {one_line(str(exc))}\n")
         return exc.exit_code
     except OSError as exc:
         where = f": {exc.filename}" if exc.filename else ""
@@ -944,10 +948,23 @@ def main(argv: list[str] | None = None) -> int:
         if store is not None:  # credentials, endpoint, permissions: the user's to fix
             sys.stderr.write(f"error: {store}\n")
             return 3
-        sys.stderr.write(f"error: internal error ({type(exc).__name__}: {exc}); "
-                         "set FEDRC_DEBUG=1 for a traceback\n")
+        sys.stderr.write(f"error: internal error ({type(exc).__name__}: "
+                         f"{one_line(str(exc))}); set FEDRC_DEBUG=1 for a traceback\n")
         return 1
     return 0
+
+
+MAX_ERROR_CHARS = 2000
+
+
+def one_line(message: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """An error message as one line of at most about ``limit`` characters: a message that
+    quotes a hostile file's field (50 MB of it, or a newline) must not flood a log."""
+    text = message.replace("\r", "\\r").replace("\n", "\\n")
+    if len(text) <= limit:
+        return text
+    keep = limit // 2
+    return f"{text[:keep]} ... ({len(text) - 2 * keep} characters left out) ... {text[-keep:]}"
 
 
 def _interrupted(exc: BaseException) -> bool:

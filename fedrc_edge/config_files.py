@@ -17,6 +17,7 @@ from typing import Any
 
 from . import bounded_json
 from .errors import FedrcError
+from .small_files import read_small
 from .storage import PathOrURL, is_url
 
 
@@ -29,10 +30,12 @@ def packaged_schema(name: str) -> dict[str, Any]:
 
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """A TOML file a user wrote: a regular file, bounded (``small_files``), then parsed."""
     p = Path(path)
+    data = read_small(p, what)
     try:
-        return tomllib.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        return tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise FedrcError(f"{p}: cannot read {what}: {exc}") from exc
 
 

@@ -26,6 +26,8 @@ from .guards import check_folder_writable, check_not_splits, check_output, check
 from .labels import check_compatible, label_space
 from .models import build_model
 from .models.device import pick_device
+from .models.from_checkpoint import check_input_size, check_model_values
+from .option_values import check_ident, integer
 from .progress import ProgressSink
 from .provenance import file_input, provenance
 from .signing import CLOUD_ID, Roster, SigningKey, require_valid
@@ -63,6 +65,11 @@ class IngestOptions:
     frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
     executor: Executor = field(default_factory=LocalExecutor)  # where vehicles train
     allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
+
+    def __post_init__(self) -> None:
+        integer("--seed", self.seed)
+        integer("--edge-rounds", self.edge_rounds, 1)
+        check_ident("--edge-id", self.edge_id)
 
 
 def _seed(*parts: object) -> int:
@@ -103,11 +110,6 @@ def _ingest(
 ) -> dict[str, Any]:
     if storage.info(out) is not None and not opts.force:
         raise FedrcError(f"{out} exists; pass --force to overwrite it")
-    if opts.edge_rounds < 1:
-        raise UsageError("--edge-rounds must be at least 1")
-    if not opts.edge_id or any(ord(c) < 32 or ord(c) == 127 for c in opts.edge_id):
-        raise UsageError(f"--edge-id {opts.edge_id!r} must be non-empty text without control "
-                         "characters")
     with open_checkpoint(base_path) as base:
         header = base.header
         if header["kind"] != "global":
@@ -119,11 +121,13 @@ def _ingest(
         if opts.roster is not None:  # a base is the cloud's: signed by the key for `cloud`
             opts.roster.check(str(base_path), CLOUD_ID, check)
         base_tensors = {t.name: base.read(t.name) for t in base.file.tensors}
+        check_model_values(str(base_path), {n: base_tensors[n] for n in base.model_names})
     strategy = strategy_from_json(header["strategy"], f"{base_path}: strategy")
     model_info = header["model"]
     train = opts.train if opts.train.input_size else replace(
         opts.train, input_size=(int(model_info["input_size"][0]), int(model_info["input_size"][1])))
     assert train.input_size is not None
+    check_input_size(f"{base_path}: model.input_size", train.input_size)
     if strategy.keeps_state() and opts.state_dir is None:
         raise UsageError(f"strategy {strategy.name} keeps state between rounds: "
                          "give --state-dir DIR")
@@ -134,6 +138,9 @@ def _ingest(
     fleet = fleet_stats(logdirs, opts.read, progress=None if progress is None else (
         lambda f: progress.advance(1, storage.name(f.path))),
         keep=KeepFrames(train.input_size, train.cache_frames), executor=opts.executor)
+    for v in fleet.vehicles:  # before any training: the header must be able to hold them
+        check_ident(f"vehicle id (of {', '.join(f.path for f in v.files)[:200]})", v.id,
+                    FedrcError)
     _check_labels(fleet.vehicles, model_info, header)
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)

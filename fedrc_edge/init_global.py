@@ -8,9 +8,12 @@ from typing import Any
 import torch
 
 from .checkpoint import FORMAT, VERSION, write_checkpoint
+from .errors import UsageError
 from .guards import check_output
 from .labels import default_input_size, target_space
 from .models import build_model, load_backbone_weights
+from .models.from_checkpoint import check_input_size
+from .option_values import integer
 from .provenance import file_input, provenance
 from .signing import SigningKey
 from .strategies import Strategy, is_parameter, state_name
@@ -29,9 +32,11 @@ def init_global(
 ) -> dict[str, Any]:
     """Write the round-0 global checkpoint (signed with ``sign_key`` if given). The input
     size defaults to the label space's (``labels.DEFAULT_INPUT_SIZE``)."""
+    integer("--seed", seed)
     check_output(out, [backbone_weights] if backbone_weights is not None else [], force)
     space = target_space(label_space)
     input_size = input_size or default_input_size(label_space)
+    check_input_size("--input-size", input_size, error=UsageError)
     torch.manual_seed(seed)
     net = build_model(model, space.num_classes)
     inputs = []

@@ -30,6 +30,7 @@ from .checkpoint import (
 from .errors import FedrcError
 from .guards import check_output, check_readable
 from .models import check_model_header, tensor_specs
+from .option_values import number
 from .provenance import file_input, provenance
 from .safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from .screening import (
@@ -78,6 +79,11 @@ class MergeOptions:
     drop_outliers: bool = False
     max_weight: float | None = None
     allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
+
+    def __post_init__(self) -> None:
+        number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
+        if self.max_weight is not None:
+            number("--max-weight", self.max_weight, 0.0, 1.0, low_open=True)
 
 
 def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool

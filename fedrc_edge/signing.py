@@ -24,11 +24,13 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from .errors import FedrcError
+from .small_files import read_small
 
 DOMAIN = b"fedrc-checkpoint-signature-v1\x00"
 SIGNATURE_TENSOR = "__fedrc__.signature"
 SIGNATURE_BYTES = 64
 ALGORITHM = "ed25519"
+KEY_BYTES = 64 << 10  # a PEM key is a few hundred bytes
 CLOUD_ID = "cloud"  # the id global checkpoints carry, and the roster entry of the cloud's key
 _HASH_PIECE = 1 << 20
 
@@ -98,7 +100,7 @@ def new_key_pair(out: str | Path, force: bool = False) -> tuple[Path, Path, str]
 def load_signing_key(path: str | Path) -> SigningKey:
     """A private key file; refused when others can read it, as ssh refuses such keys."""
     p = Path(path)
-    data = _read_small(p, "private key")
+    data = read_small(p, "private key", KEY_BYTES)
     mode = p.stat().st_mode
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise FedrcError(f"{p}: private key is readable by others (mode {stat.S_IMODE(mode):o});"
@@ -115,7 +117,7 @@ def load_signing_key(path: str | Path) -> SigningKey:
 def load_public_key(path: str | Path) -> Ed25519PublicKey:
     """A ``.pub`` file (PEM), or the public half of a ``.key`` file."""
     p = Path(path)
-    data = _read_small(p, "key")
+    data = read_small(p, "key", KEY_BYTES)
     try:
         if b"PRIVATE KEY" in data:
             private = serialization.load_pem_private_key(data, password=None)
@@ -127,14 +129,6 @@ def load_public_key(path: str | Path) -> Ed25519PublicKey:
     if not isinstance(key, Ed25519PublicKey):
         raise FedrcError(f"{p}: not an Ed25519 key")
     return key
-
-
-def _read_small(p: Path, what: str, limit: int = 64 << 10) -> bytes:
-    if not p.is_file():
-        raise FedrcError(f"{p}: no such {what} file")
-    if p.stat().st_size > limit:
-        raise FedrcError(f"{p}: too large for a {what} file")
-    return p.read_bytes()
 
 
 @dataclass(frozen=True)
@@ -168,7 +162,7 @@ def load_roster(path: str | Path) -> Roster:
             fps[pub.stem] = fingerprint(load_public_key(pub))
     elif p.is_file():
         try:
-            doc = tomllib.loads(_read_small(p, "roster", 16 << 20).decode("utf-8"))
+            doc = tomllib.loads(read_small(p, "roster").decode("utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise FedrcError(f"{p}: not a TOML roster ({exc})") from exc
         for ident, value in doc.items():

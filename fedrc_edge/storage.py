@@ -30,7 +30,7 @@ from types import TracebackType
 from typing import IO, Any
 
 from .atomic import HASH_CHUNK, AtomicFile, write_all
-from .errors import FedrcError
+from .errors import FedrcError, UsageError
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
 OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
@@ -54,14 +54,31 @@ def is_url(text: str | Path) -> bool:
         and scheme.lower() != "file"
 
 
+# Object stores this tool reads and writes through fsspec: S3 (tested against a real S3
+# server) and the other stores whose fsspec backends have the same object semantics
+# (whole-object writes, ranged reads, ETags). Other fsspec schemes (memory://, local://,
+# ftp://, github://, ...) are refused as typed: their files do not behave as objects, or
+# need arguments a URL cannot carry.
+STORE_SCHEMES = ("s3", "s3a", "gs", "gcs", "az", "abfs", "abfss")
+
+
 def location(text: str | Path) -> Location:
     """A location from a user's argument: URLs stay strings, ``file://`` and paths become
-    paths."""
+    paths; a URL of a scheme this tool does not store to is refused (exit 2)."""
     if isinstance(text, Path):
         return text
     if text.startswith("file://"):
         return Path(urllib.parse.unquote(text[len("file://"):]))
-    return text if is_url(text) else Path(text)
+    if not is_url(text):
+        return Path(text)
+    scheme = text.partition("://")[0]
+    if scheme not in STORE_SCHEMES:
+        hint = (f"; schemes are lowercase: {scheme.lower()}://" if scheme.lower() in
+                STORE_SCHEMES else f"; use a local path, file://, or one of "
+                f"{', '.join(s + '://' for s in STORE_SCHEMES)}")
+        raise UsageError(f"{text[:200]}: {scheme}:// is not a storage this tool reads or "
+                         f"writes{hint}")
+    return text
 
 
 def join(loc: Location, *names: str) -> Location:
@@ -147,7 +164,15 @@ def _filesystem(scheme: str, options_text: str, env: tuple[str | None, ...], pid
     opts = options()
     if scheme in ("s3", "s3a") and "session" not in opts:
         opts["session"] = _aws_session()
-    return cls(**opts, skip_instance_cache=True)
+    try:
+        fs = cls(**opts, skip_instance_cache=True)
+        if scheme in ("s3", "s3a"):
+            fs.connect()  # makes the client from the options now (no request is sent)
+    except (TypeError, ValueError) as exc:  # an option of the wrong kind or name
+        given = ", ".join(sorted(k for k in opts if k != "session")) or "none"
+        raise UsageError(f"the {scheme}:// backend refuses the storage options ({given}): "
+                         f"{type(exc).__name__}: {str(exc)[:200]}") from exc
+    return fs
 
 
 @lru_cache(maxsize=1)

@@ -18,6 +18,7 @@ from torch import nn
 from .errors import FedrcError, UsageError
 from .frames import Sample, VehicleFrames, augment, to_tensors
 from .labels import IGNORE
+from .option_values import integer, number
 from .strategies import ClientHooks, ClientOutput
 
 
@@ -46,8 +47,12 @@ class TrainConfig:
             raise UsageError("--local-epochs / --local-steps must be at least 1")
         if self.optimizer not in ("adam", "sgd"):
             raise UsageError("--optimizer must be adam or sgd")
-        if self.batch_size < 1 or not self.lr > 0:
-            raise UsageError("--batch-size must be >= 1 and --lr > 0")
+        integer("--batch-size", self.batch_size, 1)
+        integer("--cache-frames", self.cache_frames, 0)
+        number("--lr", self.lr, 0.0, low_open=True)
+        number("--weight-decay", self.weight_decay, 0.0)
+        for i, beta in enumerate(self.betas):
+            number(f"Adam beta{i + 1}", beta, 0.0, 1.0)
 
     def to_json(self) -> dict[str, object]:
         return {"input_size": list(self.input_size) if self.input_size else None,

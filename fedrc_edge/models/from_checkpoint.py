@@ -33,12 +33,14 @@ class LoadedModel:
 
 
 def check_input_size(where: str, size: list[int] | tuple[int, ...],
-                     max_pixels: int = MAX_INPUT_PIXELS) -> tuple[int, int]:
-    """A model input size ``[H, W]`` whose area is at most ``max_pixels``."""
+                     max_pixels: int = MAX_INPUT_PIXELS,
+                     error: type[FedrcError] = FedrcError) -> tuple[int, int]:
+    """A model input size ``[H, W]`` whose area is at most ``max_pixels`` (``where`` names
+    the file, or the option, that gave it)."""
     h, w = int(size[0]), int(size[1])
     if h * w > max_pixels:
-        raise FedrcError(f"{where}: model.input_size: {h}x{w} is {h * w} pixels, over the "
-                         f"limit of {max_pixels} (activations grow with the area)")
+        raise error(f"{where}: {h}x{w} is {h * w} pixels, over the limit of {max_pixels} "
+                    "(activations grow with the area)")
     return h, w
 
 
@@ -64,7 +66,8 @@ def load_checkpoint_model(path: str | Path, roster: Roster | None = None,
     with open_checkpoint(path) as ck:
         where = str(ck.path)
         check_model_fit(ck)
-        check_input_size(where, ck.header["model"]["input_size"], max_pixels)
+        check_input_size(f"{where}: model.input_size", ck.header["model"]["input_size"],
+                         max_pixels)
         sha, check = ck.hash_and_verify()
         require_valid(where, check)
         if roster is not None:  # a global is the cloud's, whatever id it claims
