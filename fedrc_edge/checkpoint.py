@@ -251,6 +251,10 @@ class StagedCheckpoint:
     sha256: str
     writer: StreamWriter
 
+    @property
+    def size(self) -> int:
+        return self.writer.size
+
     def publish(self) -> None:
         self.writer.publish()
 

@@ -378,7 +378,7 @@ def _commit(out: Location, header: dict[str, Any], tensors: dict[str, torch.Tens
     staged = stage_checkpoint(out, header, tensors, force=opts.force, sign_key=opts.sign_key)
     try:
         if sd is not None:
-            sd.commit(int(header["round"]), base_sha, out, staged.sha256, states)
+            sd.commit(int(header["round"]), base_sha, out, staged.sha256, staged.size, states)
         staged.publish()
     except BaseException:
         staged.abort()

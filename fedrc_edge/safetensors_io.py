@@ -276,6 +276,18 @@ class StreamWriter:
             self._out.abort()
             raise
 
+    @property
+    def size(self) -> int:
+        """The finished file's length in bytes (fixed once planned: the header is padded
+        to its reserved room)."""
+        data = 0
+        for _, dtype, shape in self.specs:
+            count = 1
+            for d in shape:
+                count *= d
+            data += count * _itemsize(dtype)
+        return 8 + len(self._header) + data
+
     def write(self, tensor: torch.Tensor) -> None:
         name, dtype, shape = self.specs[self._next]
         if dtype_name(tensor.dtype) != dtype or tuple(tensor.shape) != shape:

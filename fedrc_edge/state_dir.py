@@ -21,10 +21,12 @@ so distinct ids never share a file, and each file records the id it holds.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import urllib.parse
@@ -46,6 +48,8 @@ POINTER = "CURRENT"
 LOCK = "LOCK"
 ROUNDS = "rounds"
 _MAX_NAME = 200
+REPAIR = ("restore it from a backup, or move the whole state folder aside to start this "
+          "edge's state afresh")
 
 
 def encode_id(ident: str) -> str:
@@ -62,19 +66,62 @@ def state_file_name(kind: str, ident: str) -> str:
     return f"{kind}-{encode_id(ident)}.safetensors"
 
 
+ROUND_NAME = re.compile(r"[0-9]{6}-[0-9a-f]{16}")  # RRRRRR-SHA16: a round folder we wrote
+# a state file, or the temp file of one whose writer was killed (atomic.AtomicFile's names)
+STATE_NAME = re.compile(r"(vehicle|edge)-[^/]+\.safetensors|\.(vehicle|edge)-[^/]+"
+                        r"\.safetensors\.[A-Za-z0-9_]+\.tmp")
+SHA256 = re.compile(r"[0-9a-f]{64}")
+MAX_POINTER = 1 << 16
+
+
 @dataclass(frozen=True)
 class Pointer:
-    """What ``CURRENT`` says: the newest state folder and the round that wrote it."""
+    """What ``CURRENT`` says: the newest state folder, the round that wrote it, and the
+    checkpoint it was committed with (its size, so that only a file of that size is ever
+    hashed to tell whether the round was published)."""
 
     round: int
     folder: str
     base_sha256: str
     checkpoint_path: str
     checkpoint_sha256: str
+    checkpoint_bytes: int
     previous: str | None
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+    @classmethod
+    def from_json(cls, doc: Any) -> Pointer:
+        """A pointer whose every field is what this tool writes: round folders inside
+        ``rounds/`` by their exact names (never a path out of the state folder)."""
+        if not isinstance(doc, dict):
+            raise ValueError("not a JSON object")
+        rnd, bytes_ = doc["round"], doc["checkpoint_bytes"]
+        for key, value in (("round", rnd), ("checkpoint_bytes", bytes_)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{key} {value!r} is not a count")
+        for key in ("folder", "previous"):
+            value = doc[key]
+            if value is None and key == "previous":
+                continue
+            if not isinstance(value, str) or not _own_folder(value):
+                raise ValueError(f"{key} {str(value)[:80]!r} is not a round folder of this "
+                                 f"state folder ({ROUNDS}/RRRRRR-SHA16)")
+        for key in ("base_sha256", "checkpoint_sha256"):
+            if not isinstance(doc[key], str) or not SHA256.fullmatch(doc[key]):
+                raise ValueError(f"{key} is not a sha256")
+        path = doc["checkpoint_path"]
+        if not isinstance(path, str) or not 0 < len(path) <= 4096:
+            raise ValueError("checkpoint_path is not a location")
+        return cls(rnd, doc["folder"], doc["base_sha256"], path, doc["checkpoint_sha256"],
+                   bytes_, doc["previous"])
+
+
+def _own_folder(name: str) -> bool:
+    head, sep, tail = name.partition("/")
+    return name == "." or (head == ROUNDS and sep == "/" and ROUND_NAME.fullmatch(tail)
+                           is not None)
 
 
 class StateDir:
@@ -92,15 +139,21 @@ class StateDir:
         self._lock_fd: int | None = None
         self._lock_url: str | None = None
         self._pointer: Pointer | None = None
+        self._created: list[Path] = []  # folders this hold made, innermost first
 
     def __enter__(self) -> StateDir:
         if isinstance(self.root, str):
             return self._lock_remote(self.root)
+        missing = [d for d in (self.root, *self.root.parents) if not d.exists()]
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+            self._created = missing  # removed again if this ingest is refused
+            # never through a link: a dangling LOCK link would create its target elsewhere
+            fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as exc:
-            raise FedrcError(f"{self.root}: cannot use as a state folder: {exc.strerror}"
+            self._remove_created()
+            why = "it is a link" if exc.errno == errno.ELOOP else exc.strerror
+            raise FedrcError(f"{self.root / LOCK}: cannot lock the state folder ({why})"
                              ) from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -129,20 +182,51 @@ class StateDir:
             storage.remove(self._lock_url)
             self._lock_url = None
         if self._lock_fd is not None:
+            if exc is not None and self._created:  # refused: leave no folder behind
+                (self.root / LOCK).unlink(missing_ok=True)  # type: ignore[operator]
             os.close(self._lock_fd)  # closing releases the flock
             self._lock_fd = None
+        if exc is not None:
+            self._remove_created()
+
+    def _remove_created(self) -> None:
+        """The folders this ingest created, when they are still empty."""
+        for d in self._created:
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        self._created = []
 
     def _read_pointer(self) -> Pointer | None:
+        """``CURRENT``, or None in a folder with no rounds yet. A missing pointer beside
+        rounds, or one that is no regular file or says anything this tool would not
+        write, is refused with the repair: the state is never guessed (nor deleted)."""
         p = storage.join(self.root, POINTER)
+        rounds = self._round_names()
+        if isinstance(p, Path) and (p.is_symlink() or (p.exists() and not p.is_file())):
+            raise FedrcError(f"{p}: state pointer is not a regular file; {REPAIR}")
         if not storage.is_file(p):
+            if rounds:
+                raise FedrcError(f"{p}: missing, but {storage.join(self.root, ROUNDS)} holds "
+                                 f"{len(rounds)} round(s); {REPAIR}")
             return None
         try:
-            doc = bounded_json.loads(storage.read_bytes(p, 1 << 16))
-            return Pointer(int(doc["round"]), str(doc["folder"]), str(doc["base_sha256"]),
-                           str(doc["checkpoint_path"]), str(doc["checkpoint_sha256"]),
-                           None if doc["previous"] is None else str(doc["previous"]))
-        except (FedrcError, ValueError, KeyError, TypeError) as exc:
-            raise FedrcError(f"{p}: state pointer is damaged ({exc})") from exc
+            return Pointer.from_json(bounded_json.loads(storage.read_bytes(p, MAX_POINTER)))
+        except (FedrcError, ValueError, KeyError) as exc:
+            raise FedrcError(f"{p}: state pointer is damaged ({exc}); {REPAIR}") from exc
+
+    def _round_names(self) -> list[str]:
+        """The entries of ``rounds/`` (refused when it is a link: nothing outside the state
+        folder is ever read or deleted through it)."""
+        rounds = storage.join(self.root, ROUNDS)
+        if isinstance(rounds, Path):
+            if rounds.is_symlink() or (rounds.exists() and not rounds.is_dir()):
+                raise FedrcError(f"{rounds}: is not a folder of this state folder (a link or "
+                                 "a file); a state folder never follows links out of itself")
+            return sorted(e.name for e in os.scandir(rounds)) if rounds.exists() else []
+        return [storage.name(d) for d in storage.subfolders(rounds)] \
+            if storage.is_dir(rounds) else []
 
     def resolve(self, base_sha: str, base_header: dict[str, Any]) -> None:
         """Choose the state this round reads: the newest complete round's. Refuses a base
@@ -209,13 +293,18 @@ class StateDir:
         return tensors
 
     def commit(self, round_: int, base_sha: str, checkpoint: Location, checkpoint_sha: str,
-               states: dict[tuple[str, str], dict[str, torch.Tensor]]) -> None:
+               checkpoint_bytes: int, states: dict[tuple[str, str], dict[str, torch.Tensor]]
+               ) -> None:
         """Write the new state folder (the new states, plus every state this round did not
         touch, carried over by hard link) and switch ``CURRENT`` to it. The caller publishes
         the checkpoint afterwards; until then the round counts as not done."""
         name = f"{ROUNDS}/{round_:06d}-{checkpoint_sha[:16]}"
         new = storage.join(self.root, ROUNDS, name.split("/")[1])
-        _remove_tree(new)
+        if storage.exists(new):  # a killed try of this very round
+            if not _only_state_files(new):
+                raise FedrcError(f"{new}: holds files this tool did not write; move them "
+                                 "out of the state folder")
+            _remove_tree(new)
         if isinstance(new, Path):
             new.mkdir(parents=True)
         written = set()
@@ -233,19 +322,21 @@ class StateDir:
         if isinstance(new, Path):
             _fsync_dir(new)
         where = checkpoint if isinstance(checkpoint, str) else str(Path(checkpoint).resolve())
-        ptr = Pointer(round_, name, base_sha, where, checkpoint_sha, self._folder_name)
+        ptr = Pointer(round_, name, base_sha, where, checkpoint_sha, checkpoint_bytes,
+                      self._folder_name)
         storage.write_bytes(storage.join(self.root, POINTER),
                             json.dumps(ptr.to_json(), indent=1).encode(), force=True)
         self._pointer = ptr
 
     def _sweep(self, keep: set[str]) -> None:
-        """Remove round folders that no pointer can reach (left by killed rounds)."""
-        rounds = storage.join(self.root, ROUNDS)
-        if not storage.is_dir(rounds):
-            return
-        for d in storage.subfolders(rounds):
-            if f"{ROUNDS}/{storage.name(d)}" not in keep:
-                _remove_tree(d)
+        """Remove round folders that no pointer can reach (left by killed rounds): only
+        entries this tool can prove it wrote (a folder, no link, named RRRRRR-SHA16,
+        holding only state files); anything else in ``rounds/`` is left alone."""
+        for name in self._round_names():
+            if f"{ROUNDS}/{name}" not in keep and ROUND_NAME.fullmatch(name):
+                folder = storage.join(self.root, ROUNDS, name)
+                if _only_state_files(folder):
+                    _remove_tree(folder)
 
     def tidy(self) -> None:
         """After the checkpoint is published: keep the newest and the previous folder."""
@@ -259,8 +350,23 @@ def _completed(ptr: Pointer, base_header: dict[str, Any]) -> bool:
     the base being ingested was merged from it."""
     if any(c.get("sha256") == ptr.checkpoint_sha256 for c in base_header.get("children", [])):
         return True
-    p = location(ptr.checkpoint_path)
-    return storage.is_file(p) and storage.sha256(p) == ptr.checkpoint_sha256
+    try:
+        p = location(ptr.checkpoint_path)
+    except FedrcError:  # a scheme this tool does not store to: never contacted
+        return False
+    found = storage.info(p)  # hashed only when it has the recorded size
+    return found is not None and found.size == ptr.checkpoint_bytes \
+        and storage.sha256(p) == ptr.checkpoint_sha256
+
+
+def _only_state_files(folder: Location) -> bool:
+    """A real folder holding nothing but regular state files (``KIND-ID.safetensors``)."""
+    if not isinstance(folder, Path):
+        return all(STATE_NAME.fullmatch(storage.name(f)) for f in storage.find(folder, ""))
+    if folder.is_symlink() or not folder.is_dir():
+        return False
+    return all(e.is_file(follow_symlinks=False) and STATE_NAME.fullmatch(e.name)
+               for e in os.scandir(folder))
 
 
 def _state_files(folder: Location) -> list[Location]:

@@ -20,6 +20,11 @@ from fedrc_edge.state_dir import StateDir, encode_id, state_file_name
 SHAPES = {"w": (2,)}
 
 
+def _b(name: str) -> str:
+    """A stand-in base checkpoint's sha256."""
+    return hashlib.sha256(name.encode()).hexdigest()
+
+
 @given(st.text(min_size=1, max_size=300), st.text(min_size=1, max_size=300))
 def test_state_names_are_injective_and_safe(a: str, b: str) -> None:
     na, nb = encode_id(a), encode_id(b)
@@ -37,7 +42,8 @@ def _commit(sd: StateDir, round_: int, base: str, ckpt: Path, text: str, value: 
     """Commit a state that says a checkpoint with content ``text`` was written to ``ckpt``;
     ``publish`` writes that file (what ingest does last)."""
     sha = hashlib.sha256(text.encode()).hexdigest()
-    sd.commit(round_, base, ckpt, sha, {("vehicle", "a/b"): {"c.w": torch.full((2,), value)}})
+    sd.commit(round_, base, ckpt, sha, len(text.encode()),
+              {("vehicle", "a/b"): {"c.w": torch.full((2,), value)}})
     if publish:
         ckpt.write_text(text)
     return sha
@@ -46,39 +52,39 @@ def _commit(sd: StateDir, round_: int, base: str, ckpt: Path, text: str, value: 
 def test_a_round_counts_once_its_checkpoint_is_published(tmp_path: Path) -> None:
     root, c1, c2 = tmp_path / "s", tmp_path / "e1.fedrc", tmp_path / "e2.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b0", {"round": 0, "children": []})
+        sd.resolve(_b("b0"), {"round": 0, "children": []})
         assert sd.load("vehicle", "a/b", SHAPES) == {}
-        _commit(sd, 1, "b0", c1, "r1", 1.0)
+        _commit(sd, 1, _b("b0"), c1, "r1", 1.0)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"round": 1, "children": []})
+        sd.resolve(_b("b1"), {"round": 1, "children": []})
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
         # round 2 switches the pointer, then dies before its checkpoint is published
-        sha2 = _commit(sd, 2, "b1", c2, "r2", 2.0, publish=False)
+        sha2 = _commit(sd, 2, _b("b1"), c2, "r2", 2.0, publish=False)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"round": 1, "children": []})  # the same base again: round 2 is redone ...
+        sd.resolve(_b("b1"), {"round": 1, "children": []})  # the same base: round 2 is redone
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
     with StateDir(root, "m", "scaffold") as sd:  # ... or it was merged and the file moved
-        sd.resolve("b2", {"round": 2, "children": [{"sha256": sha2}]})
+        sd.resolve(_b("b2"), {"round": 2, "children": [{"sha256": sha2}]})
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 2.0))
     c2.write_text("r2")
     with StateDir(root, "m", "scaffold") as sd, pytest.raises(FedrcError, match="already"):
-        sd.resolve("b1", {"round": 1, "children": []})  # round 2 done: not its base again
+        sd.resolve(_b("b1"), {"round": 1, "children": []})  # round 2 done: not its base again
 
 
 def test_load_checks_the_id_model_and_strategy(tmp_path: Path) -> None:
     root, c1 = tmp_path / "s", tmp_path / "e1.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b0", {"round": 0, "children": []})
-        _commit(sd, 1, "b0", c1, "x", 1.0)
+        sd.resolve(_b("b0"), {"round": 0, "children": []})
+        _commit(sd, 1, _b("b0"), c1, "x", 1.0)
     folder = root / json.loads((root / "CURRENT").read_text())["folder"]
     shutil.copy(folder / state_file_name("vehicle", "a/b"),
                 folder / state_file_name("vehicle", "a_b"))
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve("b1", {"round": 1, "children": []})
+        sd.resolve(_b("b1"), {"round": 1, "children": []})
         with pytest.raises(FedrcError, match="holds the state of vehicle 'a/b', not vehicle"):
             sd.load("vehicle", "a_b", SHAPES)
     with StateDir(root, "other-model", "scaffold") as sd:
-        sd.resolve("b1", {"round": 1, "children": []})
+        sd.resolve(_b("b1"), {"round": 1, "children": []})
         with pytest.raises(FedrcError, match="state of model 'm'"):
             sd.load("vehicle", "a/b", SHAPES)
 
