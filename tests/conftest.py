@@ -29,3 +29,14 @@ def example_logs() -> Path:
     from fedrc_edge.demo import example_logs as logs
 
     return logs()
+
+
+@pytest.fixture
+def g0(tmp_path: Path) -> Path:
+    """A round-0 global of the tiny model at 32x32 (FedRC), in the test's folder."""
+    from fedrc_edge.cli import main
+
+    p = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(p)]) == 0
+    return p

@@ -13,14 +13,6 @@ import pytest
 from fedrc_edge.cli import main
 
 
-@pytest.fixture
-def g0(tmp_path: Path) -> Path:
-    p = tmp_path / "g0.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "32x32", "--out", str(p)]) == 0
-    return p
-
-
 def _err(capsys: pytest.CaptureFixture[str]) -> str:
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), lines

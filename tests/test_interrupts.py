@@ -50,13 +50,6 @@ def _interrupt(proc: subprocess.Popen[str]) -> tuple[int, str]:
     return proc.returncode, err
 
 
-@pytest.fixture
-def g0(tmp_path: Path) -> Path:
-    g = tmp_path / "g0.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "32x32", "--out", str(g)]) == 0
-    return g
-
 
 @pytest.fixture
 def stale_ray() -> Iterator[dict[str, str]]:

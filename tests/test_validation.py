@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import safetensors.torch
 
+from fedrc_edge import storage
 from fedrc_edge.cli import main, one_line
 
 from .helpers import header, model_tensors
@@ -40,13 +41,6 @@ def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
             if p.is_file()}
 
-
-@pytest.fixture
-def g0(tmp_path: Path) -> Path:
-    g = tmp_path / "g0.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "32x32", "--out", str(g)]) == 0
-    return g
 
 
 @pytest.fixture
@@ -122,6 +116,7 @@ def test_a_storage_option_the_backend_refuses_is_wrong_use(
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "x")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "y")
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing is sent anyway
+    monkeypatch.setenv(storage.OPTIONS_ENV, "")  # --storage-option sets it: restored after
     for option in ("endpoint_url=123", 'client_kwargs={"x": 1}'):
         _refused(["--storage-option", option, "inspect", "s3://bucket/g.fedrc"], 2,
                  "the s3:// backend refuses the storage options")
