@@ -117,6 +117,7 @@ def _ingest(
                              "from a global checkpoint")
         check_model_fit(base)
         base_sha, check = base.hash_and_verify()
+        base_size = base.file.size
         require_valid(str(base_path), check)
         if opts.roster is not None:  # a base is the cloud's: signed by the key for `cloud`
             opts.roster.check(str(base_path), CLOUD_ID, check)
@@ -158,7 +159,7 @@ def _ingest(
     edge_w.update(strategy.start_model({k: edge_w[k] for k in param_names}, down))
 
     if sd is not None:
-        sd.resolve(base_sha, header)
+        sd.resolve(base_sha, header, base_size)
     edge_state = _nested(sd.load("edge", opts.edge_id, shapes)) \
         if sd and strategy.node_state("edge") else {}
     veh_state = {v.id: _nested(sd.load("vehicle", v.id, shapes)) for v in fleet.vehicles} \

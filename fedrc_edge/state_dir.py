@@ -40,7 +40,7 @@ import torch
 from . import bounded_json, storage
 from .errors import FedrcError
 from .provenance import created_at
-from .safetensors_io import SafetensorsFile, write_file
+from .safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, write_file
 from .storage import Location, location
 
 META = "fedrc-state"
@@ -85,7 +85,7 @@ class Pointer:
     base_sha256: str
     checkpoint_path: str
     checkpoint_sha256: str
-    checkpoint_bytes: int
+    checkpoint_bytes: int | None  # None: written before the size was recorded
     previous: str | None
 
     def to_json(self) -> dict[str, Any]:
@@ -97,8 +97,10 @@ class Pointer:
         ``rounds/`` by their exact names (never a path out of the state folder)."""
         if not isinstance(doc, dict):
             raise ValueError("not a JSON object")
-        rnd, bytes_ = doc["round"], doc["checkpoint_bytes"]
+        rnd, bytes_ = doc["round"], doc.get("checkpoint_bytes")
         for key, value in (("round", rnd), ("checkpoint_bytes", bytes_)):
+            if value is None and key == "checkpoint_bytes":
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{key} {value!r} is not a count")
         for key in ("folder", "previous"):
@@ -140,6 +142,7 @@ class StateDir:
         self._lock_url: str | None = None
         self._pointer: Pointer | None = None
         self._created: list[Path] = []  # folders this hold made, innermost first
+        self._base_bytes: int | None = None
 
     def __enter__(self) -> StateDir:
         if isinstance(self.root, str):
@@ -228,9 +231,13 @@ class StateDir:
         return [storage.name(d) for d in storage.subfolders(rounds)] \
             if storage.is_dir(rounds) else []
 
-    def resolve(self, base_sha: str, base_header: dict[str, Any]) -> None:
+    def resolve(self, base_sha: str, base_header: dict[str, Any],
+                base_bytes: int | None = None) -> None:
         """Choose the state this round reads: the newest complete round's. Refuses a base
-        this folder already advanced from (a round must not be ingested twice)."""
+        this folder already advanced from (a round must not be ingested twice), or one
+        older than its state. ``base_bytes`` (the base file's size) bounds what a pointer
+        written before checkpoint sizes were recorded may make this hash."""
+        self._base_bytes = base_bytes
         ptr = self._read_pointer()
         self._pointer = ptr
         if ptr is None:  # 0.1's flat layout (local folders only) is still read
@@ -239,7 +246,7 @@ class StateDir:
             self._sweep(keep=set())
             return
         new_round = int(base_header["round"]) + 1
-        if _completed(ptr, base_header):
+        if _completed(ptr, base_header, self._base_bytes):
             if ptr.base_sha256 == base_sha:
                 raise FedrcError(f"{self.root}: state was already advanced from this base "
                                  f"(round {ptr.round}, {ptr.checkpoint_path}); a round must "
@@ -345,7 +352,7 @@ class StateDir:
             self._sweep(keep={p for p in (ptr.folder, ptr.previous) if p})
 
 
-def _completed(ptr: Pointer, base_header: dict[str, Any]) -> bool:
+def _completed(ptr: Pointer, base_header: dict[str, Any], base_bytes: int | None) -> bool:
     """The pointer's round published its checkpoint: it exists with the recorded sha256, or
     the base being ingested was merged from it."""
     if any(c.get("sha256") == ptr.checkpoint_sha256 for c in base_header.get("children", [])):
@@ -355,8 +362,14 @@ def _completed(ptr: Pointer, base_header: dict[str, Any]) -> bool:
     except FedrcError:  # a scheme this tool does not store to: never contacted
         return False
     found = storage.info(p)  # hashed only when it has the recorded size
-    return found is not None and found.size == ptr.checkpoint_bytes \
-        and storage.sha256(p) == ptr.checkpoint_sha256
+    if found is None:
+        return False
+    if ptr.checkpoint_bytes is not None:
+        fits = found.size == ptr.checkpoint_bytes
+    else:  # an older pointer: an edge checkpoint holds the model and at most two state
+        # tensors a parameter (at most 4x the base's bytes) and a bounded header
+        fits = base_bytes is not None and found.size <= 4 * base_bytes + MAX_HEADER_BYTES
+    return fits and storage.sha256(p) == ptr.checkpoint_sha256
 
 
 def _only_state_files(folder: Location) -> bool:

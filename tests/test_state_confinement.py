@@ -169,3 +169,36 @@ def test_a_pointer_naming_a_huge_file_does_not_hash_it(fed: dict[str, Path],
     assert code == 0, err
     assert str(sparse) not in hashed
     assert hashed  # the sha256 pass runs where it is due (the base, the logs)
+
+
+def _legacy(state: Path) -> None:
+    """CURRENT as versions before checkpoint sizes were recorded wrote it."""
+    doc = json.loads((state / "CURRENT").read_text())
+    del doc["checkpoint_bytes"]
+    (state / "CURRENT").write_text(json.dumps(doc, indent=1))
+
+
+def test_a_pointer_from_before_sizes_were_recorded_is_still_read(
+        fed: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A folder an earlier version left (a resumable simulation's, say) goes on: its round
+    is found complete and the next one runs; a 4 GiB file named by such a pointer is not
+    hashed (at most 4x the base's size plus a header could be an edge checkpoint)."""
+    _legacy(fed["state"])
+    code, err = _run(_ingest(fed["logs"], fed["g1"], fed["state"], fed["root"] / "e2.fedrc"))
+    assert code == 0, err
+    assert json.loads((fed["state"] / "CURRENT").read_text())["round"] == 2
+    sparse = fed["root"] / "sparse.bin"
+    with open(sparse, "wb") as fh:
+        fh.truncate(4 << 30)
+    _legacy(fed["state"])
+    _pointer(fed["state"], checkpoint_path=str(sparse), checkpoint_sha256="ab" * 32)
+    hashed: list[str] = []
+    real = storage.sha256
+    monkeypatch.setattr(state_dir.storage, "sha256",
+                        lambda loc, *a: hashed.append(str(loc)) or real(loc, *a))
+    g2 = fed["root"] / "g2.fedrc"
+    assert main(["merge", str(fed["root"] / "e2.fedrc"), "--base", str(fed["g1"]), "--out",
+                 str(g2)]) == 0
+    code, err = _run(_ingest(fed["logs"], g2, fed["state"], fed["root"] / "e3.fedrc"))
+    assert code == 0, err
+    assert str(sparse) not in hashed
