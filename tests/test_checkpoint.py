@@ -24,7 +24,7 @@ from fedrc_edge.errors import FedrcError
 from fedrc_edge.models import build_model
 from fedrc_edge.safetensors_io import SafetensorsFile
 
-from .helpers import header
+from .helpers import header, model_tensors
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,11 +73,22 @@ def test_schema_is_the_published_one() -> None:
     assert published == schema()
 
 
-def test_design_fields_are_enough() -> None:
-    validate_header(header(), "h")  # exactly DESIGN §5's fields
+def test_design_fields_are_enough(tmp_path: Path) -> None:
+    """The schema requires exactly DESIGN §5's fields ("more are welcome"): a header of
+    those alone, plus a field no version knows, is written, read back and kept."""
+    design = {"format", "version", "kind", "id", "round", "model", "strategy", "stats",
+              "children", "base", "provenance"}  # DESIGN §5, by hand
+    assert set(schema()["required"]) == design
+    assert set(schema()["properties"]["model"]["required"]) == {
+        "name", "num_classes", "label_space", "input_size"}
     h = header()
+    h["children"][0].pop("frames")  # optional: DESIGN's children have no frames
+    assert set(h) == design
     h["extra_field"] = {"anything": 1}
-    validate_header(h, "h")
+    path = tmp_path / "e.fedrc"
+    write_checkpoint(path, h, model_tensors(1.0), force=False)
+    back = read_header(path)
+    assert back["extra_field"] == {"anything": 1} and "frames" not in back["children"][0]
 
 
 @pytest.mark.parametrize("mutate, where", [

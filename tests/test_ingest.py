@@ -123,7 +123,14 @@ def test_evaluate_and_demo_commands(tmp_path: Path, example_logs: Path,
     assert main(["evaluate", str(g), str(example_logs / "test"), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["frames"] == 8 and set(ev) >= {"paper", "dataset", "classes"}
-    assert ev["paper"]["mIoU"] == pytest.approx(doc["rounds"][0]["paper"]["mIoU"])
+    # the dataset-level mIoU by its textbook definition from the confusion matrix
+    # ([truth][prediction]; classes that are neither in the truth nor predicted left out)
+    cm = np.asarray(ev["confusion"], dtype=np.float64)
+    tp = np.diag(cm)
+    union = cm.sum(0) + cm.sum(1) - tp
+    expect = 100.0 * float(np.mean(tp[union > 0] / union[union > 0]))
+    assert ev["dataset"]["mIoU"] == pytest.approx(expect, rel=1e-12)
+    assert doc["rounds"][0]["dataset"]["mIoU"] == pytest.approx(expect, rel=1e-12)
     assert main(["demo", "--out", str(out)]) == 3  # not empty: nothing overwritten
 
 

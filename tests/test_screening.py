@@ -237,9 +237,20 @@ def test_max_weight_caps_and_records(tmp_path: Path) -> None:
                model_tensors(3.0))
     res = merge([a, b], tmp_path / "g.fedrc", MergeOptions(max_weight=0.6))
     kids = res["header"]["children"]
-    assert max(c["uncapped_weight"] for c in kids) > 0.6
-    assert sorted(c["weight"] for c in kids) == pytest.approx([0.4, 0.6], abs=1e-15)
-    w_a = next(c["weight"] for c in kids if c["id"] == "a")
+    # by hand from DESIGN: the cloud Gaussian by Eq. 9, D_B by Eq. 14, weights by Eq. 15
+    n, mean = 40, (10 * 100.0 + 30 * 60.0) / 40
+    var = (10**2 * 40.0 + 30**2 * 20.0) / n**2
+
+    def d_b(m: float, v: float) -> float:
+        return 0.25 * (m - mean) ** 2 / (v + var) + 0.5 * math.log((v + var) /
+                                                                  (2 * math.sqrt(v * var)))
+
+    inv = [1 / d_b(100.0, 40.0), 1 / d_b(60.0, 20.0)]
+    uncapped = [x / sum(inv) for x in inv]
+    assert max(uncapped) > 0.6  # so the cap binds: the larger gets 0.6, the other 0.4
+    w_a = 0.6 if uncapped[0] > uncapped[1] else 0.4
+    assert [c["uncapped_weight"] for c in kids] == pytest.approx(uncapped, rel=1e-12)
+    assert [c["weight"] for c in kids] == pytest.approx([w_a, 1 - w_a], abs=1e-15)
     _, t = load_all(tmp_path / "g.fedrc")
     expect = math.fsum([w_a * 1.0, (1 - w_a) * 3.0])
     assert torch.allclose(t["classifier.weight"], torch.full((11, 64, 1, 1), expect))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import types
 from pathlib import Path
 from typing import Any
 
@@ -38,17 +39,22 @@ from fedrc_edge.training import TrainConfig, local_update
 
 from .helpers import header
 
-flwr = pytest.importorskip("flwr", reason="Flower is a test dependency (scripts/setup.sh --test)")
-from flwr.common import (  # noqa: E402
-    Code,
-    FitRes,
-    Status,
-    ndarrays_to_parameters,
-    parameters_to_ndarrays,
-)
-from flwr.server.strategy import FedAdam as FlowerFedAdam  # noqa: E402
-from flwr.server.strategy import FedAvgM as FlowerFedAvgM  # noqa: E402
-from flwr.server.strategy.aggregate import aggregate as flower_aggregate  # noqa: E402
+
+@pytest.fixture
+def flower() -> types.SimpleNamespace:
+    """Flower's own strategy code, for the three tests that use it as their oracle (the
+    rest of this file runs without Flower)."""
+    pytest.importorskip("flwr", reason="Flower is a test dependency (scripts/setup.sh --test)")
+    from flwr.common import Code, FitRes, Status, ndarrays_to_parameters, parameters_to_ndarrays
+    from flwr.server.strategy import FedAdam, FedAvgM
+    from flwr.server.strategy.aggregate import aggregate
+
+    def fit(arrays: list[np.ndarray], n: int) -> tuple[None, object]:
+        return None, FitRes(Status(Code.OK, ""), ndarrays_to_parameters(arrays), n, {})
+
+    return types.SimpleNamespace(FedAdam=FedAdam, FedAvgM=FedAvgM, aggregate=aggregate,
+                                 fit=fit, to_params=ndarrays_to_parameters,
+                                 to_arrays=parameters_to_ndarrays)
 
 CPU = torch.device("cpu")
 RNG = np.random.default_rng(7)
@@ -66,54 +72,51 @@ def _aggregate(strategy: Strategy, tier: str, kids: list[np.ndarray], weights: l
     return fin.model.numpy(), {k: v.double().numpy() for k, v in fin.state.items()}
 
 
-def _fit(arrays: list[np.ndarray], n: int) -> tuple[None, FitRes]:
-    return None, FitRes(Status(Code.OK, ""), ndarrays_to_parameters(arrays), n, {})
 
-
-def test_weighted_mean_is_flowers_aggregate() -> None:
+def test_weighted_mean_is_flowers_aggregate(flower: types.SimpleNamespace) -> None:
     kids = [RNG.normal(size=(4, 3)) for _ in range(3)]
     n = [10, 30, 5]
     ours, _ = _aggregate(make_strategy("fedavg"), "cloud", kids,
                          [k / sum(n) for k in n], kids[0])
-    theirs = flower_aggregate([([k], m) for k, m in zip(kids, n, strict=True)])[0]
+    theirs = flower.aggregate([([k], m) for k, m in zip(kids, n, strict=True)])[0]
     np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-14)
 
 
-def test_fedavgm_is_flowers_fedavgm_over_rounds() -> None:
+def test_fedavgm_is_flowers_fedavgm_over_rounds(flower: types.SimpleNamespace) -> None:
     w = RNG.normal(size=(5,))
-    flower = FlowerFedAvgM(initial_parameters=ndarrays_to_parameters([w.copy()]),
-                           server_learning_rate=0.7, server_momentum=0.9,
-                           min_fit_clients=1, min_available_clients=1)
+    theirs = flower.FedAvgM(initial_parameters=flower.to_params([w.copy()]),
+                            server_learning_rate=0.7, server_momentum=0.9,
+                            min_fit_clients=1, min_available_clients=1)
     ours = make_strategy("fedavgm", params={"beta": 0.9, "server_lr": 0.7})
     state: dict[str, np.ndarray] = {}
     n = [3, 5]
     for rnd in (1, 2, 3):
         kids = [w + RNG.normal(scale=0.1, size=w.shape) for _ in n]
-        got, _ = flower.aggregate_fit(rnd, [_fit([k], m) for k, m in zip(kids, n, strict=True)],
-                                      [])
+        got, _ = theirs.aggregate_fit(
+            rnd, [flower.fit([k], m) for k, m in zip(kids, n, strict=True)], [])
         assert got is not None
-        expect = parameters_to_ndarrays(got)[0]
+        expect = flower.to_arrays(got)[0]
         w_new, state = _aggregate(ours, "cloud", kids, [m / sum(n) for m in n], w, state)
         np.testing.assert_allclose(w_new, expect, rtol=1e-6, atol=1e-6)  # v kept as float32
         w = expect
 
 
-def test_fedadam_is_flowers_fedadam_over_rounds() -> None:
+def test_fedadam_is_flowers_fedadam_over_rounds(flower: types.SimpleNamespace) -> None:
     """Flower scales eta by Adam's bias correction for round t; Reddi et al.'s Algorithm 2
     (ours) has none, so each round here runs ours with Flower's corrected eta."""
     w = RNG.normal(size=(6,))
     eta, b1, b2, tau = 0.05, 0.9, 0.99, 1e-3
-    flower = FlowerFedAdam(initial_parameters=ndarrays_to_parameters([w.copy()]), eta=eta,
-                           beta_1=b1, beta_2=b2, tau=tau, min_fit_clients=1,
-                           min_available_clients=1)
+    theirs = flower.FedAdam(initial_parameters=flower.to_params([w.copy()]), eta=eta,
+                            beta_1=b1, beta_2=b2, tau=tau, min_fit_clients=1,
+                            min_available_clients=1)
     state: dict[str, np.ndarray] = {}
     n = [4, 4, 2]
     for rnd in (1, 2, 3, 4):
         kids = [w + RNG.normal(scale=0.05, size=w.shape) for _ in n]
-        got, _ = flower.aggregate_fit(rnd, [_fit([k], m) for k, m in zip(kids, n, strict=True)],
-                                      [])
+        got, _ = theirs.aggregate_fit(
+            rnd, [flower.fit([k], m) for k, m in zip(kids, n, strict=True)], [])
         assert got is not None
-        expect = parameters_to_ndarrays(got)[0]
+        expect = flower.to_arrays(got)[0]
         eta_t = eta * math.sqrt(1 - b2 ** (rnd + 1)) / (1 - b1 ** (rnd + 1))
         ours = make_strategy("fedadam", params={"server_lr": eta_t, "beta_1": b1,
                                                 "beta_2": b2, "tau": tau})
