@@ -247,11 +247,22 @@ def test_a_base_must_be_signed_by_the_cloud_key(
     assert not any((tmp_path / n).exists() for n in ("e.fedrc", "p.mcap", "m.pt"))
 
 
-def test_one_key_for_two_ids_is_refused(tmp_path: Path, keys: dict[str, Path]) -> None:
+def test_one_key_for_two_ids_is_refused(tmp_path: Path, keys: dict[str, Path],
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """A roster giving city-a's key to city-b too would let city-a merge as city-b."""
     roster = tmp_path / "roster.toml"
     roster.write_text('cloud = "keys/cloud.pub"\ncity-a = "keys/a.pub"\ncity-b = "keys/a.pub"\n')
     with pytest.raises(FedrcError, match="is registered for both 'city-a' and 'city-b'"):
         load_roster(roster)
+    b = tmp_path / "b.fedrc"
+    write_checkpoint(b, header(ident="city-b"), model_tensors(1.0), force=True,
+                     sign_key=load_signing_key(keys["a"]))
+    capsys.readouterr()
+    assert main(["merge", str(b), "--out", str(tmp_path / "g.fedrc"), "--trusted-keys",
+                 str(roster)]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is registered for both 'city-a' and 'city-b'" in err[0], err
+    assert not (tmp_path / "g.fedrc").exists()
 
 
 def test_a_misplaced_signature_tensor_is_not_unsigned(tmp_path: Path,
