@@ -181,7 +181,11 @@ def known_name(kind: str, name: str | None, choices: Any) -> None:
     """A name typed on the command line that the tool does not know is wrong use (exit 2),
     as an unknown option is; the same name read from a file is bad input (exit 3)."""
     if name is not None and name not in choices:
-        raise UsageError(f"unknown {kind} {name!r}; choose one of {', '.join(choices)}")
+        import difflib
+
+        close = difflib.get_close_matches(name, list(choices), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise UsageError(f"unknown {kind} {name!r}{hint}; choose one of {', '.join(choices)}")
 
 
 def _given(**params: float | None) -> dict[str, float | None]:

@@ -55,7 +55,7 @@ def evaluate(
             raise FedrcError(f"{lf.path}: label space unknown; pass --label-space")
         space = label_space(name)
         check_compatible(space, m["label_space"], f"the masks of {lf.path}",
-                         header["provenance"]["config"].get("label_space"))
+                         header["provenance"]["config"].get("label_space"), training=False)
         log = VehicleLog(lf.path, topics, red_channel_masks=space.red_channel, limits=limits)
         pending: list[Frame] = []
         for frame in log.frames():

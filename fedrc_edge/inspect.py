@@ -30,7 +30,21 @@ def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
         return inspect_log(path, limits=limits)
     if len(magic) < 8:
         raise FedrcError(f"{path}: is {len(magic)} bytes long, neither a checkpoint nor a log")
+    kind = next((what for sig, what in KNOWN_MAGIC if magic.startswith(sig)), None)
+    if kind is not None:
+        raise FedrcError(f"{path}: looks like {kind}, neither a .fedrc checkpoint nor an "
+                         ".mcap vehicle log")
     return inspect_checkpoint(path)
+
+
+# what a file given to `inspect` by mistake usually is, by its first bytes
+KNOWN_MAGIC = (
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"),
+    (b"PK\x03\x04", "a zip archive (a TorchScript model or a torch.save file?)"),
+    (b"\x1f\x8b", "a gzip file"), (b"%PDF", "a PDF document"),
+    (b"\x80\x02", "a Python pickle (never loaded here)"),
+    (b"\x80\x04", "a Python pickle (never loaded here)"),
+)
 
 
 def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:

@@ -148,13 +148,17 @@ def target_space(name: str) -> LabelSpace:
 
 
 def check_compatible(mask_space: LabelSpace, model_space: str, whose: str = "the masks",
-                     chosen: str | None = None) -> None:
+                     chosen: str | None = None, training: bool = True) -> None:
     """Masks of ``mask_space`` can train or score a model predicting ``model_space``; else
-    an error naming the space the user chose (``chosen``: init's --label-space) and the fix."""
+    an error naming the space the user chose (``chosen``: init's --label-space) and the fix
+    that fits the command (``training``: start from another checkpoint; scoring: score a
+    model of that space)."""
     if mask_space.target == model_space:
         return
     picked = f" (from `fedrc init --label-space {chosen}`)" if chosen else ""
+    fix = (f"start from a checkpoint made with `fedrc init --label-space {mask_space.name}`"
+           if training else f"score a model that predicts {mask_space.target!r}, or logs "
+           f"labelled in a space that maps to {model_space!r}")
     raise FedrcError(
         f"{whose} are in label space {mask_space.name!r}, but the model{picked} predicts "
-        f"{model_space!r}: start from a checkpoint made with `fedrc init --label-space "
-        f"{mask_space.name}`, or pass --label-space if the logs' metadata is wrong")
+        f"{model_space!r}: {fix}, or pass --label-space if the logs' metadata is wrong")

@@ -161,7 +161,10 @@ def merge(
             base_sha, base_check = base.hash_and_verify()
             require_valid(str(opts.base_path), base_check)
             if base_sha != head["base"]["sha256"]:
-                raise FedrcError(f"{opts.base_path}: is not the base the edges started from")
+                raise FedrcError(f"{opts.base_path}: is not the base the edges started from "
+                                 f"(they started from round {head['base']['round']}, sha256 "
+                                 f"{head['base']['sha256']}; this is round "
+                                 f"{base.header['round']}, sha256 {base_sha})")
         elif strategy.needs_base():
             raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
                              "the edges started from)")
@@ -189,6 +192,9 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
     if opts.roster is None and unsigned:
         warnings.append(f"accepted {len(unsigned)} unsigned edge(s) without a roster "
                         f"({', '.join(unsigned)}); pass --trusted-keys to require signatures")
+    if len(edges) == 1:
+        warnings.append("one edge: its update is not screened (the screen compares edges "
+                        "with each other); merge a round's edges together")
     if base is None and len(edges) > 1:
         warnings.append("no --base: screened each edge's parameter norm |edge| against the "
                         "median of the others' (catches a scaled model, not a poisoned update "

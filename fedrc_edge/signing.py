@@ -87,6 +87,9 @@ def new_key_pair(out: str | Path, force: bool = False) -> tuple[Path, Path, str]
     for p in (key_path, pub_path):
         if p.exists() and not force:
             raise FedrcError(f"{p} exists; pass --force to overwrite it")
+    if base.parent.exists() and not base.parent.is_dir():
+        raise FedrcError(f"{base.parent} is not a folder")
+    base.parent.mkdir(parents=True, exist_ok=True, mode=0o700)  # `keys/cloud` in a new folder
     private = Ed25519PrivateKey.generate()
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                 serialization.NoEncryption())

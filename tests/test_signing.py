@@ -281,3 +281,25 @@ def test_a_misplaced_signature_tensor_is_not_unsigned(tmp_path: Path,
     assert "the signature tensor is not the last tensor" in err, err
     assert main(["inspect", str(e)]) == 0  # a report says so, and refuses nothing
     assert "signed    no (the signature tensor is not the last" in capsys.readouterr().out
+
+
+def test_keys_new_makes_its_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The README's first signed-flow command in a fresh folder: `keys/` does not exist."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["keys", "new", "--out", "keys/cloud"]) == 0
+    assert (tmp_path / "keys" / "cloud.key").is_file()
+    assert stat.S_IMODE((tmp_path / "keys" / "cloud.key").stat().st_mode) == 0o600
+    (tmp_path / "file").write_text("x")
+    assert main(["keys", "new", "--out", "file/cloud"]) == 3
+
+
+def test_the_readme_roster_example_is_valid_toml(tmp_path: Path) -> None:
+    import re
+    import tomllib
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme.split("# roster.toml at the cloud", 1)[1].split("fedrc init", 1)[0]
+    cloud, edge = block.split("# roster.toml at each edge:")
+    for part in (cloud, edge):
+        text = "\n".join(re.sub(r"^\s*#\s*", "", ln) for ln in part.splitlines()[1:])
+        assert tomllib.loads(text)  # each roster, copied as printed, parses

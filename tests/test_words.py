@@ -96,3 +96,50 @@ def test_files_follow_the_umask_and_errors_name_the_output(
     err = _err(capsys)
     assert err == f"error: cannot write {tmp_path / 'full.fedrc'}: No space left on device"
     assert list(tmp_path.glob(".full.fedrc.*")) == []
+
+
+def test_messages_say_what_to_do(tmp_path: Path, example_logs: Path,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """A wrong base names the round and sha256 the edges started from; one edge is merged
+    with a word that it was not screened; an empty log folder shows the layout; a PNG
+    given to inspect is named; a misspelt model or strategy gets a suggestion."""
+    import hashlib
+
+    g0, g1, e = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc", tmp_path / "e.fedrc"
+    for g, seed in ((g0, "0"), (g1, "1")):
+        assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                     "--input-size", "32x32", "--seed", seed, "--out", str(g)]) == 0
+    assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
+                 "--local-steps", "1", "--out", str(e)]) == 0
+    capsys.readouterr()
+    assert main(["merge", str(e), "--base", str(g1), "--out", str(tmp_path / "x.fedrc")]) == 3
+    sha0 = hashlib.sha256(g0.read_bytes()).hexdigest()
+    assert f"they started from round 0, sha256 {sha0}" in _err(capsys)
+    assert main(["merge", str(e), "--base", str(g0), "--out", str(tmp_path / "g.fedrc")]) == 0
+    assert "one edge: its update is not screened" in capsys.readouterr().err
+    (tmp_path / "junk").mkdir()
+    assert main(["stats", str(tmp_path / "junk")]) == 3
+    assert "one subfolder per vehicle: LOGDIR/VEHICLE/DRIVE.mcap" in _err(capsys)
+    png = tmp_path / "image.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
+    assert main(["inspect", str(png)]) == 3
+    assert "looks like a PNG image, neither a .fedrc checkpoint nor an .mcap" in _err(capsys)
+    assert main(["init", "--model", "deeplabv3plus-tiyn", "--label-space", "camvid11",
+                 "--out", str(tmp_path / "y.fedrc")]) == 2
+    assert "unknown model 'deeplabv3plus-tiyn' (did you mean 'deeplabv3plus-tiny'?)" \
+        in _err(capsys)
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--strategy", "fedavgn", "--out", str(tmp_path / "y.fedrc")]) == 2
+    assert "(did you mean 'fedavg" in _err(capsys)
+
+
+def test_evaluate_names_a_scoring_fix_not_a_training_one(tmp_path: Path, example_logs: Path,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    g = tmp_path / "g.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "cityscapes-labelid",
+                 "--input-size", "32x32", "--out", str(g)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(g), str(example_logs / "test")]) == 3
+    err = _err(capsys)
+    assert "score a model that predicts 'camvid11'" in err and "start from" not in err

@@ -178,7 +178,8 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
             rel = p.relative_to(root)
             out.append(LogFile(p, rel.parts[0] if len(rel.parts) > 1 else p.stem))
     if not out:
-        raise FedrcError(f"no .mcap logs under {', '.join(str(d) for d in dirs)}")
+        raise FedrcError(f"no .mcap logs under {', '.join(str(d) for d in dirs)} (a log "
+                         "folder holds one subfolder per vehicle: LOGDIR/VEHICLE/DRIVE.mcap)")
     return out
 
 
