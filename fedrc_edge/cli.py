@@ -675,6 +675,9 @@ def predict(
         sink.phase("prediction", len(find_logs(logdirs)), "logs")
         res = do_predict(checkpoint, logdirs, out, opts,
                          progress=lambda n: sink.advance(1, storage.name(n)))
+    if res.unscored:
+        warn([f"{res.unscored} labelled frame(s) have masks in a label space the model does "
+              "not predict: predicted, not scored"])
     emit(res.to_json(), as_json, f"wrote {res.path}: {res.frames} frames ({res.labelled} "
          "with ground truth); open it in Foxglove\n" + "\n".join(
              f"  {k:<13} {t}" for k, t in res.topics.items()))

@@ -26,7 +26,7 @@ from .atomic import AtomicFile
 from .errors import FedrcError
 from .frames import Sample, to_tensors
 from .guards import check_output
-from .labels import IGNORE, SPACES, check_compatible, label_space, palette
+from .labels import IGNORE, SPACES, label_space, palette
 from .models.device import pick_device
 from .models.from_checkpoint import load_checkpoint_model
 from .resizing import resize_image
@@ -43,8 +43,9 @@ TOPICS = {"image": "/camera/image", "prediction": "/fedrc/prediction",
 METRICS_SCHEMA = {
     "title": "fedrc.FrameMetrics", "type": "object",
     "properties": {"timestamp": {"type": "object"}, "log": {"type": "string"},
-                   "pixel_accuracy": {"type": "number"}, "mIoU": {"type": "number"},
-                   "IoU": {"type": "object"}}}
+                   "pixel_accuracy": {"type": "number", "description": "percent"},
+                   "mIoU": {"type": "number", "description": "percent, as evaluate prints"},
+                   "IoU": {"type": "object", "description": "class -> percent"}}}
 OVERLAY_ALPHA = 0.5
 ERROR_COLOURS = np.array([[0, 160, 0], [230, 0, 0], [0, 0, 0]], dtype=np.uint8)  # ok/wrong/void
 
@@ -68,6 +69,7 @@ class PredictSummary:
     path: str
     frames: int = 0
     labelled: int = 0
+    unscored: int = 0  # labelled frames whose masks' space the model does not predict
     topics: dict[str, str] = field(default_factory=lambda: dict(TOPICS))
 
     def to_json(self) -> dict[str, Any]:
@@ -77,9 +79,10 @@ class PredictSummary:
 class _Out:
     """The MCAP writer with the channels of a prediction file."""
 
-    def __init__(self, stream: AtomicFile) -> None:
+    def __init__(self, stream: AtomicFile, source: dict[str, str]) -> None:
         self.w = Writer(stream, compression=CompressionType.ZSTD)  # type: ignore[arg-type]
         self.w.start(profile="", library="fedrc-edge")
+        self.w.add_metadata("fedrc", source)  # which checkpoint made these predictions
         raw = self.w.register_schema(RawImage.DESCRIPTOR.full_name, "protobuf",
                                      build_file_descriptor_set(RawImage).SerializeToString())
         meta = self.w.register_schema("fedrc.FrameMetrics", "jsonschema",
@@ -119,20 +122,22 @@ def predict(checkpoint: str | Path, logdirs: Sequence[str | Path], out: str | Pa
     summary = PredictSummary(str(out))
     stream = storage.output(storage.location(out), force=opts.force)
     try:
-        writer = _Out(stream)
+        writer = _Out(stream, {"checkpoint": str(checkpoint), "checkpoint_sha256": loaded.sha256,
+                               "model": m["name"], "label_space": m["label_space"]})
         for lf in find_logs(logdirs):
             name = opts.label_space or peek_metadata(lf.path, limits=opts.limits).get(
                 "label_space") or m["label_space"]
             space = label_space(name)
-            check_compatible(space, m["label_space"], f"the masks of {lf.path}",
-                             header["provenance"]["config"].get("label_space"))
+            # masks of another space cannot be scored, but the images are still predicted
+            scored = space.target == m["label_space"]
             for stamp, image, mask in _frames(VehicleLog(lf.path, opts.topics,
                                                          space.red_channel, limits=opts.limits)):
                 pred = _predict(model, image, size, dev)
-                _write_frame(writer, stamp, image, pred, None if mask is None
-                             else space.lut[mask], colours, classes, str(lf.path))
+                gt = space.lut[mask] if mask is not None and scored else None
+                _write_frame(writer, stamp, image, pred, gt, colours, classes, str(lf.path))
                 summary.frames += 1
-                summary.labelled += mask is not None
+                summary.labelled += gt is not None
+                summary.unscored += mask is not None and not scored
             if progress:
                 progress(str(lf.path))
         if summary.frames == 0:
@@ -203,8 +208,8 @@ def frame_metrics(pred: np.ndarray, gt: np.ndarray, classes: Sequence[str], stam
     conf = conf[: c * c].reshape(c, c)
     inter = np.diag(conf)
     union = conf.sum(0) + conf.sum(1) - inter
-    iou = {classes[k]: float(inter[k] / union[k]) for k in range(c) if union[k] > 0}
+    iou = {classes[k]: 100.0 * float(inter[k] / union[k]) for k in range(c) if union[k] > 0}
     total = int(valid.sum())
     return {"timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
-            "log": log, "pixel_accuracy": float(inter.sum() / total) if total else 0.0,
+            "log": log, "pixel_accuracy": 100.0 * float(inter.sum() / total) if total else 0.0,
             "mIoU": float(np.mean(list(iou.values()))) if iou else 0.0, "IoU": iou}

@@ -3,6 +3,7 @@ and the Foxglove protobuf schemas (not our reader), frame by frame against the i
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -116,4 +117,32 @@ def test_predictions_open_as_foxglove_images(tmp_path: Path, example_logs: Path,
         metrics = got["/fedrc/metrics"][stamp]
         assert isinstance(metrics, dict)
         valid = truth != 255
-        assert metrics["pixel_accuracy"] == pytest.approx((pred == truth)[valid].mean())
+        # percent, as evaluate prints (formats/predictions.md)
+        assert metrics["pixel_accuracy"] == pytest.approx(100 * (pred == truth)[valid].mean())
+        ious = [100 * np.sum((pred == k) & (truth == k)) / np.sum(((pred == k) | (truth == k))
+                                                                   & valid)
+                for k in range(11) if np.any(((pred == k) | (truth == k)) & valid)]
+        assert metrics["mIoU"] == pytest.approx(float(np.mean(ious)))
+    with open(out, "rb") as fh:  # the checkpoint that made it, by the mcap reader
+        records = list(make_reader(fh).iter_metadata())
+    assert [r.name for r in records] == ["fedrc"]
+    assert records[0].metadata["checkpoint_sha256"] == hashlib.sha256(g1.read_bytes()).hexdigest()
+
+
+def test_masks_in_another_space_are_predicted_not_scored(
+        tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A camvid11 model over logs labelled in Cityscapes ids: every image is predicted,
+    none scored, and stderr says so (predict used to refuse such logs)."""
+    g1 = trained_global(tmp_path, example_logs, "48x64", 1)
+    src = next(example_logs.glob("test/city-a/*.mcap"))
+    capsys.readouterr()
+    out = tmp_path / "p.mcap"
+    assert main(["predict", str(g1), str(src), "--label-space", "cityscapes-labelid",
+                 "--out", str(out), "--json"]) == 0
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)
+    assert doc["labelled"] == 0 and doc["unscored"] == doc["frames"] == len(_inputs(src))
+    assert "predicted, not scored" in cap.err
+    with open(out, "rb") as fh:
+        topics = {c.topic for _, c, _ in make_reader(fh).iter_messages()}
+    assert "/fedrc/prediction" in topics and "/fedrc/metrics" not in topics
