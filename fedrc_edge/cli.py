@@ -417,6 +417,7 @@ def stats(
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
@@ -450,6 +451,7 @@ def stats(
                      f"{v['skipped']:>7} {v['unlabeled']:>9}")
     e = doc["edge"]
     lines.append(f"edge: n={e['n']} mean={e['mean']:.4f} var={e['var']:.4f}")
+    lines.append(VAR_NOTE)
     for v in doc["vehicles"]:
         for f in v["files"]:
             for d in f["damage"]:
@@ -473,6 +475,11 @@ RayAddressOpt = Annotated[
                                   "HOST:PORT, as ray.init takes it); default: a fresh local "
                                   "Ray runtime of this command's own (never a cluster that "
                                   "RAY_ADDRESS or Ray's recorded-cluster file names).")]
+
+
+VAR_NOTE = ("(var is the paper's delta^2: the variance of the mean of a node's images, "
+            "sum(n_k^2 delta_k^2)/n^2, so it falls as a node pools more images and can lie "
+            "below every child's)")
 
 
 def metrics_lines(doc: dict[str, Any]) -> list[str]:
@@ -613,6 +620,7 @@ def evaluate(
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --confusion "
                                                         "PNG.")] = False,
     trusted_keys: TrustedKeysOpt = None,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
@@ -657,6 +665,7 @@ def predict(
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     force: ForceOpt = False,
     trusted_keys: TrustedKeysOpt = None,
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run the model over the logs and write an MCAP that Foxglove opens as is: the camera
@@ -755,6 +764,7 @@ def simulate(
                                "the machine and the output folder (e.g. 2 one-thread shards "
                                "on 2 cores, OMP_NUM_THREADS=1).")
     ] = "1/1",
+    config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
@@ -892,7 +902,7 @@ def keys_show(
 
 
 ROOT_OPTIONS_WITH_VALUE = ("--log-file", "--storage-option")
-CONFIGURABLE = ("init", "ingest", "merge")
+CONFIGURABLE = ("init", "ingest", "merge", "stats", "evaluate", "predict", "simulate")
 
 
 def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]:
@@ -919,8 +929,9 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
             drop = 1 if "=" in token else 2
             from .config_files import command_defaults
 
-            commands: dict[str, Callable[..., Any]] = {"init": init, "ingest": ingest,
-                                                       "merge": merge}
+            commands: dict[str, Callable[..., Any]] = {
+                "init": init, "ingest": ingest, "merge": merge, "stats": stats,
+                "evaluate": evaluate, "predict": predict, "simulate": simulate}
             fn = commands[command]
             return argv[: i + 1] + rest[:j] + rest[j + drop:], {
                 command: command_defaults(fn, path)}

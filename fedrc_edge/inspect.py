@@ -75,7 +75,9 @@ def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
         lines.append("  signed    no" + (f" ({sig.reason})" if sig.reason else ""))
     if h["stats"]:
         st = h["stats"]
-        lines.append(f"  stats     n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
+        lines.append(f"  stats     n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f} "
+                     "(var: the paper's delta^2, the variance of the node's mean, which falls "
+                     "as it pools more images)")
     lines.append("  base      " + (f"round {h['base']['round']} sha256 {h['base']['sha256']}"
                                    if h["base"] else "none"))
     for c in h["children"]:

@@ -3,6 +3,7 @@ that refuse unknown keys in config, experiment and partition files."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,36 @@ def test_every_algorithms_parameters_are_allowed_in_experiment_files() -> None:
     assert {"server_lr", "beta_1", "beta_2", "tau", "mu", "alpha", "beta", "max_grad_norm"} \
         <= set(props)
     assert props["control"] == {"enum": ["gradients", "option-ii"]}
+
+
+@pytest.mark.parametrize("command", ["stats", "evaluate", "predict", "simulate"])
+def test_every_command_with_options_takes_a_config(command: str, tmp_path: Path,
+                                                   example_logs: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """`--config` on the reporting commands too: a misspelt key is refused by that
+    command's own options (with a suggestion), and a good key takes effect."""
+    from fedrc_edge.cli import main
+
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(g0)]) == 0
+    test = str(example_logs / "test")
+    args = {"stats": [test], "evaluate": [str(g0), test],
+            "predict": [str(g0), test, "--out", str(tmp_path / "p.mcap")],
+            "simulate": [str(tmp_path / "exp.toml")]}[command]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('devise = "cpu"\n' if command != "stats" else "worker = 2\n")
+    capsys.readouterr()
+    assert main([command, *args, "--config", str(bad)]) == 3
+    err = capsys.readouterr().err
+    assert "unknown key" in err and "did you mean" in err, err
+    if command in ("evaluate", "predict"):
+        good = tmp_path / "good.toml"
+        good.write_text('label_space = "cityscapes-labelid"\n')  # not the model's space
+        capsys.readouterr()
+        code = main([command, *args, "--config", str(good), "--json"])
+        out = capsys.readouterr()
+        if command == "evaluate":
+            assert code == 3 and "cityscapes-labelid" in out.err
+        else:
+            assert code == 0 and json.loads(out.out)["unscored"] > 0

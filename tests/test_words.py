@@ -143,3 +143,17 @@ def test_evaluate_names_a_scoring_fix_not_a_training_one(tmp_path: Path, example
     assert main(["evaluate", str(g), str(example_logs / "test")]) == 3
     err = _err(capsys)
     assert "score a model that predicts 'camvid11'" in err and "start from" not in err
+
+
+def test_stats_and_inspect_say_what_var_is(example_logs: Path, g0: Path, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """The cloud's var below both edges' is the paper's delta^2 (a variance of means)."""
+    capsys.readouterr()
+    assert main(["stats", str(example_logs / "city-a"), "--no-cache"]) == 0
+    assert "var is the paper's delta^2" in capsys.readouterr().out
+    e = tmp_path / "e.fedrc"
+    assert main(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a",
+                 "--local-steps", "1", "--out", str(e)]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(e)]) == 0
+    assert "var: the paper's delta^2" in capsys.readouterr().out
