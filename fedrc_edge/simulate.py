@@ -229,6 +229,19 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return str(ingest([edir], base, out, opts)["path"])
 
 
+def _say_resume(say: Callable[[str], None], runs: list[Any], rounds: int,
+                done: set[tuple[str, int]]) -> None:
+    """One line on a rerun: what the output folder already holds, so that a resumed or an
+    already finished experiment reads as such in the log."""
+    total = len(runs) * rounds
+    have = sum((run.dirname, rnd) in done for run in runs for rnd in range(1, rounds + 1))
+    if have == total and total:
+        say(f"everything done already: {total} rounds of {len(runs)} runs are in the output "
+            "folder; rebuilding the report only")
+    elif have:
+        say(f"resuming: {have} of {total} rounds are done already, {total - have} to run")
+
+
 def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
          frames: FrameCache, ex: Executor, say: Callable[[str], None]) -> dict[str, Any]:
     """Every run of this shard, round by round, resuming where the files say."""
@@ -237,9 +250,9 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
     metrics_path = exp.out / "metrics.csv"
     done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
     t_start = time.perf_counter()
-    for i, run in enumerate(exp.runs()):
-        if i % n != k - 1:
-            continue
+    mine = [run for i, run in enumerate(exp.runs()) if i % n == k - 1]
+    _say_resume(say, mine, exp.rounds, done)
+    for run in mine:
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
         g = rdir / "global-r000.fedrc"

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import pytest
+
 from fedrc_edge.cli import main
 from fedrc_edge.report import rounds_to_target
 
@@ -31,14 +33,20 @@ name = "fedrc"
     return p
 
 
-def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path) -> None:
+def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
     exp = _experiment(tmp_path, example_logs, 1)
     assert main(["simulate", str(exp)]) == 0
+    assert "resuming" not in capsys.readouterr().err
     out = tmp_path / "out"
     first = (out / "fedavg-seed0" / "global-r001.fedrc").stat().st_mtime_ns
     exp = _experiment(tmp_path, example_logs, 2)  # extend: round 1 is not redone
     assert main(["simulate", str(exp)]) == 0
+    # 2 strategies x 2 seeds: 4 runs, of whose 8 rounds the first 4 were there
+    assert "resuming: 4 of 8 rounds are done already, 4 to run" in capsys.readouterr().err
     assert (out / "fedavg-seed0" / "global-r001.fedrc").stat().st_mtime_ns == first
+    assert main(["simulate", str(exp)]) == 0
+    assert "everything done already: 8 rounds of 4 runs" in capsys.readouterr().err
     with open(out / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 * 2 * 2 * 2  # strategies x seeds x rounds x definitions
