@@ -549,6 +549,11 @@ def ingest(
     trusted_keys: TrustedKeysOpt = None,
     sign_key: SignKeyOpt = None,
     allow_splits: AllowSplitsOpt = False,
+    allow_label_loss: Annotated[
+        bool, typer.Option("--allow-label-loss", help="Train even when under 10% of a "
+                                                       "vehicle's mask pixels map to a class "
+                                                       "(a wrong --label-space does that).")
+    ] = False,
     max_pixels: MaxPixelsOpt = 64_000_000,
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     executor: ExecutorOpt = "local",
@@ -584,7 +589,8 @@ def ingest(
                          ReadOptions(_topics(image_topic, mask_topic), label_space,
                                      stats_cache or default_cache_dir(),
                                      limits=_limits(max_pixels, max_chunk_bytes)), force,
-                         _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits)
+                         _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits,
+                         allow_label_loss=allow_label_loss)
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:

@@ -4,6 +4,7 @@ them with the strategy's weights, tau_2 times; the edge checkpoint records it al
 from __future__ import annotations
 
 import hashlib
+import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -27,7 +28,7 @@ from .labels import check_compatible, label_space
 from .models import build_model
 from .models.device import pick_device
 from .models.from_checkpoint import check_input_size, check_model_values
-from .option_values import check_ident, integer
+from .option_values import check_ident, integer, number
 from .progress import ProgressSink
 from .provenance import file_input, provenance
 from .signing import CLOUD_ID, Roster, SigningKey, require_valid
@@ -65,10 +66,18 @@ class IngestOptions:
     frame_cache: FrameCache | None = None  # decoded frames kept across calls (simulate)
     executor: Executor = field(default_factory=LocalExecutor)  # where vehicles train
     allow_splits: bool = False  # train on folders named test/, val/, ... (held-out splits)
+    # Mask pixels that map to a class of the model: below warn_label_fraction a vehicle is
+    # warned about, below min_label_fraction refused (a wrong --label-space turns most of a
+    # mask into "ignore"), unless allow_label_loss.
+    warn_label_fraction: float = 0.5
+    min_label_fraction: float = 0.1
+    allow_label_loss: bool = False
 
     def __post_init__(self) -> None:
         integer("--seed", self.seed)
         integer("--edge-rounds", self.edge_rounds, 1)
+        number("min_label_fraction", self.min_label_fraction, 0.0, 1.0)
+        number("warn_label_fraction", self.warn_label_fraction, 0.0, 1.0)
         check_ident("--edge-id", self.edge_id)
 
 
@@ -143,6 +152,7 @@ def _ingest(
         check_ident(f"vehicle id (of {', '.join(f.path for f in v.files)[:200]})", v.id,
                     FedrcError)
     _check_labels(fleet.vehicles, model_info, header)
+    _check_label_loss(fleet.vehicles, opts)
     cw = fleet.weights
     weights = cw.chosen(strategy.weighting)
 
@@ -321,6 +331,22 @@ def _check_labels(vehicles: Sequence[Any], model_info: dict[str, Any],
             raise FedrcError(f"vehicle {v.id!r}: no mask pixel is inside label space "
                              f"{v.label_space!r} ({outside} outside it); check --label-space "
                              "or the logs' mask topic")
+
+
+def _check_label_loss(vehicles: Sequence[Any], opts: IngestOptions) -> None:
+    """How much of each vehicle's masks maps to a class of the model: a mask read in the
+    wrong label space keeps a few pixels and trains on them, silently, unless said."""
+    for v in vehicles:
+        total = sum(int(x) for f in v.files for x in f.mask_values)
+        kept = sum(v.class_pixels())
+        share = kept / total if total else 0.0
+        what = (f"vehicle {v.id!r}: {kept:,} of {total:,} mask pixels ({100 * share:.1f}%) "
+                f"map to a class in label space {v.label_space!r}; the rest are ignored")
+        if share < opts.min_label_fraction and not opts.allow_label_loss:
+            raise FedrcError(f"{what}. Check --label-space (or the logs' metadata), or pass "
+                             "--allow-label-loss to train on them anyway")
+        if share < opts.warn_label_fraction:
+            logging.getLogger("fedrc").warning(f"warning: {what}; check --label-space")
 
 
 def _global_label_pixels(header: dict[str, Any], where: str) -> list[int] | None:

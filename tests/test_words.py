@@ -157,3 +157,35 @@ def test_stats_and_inspect_say_what_var_is(example_logs: Path, g0: Path, tmp_pat
     capsys.readouterr()
     assert main(["inspect", str(e)]) == 0
     assert "var: the paper's delta^2" in capsys.readouterr().out
+
+
+def test_a_wrong_label_space_override_is_said_and_refused(
+        tmp_path: Path, example_logs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """CamVid logs read as Cityscapes labelIds on a Cityscapes base: 3,388 of 138,240 mask
+    pixels survive (2.5%, counted by hand from the logs' masks below). Refused, naming the
+    fix; with --allow-label-loss it trains and warns for each vehicle."""
+    import numpy as np
+
+    from fedrc_edge.labels import label_space
+    from fedrc_edge.vehicle_logs.reader import VehicleLog
+
+    lut = label_space("cityscapes-labelid").lut
+    kept = total = 0
+    for log in sorted((example_logs / "city-a").rglob("*.mcap")):
+        for f in VehicleLog(log).frames():
+            kept += int(np.sum(lut[f.mask] != 255))
+            total += f.mask.size
+    g = tmp_path / "c0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space",
+                 "cityscapes-labelid", "--input-size", "32x32", "--out", str(g)]) == 0
+    ingest = ["ingest", str(example_logs / "city-a"), "--base", str(g), "--edge-id", "a",
+              "--label-space", "cityscapes-labelid", "--local-steps", "1"]
+    capsys.readouterr()
+    assert main([*ingest, "--out", str(tmp_path / "e.fedrc")]) == 3
+    err = _err(capsys)
+    assert (kept, total) == (3388, 138240)
+    assert "(2.5%) map to a class in label space 'cityscapes-labelid'" in err
+    assert "--allow-label-loss" in err and not (tmp_path / "e.fedrc").exists()
+    assert main([*ingest, "--allow-label-loss", "--out", str(tmp_path / "e.fedrc")]) == 0
+    warned = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert len(warned) == 2 and all("check --label-space" in w for w in warned)
