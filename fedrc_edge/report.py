@@ -113,38 +113,80 @@ def final_table(c: dict[str, dict[int, dict[int, Any]]], at: int | None = None
     return table
 
 
-def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str) -> None:
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+           "tab:pink", "tab:gray", "tab:olive", "tab:cyan")
+DASHES = ("-", "--", "-.", ":")
+
+
+def line_styles(names: list[str]) -> dict[str, dict[str, Any]]:
+    """A distinct (colour, dash) pair per curve, in the names' order: 40 before any repeats
+    (ten colours alone repeated once 11 runs were plotted). FedRC, the method, drawn bold."""
+    out = {}
+    for i, name in enumerate(names):
+        out[name] = {"color": COLOURS[i % len(COLOURS)],
+                     "linestyle": DASHES[(i // len(COLOURS)) % len(DASHES)],
+                     "linewidth": 2.6 if name == "fedrc" else 1.4}
+    return out
+
+
+def convergence_figure(c: dict[str, dict[int, dict[int, Any]]], title: str,
+                       targets: dict[str, float | None]) -> Any:
+    """A 2x2 grid, one panel per metric: each algorithm's mean over seeds (band: min-max),
+    the rounds-to-target threshold drawn, and one legend for the figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
-    for ax, m in zip(axes, METRICS, strict=True):
+    fig, grid = plt.subplots(2, 2, figsize=(12, 9), sharex=True)
+    styles = line_styles(sorted(c))
+    for ax, m in zip(grid.flat, METRICS, strict=True):
         for strat in sorted(c):
             seeds = c[strat]
             rounds = sorted(set.intersection(*(set(s) for s in seeds.values())))
             vals = [[seeds[s][r][m] for s in seeds] for r in rounds]
-            mean = [statistics.fmean(v) for v in vals]
-            lo = [min(v) for v in vals]
-            hi = [max(v) for v in vals]
-            style = {"linewidth": 2.4} if strat == "fedrc" else {"linewidth": 1.2}
-            ax.plot(rounds, mean, label=strat, **style)
-            ax.fill_between(rounds, lo, hi, alpha=0.15)
+            ax.plot(rounds, [statistics.fmean(v) for v in vals], label=strat, **styles[strat])
+            ax.fill_between(rounds, [min(v) for v in vals], [max(v) for v in vals],
+                            alpha=0.12, color=styles[strat]["color"])
+        if targets.get(m) is not None:
+            ax.axhline(targets[m], color="black", linewidth=1.0, linestyle=(0, (1, 1)),
+                       label="target")
         ax.set_title(m)
-        ax.set_xlabel("round")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("% (mean over seeds; band: min-max)")
-    axes[-1].legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
+    for ax in grid[1]:
+        ax.set_xlabel("round")
+    for ax in grid[:, 0]:
+        ax.set_ylabel("% (mean over seeds; band: min-max)")
+    handles, labels = grid.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9,
+               frameon=False)
+    fig.suptitle(title + " (dotted: the rounds-to-target threshold)")
+    fig.tight_layout(rect=(0, 0.04 + 0.025 * ((len(labels) - 1) // 6), 1, 1))
+    return fig
+
+
+def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str,
+                 targets: dict[str, float | None]) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = convergence_figure(c, title, targets)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = gaussians_figure(stats)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def gaussians_figure(stats: dict[str, Any]) -> Any:
+    """Each edge's vehicles and the cloud's edges as Gaussians, with their weights; the
+    legends sit below the panels, never over the curves."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,7 +194,9 @@ def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
     import numpy as np
 
     edges = stats["edges"]
-    fig, axes = plt.subplots(1, len(edges) + 1, figsize=(4.2 * (len(edges) + 1), 3.6))
+    rows = max([len(e["vehicles"]) for e in edges] + [len(stats["cloud"]["edges"])]) + 1
+    fig, axes = plt.subplots(1, len(edges) + 1, figsize=(4.6 * (len(edges) + 1),
+                                                          3.6 + 0.18 * rows))
 
     def pdf(ax: Any, g: dict[str, Any], label: str, bold: bool = False) -> None:
         sd = math.sqrt(g["var"])
@@ -178,12 +222,12 @@ def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
     for ax in axes:
         ax.set_xlabel("mean pixel value μ (8-bit)")
         ax.set_ylabel("density of N(μ, δ²)")
-        ax.legend(fontsize=7)
+        # below the panel, never over the curves
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     fig.suptitle("The data as Gaussians (Eqs. 6-9): FedRC weights each child by 1 / D_B to "
                  "its parent")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def _confusions(runs: dict[str, Any], out: Path, doc: dict[str, Any]) -> list[str]:
@@ -210,6 +254,18 @@ def plot_confusion(matrix: list[list[int]], classes: list[str], path: Path, titl
                    ) -> None:
     """The confusion matrix normalised per ground-truth class (each row sums to 1: the
     diagonal is the recall), as a PNG with labelled axes."""
+    import matplotlib.pyplot as plt
+
+    fig = confusion_figure(matrix, classes, title)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    plt.close(fig)
+    write_bytes(path, buf.getvalue(), force=True)  # callers guard an existing file first
+
+
+def confusion_figure(matrix: list[list[int]], classes: list[str], title: str) -> Any:
+    """The figure of ``plot_confusion``: classes absent from the ground truth are hatched
+    and labelled, so that "never seen" does not read as "never right"."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -222,8 +278,13 @@ def plot_confusion(matrix: list[list[int]], classes: list[str], path: Path, titl
     n = len(classes)
     fig, ax = plt.subplots(figsize=(1.0 + 0.55 * n, 0.8 + 0.5 * n))
     im = ax.imshow(norm, vmin=0, vmax=1, cmap="Blues")
+    absent = [i for i in range(n) if rows[i, 0] == 0]  # not in the test set's truth
+    for i in absent:
+        ax.add_patch(plt.Rectangle((-0.5, i - 0.5), n, 1, facecolor="0.85", hatch="//",
+                                   edgecolor="0.6", linewidth=0))
     ax.set_xticks(range(n), classes, rotation=60, ha="right")
-    ax.set_yticks(range(n), classes)
+    ax.set_yticks(range(n), [f"{c} (absent)" if i in absent else c
+                             for i, c in enumerate(classes)])
     ax.set_xlabel("predicted class")
     ax.set_ylabel("ground-truth class")
     ax.set_title(title)
@@ -235,10 +296,7 @@ def plot_confusion(matrix: list[list[int]], classes: list[str], path: Path, titl
                             color="white" if norm[i, j] > 0.5 else "black")
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="share of the row's pixels")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png")
-    plt.close(fig)
-    write_bytes(path, buf.getvalue(), force=True)  # callers guard an existing file first
+    return fig
 
 
 def _fmt(v: float | None, pct: bool = False) -> str:
@@ -309,8 +367,9 @@ def write_report(out: str | Path) -> dict[str, Any]:
         if not c:
             continue
         png = out / f"convergence-{definition}.png"
-        _plot_curves(c, png, f"Convergence ({definition} definition)")
         rtt = rounds_to_target(c)
+        _plot_curves(c, png, f"Convergence ({definition} definition)",
+                     {m: (rtt.get(m) or {}).get("target") for m in METRICS})
         table = final_table(c, rtt.get("horizon"))
         doc["definitions"][definition] = {
             "rounds_to_target": _rtt_json(rtt), "final": table, "curves_png": png.name}
