@@ -709,7 +709,7 @@ def demo(
     as_json: JsonOpt = False,
 ) -> None:
     """The whole loop on the bundled example logs: init, ingest on two cities, merge,
-    evaluate; about a minute on 2 CPU cores."""
+    evaluate; about 5 s on 2 idle CPU cores, once installed."""
     from .demo import run_demo
 
     if rounds < 1:

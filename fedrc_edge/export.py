@@ -12,8 +12,10 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import sys
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,15 +94,29 @@ def _onnx_bytes(model: torch.nn.Module, example: torch.Tensor, meta: dict[str, s
     try:
         import onnx
     except ImportError as exc:
-        raise FedrcError("ONNX export needs the onnx extra: pip install 'fedrc-edge[onnx]'"
+        raise FedrcError("ONNX export needs the onnx extra: pip install 'fedrc-edge[onnx]' "
+                         "(in a clone of this repository: .venv/bin/pip install '.[onnx]')"
                          ) from exc
     batch = torch.export.Dim("batch", min=1, max=64)
-    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr):
+    # The exporter says, through its own logger, that torchvision's detection ops cannot be
+    # registered (torchvision is not installed, and this model has none of them), and
+    # torch's pytree warns about its own deprecated LeafSpec check: noise to a user, so
+    # both are held back here. Anything else the exporter warns about still shows.
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr), \
+            warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)",
+                                category=FutureWarning)
         # the exporter narrates on stdout; stdout is --json's
         path = Path(tmp) / "model.onnx"
-        torch.onnx.export(model, (example,), str(path), input_names=["image"],
-                          output_names=["logits"], dynamic_shapes=({0: batch},),
-                          opset_version=OPSET, dynamo=True, verbose=False)
+        try:
+            torch.onnx.export(model, (example,), str(path), input_names=["image"],
+                              output_names=["logits"], dynamic_shapes=({0: batch},),
+                              opset_version=OPSET, dynamo=True, verbose=False)
+        finally:
+            registration.setLevel(level)
         proto = onnx.load(str(path))
     for key, value in meta.items():
         entry = proto.metadata_props.add()

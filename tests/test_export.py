@@ -47,12 +47,16 @@ def _frames(example_logs: Path, camvid: Path | None) -> list[np.ndarray]:
 
 
 def test_onnx_matches_pytorch_on_real_frames(global_ckpt: Path, tmp_path: Path,
-                                             example_logs: Path) -> None:
+                                             example_logs: Path,
+                                             capfd: pytest.CaptureFixture[str]) -> None:
     from .conftest import CAMVID
 
     camvid = CAMVID if (CAMVID / "test").is_dir() else None
     path = tmp_path / "model.onnx"
+    capfd.readouterr()
     assert main(["export", str(global_ckpt), "--onnx", str(path)]) == 0
+    noise = capfd.readouterr().err  # the exporter's torchvision and pytree notes held back
+    assert "torchvision" not in noise and "FutureWarning" not in noise, noise
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
     meta = {p.key: p.value for p in proto.metadata_props}
