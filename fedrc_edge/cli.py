@@ -45,6 +45,12 @@ LOCALS: dict[str, Any] = {"parser": local_path}  # arguments: named by their par
 LOC: dict[str, Any] = {"parser": PathOrURL, "metavar": "<path|url>"}  # a path or a URL
 LOCS: dict[str, Any] = {"parser": PathOrURL}  # arguments: named by their parameter
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
+TensorboardOpt = Annotated[
+    Path | None,
+    typer.Option("--tensorboard", **LOCAL, help="Also write TensorBoard event files into "
+                                                 "this folder (one run per edge round, the "
+                                                 "cloud, or a simulated run; needs the "
+                                                 "tensorboard extra).")]
 ConfigOpt = Annotated[
     Path | None,
     typer.Option("--config", **LOCAL, help="TOML file setting any of this command's options (keys: "
@@ -324,6 +330,7 @@ def merge(
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
+    tensorboard: TensorboardOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Cloud aggregation: weight edge checkpoints (FedRC or the strategy's weighting) into
@@ -335,7 +342,8 @@ def merge(
     from .merge import merge as do_merge
 
     opts = MergeOptions(base, force, _sign_key(sign_key), _roster(trusted_keys),
-                        max_update_ratio, drop_outliers, max_weight, allow_shared_logs)
+                        max_update_ratio, drop_outliers, max_weight, allow_shared_logs,
+                        tensorboard)
     res = do_merge(list(edges), out, opts)
     warn(res["warnings"])
     h = res["header"]
@@ -560,6 +568,7 @@ def ingest(
     ray_address: RayAddressOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
+    tensorboard: TensorboardOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Edge round: every vehicle trains from the edge model, the edge aggregates them with
@@ -590,7 +599,7 @@ def ingest(
                                      stats_cache or default_cache_dir(),
                                      limits=_limits(max_pixels, max_chunk_bytes)), force,
                          _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits,
-                         allow_label_loss=allow_label_loss)
+                         allow_label_loss=allow_label_loss, tensorboard=tensorboard)
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:
@@ -771,6 +780,7 @@ def simulate(
                                "on 2 cores, OMP_NUM_THREADS=1).")
     ] = "1/1",
     config: ConfigOpt = None,
+    tensorboard: TensorboardOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
@@ -785,7 +795,7 @@ def simulate(
     def say(line: str) -> None:
         sys.stderr.write(line + "\n")
 
-    doc = run_sim(experiment, say, device, (k, n))
+    doc = run_sim(experiment, say, device, (k, n), tensorboard)
     emit(doc, as_json, f"metrics: {doc['metrics']}\nreport: {doc['report']['markdown']}\n"
          f"{doc['seconds']:.0f} s")
 

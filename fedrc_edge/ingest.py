@@ -44,7 +44,8 @@ from .strategies import (
     strategy_from_json,
 )
 from .strategies.base import KeyedTensors
-from .training import TrainConfig, planned_steps
+from .tracking import EventLog, require_tensorboard, run_folder
+from .training import TrainConfig, TrainResult, planned_steps
 from .vehicle_logs.fleet import KeepFrames, ReadOptions, file_record, find_logs, fleet_stats
 
 
@@ -72,12 +73,15 @@ class IngestOptions:
     warn_label_fraction: float = 0.5
     min_label_fraction: float = 0.1
     allow_label_loss: bool = False
+    tensorboard: Path | None = None  # a folder of TensorBoard runs (the tensorboard extra)
 
     def __post_init__(self) -> None:
         integer("--seed", self.seed)
         integer("--edge-rounds", self.edge_rounds, 1)
         number("min_label_fraction", self.min_label_fraction, 0.0, 1.0)
         number("warn_label_fraction", self.warn_label_fraction, 0.0, 1.0)
+        if self.tensorboard is not None:
+            require_tensorboard()
         check_ident("--edge-id", self.edge_id)
 
 
@@ -188,11 +192,17 @@ def _ingest(
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(
             planned_steps(v.gaussian.n, train) for v in fleet.vehicles), "steps")
+    events = None if opts.tensorboard is None else EventLog(run_folder(
+        opts.tensorboard, f"edge-{opts.edge_id}", f"round-{int(header['round']) + 1:03d}"))
     edge = _Edge(strategy, model, train, device, shapes, down, parent_hist, global_hist,
                  (opts.seed, header["round"], opts.edge_id), progress, opts.executor,
-                 (model_info["name"], int(model_info["num_classes"])))
-    done = _edge_rounds(edge, fleet.vehicles, weights, frames, edge_w, edge_state, veh_state,
-                        opts.edge_rounds)
+                 (model_info["name"], int(model_info["num_classes"])), events)
+    try:
+        done = _edge_rounds(edge, fleet.vehicles, weights, frames, edge_w, edge_state,
+                            veh_state, opts.edge_rounds)
+    finally:
+        if events is not None:
+            events.close()
     out_w, edge_state, veh_state, carried, records = (
         done.model, done.edge_state, done.vehicle_state, done.up, done.records)
     effective_steps = done.effective_steps
@@ -251,6 +261,19 @@ class _Edge:
     progress: ProgressSink | None
     executor: Executor
     model_id: tuple[str, int]  # name, classes
+    events: EventLog | None = None  # TensorBoard: each vehicle's loss, lr, samples/s
+
+    def track(self, vid: str, res: TrainResult, first_step: int, r2: int) -> None:
+        """A vehicle's round in the event log: its loss at every optimizer step (numbered
+        across edge rounds), and per edge round its learning rate and samples a second."""
+        if self.events is None:
+            return
+        for i, loss in enumerate(res.step_losses):
+            self.events.scalar(f"loss/{vid}", loss, first_step + i + 1)
+        self.events.scalar(f"lr/{vid}", self.train.lr, r2 + 1)
+        if res.seconds > 0:
+            self.events.scalar(f"samples_per_s/{vid}",
+                               res.steps * self.train.batch_size / res.seconds, r2 + 1)
 
     def step_reporter(self, r2: int) -> Callable[[str], None] | None:
         """Progress: one step of vehicle ``vid`` in edge round ``r2``."""
@@ -306,6 +329,7 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[Any], weights: Sequence[float],
                 agg.add(res.state[k], Child(p, res.steps, {
                     key: t[k] for key, t in res.client.up.items()} if k in edge.shapes else {}))
             effective += p * res.steps
+            edge.track(v.id, res, records[v.id]["steps"], r2)
             records[v.id]["steps"] += res.steps
             records[v.id]["loss"] = res.loss
             if res.client.state:

@@ -60,6 +60,7 @@ from .strategies import (
     state_name,
     strategy_from_json,
 )
+from .tracking import EventLog, log_merge, require_tensorboard, run_folder
 from .weights import child_weights
 
 CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
@@ -79,11 +80,14 @@ class MergeOptions:
     drop_outliers: bool = False
     max_weight: float | None = None
     allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
+    tensorboard: Path | None = None  # TensorBoard runs: the cloud's weights by round
 
     def __post_init__(self) -> None:
         number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
         if self.max_weight is not None:
             number("--max-weight", self.max_weight, 0.0, 1.0, low_open=True)
+        if self.tensorboard is not None:
+            require_tensorboard()
 
 
 def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool
@@ -173,9 +177,13 @@ def merge(
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            return _merge_screened(edges, base, strategy, out, opts)
+            res = _merge_screened(edges, base, strategy, out, opts)
         finally:
             torch.set_num_threads(threads)
+        if opts.tensorboard is not None:
+            with EventLog(run_folder(opts.tensorboard, "cloud")) as events:
+                log_merge(events, res["header"])
+        return res
     finally:
         for e in edges:
             e.close()

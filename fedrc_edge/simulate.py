@@ -32,6 +32,7 @@ from .ingest import IngestOptions, ingest
 from .init_global import init_global
 from .merge import MergeOptions, merge
 from .strategies import Strategy, make_strategy
+from .tracking import EventLog, log_merge, require_tensorboard, run_folder
 from .training import TrainConfig
 from .vehicle_logs.fleet import ReadOptions, fleet_stats
 from .weights import child_weights
@@ -200,12 +201,17 @@ def data_view(exp: Experiment) -> dict[str, Any]:
 
 
 def simulate(path: str | Path, say: Callable[[str], None] = print,
-             device: str | None = None, shard: tuple[int, int] = (1, 1)) -> dict[str, Any]:
+             device: str | None = None, shard: tuple[int, int] = (1, 1),
+             tensorboard: Path | None = None) -> dict[str, Any]:
     """Run the experiment (or, with ``shard = (k, n)``, its k-th of every n runs, so that n
-    processes can share the machine and the output folder); resumes where it stopped."""
+    processes can share the machine and the output folder); resumes where it stopped. With
+    ``tensorboard``, every round's metrics and edge weights go to one TensorBoard run per
+    run of the experiment."""
     k, n = shard
     if not 1 <= k <= n:
         raise UsageError(f"--shard {k}/{n}: want K/N with 1 <= K <= N")
+    if tensorboard is not None:
+        require_tensorboard()
     exp = load_experiment(path)
     exp.out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(exp.path, exp.out / "experiment.toml")
@@ -218,7 +224,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
     frames = FrameCache()
     ex = make_executor(str(r.get("executor", "local")), r.get("ray_address"))
     try:
-        return _run(exp, shard, dev, cfg, frames, ex, say)
+        return _run(exp, shard, dev, cfg, frames, ex, say, tensorboard)
     finally:
         ex.close()
 
@@ -227,6 +233,19 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     """One edge's round of a simulation (a Ray task with ``executor = "ray"``)."""
     edir, base, out, opts = job
     return str(ingest([edir], base, out, opts)["path"])
+
+
+def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
+                 header: dict[str, Any]) -> None:
+    """One round of one run in its TensorBoard run: every metric by both definitions, and
+    the cloud's weight (and distance) of each edge."""
+    with EventLog(run_folder(root, run)) as events:
+        for definition in ("paper", "dataset"):
+            for m in (*METRICS, *LITERAL):
+                value = ev[definition][m]
+                if value is not None:
+                    events.scalar(f"{definition}/{m}", value, rnd)
+        log_merge(events, header)
 
 
 def _say_resume(say: Callable[[str], None], runs: list[Any], rounds: int,
@@ -243,7 +262,8 @@ def _say_resume(say: Callable[[str], None], runs: list[Any], rounds: int,
 
 
 def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
-         frames: FrameCache, ex: Executor, say: Callable[[str], None]) -> dict[str, Any]:
+         frames: FrameCache, ex: Executor, say: Callable[[str], None],
+         tensorboard: Path | None = None) -> dict[str, Any]:
     """Every run of this shard, round by round, resuming where the files say."""
     k, n = shard
     r = exp.raw
@@ -283,8 +303,10 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
                 edges.append(e)
             for _ in ex.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
                 pass
-            merge(edges, nxt, MergeOptions(base_path=g, force=True))
+            merged = merge(edges, nxt, MergeOptions(base_path=g, force=True))
             ev = evaluate(nxt, [exp.test], device=dev)
+            if tensorboard is not None:
+                _track_round(tensorboard, run.dirname, rnd, ev, merged["header"])
             secs = time.perf_counter() - t0
             rows = []
             for definition in ("paper", "dataset"):

@@ -7,6 +7,7 @@ batch 8, lr 3e-4.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
@@ -72,6 +73,8 @@ class TrainResult:
     steps: int
     loss: float
     client: ClientOutput = field(default_factory=ClientOutput)
+    step_losses: list[float] = field(default_factory=list)  # the task loss of every step
+    seconds: float = 0.0  # wall time of the steps
 
 
 def planned_steps(frames: int, cfg: TrainConfig) -> int:
@@ -143,6 +146,8 @@ def local_update(
     params: dict[str, torch.Tensor] = dict(model.named_parameters())
     opt = make_optimizer(params.values(), cfg)
     steps, total = 0, 0.0
+    losses: list[float] = []
+    t0 = time.perf_counter()
     for task_loss in task_losses:
         task = task_loss()
         extra = hooks.extra_loss(params)
@@ -154,14 +159,16 @@ def local_update(
         steps += 1
         if on_step is not None:
             on_step()
-        total += float(task.detach())
+        losses.append(float(task.detach()))
+        total += losses[-1]
         if not math.isfinite(total):
             raise FedrcError("training diverged (non-finite loss); lower --lr")
     if steps == 0:
         raise FedrcError("a client took no training step")
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     return TrainResult(state, steps, total / steps,
-                       hooks.finish({k: state[k] for k in params}, steps))
+                       hooks.finish({k: state[k] for k in params}, steps), losses,
+                       time.perf_counter() - t0)
 
 
 def train_vehicle(
