@@ -8,6 +8,7 @@ import io
 import os
 import re
 import shlex
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -24,19 +25,58 @@ def _section(title: str) -> str:
     return README[start: nxt if nxt > 0 else len(README)]
 
 
-def test_the_federation_by_hand_runs_as_written(tmp_path: Path,
-                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    block = _section("A federation by hand, as written")
-    lines = [ln.strip() for ln in block.splitlines() if ln.startswith("    fedrc ")]
-    assert len(lines) == 7
-    monkeypatch.chdir(tmp_path)
-    logs = str(ROOT / "fedrc_edge" / "data" / "example_logs")
+def _commands(block: str) -> list[str]:
+    """The shell lines of a README block as printed: indented code, continuations joined."""
+    out: list[str] = []
+    for ln in block.splitlines():
+        if not ln.startswith("    ") or ln.strip().startswith("#"):
+            continue
+        if out and out[-1].endswith("\\"):
+            out[-1] = out[-1][:-1] + " " + ln.strip()
+        else:
+            out.append(ln.strip())
+    return out
+
+
+def _run_block(lines: list[str], cwd: Path, logs: str) -> None:
+    """Each line as a user types it in ``cwd``: `fedrc` lines through the CLI in-process,
+    shell lines (`printf ... > file`) through bash; `source`, `cd`, `mkdir` and `logs=`
+    set up the folder the test already stands in, and `pip install` is the test set-up's."""
     for line in lines:
-        argv = shlex.split(line.split("#")[0].replace("$logs", logs))[1:]
-        with contextlib.redirect_stdout(io.StringIO()):
-            assert main(argv) == 0, line
+        cmd = line.split("  #")[0].strip()
+        if cmd.startswith(("source ", "mkdir ", "logs=", "cd ")) or "pip install" in cmd:
+            continue
+        if cmd.startswith("fedrc "):
+            argv = shlex.split(cmd.replace("$logs", logs))[1:]
+            with contextlib.redirect_stdout(io.StringIO()):
+                assert main(argv) == 0, line
+        else:
+            subprocess.run(["bash", "-c", cmd], cwd=cwd, check=True)
+
+
+def test_the_readme_blocks_run_as_written(tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The federation by hand, then the signed flow and the Ray block in the same scratch
+    folder, each line as printed."""
+    try_dir = tmp_path / "try"
+    try_dir.mkdir()
+    monkeypatch.chdir(try_dir)
+    logs = str(ROOT / "fedrc_edge" / "data" / "example_logs")
+    by_hand = _commands(_section("A federation by hand, as written"))
+    assert sum(c.startswith("fedrc ") for c in by_hand) == 7
+    assert "mkdir -p try && cd try" in by_hand[1] and by_hand[2].startswith("logs=../")
+    _run_block(by_hand, try_dir, logs)
     for name in ("g1.fedrc", "confusion.png", "predictions.mcap", "model.onnx"):
-        assert (tmp_path / name).is_file(), name
+        assert (try_dir / name).is_file(), name
+    signed = _commands(_section("### Between untrusted machines"))
+    _run_block(signed, try_dir, logs)
+    assert (try_dir / "g1-signed.fedrc").is_file() and (try_dir / "roster.toml").is_file()
+    ray_block = _commands(_section("## An edge on a Ray cluster and an object store")
+                          .split("Every argument that names logs")[0])
+    assert any("pip install '.[ray]'" in c for c in ray_block)
+    pytest.importorskip("ray", reason="Ray is in the test extras")
+    _run_block(ray_block, try_dir, logs)
+    assert (try_dir / "city-a-ray.fedrc").is_file()
 
 
 def test_the_python_example_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

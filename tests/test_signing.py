@@ -298,7 +298,7 @@ def test_the_readme_roster_example_is_valid_toml(tmp_path: Path) -> None:
     import tomllib
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = readme.split("# roster.toml at the cloud", 1)[1].split("fedrc init", 1)[0]
+    block = readme.split("# roster.toml at the cloud", 1)[1].split("\n\n", 1)[0]
     cloud, edge = block.split("# roster.toml at each edge:")
     for part in (cloud, edge):
         text = "\n".join(re.sub(r"^\s*#\s*", "", ln) for ln in part.splitlines()[1:])
