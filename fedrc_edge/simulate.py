@@ -235,6 +235,15 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return str(ingest([edir], base, out, opts)["path"])
 
 
+def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[dict[str, Any]]:
+    """A round's rows of metrics.csv, one per definition."""
+    return [{"run": run.dirname, "strategy": run.label, "seed": run.seed, "round": rnd,
+             "definition": definition, "seconds": f"{secs:.2f}",
+             **{m: ev[definition][m] for m in (*METRICS, *LITERAL)},
+             "covers": "/".join(str(ev[definition]["covers"][m]) for m in (*METRICS, *LITERAL))}
+            for definition in ("paper", "dataset")]
+
+
 def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
                  header: dict[str, Any]) -> None:
     """One round of one run in its TensorBoard run: every metric by both definitions, and
@@ -308,14 +317,8 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
             if tensorboard is not None:
                 _track_round(tensorboard, run.dirname, rnd, ev, merged["header"])
             secs = time.perf_counter() - t0
-            rows = []
-            for definition in ("paper", "dataset"):
-                rows.append({"run": run.dirname, "strategy": run.label, "seed": run.seed,
-                             "round": rnd, "definition": definition, "seconds": f"{secs:.2f}",
-                             **{m: ev[definition][m] for m in (*METRICS, *LITERAL)},
-                             "covers": "/".join(str(ev[definition]["covers"][m])
-                                                for m in (*METRICS, *LITERAL))})
-            _record_round(exp.out, run.dirname, run.label, rnd, rows, ev)
+            _record_round(exp.out, run.dirname, run.label, rnd, _metric_rows(run, rnd, secs, ev),
+                          ev)
             say(f"{run.label} seed {run.seed} round {rnd}/{exp.rounds}: mIoU "
                 f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
                 f"{secs:.1f} s")
