@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 from .errors import FedrcError, UsageError
+from .work import Mapper
 
 if TYPE_CHECKING:
     import torch
@@ -74,8 +75,9 @@ def _worker_model(spec: tuple[str, int]) -> torch.nn.Module:
     return _BUILT[spec]
 
 
-class Executor(Protocol):
-    """Runs vehicles' local updates and per-item functions, results in input order."""
+class Executor(Mapper, Protocol):
+    """Runs vehicles' local updates and per-item functions (``work.Mapper``), results in
+    input order."""
 
     name: str
 

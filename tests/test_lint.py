@@ -22,3 +22,53 @@ def test_mypy() -> None:
     res = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def _package_imports() -> dict[str, set[str]]:
+    """Module -> the package's modules it imports: every relative import, at module level,
+    inside functions or under TYPE_CHECKING alike."""
+    import ast
+
+    pkg = ROOT / "fedrc_edge"
+    mods = {}
+    for p in sorted(pkg.rglob("*.py")):
+        name = ".".join(p.relative_to(ROOT).with_suffix("").parts)
+        mods[name.removesuffix(".__init__")] = p
+    deps: dict[str, set[str]] = {m: set() for m in mods}
+    for name, p in mods.items():
+        here = name if p.name == "__init__.py" else name.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(p.read_text())):
+            if not isinstance(node, ast.ImportFrom) or not node.level:
+                continue
+            parts = here.split(".")
+            base = ".".join(parts[: len(parts) - node.level + 1] + ([node.module] or [])
+                            if node.module else parts[: len(parts) - node.level + 1])
+            hits = [base] if base in mods else []
+            hits += [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in mods]
+            deps[name].update(h for h in hits if h not in (name, "fedrc_edge"))
+    return deps
+
+
+def test_no_import_cycles() -> None:
+    """docs/architecture.md: imports point one way, type-only and lazy imports included
+    (the package itself, whose names load lazily, is left out)."""
+    deps = _package_imports()
+    seen: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        seen[m] = 1
+        stack.append(m)
+        for d in sorted(deps[m]):
+            if seen.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):]
+                                                                     + [d]))
+            if d not in seen:
+                visit(d)
+        stack.pop()
+        seen[m] = 2
+
+    for m in sorted(deps):
+        if m not in seen:
+            visit(m)
+    assert "fedrc_edge.work" in deps["fedrc_edge.vehicle_logs.fleet"]  # the parser sees it

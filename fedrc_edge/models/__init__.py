@@ -4,49 +4,16 @@ that need no model start without torch."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..errors import FedrcError
+from .registry import MODELS, ModelSpec, model_spec
 
 if TYPE_CHECKING:
     from torch import nn
 
     from .deeplab import DeepLabV3Plus
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    name: str
-    backbone: str
-    base_width: int
-    aspp_channels: int
-    low_channels: int
-    summary: str
-    parameters: int  # with 19 classes, as `fedrc models` lists them (tested against the model)
-
-
-MODELS: dict[str, ModelSpec] = {
-    s.name: s
-    for s in [
-        ModelSpec("deeplabv3plus-tiny", "resnet18", 16, 64, 16,
-                  "ResNet-18 layout at 1/4 width; for tests and CPU demos", 1_045_635),
-        ModelSpec("deeplabv3plus-resnet18", "resnet18", 64, 256, 48, "DeepLabv3+ on ResNet-18",
-                  16_607_667),
-        ModelSpec("deeplabv3plus-resnet50", "resnet50", 64, 256, 48,
-                  "DeepLabv3+ on ResNet-50 (as the authors' code)", 40_351_667),
-        ModelSpec("deeplabv3plus-resnet101", "resnet101", 64, 256, 48,
-                  "DeepLabv3+ on ResNet-101", 59_343_795),
-    ]
-}
-
-
-def model_spec(name: str) -> ModelSpec:
-    spec = MODELS.get(name)
-    if spec is None:
-        raise FedrcError(f"unknown model {name!r}; choose one of {', '.join(MODELS)}")
-    return spec
 
 
 def check_model_header(where: str, model: dict[str, object]) -> None:

@@ -9,8 +9,8 @@ from pathlib import Path
 import torch
 
 from ..errors import FedrcError
-from . import model_spec
 from .deeplab import DeepLabV3Plus
+from .registry import model_spec
 from .resnet import SPECS, ResNet
 
 

@@ -7,10 +7,10 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -23,11 +23,9 @@ from ..resizing import resize_image, resize_mask
 from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
 from ..storage import Location, location
 from ..weights import ChildWeights, child_weights
+from ..work import Mapper, Processes, Serial
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
-
-if TYPE_CHECKING:
-    from ..executors import Executor
 
 MAX_CACHE_ENTRY = 64 << 20  # a cache entry holds two numbers a frame and a short report
 CACHE_VERSION = 2  # 2: raw 256-bin mask histograms instead of train-id counts
@@ -385,9 +383,19 @@ def _bound_kept(files: list[FileStats], max_frames: int) -> None:
                 total += len(f.kept.images)
 
 
+def _mapper(executor: Mapper | None, opts: ReadOptions, files: int) -> Mapper:
+    """Where the files are read: the given executor's tasks (Ray), else worker processes
+    (``opts.workers``), else here."""
+    if executor is not None and executor.name != "local":
+        return executor
+    if opts.workers > 1 and files > 1:
+        return Processes(opts.workers)
+    return Serial()
+
+
 def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
                 progress: Any = None, keep: KeepFrames | None = None,
-                executor: Executor | None = None) -> FleetStats:
+                executor: Mapper | None = None) -> FleetStats:
     """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
     folders given twice or inside each other and the same log twice by content (held-out
     splits are the training commands' guard: ``guards.check_not_splits``). With ``keep``,
@@ -399,23 +407,10 @@ def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
     logs = find_logs(dirs)
     jobs = [(lf.path, opts, keep) for lf in logs]
     results: list[FileStats] = []
-    if executor is not None and executor.name != "local":  # a task per file
-        for fs in executor.map(_one, jobs):
-            results.append(fs)
-            if progress:
-                progress(fs)
-    elif opts.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=opts.workers) as pool:
-            for fs in pool.map(_one, jobs):
-                results.append(fs)
-                if progress:
-                    progress(fs)
-    else:
-        for job in jobs:
-            fs = _one(job)
-            results.append(fs)
-            if progress:
-                progress(fs)
+    for fs in _mapper(executor, opts, len(jobs)).map(_one, jobs):
+        results.append(fs)
+        if progress:
+            progress(fs)
     check_distinct_logs((fs.path, fs.sha256) for fs in results)
     groups: dict[str, list[FileStats]] = {}
     for lf, fs in zip(logs, results, strict=True):
