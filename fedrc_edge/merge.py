@@ -209,7 +209,7 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
                         "of normal size); pass --base to screen updates |edge - base|")
     res = _merge(edges, base, strategy, out, opts, None)
     screen = res.pop("screening")
-    if screen is None or not screen.outliers:
+    if not screen.outliers:
         res["warnings"] = warnings
         return res
     if not opts.drop_outliers:

@@ -142,7 +142,6 @@ class StateDir:
         self._lock_url: str | None = None
         self._pointer: Pointer | None = None
         self._created: list[Path] = []  # folders this hold made, innermost first
-        self._base_bytes: int | None = None
 
     def __enter__(self) -> StateDir:
         if isinstance(self.root, str):
@@ -206,10 +205,11 @@ class StateDir:
         rounds, or one that is no regular file or says anything this tool would not
         write, is refused with the repair: the state is never guessed (nor deleted)."""
         p = storage.join(self.root, POINTER)
-        rounds = self._round_names()
+        self._rounds_folder()  # before any state is read through it
         if isinstance(p, Path) and (p.is_symlink() or (p.exists() and not p.is_file())):
             raise FedrcError(f"{p}: state pointer is not a regular file; {REPAIR}")
         if not storage.is_file(p):
+            rounds = self._round_names()  # listed only when there is no pointer
             if rounds:
                 raise FedrcError(f"{p}: missing, but {storage.join(self.root, ROUNDS)} holds "
                                  f"{len(rounds)} round(s); {REPAIR}")
@@ -219,14 +219,20 @@ class StateDir:
         except (FedrcError, ValueError, KeyError) as exc:
             raise FedrcError(f"{p}: state pointer is damaged ({exc}); {REPAIR}") from exc
 
-    def _round_names(self) -> list[str]:
-        """The entries of ``rounds/`` (refused when it is a link: nothing outside the state
-        folder is ever read or deleted through it)."""
+    def _rounds_folder(self) -> Location:
+        """``rounds/``, refused when it is a link or a file: nothing outside the state folder
+        is ever read or deleted through it."""
         rounds = storage.join(self.root, ROUNDS)
+        if isinstance(rounds, Path) and (rounds.is_symlink() or (rounds.exists()
+                                                                 and not rounds.is_dir())):
+            raise FedrcError(f"{rounds}: is not a folder of this state folder (a link or a "
+                             "file); a state folder never follows links out of itself")
+        return rounds
+
+    def _round_names(self) -> list[str]:
+        """The entries of ``rounds/``."""
+        rounds = self._rounds_folder()
         if isinstance(rounds, Path):
-            if rounds.is_symlink() or (rounds.exists() and not rounds.is_dir()):
-                raise FedrcError(f"{rounds}: is not a folder of this state folder (a link or "
-                                 "a file); a state folder never follows links out of itself")
             return sorted(e.name for e in os.scandir(rounds)) if rounds.exists() else []
         return [storage.name(d) for d in storage.subfolders(rounds)] \
             if storage.is_dir(rounds) else []
@@ -237,7 +243,6 @@ class StateDir:
         this folder already advanced from (a round must not be ingested twice), or one
         older than its state. ``base_bytes`` (the base file's size) bounds what a pointer
         written before checkpoint sizes were recorded may make this hash."""
-        self._base_bytes = base_bytes
         ptr = self._read_pointer()
         self._pointer = ptr
         if ptr is None:  # 0.1's flat layout (local folders only) is still read
@@ -246,7 +251,7 @@ class StateDir:
             self._sweep(keep=set())
             return
         new_round = int(base_header["round"]) + 1
-        if _completed(ptr, base_header, self._base_bytes):
+        if _completed(ptr, base_header, base_bytes):
             if ptr.base_sha256 == base_sha:
                 raise FedrcError(f"{self.root}: state was already advanced from this base "
                                  f"(round {ptr.round}, {ptr.checkpoint_path}); a round must "
