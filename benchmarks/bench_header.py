@@ -21,9 +21,9 @@ from common import machine
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fedrc_edge.checkpoint import open_checkpoint  # noqa: E402
 from fedrc_edge.cli import main  # noqa: E402
-from fedrc_edge.screening import check_edge_claims  # noqa: E402
+from fedrc_edge.cloud.screening import check_edge_claims  # noqa: E402
+from fedrc_edge.formats.checkpoint import open_checkpoint  # noqa: E402
 from tests.helpers import many_vehicles_edge  # noqa: E402
 
 

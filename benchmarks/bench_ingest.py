@@ -23,13 +23,13 @@ import torch
 import torch.nn.functional as F
 from common import machine
 
-from fedrc_edge.frames import VehicleFrames, to_tensors
-from fedrc_edge.ingest import IngestOptions, ingest
-from fedrc_edge.init_global import init_global
+from fedrc_edge.cloud.first_global import init_global
+from fedrc_edge.edge.edge_round import IngestOptions, ingest
+from fedrc_edge.edge.frames import VehicleFrames, to_tensors
+from fedrc_edge.edge.training import TrainConfig, batches
 from fedrc_edge.labels import SPACES
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import make_strategy
-from fedrc_edge.training import TrainConfig, batches
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, find_logs
 from fedrc_edge.vehicle_logs.reader import VehicleLog
 

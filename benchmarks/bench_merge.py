@@ -19,17 +19,17 @@ from pathlib import Path
 import torch
 from common import machine
 
-from fedrc_edge.checkpoint import FORMAT, VERSION, write_checkpoint
+from fedrc_edge.formats.checkpoint import FORMAT, VERSION, write_checkpoint
+from fedrc_edge.formats.provenance import provenance
+from fedrc_edge.formats.signing import load_signing_key, new_key_pair
 from fedrc_edge.models import build_model
-from fedrc_edge.provenance import provenance
-from fedrc_edge.signing import load_signing_key, new_key_pair
 
 CHILD = r"""
 import sys, time, json
 from pathlib import Path
-from fedrc_edge.merge import MergeOptions, merge
-from fedrc_edge.signing import load_roster, load_signing_key
-import fedrc_edge.checkpoint, fedrc_edge.strategies, torch
+from fedrc_edge.cloud.cloud_round import MergeOptions, merge
+from fedrc_edge.formats.signing import load_roster, load_signing_key
+import fedrc_edge.formats.checkpoint, fedrc_edge.strategies, torch
 def status_kb(key):  # VmHWM, unlike ru_maxrss, is not inherited from the parent at exec
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -66,8 +66,8 @@ def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
         new_key_pair(keys / "cloud")
     g = {"format": FORMAT, "version": VERSION, "kind": "global", "id": "cloud", "round": 0,
          "model": MODEL, "strategy": {"name": "fedrc", "weighting": "fedrc"}, "stats": None,
-         "children": [], "base": None, "provenance": provenance({}, [], seed=0)}
-    base_sha = write_checkpoint(root / "base.fedrc", g, base, force=True)
+         "children": [], "base": None, "provenance": provenance({}, [], seed=0).to_json()}
+    base_sha = write_checkpoint(root / "base.fedrc", g, base, force=True).sha256
     paths = []
     for i in range(n):
         tensors = {k: (v + 0.01 * (i + 1) if v.is_floating_point() else v)
@@ -79,7 +79,7 @@ def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
                   "children": [{"id": f"veh-{i}", "kind": "vehicle", **stats, "frames": stats["n"],
                                 "distance": 0.0, "weight": 1.0, "proportion": 1.0}],
                   "base": {"sha256": base_sha, "round": 0},
-                  "provenance": provenance({}, [], seed=0)}
+                  "provenance": provenance({}, [], seed=0).to_json()}
         key = None
         if signed:
             new_key_pair(keys / f"edge-{i}")

@@ -22,11 +22,11 @@ from pathlib import Path
 import ray
 from common import machine, timed
 
-from fedrc_edge.executors import LocalExecutor, RayExecutor
-from fedrc_edge.ingest import IngestOptions, ingest
-from fedrc_edge.init_global import init_global
+from fedrc_edge.cloud.first_global import init_global
+from fedrc_edge.edge.edge_round import IngestOptions, ingest
+from fedrc_edge.edge.executors import LocalExecutor, RayExecutor
+from fedrc_edge.edge.training import TrainConfig
 from fedrc_edge.strategies import make_strategy
-from fedrc_edge.training import TrainConfig
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 
 SIZE = (72, 96)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 from common import machine
 
-from fedrc_edge.checkpoint import load_all, read_header, write_checkpoint
 from fedrc_edge.cli import main
 from fedrc_edge.demo import example_logs
+from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
 
 
 def run(args: list[str]) -> int:
@@ -47,18 +47,19 @@ def main_() -> None:
                                 "--seed", str(seed), "--out", str(e)]) == 0
                     edges.append(e)
                 h, t = load_all(edges[0])
+                h = h.to_json()
                 bad = root / f"x1e6-r{r}.fedrc"
                 write_checkpoint(bad, h, {k: v * 1e6 if v.is_floating_point() else v
                                           for k, v in t.items()}, force=True)
                 screened = root / f"screened-r{r}.fedrc"
                 assert run(["merge", str(bad), str(edges[1]), "--base", str(g), "--out",
                             str(screened), "--drop-outliers"]) == 0
-                forged.append(read_header(screened)["screening"]["ratios_to_median_of_others"]
+                forged.append(read_header(screened).to_json()["screening"]["ratios_to_median_of_others"]
                               ["city-a"])
                 nxt = root / f"g{r}.fedrc"
                 assert run(["merge", *map(str, edges), "--base", str(g), "--out",
                             str(nxt)]) == 0
-                s = read_header(nxt)["screening"]
+                s = read_header(nxt).to_json()["screening"]
                 assert not s["outliers"]
                 ratios = s["ratios_to_median_of_others"]
                 honest += ratios.values()

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fedrc_edge.frames import VehicleFrames, to_tensors
+from fedrc_edge.edge.frames import VehicleFrames, to_tensors
 from fedrc_edge.labels import SPACES
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import ClientContext, make_strategy
-from fedrc_edge.training import TrainConfig, batches, task_loss, train_vehicle
+from fedrc_edge.edge.training import TrainConfig, batches, task_loss, train_vehicle
 
 SIZE = (72, 96)
 

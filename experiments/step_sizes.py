@@ -11,7 +11,7 @@ import math
 import sys
 from pathlib import Path
 
-from fedrc_edge.checkpoint import load_all
+from fedrc_edge.formats.checkpoint import load_all
 from fedrc_edge.strategies import is_parameter
 
 

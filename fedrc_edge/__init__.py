@@ -11,26 +11,27 @@ The supported library API (the CLI is a thin layer over it, making the same deci
 - ``build_model(name, num_classes)``, ``preprocess(image, mask, space, size)``,
   ``load_state_dict(path)``, ``read_header(path)``, ``make_strategy(name)``.
 
-Everything is imported on first use, so ``import fedrc_edge`` does not import torch. The
-names ``ingest``, ``merge``, ``evaluate``, ``predict`` and ``export`` are the functions even
-once their modules are loaded (those modules: ``importlib.import_module("fedrc_edge.merge")``).
+Everything is imported on first use, so ``import fedrc_edge`` does not import torch. No
+module has the name of a function of this API: the edge's round is
+``fedrc_edge.edge.edge_round``, the cloud's ``fedrc_edge.cloud.cloud_round`` (see
+docs/architecture.md for the map).
 """
 
 from __future__ import annotations
 
-import sys
-import types
 from importlib import import_module
 from typing import Any
 
 __version__ = "0.1.0"
 
 _API = {
-    "init_global": "init_global", "ingest": "ingest", "IngestOptions": "ingest",
-    "merge": "merge", "MergeOptions": "merge", "evaluate": "evaluate", "predict": "predict",
-    "PredictOptions": "predict", "export": "export", "build_model": "models",
-    "preprocess": "frames", "load_state_dict": "checkpoint", "read_header": "checkpoint",
-    "make_strategy": "strategies", "TrainConfig": "training",
+    "init_global": "cloud.first_global", "ingest": "edge.edge_round",
+    "IngestOptions": "edge.edge_round", "merge": "cloud.cloud_round",
+    "MergeOptions": "cloud.cloud_round", "evaluate": "evaluation", "predict": "prediction",
+    "PredictOptions": "prediction", "export": "model_export", "build_model": "models",
+    "preprocess": "edge.frames", "load_state_dict": "formats.checkpoint",
+    "read_header": "formats.checkpoint", "make_strategy": "strategies",
+    "TrainConfig": "edge.training",
 }
 __all__ = ["__version__", *_API]
 
@@ -47,15 +48,3 @@ def __getattr__(name: str) -> Any:
 def __dir__() -> list[str]:
     return sorted(__all__)
 
-
-class _Package(types.ModuleType):
-    """Loading a submodule binds it as an attribute of its package; for the API names that
-    are also module names, the function stays the attribute."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _API and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

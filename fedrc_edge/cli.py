@@ -11,13 +11,16 @@ import sys
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from . import __version__, storage
 from .errors import FedrcError, UsageError
 from .storage import PathOrURL
+
+if TYPE_CHECKING:
+    from .formats.checkpoint import Written
 
 app = typer.Typer(
     add_completion=True,
@@ -73,13 +76,13 @@ TrustedKeysOpt = Annotated[
 
 
 def _sign_key(path: Path | None) -> Any:
-    from .signing import load_signing_key
+    from .formats.signing import load_signing_key
 
     return load_signing_key(path) if path is not None else None
 
 
 def _roster(path: Path | None) -> Any:
-    from .signing import load_roster
+    from .formats.signing import load_roster
 
     return load_roster(path) if path is not None else None
 
@@ -115,13 +118,14 @@ def json_text(doc: Any, depth: int = 3, indent: str = "") -> str:
         + "\n" + indent + "]"
 
 
-def emit_written(res: dict[str, Any], node: str, lines: list[str], as_json: bool) -> None:
+def emit_written(res: Written, node: str, lines: list[str], as_json: bool) -> None:
     """Report a checkpoint just written: its node's Gaussian below a table of children."""
-    h = res["header"]
-    st = h["stats"]
-    lines.append(f"{node}: n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f}")
-    emit({"path": res["path"], "sha256": res["sha256"], "round": h["round"], "stats": st,
-          "children": h["children"]}, as_json, "\n".join(lines))
+    h = res.header
+    assert h.stats is not None
+    st = h.stats
+    lines.append(f"{node}: n={st.n} mean={st.mean:.4f} var={st.var:.4f}")
+    emit({"path": res.path, "sha256": res.sha256, "round": h.round, "stats": st.to_json(),
+          "children": [c.to_json() for c in h.children]}, as_json, "\n".join(lines))
 
 
 def _version(value: bool) -> None:
@@ -272,7 +276,7 @@ def init(
     as_json: JsonOpt = False,
 ) -> None:
     """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
-    from .init_global import init_global
+    from .cloud.first_global import init_global
     from .labels import SPACES
     from .models import MODELS
     from .strategies import ALGORITHMS, make_strategy
@@ -287,14 +291,14 @@ def init(
     res = init_global(out, model, label_space, strat,
                       parse_size(input_size) if input_size else None, seed, backbone_weights,
                       force, key)
-    h = res["header"]
+    h = res.header
     emit(
-        {"path": res["path"], "sha256": res["sha256"], "round": 0, "model": h["model"],
-         "strategy": h["strategy"]},
+        {"path": res.path, "sha256": res.sha256, "round": 0, "model": h.model.to_json(),
+         "strategy": h.strategy.to_json()},
         as_json,
-        f"wrote {res['path']} (round 0, {h['model']['name']}, {h['model']['num_classes']} "
-        f"classes, strategy {h['strategy']['name']}/{h['strategy']['weighting']})\n"
-        f"sha256 {res['sha256']}",
+        f"wrote {res.path} (round 0, {h.model.name}, {h.model.num_classes} "
+        f"classes, strategy {h.strategy.name}/{h.strategy.weighting})\n"
+        f"sha256 {res.sha256}",
     )
 
 
@@ -338,22 +342,22 @@ def merge(
     its vehicles, its tensors against its model), and each edge's update (without --base:
     its parameters) is screened against the others'; with --trusted-keys every edge must be
     signed by its own registered key."""
-    from .merge import MergeOptions
-    from .merge import merge as do_merge
+    from .cloud.cloud_round import MergeOptions
+    from .cloud.cloud_round import merge as do_merge
 
     opts = MergeOptions(base, force, _sign_key(sign_key), _roster(trusted_keys),
                         max_update_ratio, drop_outliers, max_weight, allow_shared_logs,
                         tensorboard)
     res = do_merge(list(edges), out, opts)
-    warn(res["warnings"])
-    h = res["header"]
-    lines = [f"wrote {res['path']} (round {h['round']}, strategy {h['strategy']['name']}, "
-             f"weighting {h['strategy']['weighting']})"]
+    warn(list(res.warnings))
+    h = res.header
+    lines = [f"wrote {res.path} (round {h.round}, strategy {h.strategy.name}, "
+             f"weighting {h.strategy.weighting})"]
     lines.append(f"{'edge':<20} {'n':>7} {'mean':>9} {'var':>9} {'distance':>10} "
                  f"{'weight':>8} {'proportion':>10}")
-    for c in h["children"]:
-        lines.append(f"{c['id']:<20} {c['n']:>7} {c['mean']:>9.4f} {c['var']:>9.4f} "
-                     f"{c['distance']:>10.3e} {c['weight']:>8.4f} {c['proportion']:>10.4f}")
+    for c in h.children:
+        lines.append(f"{c.id:<20} {c.n:>7} {c.mean:>9.4f} {c.var:>9.4f} "
+                     f"{c.distance:>10.3e} {c.weight:>8.4f} {c.proportion:>10.4f}")
     emit_written(res, "cloud", lines, as_json)
 
 
@@ -430,7 +434,7 @@ def stats(
 ) -> None:
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
     would use, with every file's damage (truncation, lost chunks, skipped frames)."""
-    from .executors import make_executor
+    from .edge.executors import make_executor
     from .labels import SPACES
     from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
@@ -574,23 +578,15 @@ def ingest(
     """Edge round: every vehicle trains from the edge model, the edge aggregates them with
     the strategy's weights (FedRC by default), tau_2 times, and writes the edge checkpoint.
     The strategy comes from the base checkpoint (chosen at `fedrc init`)."""
-    from .checkpoint import read_header
-    from .executors import make_executor
-    from .ingest import IngestOptions
-    from .ingest import ingest as do_ingest
+    from .edge.edge_round import IngestOptions
+    from .edge.edge_round import ingest as do_ingest
+    from .edge.executors import make_executor
+    from .edge.training import TrainConfig
     from .labels import SPACES
     from .progress import progress
-    from .training import TrainConfig
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
     known_name("label space", label_space, SPACES)
-    head = read_header(base)
-    if strategy is not None and strategy != head["strategy"]["name"]:
-        raise UsageError(f"--strategy {strategy} contradicts the base's strategy "
-                         f"{head['strategy']['name']} (chosen at init)")
-    if weighting is not None and weighting != head["strategy"]["weighting"]:
-        raise UsageError(f"--weighting {weighting} contradicts the base's weighting "
-                         f"{head['strategy']['weighting']} (chosen at init)")
     size = parse_size(input_size) if input_size else None  # None: the base's
     cfg = TrainConfig(size, batch_size, lr, (0.9, 0.999), weight_decay,
                       local_epochs, local_steps, flip, crop, cache_frames, optimizer)
@@ -599,21 +595,22 @@ def ingest(
                                      stats_cache or default_cache_dir(),
                                      limits=_limits(max_pixels, max_chunk_bytes)), force,
                          _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits,
-                         allow_label_loss=allow_label_loss, tensorboard=tensorboard)
+                         allow_label_loss=allow_label_loss, tensorboard=tensorboard,
+                         strategy=strategy, weighting=weighting)
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:
             res = do_ingest(logdirs, base, out, replace(opts, executor=ex), progress=sink)
     finally:
         ex.close()
-    h = res["header"]
-    lines = [f"wrote {res['path']} (edge {edge_id}, round {h['round']}, strategy "
-             f"{h['strategy']['name']}, weighting {h['strategy']['weighting']})",
+    h = res.header
+    lines = [f"wrote {res.path} (edge {edge_id}, round {h.round}, strategy "
+             f"{h.strategy.name}, weighting {h.strategy.weighting})",
              f"{'vehicle':<16} {'n':>6} {'distance':>10} {'weight':>8} {'proportion':>10} "
              f"{'steps':>6} {'loss':>8}"]
-    for c in h["children"]:
-        lines.append(f"{c['id']:<16} {c['n']:>6} {c['distance']:>10.3e} {c['weight']:>8.4f} "
-                     f"{c['proportion']:>10.4f} {c['steps']:>6} {c['final_loss']:>8.4f}")
+    for c in h.children:
+        lines.append(f"{c.id:<16} {c.n:>6} {c.distance:>10.3e} {c.weight:>8.4f} "
+                     f"{c.proportion:>10.4f} {c.steps:>6} {c.final_loss or 0.0:>8.4f}")
     emit_written(res, "edge", lines, as_json)
 
 
@@ -641,7 +638,7 @@ def evaluate(
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
     per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures. A
     signed checkpoint whose signature fails is refused."""
-    from .evaluate import evaluate as do_eval
+    from .evaluation import evaluate as do_eval
     from .guards import check_output
     from .progress import progress
     from .vehicle_logs.fleet import find_logs
@@ -687,8 +684,8 @@ def predict(
     image, the predicted class ids (mono8), a colour overlay, and where a mask exists the
     ground truth, an error image (green right, red wrong) and the frame's metrics, on the
     input's timestamps."""
-    from .predict import PredictOptions
-    from .predict import predict as do_predict
+    from .prediction import PredictOptions
+    from .prediction import predict as do_predict
     from .progress import progress
     from .vehicle_logs.fleet import find_logs
 
@@ -785,7 +782,7 @@ def simulate(
 ) -> None:
     """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
     the same files and code as those commands; resumable; writes metrics.csv and the report."""
-    from .simulate import simulate as run_sim
+    from .simulation import simulate as run_sim
 
     try:
         k, n = (int(v) for v in shard.split("/"))
@@ -874,7 +871,7 @@ def export(
     mean/std, label space and classes) recorded in the file's metadata. This is how the
     global model goes back to the fleet; a signed checkpoint whose signature fails is
     refused."""
-    from .export import export as do_export
+    from .model_export import export as do_export
 
     res = do_export(checkpoint, onnx, torchscript, force, _roster(trusted_keys))
     m = res.metadata
@@ -898,7 +895,7 @@ def keys_new(
 ) -> None:
     """Make a key pair: the private key signs (--sign-key); the public key goes into the
     other side's roster (--trusted-keys)."""
-    from .signing import new_key_pair
+    from .formats.signing import new_key_pair
 
     key, pub, fp = new_key_pair(out, force)
     emit({"private": str(key), "public": str(pub), "fingerprint": f"sha256:{fp}"}, as_json,
@@ -911,7 +908,7 @@ def keys_show(
     as_json: JsonOpt = False,
 ) -> None:
     """Print a key's fingerprint (what `inspect` shows for a signed checkpoint)."""
-    from .signing import fingerprint, load_public_key
+    from .formats.signing import fingerprint, load_public_key
 
     fp = fingerprint(load_public_key(file))
     emit({"path": str(file), "fingerprint": f"sha256:{fp}"}, as_json, f"sha256:{fp}  {file}")
@@ -956,7 +953,7 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
-    from .provenance import set_command
+    from .formats.provenance import set_command
 
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)

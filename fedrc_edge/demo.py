@@ -10,13 +10,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .evaluate import evaluate
-from .ingest import IngestOptions
-from .ingest import ingest as run_ingest
-from .init_global import init_global
-from .merge import merge
+from .cloud.cloud_round import merge
+from .cloud.first_global import init_global
+from .edge.edge_round import IngestOptions
+from .edge.edge_round import ingest as run_ingest
+from .edge.training import TrainConfig
+from .evaluation import evaluate
 from .strategies import make_strategy
-from .training import TrainConfig
 from .vehicle_logs.fleet import ReadOptions
 
 CITIES = ("city-a", "city-b")
@@ -47,14 +47,14 @@ def run_demo(out: Path | None, rounds: int = 2, say: Callable[[str], None] = pri
             opts = IngestOptions(city, cfg, edge_rounds=1, seed=r, device=device,
                                  read=ReadOptions(cache_dir=root / "stats-cache"))
             res = run_ingest([logs / city], g, e, opts)
-            kids = ", ".join(f"{c['id']} w={c['weight']:.3f} (prop {c['proportion']:.3f})"
-                             for c in res["header"]["children"])
+            kids = ", ".join(f"{c.id} w={c.weight:.3f} (prop {c.proportion:.3f})"
+                             for c in res.header.children)
             say(f"round {r}: ingest {city} -> {e.name}: {kids}")
             edges.append(e)
         nxt = root / f"global-r{r}.fedrc"
-        res = merge(edges, nxt)
-        kids = ", ".join(f"{c['id']} w={c['weight']:.3f} (prop {c['proportion']:.3f})"
-                         for c in res["header"]["children"])
+        merged = merge(edges, nxt)
+        kids = ", ".join(f"{c.id} w={c.weight:.3f} (prop {c.proportion:.3f})"
+                         for c in merged.header.children)
         say(f"round {r}: merge -> {nxt.name}: {kids}")
         g = nxt
         ev = evaluate(g, [logs / "test"], device=device)

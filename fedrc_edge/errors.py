@@ -13,3 +13,12 @@ class UsageError(FedrcError):
     """Wrong use of a command (contradicting flags and the like): exit status 2."""
 
     exit_code = 2
+
+
+class ClaimError(FedrcError):
+    """A checkpoint whose claims contradict themselves or the model (exit 3). ``field``
+    names the header field or tensor."""
+
+    def __init__(self, where: str, field: str, message: str) -> None:
+        super().__init__(f"{where}: {field}: {message}")
+        self.field = field

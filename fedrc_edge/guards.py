@@ -24,12 +24,17 @@ def check_output(out: str | Path, inputs: Iterable[str | Path], force: bool,
     for inp in inputs:
         if _same(p, location(inp)):
             raise UsageError(f"{what} {p} is also an input; write the output to another file")
-    if isinstance(p, str):
+    local = storage.local_path(p)
+    if local is None:
         if storage.is_file(p) and not force:
             raise FedrcError(f"{p} exists; pass --force to overwrite it")
         if storage.is_dir(p):
             raise FedrcError(f"{what} {p} is a folder; give a file name inside it")
         return p
+    return _check_local_output(local, what, force)
+
+
+def _check_local_output(p: Path, what: str, force: bool) -> Path:
     if p.is_dir():
         raise FedrcError(f"{what} {p} is a folder; give a file name inside it")
     if p.exists() and not force:
@@ -45,8 +50,8 @@ def check_output(out: str | Path, inputs: Iterable[str | Path], force: bool,
 def check_folder_writable(folder: str | Path, what: str) -> None:
     """A folder that will be written into (created if absent, under a writable parent); an
     object store's prefix needs no creating, and its permissions show at the first write."""
-    p = location(folder)
-    if isinstance(p, str):
+    p = storage.local_path(location(folder))
+    if p is None:
         return
     probe = p
     while not probe.exists():
@@ -57,10 +62,11 @@ def check_folder_writable(folder: str | Path, what: str) -> None:
 
 def check_readable(paths: Iterable[str | Path], what: str) -> None:
     """Every input exists (a file, folder, object or prefix) and, locally, is readable."""
-    for p in map(location, paths):
-        if isinstance(p, str):
-            if not storage.exists(p):
-                raise FedrcError(f"{what} {p}: no such file or folder")
+    for loc in map(location, paths):
+        p = storage.local_path(loc)
+        if p is None:
+            if not storage.exists(loc):
+                raise FedrcError(f"{what} {loc}: no such file or folder")
             continue
         if not p.exists():
             raise FedrcError(f"{what} {p}: no such file or folder")
@@ -106,9 +112,10 @@ def check_distinct_logs(files: Iterable[tuple[str, str]]) -> None:
                              " each drive must count once")
 
 
-def _same(a: Location, b: Location) -> bool:
-    if isinstance(a, str) or isinstance(b, str):
-        return storage.canonical(a) == storage.canonical(b)
+def _same(x: Location, y: Location) -> bool:
+    a, b = storage.local_path(x), storage.local_path(y)
+    if a is None or b is None:
+        return storage.canonical(x) == storage.canonical(y)
     if a.resolve() == b.resolve():
         return True
     try:

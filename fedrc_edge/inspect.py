@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import Any
 
 from . import storage
-from .checkpoint import open_checkpoint
 from .errors import FedrcError
+from .formats.checkpoint import open_checkpoint
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -57,14 +57,14 @@ def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
         size = ck.file.size
     doc = {"path": str(path), "sha256": sha, "bytes": size,
            "tensors": len(model_tensors), "state_tensors": len(state_tensors),
-           "values": params, "signature": sig.to_json(), "header": h}
-    m, s = h["model"], h["strategy"]
+           "values": params, "signature": sig.to_json(), "header": h.to_json()}
+    m = h.model
     lines = [
-        f"{path}: {h['kind']} checkpoint '{h['id']}', round {h['round']}",
-        f"  model     {m['name']} ({m['num_classes']} classes, {m['label_space']}, "
-        f"input {m['input_size'][0]}x{m['input_size'][1]}), {len(model_tensors)} tensors, "
+        f"{path}: {h.kind} checkpoint '{h.id}', round {h.round}",
+        f"  model     {m.name} ({m.num_classes} classes, {m.label_space}, "
+        f"input {m.input_size[0]}x{m.input_size[1]}), {len(model_tensors)} tensors, "
         f"{params:,} values",
-        "  strategy  " + ", ".join(f"{k}={v}" for k, v in s.items()),
+        "  strategy  " + ", ".join(f"{k}={v}" for k, v in h.strategy.to_json().items()),
     ]
     if state_tensors:
         lines.append(f"  state     {len(state_tensors)} tensors")
@@ -73,21 +73,21 @@ def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
                      + ("signature verifies" if sig.valid else f"INVALID ({sig.reason})"))
     else:
         lines.append("  signed    no" + (f" ({sig.reason})" if sig.reason else ""))
-    if h["stats"]:
-        st = h["stats"]
-        lines.append(f"  stats     n={st['n']} mean={st['mean']:.4f} var={st['var']:.4f} "
+    if h.stats:
+        st = h.stats
+        lines.append(f"  stats     n={st.n} mean={st.mean:.4f} var={st.var:.4f} "
                      "(var: the paper's delta^2, the variance of the node's mean, which falls "
                      "as it pools more images)")
-    lines.append("  base      " + (f"round {h['base']['round']} sha256 {h['base']['sha256']}"
-                                   if h["base"] else "none"))
-    for c in h["children"]:
-        lines.append(f"  {c['kind']:<8}  {c['id']:<16} n={c['n']:<6} mean={c['mean']:.4f} "
-                     f"var={c['var']:.4f} D_B={c['distance']:.3e} weight={c['weight']:.4f} "
-                     f"proportion={c['proportion']:.4f}")
-    p = h["provenance"]
-    lines.append(f"  written   {p['created_at']} by {p['tool']} {p['version']} "
-                 f"(torch {p['torch']}, {p['device']})")
-    lines.append(f"  command   {p['command']}")
+    lines.append("  base      " + (f"round {h.base.round} sha256 {h.base.sha256}"
+                                   if h.base else "none"))
+    for c in h.children:
+        lines.append(f"  {c.kind:<8}  {c.id:<16} n={c.n:<6} mean={c.mean:.4f} "
+                     f"var={c.var:.4f} D_B={c.distance:.3e} weight={c.weight:.4f} "
+                     f"proportion={c.proportion:.4f}")
+    p = h.provenance
+    lines.append(f"  written   {p.created_at} by {p.tool} {p.version} "
+                 f"(torch {p.torch}, {p.device})")
+    lines.append(f"  command   {p.command}")
     return doc, "\n".join(lines)
 
 

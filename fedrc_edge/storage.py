@@ -81,6 +81,12 @@ def location(text: str | Path) -> Location:
     return text
 
 
+def local_path(loc: Location) -> Path | None:
+    """The local path a location names, or None for an object in a store: the one place
+    that tells the two apart (no caller asks what type a location is)."""
+    return loc if isinstance(loc, Path) else None
+
+
 def join(loc: Location, *names: str) -> Location:
     """``loc`` / names, for a path or a URL."""
     loc = location(loc)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UsageError
+from .formats.header import Header
 
 
 def require_tensorboard() -> None:
@@ -55,16 +56,18 @@ def run_folder(root: str | Path, *parts: str) -> Path:
     return Path(root).joinpath(*safe)
 
 
-def log_merge(events: EventLog, header: dict[str, Any]) -> None:
+def log_merge(events: EventLog, header: Header) -> None:
     """The cloud's round: every edge's weight, uncapped weight, Bhattacharyya distance, size
     share and (when screened) update norm and ratio, at step = the global's round."""
-    rnd = int(header["round"])
-    for c in header["children"]:
-        events.scalar(f"weight/{c['id']}", c["weight"], rnd)
-        events.scalar(f"distance/{c['id']}", c["distance"], rnd)
-        events.scalar(f"proportion/{c['id']}", c["proportion"], rnd)
-    screen = header.get("screening") or {}
-    for ident, norm in (screen.get("update_norms") or {}).items():
+    rnd = header.round
+    for c in header.children:
+        events.scalar(f"weight/{c.id}", c.weight, rnd)
+        events.scalar(f"distance/{c.id}", c.distance, rnd)
+        events.scalar(f"proportion/{c.id}", c.proportion, rnd)
+    screen = header.screening
+    if screen is None:
+        return
+    for ident, norm in (screen.update_norms or {}).items():
         events.scalar(f"update_norm/{ident}", norm, rnd)
-    for ident, ratio in (screen.get("ratios_to_median_of_others") or {}).items():
+    for ident, ratio in (screen.ratios_to_median_of_others or {}).items():
         events.scalar(f"update_ratio/{ident}", ratio, rnd)

@@ -7,8 +7,8 @@ from typing import Any
 
 import torch
 
-from fedrc_edge.checkpoint import FORMAT, VERSION, write_checkpoint
-from fedrc_edge.provenance import provenance
+from fedrc_edge.formats.checkpoint import FORMAT, VERSION, write_checkpoint
+from fedrc_edge.formats.provenance import provenance
 
 SHA0 = "0" * 64
 
@@ -25,7 +25,7 @@ def header(kind: str = "edge", ident: str = "e1", round_: int = 1, n: int = 10,
         "children": [{"id": f"{ident}-v1", "kind": "vehicle", "n": n, "mean": mean, "var": var,
                       "distance": 0.0, "weight": 1.0, "proportion": 1.0, "frames": n}],
         "base": {"sha256": base_sha, "round": round_ - 1},
-        "provenance": provenance({}, [], seed=0),
+        "provenance": provenance({}, [], seed=0).to_json(),
     }
     h.update(extra)
     return h

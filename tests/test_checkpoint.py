@@ -12,7 +12,8 @@ import torch
 
 import fedrc_edge
 from fedrc_edge.atomic import sha256_file
-from fedrc_edge.checkpoint import (
+from fedrc_edge.errors import FedrcError
+from fedrc_edge.formats.checkpoint import (
     load_state_dict,
     open_checkpoint,
     read_header,
@@ -20,9 +21,8 @@ from fedrc_edge.checkpoint import (
     validate_header,
     write_checkpoint,
 )
-from fedrc_edge.errors import FedrcError
+from fedrc_edge.formats.safetensors_io import SafetensorsFile
 from fedrc_edge.models import build_model
-from fedrc_edge.safetensors_io import SafetensorsFile
 
 from .helpers import header, model_tensors
 
@@ -37,7 +37,7 @@ def _tensors() -> dict[str, torch.Tensor]:
 
 def test_roundtrip_and_official_reader(tmp_path: Path) -> None:
     p = tmp_path / "x.fedrc"
-    sha = write_checkpoint(p, header(), _tensors(), force=False)
+    sha = write_checkpoint(p, header(), _tensors(), force=False).sha256
     assert sha == sha256_file(p)
     official = safetensors.torch.load_file(str(p))
     for k, v in _tensors().items():
@@ -45,7 +45,7 @@ def test_roundtrip_and_official_reader(tmp_path: Path) -> None:
     with safetensors.safe_open(str(p), "pt") as f:
         meta = f.metadata()
     assert set(meta) == {"fedrc"}
-    assert json.loads(meta["fedrc"]) == read_header(p)
+    assert json.loads(meta["fedrc"]) == read_header(p).to_json()
 
 
 def test_reads_files_from_the_official_writer(tmp_path: Path) -> None:
@@ -64,7 +64,7 @@ def test_never_overwrites_without_force(tmp_path: Path) -> None:
         write_checkpoint(p, header(ident="other"), _tensors(), force=False)
     assert p.read_bytes() == before
     write_checkpoint(p, header(ident="other"), _tensors(), force=True)
-    assert read_header(p)["id"] == "other"
+    assert read_header(p).to_json()["id"] == "other"
     assert [q.name for q in tmp_path.iterdir()] == ["x.fedrc"]  # no temp files left
 
 
@@ -87,7 +87,7 @@ def test_design_fields_are_enough(tmp_path: Path) -> None:
     h["extra_field"] = {"anything": 1}
     path = tmp_path / "e.fedrc"
     write_checkpoint(path, h, model_tensors(1.0), force=False)
-    back = read_header(path)
+    back = read_header(path).to_json()
     assert back["extra_field"] == {"anything": 1} and "frames" not in back["children"][0]
 
 

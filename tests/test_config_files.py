@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge.checkpoint import read_header
 from fedrc_edge.cli import main
+from fedrc_edge.formats.checkpoint import read_header
 
 
 def _err(capsys: pytest.CaptureFixture[str]) -> str:
@@ -23,21 +23,21 @@ def test_config_files_set_options_and_flags_win(tmp_path: Path, example_logs: Pa
     (tmp_path / "init.toml").write_text('model = "deeplabv3plus-tiny"\nlabel_space = '
                                         '"camvid11"\ninput_size = "32x48"\nout = "g0.fedrc"\n')
     assert main(["init", "--config", str(tmp_path / "init.toml")]) == 0
-    assert read_header(tmp_path / "g0.fedrc")["model"]["input_size"] == [32, 48]
+    assert read_header(tmp_path / "g0.fedrc").to_json()["model"]["input_size"] == [32, 48]
     (tmp_path / "edge.toml").write_text(
         f'logdirs = ["{example_logs / "city-a"}"]\nbase = "g0.fedrc"\nedge_id = "city-a"\n'
         'local_steps = 1\nbatch_size = 4\nflip = true\n')
     out = tmp_path / "e.fedrc"
     assert main(["ingest", "--config", str(tmp_path / "edge.toml"), "--batch-size", "2",
                  "--out", str(out)]) == 0
-    h = read_header(out)
+    h = read_header(out).to_json()
     training = h["provenance"]["config"]["training"]
     assert (h["id"], training["batch_size"], training["local_steps"], training["flip"]) == (
         "city-a", 2, 1, True)  # batch size from the command line, the rest from the file
     (tmp_path / "cloud.toml").write_text('max_update_ratio = 5.0\n')
     assert main(["merge", str(out), f"--config={tmp_path / 'cloud.toml'}", "--out",
                  str(tmp_path / "g1.fedrc")]) == 0
-    assert read_header(tmp_path / "g1.fedrc")["provenance"]["config"]["max_update_ratio"] == 5
+    assert read_header(tmp_path / "g1.fedrc").provenance.config["max_update_ratio"] == 5
     (tmp_path / "bad.toml").write_text("local_step = 1\n")
     capsys.readouterr()
     assert main(["ingest", "--config", str(tmp_path / "bad.toml"), "--out", "x"]) == 3
@@ -69,7 +69,7 @@ def test_experiment_and_partition_files_refuse_unknown_keys(
 
 
 def test_every_algorithms_parameters_are_allowed_in_experiment_files() -> None:
-    from fedrc_edge.simulate import experiment_schema
+    from fedrc_edge.simulation import experiment_schema
 
     props = experiment_schema()["properties"]["strategy"]["items"]["properties"]
     assert {"server_lr", "beta_1", "beta_2", "tau", "mu", "alpha", "beta", "max_grad_norm"} \

@@ -13,8 +13,8 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from fedrc_edge.checkpoint import load_state_dict, read_header
 from fedrc_edge.cli import main
+from fedrc_edge.formats.checkpoint import load_state_dict, read_header
 from fedrc_edge.models import build_model
 from fedrc_edge.vehicle_logs.reader import VehicleLog
 
@@ -60,7 +60,7 @@ def test_onnx_matches_pytorch_on_real_frames(global_ckpt: Path, tmp_path: Path,
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
     meta = {p.key: p.value for p in proto.metadata_props}
-    header = read_header(global_ckpt)
+    header = read_header(global_ckpt).to_json()
     assert meta["fedrc.label_space"] == "camvid11"
     assert json.loads(meta["fedrc.input_size"]) == [72, 96]
     assert json.loads(meta["fedrc.classes"])[3] == "road"

@@ -25,7 +25,7 @@ def test_unwritable_outputs_are_found_before_training(
     def no_training(*args: object, **kw: object) -> None:
         raise AssertionError("training started")
 
-    monkeypatch.setattr(importlib.import_module("fedrc_edge.executors"), "run_vehicle_job",
+    monkeypatch.setattr(importlib.import_module("fedrc_edge.edge.executors"), "run_vehicle_job",
                         no_training)
     base = ["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id", "a"]
     capsys.readouterr()

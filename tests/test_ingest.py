@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from fedrc_edge.checkpoint import load_all, read_header
 from fedrc_edge.cli import main
+from fedrc_edge.cloud.first_global import init_global
+from fedrc_edge.edge.edge_round import IngestOptions, ingest
+from fedrc_edge.edge.frames import VehicleFrames
+from fedrc_edge.edge.training import TrainConfig, batches
 from fedrc_edge.errors import FedrcError, UsageError
-from fedrc_edge.frames import VehicleFrames
-from fedrc_edge.ingest import IngestOptions, ingest
-from fedrc_edge.init_global import init_global
+from fedrc_edge.formats.checkpoint import load_all, read_header
 from fedrc_edge.labels import SPACES
 from fedrc_edge.strategies import make_strategy
 from fedrc_edge.strategies.fedir import importance_weights
-from fedrc_edge.training import TrainConfig, batches
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 
 CFG = TrainConfig((32, 48), batch_size=4, local_steps=2)
@@ -40,18 +40,18 @@ def test_same_inputs_and_seed_give_identical_tensors(tmp_path: Path, g0: Path,
                                                      example_logs: Path) -> None:
     a = _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc", seed=3, device="cpu")
     b = _ingest(example_logs / "city-a", g0, tmp_path / "b.fedrc", seed=3, device="cpu")
-    _, ta = load_all(a["path"])
-    _, tb = load_all(b["path"])
+    _, ta = load_all(a.path)
+    _, tb = load_all(b.path)
     assert ta.keys() == tb.keys()
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
     c = _ingest(example_logs / "city-a", g0, tmp_path / "c.fedrc", seed=4, device="cpu")
-    _, tc = load_all(c["path"])
+    _, tc = load_all(c.path)
     assert not all(torch.equal(ta[k], tc[k]) for k in ta)
 
 
 def test_edge_checkpoint_header(tmp_path: Path, g0: Path, example_logs: Path) -> None:
     res = _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc", edge_rounds=2)
-    h = read_header(res["path"])
+    h = read_header(res.path).to_json()
     assert h["kind"] == "edge" and h["id"] == "city-a" and h["round"] == 1
     assert h["base"]["round"] == 0
     kids = h["children"]
@@ -68,7 +68,7 @@ def test_edge_checkpoint_header(tmp_path: Path, g0: Path, example_logs: Path) ->
 
 
 def test_ingest_refusals(tmp_path: Path, g0: Path, example_logs: Path) -> None:
-    edge = _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc")["path"]
+    edge = _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc").path
     with pytest.raises(FedrcError, match="--force"):
         _ingest(example_logs / "city-a", g0, tmp_path / "a.fedrc")
     with pytest.raises(FedrcError, match="starts from a global checkpoint"):
@@ -160,6 +160,6 @@ def test_one_decode_per_frame_cold_or_warm_and_the_same_result(
         res = ingest([example_logs / "city-a"], g0, tmp_path / name,
                      IngestOptions("city-a", cfg, read=read, device="cpu"))
         assert len(calls) == once, name  # two epochs, one decode
-        results.append(load_all(res["path"])[1])
+        results.append(load_all(res.path)[1])
     cold, warm = results
     assert all(torch.equal(cold[k], warm[k]) for k in cold)

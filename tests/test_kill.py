@@ -15,9 +15,9 @@ import pytest
 import torch
 
 from fedrc_edge.atomic import sha256_file
-from fedrc_edge.checkpoint import load_all, open_checkpoint
 from fedrc_edge.cli import main
-from fedrc_edge.safetensors_io import SafetensorsFile
+from fedrc_edge.formats.checkpoint import load_all, open_checkpoint
+from fedrc_edge.formats.safetensors_io import SafetensorsFile
 
 from .killing import ForkServer
 

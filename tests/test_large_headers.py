@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge.checkpoint import HeaderLimits, open_checkpoint, read_header
 from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.formats.checkpoint import HeaderLimits, open_checkpoint, read_header
 
 from .helpers import many_vehicles_edge
 
@@ -32,7 +32,7 @@ def test_a_250000_vehicle_edge_is_read_checked_and_merged(tmp_path: Path,
     assert _quiet(["inspect", str(edge)]) == 0
     g1 = tmp_path / "g1.fedrc"
     assert _quiet(["merge", str(edge), "--out", str(g1)]) == 0
-    kid = read_header(g1)["children"][0]
+    kid = read_header(g1).to_json()["children"][0]
     means = [100.0 + (i % 7) for i in range(N)]  # what the builder wrote, pooled by hand
     assert kid["n"] == N and kid["mean"] == pytest.approx(math.fsum(means) / N, rel=1e-15)
     assert _quiet(["evaluate", str(edge), str(example_logs / "test"), "--device", "cpu"]) == 0

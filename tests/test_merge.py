@@ -10,9 +10,9 @@ import safetensors.torch
 import torch
 
 from fedrc_edge.atomic import sha256_file
-from fedrc_edge.checkpoint import load_all, read_header
+from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.merge import MergeOptions, merge
+from fedrc_edge.formats.checkpoint import load_all, read_header
 
 from .helpers import model_tensors, write_edge
 
@@ -47,6 +47,7 @@ def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
                               ("c", 2.0, 5, 90.0, 80.0)])
     res = merge(edges, tmp_path / "g.fedrc")
     header, tensors = load_all(tmp_path / "g.fedrc")
+    header = header.to_json()
     kids = [(10, 100.0, 40.0), (30, 60.0, 20.0), (5, 90.0, 80.0)]
     weights, distances, parent = _fedrc_from_the_paper(kids)
     expect = math.fsum(w * s for w, s in zip(weights, [1.0, 3.0, 2.0], strict=True))
@@ -60,7 +61,7 @@ def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
     assert (header["stats"]["n"], header["stats"]["mean"], header["stats"]["var"]) == \
         pytest.approx(parent, rel=1e-12)
     assert header["round"] == 1 and header["kind"] == "global"
-    assert res["sha256"] == sha256_file(tmp_path / "g.fedrc")
+    assert res.sha256 == sha256_file(tmp_path / "g.fedrc")
     official = safetensors.torch.load_file(str(tmp_path / "g.fedrc"))
     assert torch.equal(official[CONV], tensors[CONV])
 
@@ -73,7 +74,7 @@ def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
     fb = write_edge(tmp_path / "fb.fedrc", _tensors(5.0), ident="b", n=7, mean=90.0, var=30.0,
                     strategy="fedavg", weighting="proportion")
     for pair, out in (([a, b], "rc.fedrc"), ([fa, fb], "avg.fedrc")):
-        _, t = load_all(merge(pair, tmp_path / out)["path"])
+        _, t = load_all(merge(pair, tmp_path / out).path)
         assert torch.equal(t[CONV], torch.full((11, 64, 1, 1), 3.0))  # (1 + 5) / 2
         assert torch.equal(t[RUNNING], torch.full((64,), 6.0))  # (2 + 10) / 2
         assert int(t[COUNTER]) == 50  # the maximum of 10 and 50
@@ -81,8 +82,8 @@ def test_fedavg_is_fedrc_on_identical_children(tmp_path: Path) -> None:
 
 def test_order_of_arguments_does_not_matter(tmp_path: Path) -> None:
     edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 30, 60.0, 20.0)])
-    _, t1 = load_all(merge(edges, tmp_path / "g1.fedrc")["path"])
-    _, t2 = load_all(merge(edges[::-1], tmp_path / "g2.fedrc")["path"])
+    _, t1 = load_all(merge(edges, tmp_path / "g1.fedrc").path)
+    _, t2 = load_all(merge(edges[::-1], tmp_path / "g2.fedrc").path)
     assert all(torch.equal(t1[k], t2[k]) for k in t1)
 
 
@@ -160,4 +161,4 @@ def test_refuses_existing_output_without_force(tmp_path: Path) -> None:
         merge(edges, out)
     assert out.read_bytes() == before
     merge(edges, out, MergeOptions(force=True))
-    assert read_header(out)["round"] == 1
+    assert read_header(out).to_json()["round"] == 1

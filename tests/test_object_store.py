@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from fedrc_edge import storage
-from fedrc_edge.checkpoint import load_all
 from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.formats.checkpoint import load_all
 
 from .s3_server import CREDENTIALS, S3Server, s3_server
 
@@ -109,7 +109,9 @@ def test_whole_loop_on_s3_is_bit_identical_to_local(
     assert any(k.startswith("cache/etags/") for k in keys)
     for name in ("city-a.fedrc", "g1.fedrc"):
         h_local, t_local = load_all(local / name)
+        h_local = h_local.to_json()
         h_s3, t_s3 = load_all(_fetch(s3, f"run/{name}", tmp_path / f"s3-{name}"))
+        h_s3 = h_s3.to_json()
         assert t_local.keys() == t_s3.keys()
         assert all(torch.equal(t_local[k], t_s3[k]) for k in t_local), name
         assert _without_paths(h_local["children"]) == _without_paths(h_s3["children"])

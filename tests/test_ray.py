@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from fedrc_edge.checkpoint import load_all
+from fedrc_edge.cloud.first_global import init_global
+from fedrc_edge.edge.edge_round import IngestOptions, ingest
+from fedrc_edge.edge.executors import LocalExecutor, RayExecutor, VehicleJob, run_vehicle_job
+from fedrc_edge.edge.training import TrainConfig, TrainResult
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.executors import LocalExecutor, RayExecutor, VehicleJob, run_vehicle_job
-from fedrc_edge.ingest import IngestOptions, ingest
-from fedrc_edge.init_global import init_global
+from fedrc_edge.formats.checkpoint import load_all
 from fedrc_edge.strategies import make_strategy
-from fedrc_edge.training import TrainConfig, TrainResult
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 
 ray = pytest.importorskip("ray", reason="Ray is in the test extras")
@@ -43,7 +43,7 @@ def _ingest(logs: Path, g0: Path, out: Path, executor: object, state: Path | Non
             ) -> dict[str, torch.Tensor]:
     opts = IngestOptions("city-a", CFG, read=ReadOptions(), device="cpu", state_dir=state,
                          executor=executor)  # type: ignore[arg-type]
-    return load_all(ingest([logs], g0, out, opts)["path"])[1]
+    return load_all(ingest([logs], g0, out, opts).path)[1]
 
 
 @pytest.mark.parametrize("strategy", ["fedrc", "scaffold"])

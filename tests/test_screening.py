@@ -12,11 +12,12 @@ import pytest
 import safetensors.torch
 import torch
 
-from fedrc_edge.checkpoint import load_all, read_header, write_checkpoint
 from fedrc_edge.cli import main
+from fedrc_edge.cloud.cloud_round import MergeOptions, merge
+from fedrc_edge.cloud.screening import ClaimError, cap_weights, check_edge_claims, screen_updates
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.merge import MergeOptions, merge
-from fedrc_edge.screening import ClaimError, cap_weights, check_edge_claims, screen_updates
+from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
+from fedrc_edge.formats.header import Header
 
 from .helpers import SHA0, header, model_tensors
 
@@ -63,7 +64,7 @@ def _claims(**kw: Any) -> dict[str, Any]:
 
 
 def test_edge_claims_by_hand() -> None:
-    g = check_edge_claims("e.fedrc", _claims())
+    g = check_edge_claims("e.fedrc", Header.from_json(_claims()))
     assert (g.n, g.mean, g.var) == (30, 60.0, 30.0)
     bad = {
         "stats.n": _claims(stats={"n": 1000, "mean": 60.0, "var": 0.9}),
@@ -81,11 +82,11 @@ def test_edge_claims_by_hand() -> None:
     }
     for field, h in bad.items():
         with pytest.raises(ClaimError) as info:
-            check_edge_claims("e.fedrc", h)
+            check_edge_claims("e.fedrc", Header.from_json(h))
         assert info.value.field == field and str(info.value).startswith(f"e.fedrc: {field}:")
     # pooling within 1e-9 relative is accepted (JSON floats are rounded once)
-    check_edge_claims("e.fedrc", _claims(stats={"n": 30, "mean": 60.0 * (1 + 5e-10),
-                                                "var": 30.0}))
+    check_edge_claims("e.fedrc", Header.from_json(_claims(
+        stats={"n": 30, "mean": 60.0 * (1 + 5e-10), "var": 30.0})))
 
 
 def _write(tmp_path: Path, name: str, h: dict[str, Any], tensors: dict[str, torch.Tensor]
@@ -204,12 +205,13 @@ def test_update_screening_on_the_example_logs(tmp_path: Path, example_logs: Path
             edges.append(e)
         nxt = tmp_path / f"g{r}.fedrc"
         assert main(["merge", *map(str, edges), "--base", str(g), "--out", str(nxt)]) == 0
-        screening = read_header(nxt)["screening"]
+        screening = read_header(nxt).to_json()["screening"]
         assert screening["outliers"] == [] and screening["dropped"] == []
         ratios += screening["ratios_to_median_of_others"].values()
         g_prev, g = g, nxt
     assert max(ratios) < 10
     h, tensors = load_all(edges[0])
+    h = h.to_json()
     forged = {k: v * 1e6 if v.is_floating_point() else v for k, v in tensors.items()}
     bad = tmp_path / "city-a-x1e6.fedrc"
     write_checkpoint(bad, h, forged, force=True)
@@ -221,7 +223,7 @@ def test_update_screening_on_the_example_logs(tmp_path: Path, example_logs: Path
     assert main(["merge", str(bad), str(edges[1]), "--base", str(g_prev), "--out", str(out),
                  "--drop-outliers"]) == 0
     assert "left out screened edge(s): city-a" in capsys.readouterr().err
-    h_out = read_header(out)
+    h_out = read_header(out).to_json()
     assert [c["id"] for c in h_out["children"]] == ["city-b"]
     assert h_out["screening"]["dropped"] == ["city-a"]
     assert h_out["screening"]["ratios_to_median_of_others"]["city-a"] > 1e5
@@ -236,7 +238,7 @@ def test_max_weight_caps_and_records(tmp_path: Path) -> None:
     b = _write(tmp_path, "b.fedrc", header(ident="b", n=30, mean=60.0, var=20.0),
                model_tensors(3.0))
     res = merge([a, b], tmp_path / "g.fedrc", MergeOptions(max_weight=0.6))
-    kids = res["header"]["children"]
+    kids = res.header.to_json()["children"]
     # by hand from DESIGN: the cloud Gaussian by Eq. 9, D_B by Eq. 14, weights by Eq. 15
     n, mean = 40, (10 * 100.0 + 30 * 60.0) / 40
     var = (10**2 * 40.0 + 30**2 * 20.0) / n**2
@@ -275,12 +277,12 @@ def test_merge_without_a_base_screens_parameter_norms(tmp_path: Path,
     assert main(["merge", str(a), str(b), str(c), "--out", str(out), "--drop-outliers"]) == 0
     err = capsys.readouterr().err
     assert "no --base: screened each edge's parameter norm" in err
-    rec = read_header(out)["screening"]
+    rec = read_header(out).to_json()["screening"]
     assert rec["measure"] == "parameters" and rec["dropped"] == ["c"]
     assert rec["ratios_to_median_of_others"]["c"] == pytest.approx(8e5, rel=1e-4)  # f32 sums
-    assert [k["id"] for k in read_header(out)["children"]] == ["a", "b"]
+    assert [k["id"] for k in read_header(out).to_json()["children"]] == ["a", "b"]
     capsys.readouterr()
     assert main(["merge", str(a), str(b), "--out", str(tmp_path / "g2.fedrc")]) == 0
-    rec = read_header(tmp_path / "g2.fedrc")["screening"]
+    rec = read_header(tmp_path / "g2.fedrc").to_json()["screening"]
     assert rec["outliers"] == [] and rec["ratios_to_median_of_others"] == pytest.approx(
         {"a": 1 / 1.5, "b": 1.5}, rel=1e-4)

@@ -19,11 +19,11 @@ import torch
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from fedrc_edge.checkpoint import write_checkpoint
 from fedrc_edge.cli import main
+from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.merge import MergeOptions, merge
-from fedrc_edge.signing import TrustError, load_roster, load_signing_key
+from fedrc_edge.formats.checkpoint import write_checkpoint
+from fedrc_edge.formats.signing import TrustError, load_roster, load_signing_key
 
 from .helpers import header, model_tensors
 

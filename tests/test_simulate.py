@@ -81,7 +81,7 @@ def test_rounds_to_target_hand_computed() -> None:
 
 def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,
                                                            example_logs: Path) -> None:
-    from fedrc_edge.simulate import load_experiment
+    from fedrc_edge.simulation import load_experiment
 
     src = Path(__file__).resolve().parents[1] / "examples" / "example-experiment.toml"
     copy = tmp_path / "elsewhere" / "exp.toml"

@@ -14,11 +14,22 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fedrc_edge.cli import main
+from fedrc_edge.edge.state_dir import StateDir, encode_id, state_file_name
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.state_dir import StateDir, encode_id, state_file_name
+from fedrc_edge.formats.header import Header
+
+from .helpers import header
 
 SHAPES = {"w": (2,)}
 
+
+
+def _base_header(rnd: int, *merged: str) -> Header:
+    """A global checkpoint's header of round ``rnd`` merged from edge checkpoints with the
+    sha256s ``merged`` (what the state folder reads of a base)."""
+    h = header(kind="global", round_=rnd)
+    h["children"] = [dict(h["children"][0], kind="edge", sha256=sha) for sha in merged]
+    return Header.from_json(h)
 
 def _b(name: str) -> str:
     """A stand-in base checkpoint's sha256."""
@@ -52,39 +63,39 @@ def _commit(sd: StateDir, round_: int, base: str, ckpt: Path, text: str, value: 
 def test_a_round_counts_once_its_checkpoint_is_published(tmp_path: Path) -> None:
     root, c1, c2 = tmp_path / "s", tmp_path / "e1.fedrc", tmp_path / "e2.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve(_b("b0"), {"round": 0, "children": []})
+        sd.resolve(_b("b0"), _base_header(0))
         assert sd.load("vehicle", "a/b", SHAPES) == {}
         _commit(sd, 1, _b("b0"), c1, "r1", 1.0)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve(_b("b1"), {"round": 1, "children": []})
+        sd.resolve(_b("b1"), _base_header(1))
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
         # round 2 switches the pointer, then dies before its checkpoint is published
         sha2 = _commit(sd, 2, _b("b1"), c2, "r2", 2.0, publish=False)
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve(_b("b1"), {"round": 1, "children": []})  # the same base: round 2 is redone
+        sd.resolve(_b("b1"), _base_header(1))  # the same base: round 2 is redone
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 1.0))
     with StateDir(root, "m", "scaffold") as sd:  # ... or it was merged and the file moved
-        sd.resolve(_b("b2"), {"round": 2, "children": [{"sha256": sha2}]})
+        sd.resolve(_b("b2"), _base_header(2, sha2))
         assert torch.equal(sd.load("vehicle", "a/b", SHAPES)["c.w"], torch.full((2,), 2.0))
     c2.write_text("r2")
     with StateDir(root, "m", "scaffold") as sd, pytest.raises(FedrcError, match="already"):
-        sd.resolve(_b("b1"), {"round": 1, "children": []})  # round 2 done: not its base again
+        sd.resolve(_b("b1"), _base_header(1))  # round 2 done: not its base again
 
 
 def test_load_checks_the_id_model_and_strategy(tmp_path: Path) -> None:
     root, c1 = tmp_path / "s", tmp_path / "e1.fedrc"
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve(_b("b0"), {"round": 0, "children": []})
+        sd.resolve(_b("b0"), _base_header(0))
         _commit(sd, 1, _b("b0"), c1, "x", 1.0)
     folder = root / json.loads((root / "CURRENT").read_text())["folder"]
     shutil.copy(folder / state_file_name("vehicle", "a/b"),
                 folder / state_file_name("vehicle", "a_b"))
     with StateDir(root, "m", "scaffold") as sd:
-        sd.resolve(_b("b1"), {"round": 1, "children": []})
+        sd.resolve(_b("b1"), _base_header(1))
         with pytest.raises(FedrcError, match="holds the state of vehicle 'a/b', not vehicle"):
             sd.load("vehicle", "a_b", SHAPES)
     with StateDir(root, "other-model", "scaffold") as sd:
-        sd.resolve(_b("b1"), {"round": 1, "children": []})
+        sd.resolve(_b("b1"), _base_header(1))
         with pytest.raises(FedrcError, match="state of model 'm'"):
             sd.load("vehicle", "a/b", SHAPES)
 

@@ -23,9 +23,10 @@ import torch
 from torch import nn
 
 from fedrc_edge.atomic import sha256_file
-from fedrc_edge.checkpoint import load_all, write_checkpoint
+from fedrc_edge.cloud.cloud_round import MergeOptions, merge
+from fedrc_edge.edge.training import TrainConfig, local_update
 from fedrc_edge.errors import FedrcError, UsageError
-from fedrc_edge.merge import MergeOptions, merge
+from fedrc_edge.formats.checkpoint import load_all, write_checkpoint
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import (
     ALGORITHMS,
@@ -35,7 +36,6 @@ from fedrc_edge.strategies import (
     make_strategy,
     state_name,
 )
-from fedrc_edge.training import TrainConfig, local_update
 
 from .helpers import header
 
@@ -296,7 +296,7 @@ def test_fedadam_at_the_cloud_by_value_in_pieces(tmp_path: Path, dtype: torch.dt
              "server_lr": 0.01, "beta_1": 0.9, "beta_2": 0.99, "tau": 1e-3}
     base, edges, a = _federation(tmp_path, strat, ("m", "v"), (), dtype=dtype)
     whole = _merged(tmp_path, base, edges)
-    monkeypatch.setattr(importlib.import_module("fedrc_edge.merge"), "CHUNK", 1000)
+    monkeypatch.setattr(importlib.import_module("fedrc_edge.cloud.cloud_round"), "CHUNK", 1000)
     got = _merged(tmp_path, base, edges)
     assert got[PARAM].dtype == dtype
     for k in (PARAM, BIG):

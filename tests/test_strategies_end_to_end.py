@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from fedrc_edge.checkpoint import load_all
 from fedrc_edge.cli import main
-from fedrc_edge.safetensors_io import SafetensorsFile
+from fedrc_edge.formats.checkpoint import load_all, read_header
+from fedrc_edge.formats.safetensors_io import SafetensorsFile
 from fedrc_edge.strategies import ALGORITHMS, make_strategy
 
 # written from formats/strategies.md, not read from the classes
@@ -41,6 +41,7 @@ def test_strategy_runs_rounds_with_state(name: str, tmp_path: Path, example_logs
         nxt = tmp_path / f"g{r}.fedrc"
         _ok(["merge", *edges, "--base", str(g), "--out", str(nxt)])
         header, tensors = load_all(nxt)
+        header = header.to_json()
         assert header["strategy"]["name"] == name and header["round"] == r
         if name in CLOUD_STATE:
             state = {k: v for k, v in tensors.items()
@@ -98,6 +99,7 @@ def test_merge_needs_the_base_for_server_state(tmp_path: Path, example_logs: Pat
     assert main(["merge", str(e), "--base", str(e), "--out", str(tmp_path / "g1.fedrc")]) == 3
     assert "is not the base the edges started from" in capsys.readouterr().err
     header, _ = load_all(g)
+    header = header.to_json()
     assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion",
                                   "tiers": "cloud", "beta": 0.7, "server_lr": 1.0}
 
@@ -118,11 +120,12 @@ def test_fedir_targets_the_global_label_histogram(tmp_path: Path, example_logs: 
             _ok(["ingest", str(example_logs / city), "--base", str(g), "--edge-id", city,
                  "--out", str(e), "--local-steps", "1", "--batch-size", "4"])
             edges.append(e)
-            notes.append(load_all(e)[0]["provenance"]["config"]["strategy_notes"])
+            notes.append(load_all(e)[0].to_json()["provenance"]["config"]["strategy_notes"])
         nxt = tmp_path / f"g{r}.fedrc"
         _ok(["merge", *map(str, edges), "--out", str(nxt)])
-        hists = [load_all(e)[0]["label_pixels"] for e in edges]
-        assert load_all(nxt)[0]["label_pixels"] == [a + b for a, b in zip(*hists, strict=True)]
+        hists = [read_header(e).label_pixels for e in edges]
+        assert read_header(nxt).label_pixels == tuple(
+            a + b for a, b in zip(*hists, strict=True))
         g = nxt
     assert [n["fedir_target"].split()[0] for n in notes] == ["edge", "edge", "global", "global"]
     fedir = make_strategy("fedir")
@@ -139,7 +142,7 @@ def test_init_takes_parameters_and_tiers(tmp_path: Path,
     g = tmp_path / "g.fedrc"
     _ok([*base, "--strategy", "fedadam", "--server-lr", "0.05", "--param", "tau=1e-4",
          "--tiers", "both", "--out", str(g)])
-    assert load_all(g)[0]["strategy"] == {"name": "fedadam", "weighting": "proportion",
+    assert load_all(g)[0].to_json()["strategy"] == {"name": "fedadam", "weighting": "proportion",
                                           "tiers": "both", "server_lr": 0.05, "beta_1": 0.9,
                                           "beta_2": 0.99, "tau": 1e-4}
     capsys.readouterr()

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge.checkpoint import read_header
 from fedrc_edge.cli import main
+from fedrc_edge.formats.checkpoint import read_header
 
 pytest.importorskip("tensorboard", reason="tensorboard is in the test extras")
 from tensorboard.backend.event_processing.event_accumulator import (  # noqa: E402
@@ -35,7 +35,7 @@ def test_ingest_and_merge_events(tmp_path: Path, example_logs: Path, g0: Path) -
                      "--local-steps", "3", "--edge-rounds", "2", "--tensorboard", str(tb),
                      "--out", str(edges[-1])]) == 0
     got = _scalars(tb / "edge-city-a" / "round-001")
-    kids = {c["id"]: c for c in read_header(edges[0])["children"]}
+    kids = {c["id"]: c for c in read_header(edges[0]).to_json()["children"]}
     for vid, kid in kids.items():
         steps = got[f"loss/{vid}"]
         assert [s for s, _ in steps] == list(range(1, 7))  # 3 steps x 2 edge rounds
@@ -47,7 +47,7 @@ def test_ingest_and_merge_events(tmp_path: Path, example_logs: Path, g0: Path) -
     assert main(["merge", *map(str, edges), "--base", str(g0), "--tensorboard", str(tb),
                  "--out", str(g1)]) == 0
     cloud = _scalars(tb / "cloud")
-    header = read_header(g1)
+    header = read_header(g1).to_json()
     for c in header["children"]:
         assert cloud[f"weight/{c['id']}"] == [(1, pytest.approx(c["weight"], rel=1e-6))]
         assert cloud[f"distance/{c['id']}"] == [(1, pytest.approx(c["distance"], rel=1e-6))]

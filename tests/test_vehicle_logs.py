@@ -349,7 +349,7 @@ def test_a_vehicle_with_and_without_metadata_is_read_in_its_one_space(
 def test_decoding_threads_change_nothing(example_logs: Path) -> None:
     """The same statistics and the same training samples, in the same order, whether a log
     decodes on one thread or on a pool of three."""
-    from fedrc_edge.frames import VehicleFrames
+    from fedrc_edge.edge.frames import VehicleFrames
     from fedrc_edge.labels import SPACES
 
     one = fleet_stats([example_logs / "city-b"], ReadOptions(decode_threads=1)).to_json()

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from fedrc_edge import atomic
-from fedrc_edge.checkpoint import read_header
 from fedrc_edge.cli import main
+from fedrc_edge.formats.checkpoint import read_header
 
 
 def _err(capsys: pytest.CaptureFixture[str]) -> str:
@@ -27,7 +27,7 @@ def test_the_input_size_follows_the_label_space(tmp_path: Path) -> None:
         out = tmp_path / f"{space}.fedrc"
         assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", space,
                      "--out", str(out)]) == 0
-        assert read_header(out)["model"]["input_size"] == size
+        assert read_header(out).to_json()["model"]["input_size"] == size
 
 
 def test_names_typed_wrong_are_wrong_use(tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -86,7 +86,7 @@ def _read_state_dict(p: Path) -> dict[str, torch.Tensor]:
         if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
             raise FedrcError(f"{p}: does not hold a state dict of tensors")
         return dict(obj)
-    from ..safetensors_io import SafetensorsFile
+    from ..formats.safetensors_io import SafetensorsFile
 
     with SafetensorsFile(p) as f:
         return dict(f.iter_tensors())

@@ -8,14 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from ..errors import FedrcError
 
 if TYPE_CHECKING:
     import torch
 
-    from ..signing import Roster
+    from ..formats.header import Header
+    from ..formats.signing import Roster
     from .deeplab import DeepLabV3Plus
 
 # 2048 x 2048: four times a full Cityscapes frame. Activations grow with the input's area
@@ -27,7 +28,7 @@ MAX_INPUT_PIXELS = 2048 * 2048
 class LoadedModel:
     """The checkpoint's header, its sha256 (from the signature pass) and its model."""
 
-    header: dict[str, Any]
+    header: Header
     sha256: str
     model: DeepLabV3Plus
 
@@ -59,24 +60,23 @@ def check_model_values(where: str, tensors: dict[str, torch.Tensor]) -> None:
 def load_checkpoint_model(path: str | Path, roster: Roster | None = None,
                           max_pixels: int = MAX_INPUT_PIXELS) -> LoadedModel:
     """Open, verify and check a checkpoint, and build its model with its weights."""
-    from ..checkpoint import STATE_PREFIX, check_model_fit, open_checkpoint
-    from ..signing import CLOUD_ID, require_valid
+    from ..formats.checkpoint import STATE_PREFIX, check_model_fit, open_checkpoint
+    from ..formats.signing import CLOUD_ID, require_valid
     from . import build_model
 
     with open_checkpoint(path) as ck:
         where = str(ck.path)
         check_model_fit(ck)
-        check_input_size(f"{where}: model.input_size", ck.header["model"]["input_size"],
+        check_input_size(f"{where}: model.input_size", ck.header.model.input_size,
                          max_pixels)
         sha, check = ck.hash_and_verify()
         require_valid(where, check)
         if roster is not None:  # a global is the cloud's, whatever id it claims
-            roster.check(where, CLOUD_ID if ck.header["kind"] == "global" else ck.header["id"],
+            roster.check(where, CLOUD_ID if ck.header.kind == "global" else ck.header.id,
                          check)
         tensors = {n: ck.read(n) for n in ck.model_names}
         header = ck.header
     check_model_values(where, tensors)
-    m = header["model"]
-    model = build_model(m["name"], m["num_classes"])
+    model = build_model(header.model.name, header.model.num_classes)
     model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith(STATE_PREFIX)})
     return LoadedModel(header, sha, model)

@@ -18,8 +18,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal
 
-from ..checkpoint import STATE_PREFIX
 from ..errors import FedrcError, UsageError
+from ..formats.checkpoint import STATE_PREFIX
 from ..weights import WEIGHTINGS
 
 if TYPE_CHECKING:

@@ -163,9 +163,10 @@ def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
     Symlinked folders are followed (a folder reached twice is read once)."""
     out: list[LogFile] = []
     for d in dirs:
-        root = location(d)
-        if isinstance(root, str):
-            out += _remote_logs(root)
+        loc = location(d)
+        root = storage.local_path(loc)
+        if root is None:
+            out += _remote_logs(str(loc))
             continue
         if root.is_file():
             out.append(LogFile(root, root.parent.name or root.stem))
@@ -190,8 +191,8 @@ def _remote_logs(root: str) -> list[LogFile]:
     if not found and not storage.is_dir(root):
         raise FedrcError(f"{root}: no such folder")
     out = []
-    for url in found:
-        assert isinstance(url, str)
+    for found_loc in found:
+        url = str(found_loc)
         parts = url[len(root.rstrip("/")) + 1:].split("/")
         out.append(LogFile(url, parts[0] if len(parts) > 1 else parts[0][: -len(".mcap")]))
     return out
@@ -393,18 +394,25 @@ def _mapper(executor: Mapper | None, opts: ReadOptions, files: int) -> Mapper:
     return Serial()
 
 
+def fleet_logs(dirs: Sequence[str | Path]) -> list[LogFile]:
+    """The logs under the folders, the folders checked first (none inside another): one
+    listing, which ``fleet_stats`` takes when its caller needs the count beforehand."""
+    check_log_folders(dirs)
+    return find_logs(dirs)
+
+
 def fleet_stats(dirs: Sequence[str | Path], opts: ReadOptions,
                 progress: Any = None, keep: KeepFrames | None = None,
-                executor: Mapper | None = None) -> FleetStats:
+                executor: Mapper | None = None,
+                logs: Sequence[LogFile] | None = None) -> FleetStats:
     """Statistics of every vehicle under the folders, and FedRC weights across them. Refuses
     folders given twice or inside each other and the same log twice by content (held-out
     splits are the training commands' guard: ``guards.check_not_splits``). With ``keep``,
     the decoded frames are kept for training too, at most ``keep.max_frames`` per vehicle.
-    With a
-    (non-local) ``executor`` each file is a task there (pooled by the associative
+    With a (non-local) ``executor`` each file is a task there (pooled by the associative
     Eqs. 7-9 afterwards, in the files' order)."""
-    check_log_folders(dirs)
-    logs = find_logs(dirs)
+    if logs is None:  # (given: the caller listed them with fleet_logs)
+        logs = fleet_logs(dirs)
     jobs = [(lf.path, opts, keep) for lf in logs]
     results: list[FileStats] = []
     for fs in _mapper(executor, opts, len(jobs)).map(_one, jobs):

@@ -23,17 +23,18 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
+from .cloud.cloud_round import MergeOptions, merge
+from .cloud.first_global import init_global
 from .config_files import packaged_schema, read_toml, validate
+from .edge.edge_round import IngestOptions, ingest
+from .edge.executors import Executor, make_executor
+from .edge.frames import FrameCache
+from .edge.training import TrainConfig
 from .errors import FedrcError, UsageError
-from .evaluate import evaluate
-from .executors import Executor, make_executor
-from .frames import FrameCache
-from .ingest import IngestOptions, ingest
-from .init_global import init_global
-from .merge import MergeOptions, merge
+from .evaluation import evaluate
+from .formats.header import Header
 from .strategies import Strategy, make_strategy
 from .tracking import EventLog, log_merge, require_tensorboard, run_folder
-from .training import TrainConfig
 from .vehicle_logs.fleet import ReadOptions, fleet_stats
 from .weights import child_weights
 
@@ -232,7 +233,7 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
 def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     """One edge's round of a simulation (a Ray task with ``executor = "ray"``)."""
     edir, base, out, opts = job
-    return str(ingest([edir], base, out, opts)["path"])
+    return ingest([edir], base, out, opts).path
 
 
 def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[dict[str, Any]]:
@@ -245,7 +246,7 @@ def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[di
 
 
 def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
-                 header: dict[str, Any]) -> None:
+                 header: Header) -> None:
     """One round of one run in its TensorBoard run: every metric by both definitions, and
     the cloud's weight (and distance) of each edge."""
     with EventLog(run_folder(root, run)) as events:
@@ -315,7 +316,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
             merged = merge(edges, nxt, MergeOptions(base_path=g, force=True))
             ev = evaluate(nxt, [exp.test], device=dev)
             if tensorboard is not None:
-                _track_round(tensorboard, run.dirname, rnd, ev, merged["header"])
+                _track_round(tensorboard, run.dirname, rnd, ev, merged.header)
             secs = time.perf_counter() - t0
             _record_round(exp.out, run.dirname, run.label, rnd, _metric_rows(run, rnd, secs, ev),
                           ev)

@@ -10,15 +10,16 @@ import copy
 import hashlib
 import json
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from . import bounded_json, storage
-from .errors import FedrcError
+from .. import bounded_json, storage
+from ..errors import FedrcError
+from .header import Header
 from .safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, StreamWriter, write_file
 
 if TYPE_CHECKING:
@@ -79,9 +80,9 @@ def _compiled_schema() -> Callable[[Any], Any]:
 
 
 def parse_header(text: str, where: str,
-                 limits: HeaderLimits = DEFAULT_HEADER_LIMITS) -> dict[str, Any]:
+                 limits: HeaderLimits = DEFAULT_HEADER_LIMITS) -> Header:
     """The fedrc header from its JSON text: bounded parsing, the work bounds, then the
-    schema, before any field is used."""
+    schema, before any field is used; then the typed records, once."""
     if len(text) > limits.max_header_bytes:  # the file's header bounds it already
         raise FedrcError(f"{where}: header of {len(text)} characters is over the limit of "
                          f"{limits.max_header_bytes}")
@@ -91,7 +92,7 @@ def parse_header(text: str, where: str,
         raise FedrcError(f"{where}: checkpoint header is not valid JSON ({exc})") from exc
     check_header_limits(header, where, limits)
     validate_header(header, where)
-    return header
+    return Header.from_json(header)
 
 
 def check_header_limits(header: Any, where: str, limits: HeaderLimits) -> None:
@@ -130,9 +131,22 @@ def validate_header(header: Any, where: str) -> None:
                 raise FedrcError(f"{where}: child {child['id']!r} has non-finite {key}")
 
 
-def dumps_header(header: dict[str, Any]) -> str:
-    """JSON with shortest round-trip float repr (Python's repr) and no NaN/Infinity."""
-    return json.dumps(header, allow_nan=False, sort_keys=False, separators=(",", ":"))
+def dumps_header(header: Header) -> str:
+    """The one way a header is written: its JSON object (``Header.to_json``), checked
+    against the schema, with shortest round-trip float repr (Python's repr) and no
+    NaN/Infinity."""
+    obj = header.to_json()
+    validate_header(obj, f"header of {header.kind} {header.id!r}")
+    return json.dumps(obj, allow_nan=False, sort_keys=False, separators=(",", ":"))
+
+
+def as_header(header: Header | Mapping[str, Any], where: str) -> Header:
+    """A header given as records, or as a JSON object (a third party's, a test's): the
+    object is schema-checked first, as a file's header is."""
+    if isinstance(header, Header):
+        return header
+    validate_header(header, where)
+    return Header.from_json(header)
 
 
 @dataclass
@@ -140,7 +154,7 @@ class Checkpoint:
     """An opened .fedrc file: its header and a bounded, streaming tensor reader."""
 
     path: storage.Location
-    header: dict[str, Any]
+    header: Header
     file: SafetensorsFile
 
     @property
@@ -168,7 +182,7 @@ class Checkpoint:
         h = hashlib.sha256()
         for piece in self.file.source.chunks(signed_end):
             h.update(piece)
-        check = check_signature(self.header, sig, h.digest())
+        check = check_signature(self.header.signer, sig, h.digest())
         if sig is None and SIGNATURE_TENSOR in self.file.by_name and not check.signed \
                 and not check.reason:
             # a signature tensor the format does not place: never read as "unsigned"
@@ -210,8 +224,9 @@ def open_checkpoint(path: str | Path, limits: HeaderLimits = DEFAULT_HEADER_LIMI
     return Checkpoint(p, header, f)
 
 
-def read_header(path: str | Path) -> dict[str, Any]:
-    """A checkpoint's fedrc header (validated against the schema), without its tensors."""
+def read_header(path: str | Path) -> Header:
+    """A checkpoint's fedrc header (validated against the schema), without its tensors;
+    ``.to_json()`` gives the JSON object as written."""
     with open_checkpoint(path) as ck:
         return ck.header
 
@@ -228,19 +243,33 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 def check_model_fit(ck: Checkpoint) -> None:
     """The header names a known model with its label space's class count, and the file's
     model tensors are exactly that model's (names, shapes, kinds of dtype)."""
-    from .models import check_model_header, tensor_specs
-    from .screening import check_model_tensors
+    from ..models import check_model_header, check_model_tensors, tensor_specs
 
-    m = ck.header["model"]
+    m = ck.header.model
     check_model_header(str(ck.path), m)
-    check_model_tensors(str(ck.path), m["name"], tensor_specs(m["name"], m["num_classes"]),
+    check_model_tensors(str(ck.path), m.name, tensor_specs(m.name, m.num_classes),
                         {n: (ck.file.by_name[n].dtype, ck.file.by_name[n].shape)
                          for n in ck.model_names})
 
 
-def load_all(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def load_all(path: str | Path) -> tuple[Header, dict[str, torch.Tensor]]:
+    """A checkpoint's header and every tensor (strategy state and signature included)."""
     with open_checkpoint(path) as ck:
         return ck.header, {t.name: ck.read(t.name) for t in ck.file.tensors}
+
+
+@dataclass(frozen=True)
+class Written:
+    """A checkpoint a command wrote: where, its sha256, and its header as written (what
+    ``init_global``, ``ingest`` and ``merge`` return)."""
+
+    path: str
+    sha256: str
+    header: Header
+
+    def to_json(self) -> dict[str, Any]:
+        """For --json and scripts: path, sha256 and the header's JSON object."""
+        return {"path": self.path, "sha256": self.sha256, "header": self.header.to_json()}
 
 
 @dataclass
@@ -249,6 +278,7 @@ class StagedCheckpoint:
 
     path: storage.Location
     sha256: str
+    header: Header  # as written (with its signer when signed)
     writer: StreamWriter
 
     @property
@@ -263,30 +293,31 @@ class StagedCheckpoint:
 
 
 def stage_checkpoint(
-    path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool,
-    sign_key: SigningKey | None = None,
+    path: str | Path, header: Header | Mapping[str, Any], tensors: dict[str, torch.Tensor],
+    force: bool, sign_key: SigningKey | None = None,
 ) -> StagedCheckpoint:
     """Validate and write to a temp file beside ``path``, signed with ``sign_key`` if given
     (the header then records the signer); the sha256 is known before it is published, so
     state that names it can be committed first."""
+    head = as_header(header, str(path))
     if sign_key is not None:
-        header["signer"] = sign_key.signer_record()
-    validate_header(header, str(path))
-    sha, writer = write_file(path, tensors, {META_KEY: dumps_header(header)}, force=force,
+        head = replace(head, signer=sign_key.signer_record())
+    sha, writer = write_file(path, tensors, {META_KEY: dumps_header(head)}, force=force,
                              signer=sign_key, publish=False)
     assert sha is not None
-    return StagedCheckpoint(storage.location(path), sha, writer)
+    return StagedCheckpoint(storage.location(path), sha, head, writer)
 
 
 def write_checkpoint(
-    path: str | Path, header: dict[str, Any], tensors: dict[str, torch.Tensor], force: bool,
-    sign_key: SigningKey | None = None,
-) -> str:
-    """Validate and write atomically (see ``stage_checkpoint``); returns the sha256."""
+    path: str | Path, header: Header | Mapping[str, Any], tensors: dict[str, torch.Tensor],
+    force: bool, sign_key: SigningKey | None = None,
+) -> Written:
+    """Validate and write atomically (see ``stage_checkpoint``); returns what was written
+    (its sha256, and its header as written)."""
     staged = stage_checkpoint(path, header, tensors, force, sign_key)
     try:
         staged.publish()
     except BaseException:
         staged.abort()
         raise
-    return staged.sha256
+    return Written(str(path), staged.sha256, staged.header)

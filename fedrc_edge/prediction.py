@@ -23,14 +23,14 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from . import storage
 from .atomic import AtomicFile
+from .edge.frames import Sample, to_tensors
 from .errors import FedrcError
-from .frames import Sample, to_tensors
+from .formats.signing import Roster
 from .guards import check_output
 from .labels import IGNORE, SPACES, label_space, palette
 from .models.device import pick_device
 from .models.from_checkpoint import load_checkpoint_model
 from .resizing import resize_image
-from .signing import Roster
 from .vehicle_logs.fleet import find_logs
 from .vehicle_logs.images import ImageMessage, decode_image
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
@@ -113,23 +113,23 @@ def predict(checkpoint: str | Path, logdirs: Sequence[str | Path], out: str | Pa
     check_output(out, [checkpoint, *logdirs], opts.force)
     loaded = load_checkpoint_model(checkpoint, opts.roster)
     header, model = loaded.header, loaded.model
-    m = header["model"]
+    m = header.model
     dev = pick_device(opts.device)
     model.to(dev).eval()
-    size = (int(m["input_size"][0]), int(m["input_size"][1]))
-    colours = palette(m["label_space"])
-    classes = SPACES[m["label_space"]].classes
+    size = m.input_size
+    colours = palette(m.label_space)
+    classes = SPACES[m.label_space].classes
     summary = PredictSummary(str(out))
     stream = storage.output(storage.location(out), force=opts.force)
     try:
         writer = _Out(stream, {"checkpoint": str(checkpoint), "checkpoint_sha256": loaded.sha256,
-                               "model": m["name"], "label_space": m["label_space"]})
+                               "model": m.name, "label_space": m.label_space})
         for lf in find_logs(logdirs):
             name = opts.label_space or peek_metadata(lf.path, limits=opts.limits).get(
-                "label_space") or m["label_space"]
+                "label_space") or m.label_space
             space = label_space(name)
             # masks of another space cannot be scored, but the images are still predicted
-            scored = space.target == m["label_space"]
+            scored = space.target == m.label_space
             for stamp, image, mask in _frames(VehicleLog(lf.path, opts.topics,
                                                          space.red_channel, limits=opts.limits)):
                 pred = _predict(model, image, size, dev)

@@ -16,13 +16,13 @@ import cv2
 import numpy as np
 import torch
 
-from . import storage
-from .labels import LabelSpace
-from .resizing import resize_image, resize_mask
-from .storage import Location
-from .vehicle_logs.fleet import KeptFrames
-from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
-from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
+from .. import storage
+from ..labels import LabelSpace
+from ..resizing import resize_image, resize_mask
+from ..storage import Location
+from ..vehicle_logs.fleet import KeptFrames
+from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
+from ..vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

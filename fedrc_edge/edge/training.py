@@ -16,11 +16,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .errors import FedrcError, UsageError
+from ..errors import FedrcError, UsageError
+from ..labels import IGNORE
+from ..option_values import integer, number
+from ..strategies import ClientHooks, ClientOutput
 from .frames import Sample, VehicleFrames, augment, to_tensors
-from .labels import IGNORE
-from .option_values import integer, number
-from .strategies import ClientHooks, ClientOutput
 
 
 @dataclass(frozen=True)

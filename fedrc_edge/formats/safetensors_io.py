@@ -17,8 +17,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING
 
-from . import bounded_json, storage
-from .errors import FedrcError
+from .. import bounded_json, storage
+from ..errors import FedrcError
 from .signing import SIGNATURE_BYTES, SIGNATURE_TENSOR, SigningKey
 
 if TYPE_CHECKING:

@@ -16,8 +16,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import FedrcError
-from .stats import Gaussian, pool
+from ..errors import ClaimError, FedrcError
+from ..formats.header import GaussianRecord, Header
+from ..stats import Gaussian, pool
 
 REL_TOL = 1e-9
 PIXEL_MAX = 255.0
@@ -29,18 +30,9 @@ IMAGE_VAR_MAX = PIXEL_MAX * PIXEL_MAX / 3.0
 MIN_FRAME_BYTES = 64
 
 
-class ClaimError(FedrcError):
-    """An edge checkpoint whose claims contradict themselves or the model (exit 3).
-    ``field`` names the header field or tensor."""
-
-    def __init__(self, where: str, field: str, message: str) -> None:
-        super().__init__(f"{where}: {field}: {message}")
-        self.field = field
-
-
-def check_gaussian(where: str, name: str, g: Mapping[str, Any]) -> Gaussian:
+def check_gaussian(where: str, name: str, g: GaussianRecord) -> Gaussian:
     """A reported (n, mean, var) that 8-bit images could give."""
-    n, mean, var = g["n"], g["mean"], g["var"]
+    n, mean, var = g.n, g.mean, g.var
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ClaimError(where, f"{name}.n", f"must be a positive integer, got {n!r}")
     for key, value in (("mean", mean), ("var", var)):
@@ -59,38 +51,39 @@ def _close(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=REL_TOL, abs_tol=0.0) or a == b
 
 
-def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
+def check_edge_claims(where: str, header: Header) -> Gaussian:
     """An edge header's statistics against its own children; returns its Gaussian."""
-    edge = check_gaussian(where, "stats", header["stats"])
-    children = header["children"]
+    if header.stats is None:
+        raise ClaimError(where, "stats", "an edge checkpoint must report its Gaussian")
+    edge = check_gaussian(where, "stats", header.stats)
+    children = header.children
     if not children:
         raise ClaimError(where, "children", "an edge checkpoint must list its vehicles")
     kids = []
     seen: set[str] = set()
     for i, c in enumerate(children):
         name = f"children[{i}]"
-        if c["kind"] != "vehicle":
+        if c.kind != "vehicle":
             raise ClaimError(where, f"{name}.kind", f"an edge's children are vehicles, "
-                             f"not {c['kind']!r}")
-        if c["id"] in seen:
-            raise ClaimError(where, f"{name}.id", f"vehicle {c['id']!r} is listed twice")
-        seen.add(c["id"])
-        g = check_gaussian(where, name, c)
-        frames = c.get("frames")  # optional for other writers (formats/checkpoint.md §3)
+                             f"not {c.kind!r}")
+        if c.id in seen:
+            raise ClaimError(where, f"{name}.id", f"vehicle {c.id!r} is listed twice")
+        seen.add(c.id)
+        g = check_gaussian(where, name, c.gaussian)
+        frames = c.frames  # optional for other writers (formats/checkpoint.md §3)
         if frames is not None and frames != g.n:
             raise ClaimError(where, f"{name}.frames", f"{frames!r} frames trained, but n = "
                              f"{g.n}")
-        files = c.get("files")
+        files = c.files
         if files is not None:
-            if sum(int(f["frames"]) for f in files) != g.n:
+            if sum(f.frames for f in files) != g.n:
                 raise ClaimError(where, f"{name}.files", f"its files yielded "
-                                 f"{sum(int(f['frames']) for f in files)} frames, but n = "
-                                 f"{g.n}")
+                                 f"{sum(f.frames for f in files)} frames, but n = {g.n}")
             for j, f in enumerate(files):
-                if f["frames"] * MIN_FRAME_BYTES > f["bytes"]:
+                if f.frames * MIN_FRAME_BYTES > f.bytes:
                     raise ClaimError(where, f"{name}.files[{j}].frames",
-                                     f"{f['frames']} frames cannot fit in a log of "
-                                     f"{f['bytes']} bytes")
+                                     f"{f.frames} frames cannot fit in a log of "
+                                     f"{f.bytes} bytes")
         kids.append(g)
     pooled = pool(kids)
     if pooled.n != edge.n:
@@ -105,41 +98,18 @@ def check_edge_claims(where: str, header: Mapping[str, Any]) -> Gaussian:
     return edge
 
 
-def check_disjoint_logs(edges: Sequence[tuple[str, Mapping[str, Any]]]) -> None:
+def check_disjoint_logs(edges: Sequence[tuple[str, Header]]) -> None:
     """No log (by sha256) is claimed by two edges: the same drives under two edge ids
     would count twice."""
     owner: dict[str, str] = {}
     for where, header in edges:
-        for c in header["children"]:
-            for f in c.get("files") or []:
-                first = owner.setdefault(f["sha256"], where)
+        for c in header.children:
+            for f in c.files or ():
+                first = owner.setdefault(f.sha256, where)
                 if first != where:
-                    raise ClaimError(where, "children.files", f"log {f['path']} (sha256 "
-                                     f"{f['sha256'][:12]}...) was also trained on by {first}; "
+                    raise ClaimError(where, "children.files", f"log {f.path} (sha256 "
+                                     f"{f.sha256[:12]}...) was also trained on by {first}; "
                                      "pass --allow-shared-logs if that is meant")
-
-
-TensorSpec = tuple[bool, tuple[int, ...]]  # (floating point?, shape)
-
-
-def check_model_tensors(where: str, model: str, expected: Mapping[str, TensorSpec],
-                        actual: Mapping[str, tuple[str, tuple[int, ...]]]) -> None:
-    """The file's model tensors (name -> (safetensors dtype, shape)) are the named model's."""
-    missing = sorted(set(expected) - set(actual))
-    extra = sorted(set(actual) - set(expected))
-    if missing:
-        raise ClaimError(where, f"tensor {missing[0]!r}", f"missing; model {model!r} has it"
-                         + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
-    if extra:
-        raise ClaimError(where, f"tensor {extra[0]!r}", f"is not a tensor of model {model!r}")
-    for name, (floating, shape) in expected.items():
-        dtype, got = actual[name]
-        if got != shape:
-            raise ClaimError(where, f"tensor {name!r}", f"shape {list(got)}, model {model!r} "
-                             f"has {list(shape)}")
-        if (dtype in ("F64", "F32", "F16", "BF16")) != floating:
-            raise ClaimError(where, f"tensor {name!r}", f"dtype {dtype} does not fit model "
-                             f"{model!r}")
 
 
 def cap_weights(weights: Sequence[float], cap: float) -> list[float]:

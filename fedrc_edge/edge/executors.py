@@ -16,14 +16,14 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
-from .errors import FedrcError, UsageError
-from .work import Mapper
+from ..errors import FedrcError, UsageError
+from ..work import Mapper
 
 if TYPE_CHECKING:
     import torch
 
+    from ..strategies import ClientContext
     from .frames import VehicleFrames
-    from .strategies import ClientContext
     from .training import TrainConfig, TrainResult
 
 T = TypeVar("T")
@@ -51,7 +51,7 @@ def run_vehicle_job(job: VehicleJob, model: torch.nn.Module | None = None,
     """A vehicle's local update from its job (``model``: a built model to reuse)."""
     import torch
 
-    from .strategies import strategy_from_json
+    from ..strategies import strategy_from_json
     from .training import train_vehicle
 
     if torch.get_num_threads() != job.threads:
@@ -68,7 +68,7 @@ _BUILT: dict[tuple[str, int], torch.nn.Module] = {}
 
 def _worker_model(spec: tuple[str, int]) -> torch.nn.Module:
     """A model built once per worker process (every job loads its full state into it)."""
-    from .models import build_model
+    from ..models import build_model
 
     if spec not in _BUILT:
         _BUILT[spec] = build_model(*spec)
@@ -122,7 +122,7 @@ def _env_options() -> dict[str, Any]:
     """Ray options that hand a task or actor what it needs of this process's environment:
     the storage options of `fedrc --storage-option` (credentials otherwise come from each
     node's own standard places). Given per task, they reach a cluster's workers too."""
-    from .storage import OPTIONS_ENV
+    from ..storage import OPTIONS_ENV
 
     value = os.environ.get(OPTIONS_ENV)
     return {"runtime_env": {"env_vars": {OPTIONS_ENV: value}}} if value else {}

@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import torch
 
-from .checkpoint import FORMAT, VERSION, write_checkpoint
-from .errors import UsageError
-from .guards import check_output
-from .labels import default_input_size, target_space
-from .models import build_model, load_backbone_weights
-from .models.from_checkpoint import check_input_size
-from .option_values import integer
-from .provenance import file_input, provenance
-from .signing import SigningKey
-from .strategies import Strategy, is_parameter, state_name
+from ..errors import UsageError
+from ..formats.checkpoint import Written, write_checkpoint
+from ..formats.header import Header, ModelRecord, StrategyRecord
+from ..formats.provenance import file_input, provenance
+from ..formats.signing import CLOUD_ID, SigningKey
+from ..guards import check_output
+from ..labels import default_input_size, target_space
+from ..models import build_model, load_backbone_weights
+from ..models.from_checkpoint import check_input_size
+from ..option_values import integer
+from ..strategies import Strategy, is_parameter, state_name
 
 
 def init_global(
@@ -29,7 +29,7 @@ def init_global(
     backbone_weights: str | Path | None = None,
     force: bool = False,
     sign_key: SigningKey | None = None,
-) -> dict[str, Any]:
+) -> Written:
     """Write the round-0 global checkpoint (signed with ``sign_key`` if given). The input
     size defaults to the label space's (``labels.DEFAULT_INPUT_SIZE``)."""
     integer("--seed", seed)
@@ -45,31 +45,14 @@ def init_global(
         inputs.append(file_input("backbone-weights", backbone_weights))
     tensors = {k: v.detach().clone() for k, v in net.state_dict().items()}
     tensors.update(initial_state(strategy, tensors))
-    header: dict[str, Any] = {
-        "format": FORMAT,
-        "version": VERSION,
-        "kind": "global",
-        "id": "cloud",
-        "round": 0,
-        "model": {
-            "name": model,
-            "num_classes": space.num_classes,
-            "label_space": space.name,
-            "input_size": list(input_size),
-        },
-        "strategy": strategy.to_json(),
-        "stats": None,
-        "children": [],
-        "base": None,
-        "provenance": provenance(
-            {"model": model, "label_space": label_space, "input_size": list(input_size),
-             "strategy": strategy.to_json()},
-            inputs,
-            seed=seed,
-        ),
-    }
-    sha = write_checkpoint(out, header, tensors, force=force, sign_key=sign_key)
-    return {"path": str(out), "sha256": sha, "header": header}
+    config = {"model": model, "label_space": label_space, "input_size": list(input_size),
+              "strategy": strategy.to_json()}
+    header = Header(
+        kind="global", id=CLOUD_ID, round=0,
+        model=ModelRecord(model, space.num_classes, space.name, input_size),
+        strategy=StrategyRecord.from_json(strategy.to_json()), stats=None, children=(),
+        base=None, provenance=provenance(config, inputs, seed=seed))
+    return write_checkpoint(out, header, tensors, force=force, sign_key=sign_key)
 
 
 def initial_state(strategy: Strategy, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

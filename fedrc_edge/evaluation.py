@@ -10,13 +10,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .edge.frames import preprocess, to_tensors
 from .errors import FedrcError
-from .frames import preprocess, to_tensors
+from .formats.signing import Roster
 from .labels import SPACES, check_compatible, label_space
 from .metrics import SegmentationMetrics
 from .models.device import pick_device
 from .models.from_checkpoint import load_checkpoint_model
-from .signing import Roster
 from .vehicle_logs.fleet import find_logs
 from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from .vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
@@ -42,11 +42,11 @@ def evaluate(
     for its id."""
     loaded = load_checkpoint_model(checkpoint, roster)
     header, model = loaded.header, loaded.model
-    m = header["model"]
+    m = header.model
     dev = pick_device(device)
     model.to(dev).eval()
-    size = (int(m["input_size"][0]), int(m["input_size"][1]))
-    metrics = SegmentationMetrics(m["num_classes"])
+    size = m.input_size
+    metrics = SegmentationMetrics(m.num_classes)
     skipped = 0
     logs = find_logs(logdirs)
     for lf in logs:
@@ -54,8 +54,8 @@ def evaluate(
         if name not in SPACES:
             raise FedrcError(f"{lf.path}: label space unknown; pass --label-space")
         space = label_space(name)
-        check_compatible(space, m["label_space"], f"the masks of {lf.path}",
-                         header["provenance"]["config"].get("label_space"), training=False)
+        check_compatible(space, m.label_space, f"the masks of {lf.path}",
+                         header.provenance.label_space(), training=False)
         log = VehicleLog(lf.path, topics, red_channel_masks=space.red_channel, limits=limits)
         pending: list[Frame] = []
         for frame in log.frames():
@@ -70,8 +70,8 @@ def evaluate(
             progress(str(lf.path))
     if metrics.images == 0:
         raise FedrcError("no labelled frames to evaluate")
-    classes = list(SPACES[m["label_space"]].classes)
-    return {"checkpoint": str(checkpoint), "round": header["round"], "frames": metrics.images,
+    classes = list(SPACES[m.label_space].classes)
+    return {"checkpoint": str(checkpoint), "round": header.round, "frames": metrics.images,
             "skipped": skipped, "classes": classes, "paper": metrics.paper(),
             "dataset": metrics.dataset(),
             "confusion": metrics.total.tolist()}  # [ground truth][prediction] pixel counts

@@ -37,11 +37,12 @@ from typing import Any
 
 import torch
 
-from . import bounded_json, storage
-from .errors import FedrcError
-from .provenance import created_at
-from .safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, write_file
-from .storage import Location, location
+from .. import bounded_json, storage
+from ..errors import FedrcError
+from ..formats.header import Header
+from ..formats.provenance import created_at
+from ..formats.safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, write_file
+from ..storage import Location, location
 
 META = "fedrc-state"
 POINTER = "CURRENT"
@@ -144,19 +145,19 @@ class StateDir:
         self._created: list[Path] = []  # folders this hold made, innermost first
 
     def __enter__(self) -> StateDir:
-        if isinstance(self.root, str):
-            return self._lock_remote(self.root)
-        missing = [d for d in (self.root, *self.root.parents) if not d.exists()]
+        root = storage.local_path(self.root)
+        if root is None:
+            return self._lock_remote(str(self.root))
+        missing = [d for d in (root, *root.parents) if not d.exists()]
         try:
-            self.root.mkdir(parents=True, exist_ok=True)
+            root.mkdir(parents=True, exist_ok=True)
             self._created = missing  # removed again if this ingest is refused
             # never through a link: a dangling LOCK link would create its target elsewhere
-            fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            fd = os.open(root / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as exc:
             self._remove_created()
             why = "it is a link" if exc.errno == errno.ELOOP else exc.strerror
-            raise FedrcError(f"{self.root / LOCK}: cannot lock the state folder ({why})"
-                             ) from exc
+            raise FedrcError(f"{root / LOCK}: cannot lock the state folder ({why})") from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as exc:
@@ -206,7 +207,8 @@ class StateDir:
         write, is refused with the repair: the state is never guessed (nor deleted)."""
         p = storage.join(self.root, POINTER)
         self._rounds_folder()  # before any state is read through it
-        if isinstance(p, Path) and (p.is_symlink() or (p.exists() and not p.is_file())):
+        local = storage.local_path(p)
+        if local is not None and (local.is_symlink() or (local.exists() and not local.is_file())):
             raise FedrcError(f"{p}: state pointer is not a regular file; {REPAIR}")
         if not storage.is_file(p):
             rounds = self._round_names()  # listed only when there is no pointer
@@ -223,8 +225,8 @@ class StateDir:
         """``rounds/``, refused when it is a link or a file: nothing outside the state folder
         is ever read or deleted through it."""
         rounds = storage.join(self.root, ROUNDS)
-        if isinstance(rounds, Path) and (rounds.is_symlink() or (rounds.exists()
-                                                                 and not rounds.is_dir())):
+        local = storage.local_path(rounds)
+        if local is not None and (local.is_symlink() or (local.exists() and not local.is_dir())):
             raise FedrcError(f"{rounds}: is not a folder of this state folder (a link or a "
                              "file); a state folder never follows links out of itself")
         return rounds
@@ -232,12 +234,13 @@ class StateDir:
     def _round_names(self) -> list[str]:
         """The entries of ``rounds/``."""
         rounds = self._rounds_folder()
-        if isinstance(rounds, Path):
-            return sorted(e.name for e in os.scandir(rounds)) if rounds.exists() else []
+        local = storage.local_path(rounds)
+        if local is not None:
+            return sorted(e.name for e in os.scandir(local)) if local.exists() else []
         return [storage.name(d) for d in storage.subfolders(rounds)] \
             if storage.is_dir(rounds) else []
 
-    def resolve(self, base_sha: str, base_header: dict[str, Any],
+    def resolve(self, base_sha: str, base_header: Header,
                 base_bytes: int | None = None) -> None:
         """Choose the state this round reads: the newest complete round's. Refuses a base
         this folder already advanced from (a round must not be ingested twice), or one
@@ -246,11 +249,12 @@ class StateDir:
         ptr = self._read_pointer()
         self._pointer = ptr
         if ptr is None:  # 0.1's flat layout (local folders only) is still read
-            legacy = isinstance(self.root, Path) and any(self.root.glob("*-*.safetensors"))
+            root = storage.local_path(self.root)
+            legacy = root is not None and any(root.glob("*-*.safetensors"))
             self._use("." if legacy else None)
             self._sweep(keep=set())
             return
-        new_round = int(base_header["round"]) + 1
+        new_round = base_header.round + 1
         if _completed(ptr, base_header, base_bytes):
             if ptr.base_sha256 == base_sha:
                 raise FedrcError(f"{self.root}: state was already advanced from this base "
@@ -317,8 +321,9 @@ class StateDir:
                 raise FedrcError(f"{new}: holds files this tool did not write; move them "
                                  "out of the state folder")
             _remove_tree(new)
-        if isinstance(new, Path):
-            new.mkdir(parents=True)
+        local = storage.local_path(new)
+        if local is not None:
+            local.mkdir(parents=True)
         written = set()
         for (kind, ident), tensors in states.items():
             meta = {"model": self.model, "strategy": self.strategy, "base_sha256": base_sha,
@@ -331,9 +336,10 @@ class StateDir:
             for old in _state_files(self.folder):
                 if storage.name(old) not in written:
                     _carry(old, storage.join(new, storage.name(old)))
-        if isinstance(new, Path):
-            _fsync_dir(new)
-        where = checkpoint if isinstance(checkpoint, str) else str(Path(checkpoint).resolve())
+        if local is not None:
+            _fsync_dir(local)
+        out = storage.local_path(checkpoint)
+        where = str(checkpoint) if out is None else str(out.resolve())
         ptr = Pointer(round_, name, base_sha, where, checkpoint_sha, checkpoint_bytes,
                       self._folder_name)
         storage.write_bytes(storage.join(self.root, POINTER),
@@ -357,10 +363,10 @@ class StateDir:
             self._sweep(keep={p for p in (ptr.folder, ptr.previous) if p})
 
 
-def _completed(ptr: Pointer, base_header: dict[str, Any], base_bytes: int | None) -> bool:
+def _completed(ptr: Pointer, base_header: Header, base_bytes: int | None) -> bool:
     """The pointer's round published its checkpoint: it exists with the recorded sha256, or
     the base being ingested was merged from it."""
-    if any(c.get("sha256") == ptr.checkpoint_sha256 for c in base_header.get("children", [])):
+    if any(c.sha256 == ptr.checkpoint_sha256 for c in base_header.children):
         return True
     try:
         p = location(ptr.checkpoint_path)
@@ -379,33 +385,37 @@ def _completed(ptr: Pointer, base_header: dict[str, Any], base_bytes: int | None
 
 def _only_state_files(folder: Location) -> bool:
     """A real folder holding nothing but regular state files (``KIND-ID.safetensors``)."""
-    if not isinstance(folder, Path):
-        return all(STATE_NAME.fullmatch(storage.name(f)) for f in storage.find(folder, ""))
-    if folder.is_symlink() or not folder.is_dir():
+    local = storage.local_path(folder)
+    if local is None:
+        return all(STATE_NAME.fullmatch(storage.name(f)) for f in storage.find(str(folder), ""))
+    if local.is_symlink() or not local.is_dir():
         return False
     return all(e.is_file(follow_symlinks=False) and STATE_NAME.fullmatch(e.name)
-               for e in os.scandir(folder))
+               for e in os.scandir(local))
 
 
 def _state_files(folder: Location) -> list[Location]:
-    if isinstance(folder, Path):
-        return sorted(folder.glob("*-*.safetensors"))
-    return [f for f in storage.find(folder, ".safetensors")
-            if "/" not in str(f)[len(folder.rstrip("/")) + 1:]]
+    local = storage.local_path(folder)
+    if local is not None:
+        return sorted(local.glob("*-*.safetensors"))
+    return [f for f in storage.find(str(folder), ".safetensors")
+            if "/" not in str(f)[len(str(folder).rstrip("/")) + 1:]]
 
 
 def _carry(old: Location, new: Location) -> None:
     """A state this round did not touch, into the new folder: a hard link, or in an object
     store a server-side copy."""
-    if isinstance(old, Path) and isinstance(new, Path):
-        os.link(old, new)
+    src, dst = storage.local_path(old), storage.local_path(new)
+    if src is not None and dst is not None:
+        os.link(src, dst)
     else:
         storage.copy(str(old), str(new))
 
 
 def _remove_tree(folder: Location) -> None:
-    if isinstance(folder, Path):
-        shutil.rmtree(folder, ignore_errors=True)
+    local = storage.local_path(folder)
+    if local is not None:
+        shutil.rmtree(local, ignore_errors=True)
     else:
         storage.remove(folder, recursive=True)
 

@@ -23,8 +23,9 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from .errors import FedrcError
-from .small_files import read_small
+from ..errors import FedrcError
+from ..small_files import read_small
+from .header import Signer
 
 DOMAIN = b"fedrc-checkpoint-signature-v1\x00"
 SIGNATURE_TENSOR = "__fedrc__.signature"
@@ -67,10 +68,9 @@ class SigningKey:
     def public(self) -> Ed25519PublicKey:
         return self.private.public_key()
 
-    def signer_record(self) -> dict[str, str]:
+    def signer_record(self) -> Signer:
         """The header's ``signer`` field: algorithm, raw public key (hex), fingerprint."""
-        return {"algorithm": ALGORITHM, "public_key": _raw(self.public).hex(),
-                "fingerprint": fingerprint(self.public)}
+        return Signer(ALGORITHM, _raw(self.public).hex(), fingerprint(self.public))
 
     def sign_digest(self, digest: bytes) -> bytes:
         """The signature over the SHA-256 digest of a file's signed prefix."""
@@ -80,7 +80,7 @@ class SigningKey:
 def new_key_pair(out: str | Path, force: bool = False) -> tuple[Path, Path, str]:
     """Write ``OUT.key`` (PKCS#8 PEM, mode 0600) and ``OUT.pub`` (SubjectPublicKeyInfo PEM);
     returns both paths and the fingerprint. Existing files are kept unless ``force``."""
-    from .atomic import write_bytes
+    from ..atomic import write_bytes
 
     base = Path(out)
     key_path, pub_path = base.with_name(base.name + ".key"), base.with_name(base.name + ".pub")
@@ -209,19 +209,18 @@ class SignatureCheck:
                 "reason": self.reason}
 
 
-def check_signature(header: dict[str, Any], signature: bytes | None, prefix_digest: bytes
+def check_signature(record: Signer | None, signature: bytes | None, prefix_digest: bytes
                     ) -> SignatureCheck:
     """Verify ``signature`` against the header's ``signer`` record and the prefix digest."""
-    record = header.get("signer")
     if record is None:
         if signature is not None:
             return SignatureCheck(False, None, False, "a signature tensor without a signer")
         return SignatureCheck(False)
-    fp = record["fingerprint"]
+    fp = record.fingerprint
     if signature is None:
         return SignatureCheck(True, fp, False, "the signature tensor is missing or misplaced")
     try:
-        public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(record["public_key"]))
+        public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(record.public_key))
     except ValueError:
         return SignatureCheck(True, fp, False, "the signer's public key is malformed")
     if fingerprint(public) != fp:

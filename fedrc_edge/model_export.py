@@ -23,12 +23,13 @@ from typing import Any
 import torch
 
 from . import __version__, storage
+from .edge.frames import IMAGENET_MEAN, IMAGENET_STD
 from .errors import FedrcError
-from .frames import IMAGENET_MEAN, IMAGENET_STD
+from .formats.header import Header
+from .formats.signing import Roster
 from .guards import check_output
 from .labels import SPACES
 from .models.from_checkpoint import load_checkpoint_model
-from .signing import Roster
 
 OPSET = 18
 
@@ -45,20 +46,20 @@ class Exported:
         return {"onnx": self.onnx, "torchscript": self.torchscript, "metadata": self.metadata}
 
 
-def preprocessing_metadata(header: dict[str, Any], sha256: str) -> dict[str, str]:
+def preprocessing_metadata(header: Header, sha256: str) -> dict[str, str]:
     """String key/value pairs (ONNX ``metadata_props``, TorchScript ``extra_files``)."""
-    m = header["model"]
+    m = header.model
     return {
-        "fedrc.model": m["name"],
-        "fedrc.label_space": m["label_space"],
-        "fedrc.classes": json.dumps(list(SPACES[m["label_space"]].classes)),
-        "fedrc.input_size": json.dumps(m["input_size"]),
+        "fedrc.model": m.name,
+        "fedrc.label_space": m.label_space,
+        "fedrc.classes": json.dumps(list(SPACES[m.label_space].classes)),
+        "fedrc.input_size": json.dumps(list(m.input_size)),
         "fedrc.input": "image: float32 NCHW RGB, bilinear resize to input_size, "
                        "(pixel / 255 - mean) / std; output logits: NCHW, argmax over C",
         "fedrc.mean": json.dumps(list(IMAGENET_MEAN)),
         "fedrc.std": json.dumps(list(IMAGENET_STD)),
         "fedrc.checkpoint_sha256": sha256,
-        "fedrc.round": str(header["round"]),
+        "fedrc.round": str(header.round),
         "fedrc.version": __version__,
     }
 
@@ -77,9 +78,8 @@ def export(checkpoint: str | Path, onnx_path: str | Path | None = None,
     loaded = load_checkpoint_model(checkpoint, roster)
     header, model = loaded.header, loaded.model
     meta = preprocessing_metadata(header, loaded.sha256)
-    m = header["model"]
     model.eval()
-    example = torch.zeros(1, 3, *m["input_size"])
+    example = torch.zeros(1, 3, *header.model.input_size)
     if onnx_path is not None:
         storage.write_bytes(storage.location(onnx_path), _onnx_bytes(model, example, meta),
                             force=force)

@@ -9,8 +9,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from . import __version__, storage
-from .errors import FedrcError
+from .. import __version__, storage
+from ..errors import FedrcError
+from .header import InputRecord, Provenance
 
 _command: list[str] | None = None
 
@@ -32,19 +33,14 @@ def created_at() -> str:
     return when.isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
-def file_input(role: str, path: str | Path, sha256: str | None = None) -> dict[str, Any]:
+def file_input(role: str, path: str | Path, sha256: str | None = None) -> InputRecord:
     """One input of a command as provenance records it: its path or URL as given, the
     sha256 of the bytes read and their count."""
     p = storage.location(path)
     found = storage.info(p)
     if found is None:
         raise FedrcError(f"{p}: no such file")
-    return {
-        "role": role,
-        "path": str(p),
-        "sha256": sha256 or storage.sha256(p),
-        "bytes": found.size,
-    }
+    return InputRecord(role, str(p), sha256 or storage.sha256(p), found.size)
 
 
 def _torch_version() -> str:
@@ -55,18 +51,11 @@ def _torch_version() -> str:
 
 def provenance(
     config: dict[str, Any],
-    inputs: list[dict[str, Any]],
+    inputs: list[InputRecord],
     seed: int | None = None,
     device: str = "cpu",
-) -> dict[str, Any]:
-    return {
-        "tool": "fedrc-edge",
-        "version": __version__,
-        "created_at": created_at(),
-        "command": shlex.join(_command or [Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "config": config,
-        "seed": seed,
-        "torch": _torch_version(),
-        "device": device,
-        "inputs": inputs,
-    }
+) -> Provenance:
+    """The provenance record of a file being written now, by this command line."""
+    return Provenance("fedrc-edge", __version__, created_at(),
+                      shlex.join(_command or [Path(sys.argv[0]).name, *sys.argv[1:]]),
+                      config, seed, _torch_version(), device, tuple(inputs))

@@ -1,0 +1,612 @@
+"""`fedrc merge`: the cloud aggregation of edge checkpoints into the next global checkpoint.
+
+Tensors are streamed one name at a time across all edges (memory about one checkpoint plus
+one tensor per edge); each edge's sha256 is computed from the same reads, in file order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..errors import FedrcError
+from ..formats.checkpoint import (
+    META_KEY,
+    STATE_PREFIX,
+    Checkpoint,
+    Written,
+    dumps_header,
+    open_checkpoint,
+)
+from ..formats.header import ChildRecord, GaussianRecord, Header, ScreeningRecord
+from ..formats.provenance import file_input, provenance
+from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
+from ..formats.signing import (
+    SIGNATURE_TENSOR,
+    Roster,
+    SignatureCheck,
+    SigningKey,
+    check_signature,
+    require_valid,
+)
+from ..guards import check_output, check_readable
+from ..models import check_model_header, check_model_tensors, tensor_specs
+from ..option_values import number
+from ..stats import Gaussian
+from ..strategies import Strategy, is_parameter, state_name, strategy_from_json
+from ..strategies.node import NodeAggregation
+from ..tracking import EventLog, log_merge, require_tensorboard, run_folder
+from ..weights import ChildWeights, child_weights
+from .screening import (
+    ClaimError,
+    Screening,
+    cap_weights,
+    check_disjoint_logs,
+    check_edge_claims,
+    screen_updates,
+)
+
+CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
+FLOATS = ("F64", "F32", "F16", "BF16")
+_PLACEHOLDER = "0" * 64
+
+
+@dataclass(frozen=True)
+class MergeOptions:
+    """How the cloud merges: what it trusts, how it screens, whether it signs."""
+
+    base_path: str | Path | None = None
+    force: bool = False
+    sign_key: SigningKey | None = None
+    roster: Roster | None = None
+    max_update_ratio: float = 10.0
+    drop_outliers: bool = False
+    max_weight: float | None = None
+    allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
+    tensorboard: Path | None = None  # TensorBoard runs: the cloud's weights by round
+
+    def __post_init__(self) -> None:
+        number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
+        if self.max_weight is not None:
+            number("--max-weight", self.max_weight, 0.0, 1.0, low_open=True)
+        if self.tensorboard is not None:
+            require_tensorboard()
+
+
+def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool
+                 ) -> None:
+    """Everything that can be refused from the headers alone, before any tensor is read."""
+    first = edges[0]
+    ids: set[str] = set()
+    theirs = _layout(first)
+    for e in edges:
+        h = e.header
+        where = str(e.path)
+        if h.kind != "edge":
+            raise FedrcError(f"{where}: is a {h.kind} checkpoint, merge takes edge checkpoints")
+        if h.stats is None:
+            raise FedrcError(f"{where}: edge checkpoint has no stats")
+        if h.id in ids:
+            raise FedrcError(f"{where}: duplicate edge id {h.id!r}")
+        ids.add(h.id)
+        if roster is not None:
+            fp = None if h.signer is None else h.signer.fingerprint
+            roster.check(where, h.id, SignatureCheck(h.signer is not None, fp))
+        if h.base is None or h.base != first.header.base:
+            raise FedrcError(f"{where}: started from a different base than {first.path}")
+        if h.model != first.header.model:
+            raise FedrcError(f"{where}: model {h.model.to_json()} differs from {first.path}'s")
+        if h.strategy != first.header.strategy:
+            raise FedrcError(f"{where}: strategy differs from {first.path}'s")
+        _check_edge_model(e, h)
+        mine = _layout(e)
+        if sorted(mine) != sorted(theirs):
+            diff = sorted(set(mine) ^ set(theirs))[:3]
+            raise FedrcError(f"{where}: tensor names, shapes or dtypes differ from "
+                             f"{first.path}'s (e.g. {diff[0][0]!r})")
+    if not allow_shared_logs:
+        check_disjoint_logs([(str(e.path), e.header) for e in edges])
+
+
+def _check_edge_model(e: Checkpoint, h: Header) -> None:
+    """The edge's model record, its claims, and its model tensors against that model."""
+    where = str(e.path)
+    check_model_header(where, h.model)
+    check_edge_claims(where, h)
+    check_model_tensors(where, h.model.name, tensor_specs(h.model.name, h.model.num_classes),
+                        {n: (d, s) for n, d, s in _layout(e) if not n.startswith(STATE_PREFIX)})
+
+
+def _layout(e: Checkpoint) -> list[tuple[str, str, tuple[int, ...]]]:
+    return [(t.name, t.dtype, t.shape) for t in e.file.tensors if t.name != SIGNATURE_TENSOR]
+
+
+@dataclass(frozen=True)
+class Merged(Written):
+    """What ``merge`` wrote, and what it accepted without proof (``warnings``: unsigned
+    edges, an unscreened single edge, screened edges left out)."""
+
+    warnings: tuple[str, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        """For --json and scripts: path, sha256, header and warnings."""
+        return {**super().to_json(), "warnings": list(self.warnings)}
+
+
+def merge(
+    edge_paths: Sequence[str | Path],
+    out: str | Path,
+    opts: MergeOptions | None = None,
+) -> Merged:
+    """Merge one round's edge checkpoints into the next global checkpoint.
+
+    Refuses (exit 3) edges that fail the roster, their own claims, the model they name, or
+    the update screen; ``opts.drop_outliers`` leaves screened edges out instead. The result
+    carries ``warnings`` for what was accepted without proof (unsigned edges, no screen)."""
+    opts = opts or MergeOptions()
+    if not edge_paths:
+        raise FedrcError("merge needs at least one edge checkpoint")
+    inputs = [*edge_paths, *([opts.base_path] if opts.base_path is not None else [])]
+    check_readable(inputs, "input")
+    check_output(out, inputs, opts.force)
+    edges: list[Checkpoint] = []
+    base: Checkpoint | None = None
+    try:
+        for p in edge_paths:
+            edges.append(open_checkpoint(p))
+        edges.sort(key=lambda e: e.header.id)
+        _check_edges(edges, opts.roster, opts.allow_shared_logs)
+        strategy = strategy_from_json(edges[0].header.strategy.to_json(),
+                                      f"{edges[0].path}: strategy")
+        _check_upward(edges, strategy)
+        base = _open_merge_base(edges[0].header, strategy, opts)
+        res = _merge_one_thread(edges, base, strategy, out, opts)
+        if opts.tensorboard is not None:
+            with EventLog(run_folder(opts.tensorboard, "cloud")) as events:
+                log_merge(events, res.header)
+        return res
+    finally:
+        for e in edges:
+            e.close()
+        if base is not None:
+            base.close()
+
+
+def _open_merge_base(head: Header, strategy: Strategy, opts: MergeOptions
+                     ) -> Checkpoint | None:
+    """``--base``, opened and checked to be the global the edges trained from (its
+    signature valid); None without one, refused if the strategy needs it."""
+    if opts.base_path is None:
+        if strategy.needs_base():
+            raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
+                             "the edges started from)")
+        return None
+    assert head.base is not None  # _check_edges
+    base = open_checkpoint(opts.base_path)
+    try:
+        base_sha, base_check = base.hash_and_verify()
+        require_valid(str(opts.base_path), base_check)
+        if base_sha != head.base.sha256:
+            raise FedrcError(f"{opts.base_path}: is not the base the edges started from "
+                             f"(they started from round {head.base.round}, sha256 "
+                             f"{head.base.sha256}; this is round {base.header.round}, "
+                             f"sha256 {base_sha})")
+    except BaseException:
+        base.close()
+        raise
+    return base
+
+
+def _merge_one_thread(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+                      out: str | Path, opts: MergeOptions) -> Merged:
+    """The merge with one torch thread: the second core hashes the inputs, and torch's
+    intra-op threads fighting that thread for it made merging twice as slow."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _merge_screened(edges, base, strategy, out, opts)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _merge_warnings(edges: list[Checkpoint], base: Checkpoint | None, opts: MergeOptions
+                    ) -> list[str]:
+    """What this merge accepts without proof, said before it starts."""
+    warnings = []
+    unsigned = [e.header.id for e in edges if e.header.signer is None]
+    if opts.roster is None and unsigned:
+        warnings.append(f"accepted {len(unsigned)} unsigned edge(s) without a roster "
+                        f"({', '.join(unsigned)}); pass --trusted-keys to require signatures")
+    if len(edges) == 1:
+        warnings.append("one edge: its update is not screened (the screen compares edges "
+                        "with each other); merge a round's edges together")
+    if base is None and len(edges) > 1:
+        warnings.append("no --base: screened each edge's parameter norm |edge| against the "
+                        "median of the others' (catches a scaled model, not a poisoned update "
+                        "of normal size); pass --base to screen updates |edge - base|")
+    return warnings
+
+
+def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+                    out: str | Path, opts: MergeOptions) -> Merged:
+    """Merge, screening update norms in the same pass; when an edge is screened out, the
+    pass is aborted and (with ``drop_outliers``) redone without it."""
+    warnings = _merge_warnings(edges, base, opts)
+    first = _merge(edges, base, strategy, out, opts, None)
+    if first.written is not None:
+        return Merged(**vars(first.written), warnings=tuple(warnings))
+    screen = first.screen
+    if not opts.drop_outliers:
+        worst = max(screen.outliers, key=lambda i: screen.ratios[i])
+        path = next(e.path for e in edges if e.header.id == worst)
+        what = "update" if screen.measure == "update" else "parameters"
+        raise ClaimError(str(path), what, f"norm {screen.norms[worst]:.6g} is "
+                         f"{screen.ratios[worst]:.3g}x the median of the other edges' (limit "
+                         f"{screen.ratio_limit:g}, --max-update-ratio); pass --drop-outliers "
+                         "to leave it out")
+    kept = [e for e in edges if e.header.id not in screen.outliers]
+    if not kept:
+        raise FedrcError("every edge was screened out")
+    warnings.append(f"left out screened edge(s): {', '.join(screen.outliers)}")
+    again = _merge(kept, base, strategy, out, opts, screen)
+    assert again.written is not None  # a screened pass is never screened again
+    return Merged(**vars(again.written), warnings=tuple(warnings))
+
+
+@dataclass(frozen=True)
+class _Pass:
+    """One pass over the edges: the checkpoint written, or (None) the screen that stopped
+    it before its header was written."""
+
+    written: Written | None
+    screen: Screening
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How the edges combine: the cloud's weights (capped, and as chosen), their steps,
+    the model tensors in file order, and every tensor the global will hold."""
+
+    weights: list[float]
+    chosen: list[float]
+    steps: list[float]
+    order: list[TensorInfo]
+    specs: list[tuple[str, str, tuple[int, ...]]]
+    cloud_keys: tuple[str, ...]
+
+
+def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
+          chosen: list[float]) -> _Plan:
+    weights = chosen if opts.max_weight is None else cap_weights(chosen, opts.max_weight)
+    steps = [float(e.header.steps or 0) for e in edges]
+    order = [t for t in edges[0].file.tensors if not t.name.startswith(STATE_PREFIX)]
+    cloud_keys = strategy.node_state("cloud")
+    specs: list[tuple[str, str, tuple[int, ...]]] = []
+    for t in order:
+        specs.append((t.name, t.dtype, t.shape))
+        if is_parameter(t.name, t.dtype in FLOATS):
+            specs += [(state_name(key, t.name), "F32", t.shape) for key in cloud_keys]
+    return _Plan(weights, chosen, steps, order, specs, cloud_keys)
+
+
+def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+           out: str | Path, opts: MergeOptions, screened: Screening | None) -> _Pass:
+    """One pass: the global's header (edge hashes to come), every tensor streamed in
+    pieces, the edges' hashes and signatures from the same reads, the screen, then the
+    header written last."""
+    stats = [_edge_gaussian(e) for e in edges]
+    cw = child_weights(stats)
+    plan = _plan(edges, strategy, opts, cw.chosen(strategy.weighting))
+    header = _global_header(edges, base, stats, cw, plan, strategy, opts)
+    hashing = _Hashing(edges, plan.order)
+    writer = None
+    try:
+        writer = StreamWriter(out, plan.specs, {META_KEY: dumps_header(header)},
+                              force=opts.force, signer=opts.sign_key,
+                              reserve=_SCREEN_ROOM * (len(edges) + 2))
+        norms = _stream(edges, base, strategy, plan, hashing, writer)
+        digests = hashing.digests()
+        screen = screen_updates(dict(zip((e.header.id for e in edges),
+                                         (math.sqrt(n) for n in norms), strict=True)),
+                                opts.max_update_ratio,
+                                "update" if base is not None else "parameters")
+        if screen.outliers and screened is None:
+            writer.abort()
+            return _Pass(None, screen)
+        header = _with_digests(header, digests)
+        if base is not None or len(edges) > 1:
+            header = replace(header, screening=_screening_record(
+                screened or screen, opts, plan.weights, plan.chosen))
+        out_sha = writer.finish({META_KEY: dumps_header(header)}, digest=True)
+        assert out_sha is not None
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        hashing.close()
+    return _Pass(Written(str(out), out_sha, header), screen)
+
+
+def _edge_gaussian(e: Checkpoint) -> Gaussian:
+    """An edge's Gaussian (its claims were checked by ``_check_edges``)."""
+    assert e.header.stats is not None
+    return Gaussian.from_json(e.header.stats.to_json(), f"{e.path}: stats")
+
+
+def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list[Gaussian],
+                   cw: ChildWeights, plan: _Plan, strategy: Strategy, opts: MergeOptions
+                   ) -> Header:
+    """The global's header, each edge's sha256 a placeholder until the pass has read it."""
+    head = edges[0].header
+    assert head.base is not None  # _check_edges
+    children = tuple(
+        ChildRecord(e.header.id, "edge", g.n, g.mean, g.var, d, w, pr, sha256=_PLACEHOLDER,
+                    uncapped_weight=u if opts.max_weight is not None else None)
+        for e, g, d, w, pr, u in zip(edges, stats, cw.distances, plan.weights,
+                                     cw.proportion, plan.chosen, strict=True))
+    inputs = [file_input("edge", e.path, _PLACEHOLDER) for e in edges]
+    if base is not None:
+        inputs.append(file_input("base", base.path, head.base.sha256))
+    config = {"weighting": strategy.weighting, "edges": len(edges),
+              "max_update_ratio": opts.max_update_ratio, "drop_outliers": opts.drop_outliers,
+              "max_weight": opts.max_weight}
+    p = cw.parent
+    return Header(
+        kind="global", id="cloud", round=head.base.round + 1, model=head.model,
+        strategy=head.strategy, stats=GaussianRecord(p.n, p.mean, p.var), children=children,
+        label_pixels=_pooled_labels(edges), base=head.base,
+        provenance=provenance(config, inputs, seed=None),
+        signer=None if opts.sign_key is None else opts.sign_key.signer_record())
+
+
+def _with_digests(header: Header, digests: list[str]) -> Header:
+    """The header with each edge's sha256 in its child record and its input record."""
+    children = tuple(replace(c, sha256=d) for c, d in zip(header.children, digests,
+                                                          strict=True))
+    edges = header.provenance.inputs[:len(digests)]  # the edges first, then the base
+    inputs = (*(replace(i, sha256=d) for i, d in zip(edges, digests, strict=True)),
+              *header.provenance.inputs[len(digests):])
+    return replace(header, children=children,
+                   provenance=replace(header.provenance, inputs=inputs))
+
+
+def _stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+            plan: _Plan, hashing: _Hashing, writer: StreamWriter) -> list[float]:
+    """Every model tensor in pieces across the edges, aggregated and written in file order
+    (the cloud's state after its parameter); returns each edge's squared update norm."""
+    norms = [0.0] * len(edges)
+    for info in plan.order:
+        param = is_parameter(info.name, info.dtype in FLOATS)
+        item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
+        count = _numel(info.shape)
+        state_parts: dict[str, list[torch.Tensor]] = {k: [] for k in plan.cloud_keys} \
+            if param else {}
+        for a in range(0, max(count, 1), CHUNK):
+            b = min(count, a + CHUNK)
+            parts = [hashing.read(i, e, info, a * item, b * item) for i, e in enumerate(edges)]
+            hashing.bound()
+            _check_buffer_piece(info.name, parts, edges)
+            piece = _Piece(info, item, a, b, parts, [
+                {key: _f32_piece(e, state_name(key, info.name), a, b)
+                 for key in strategy.upward()} if param else {} for e in edges])
+            new, new_state = _aggregate_piece(strategy, piece, plan, base, edges, norms)
+            writer.write_part(new, b >= count)
+            for key, part in new_state.items():
+                state_parts[key].append(part)
+        for key in state_parts:
+            writer.write(torch.cat(state_parts[key]).reshape(info.shape))
+    return norms
+
+
+class _Hashing:
+    """Each edge's sha256 from the reads the merge makes anyway, on a second thread: an
+    edge laid out as the first edge is hashed as its pieces are read (header first, its
+    signature last); any other edge is hashed by a read of its own."""
+
+    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo]) -> None:
+        self.edges = edges
+        self.inline = [_same_layout(e, order) for e in edges]
+        self.hashers = [hashlib.sha256() for _ in edges]
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        self.pending: list[Future[None]] = []
+        self.prefixes: dict[int, Any] = {}
+        for e, hs, ok in zip(edges, self.hashers, self.inline, strict=True):
+            if ok:
+                hs.update(struct.pack("<Q", len(e.file.header_bytes)) + e.file.header_bytes)
+        self.apart = {i: self.pool.submit(e.hash_and_verify)
+                      for i, (e, ok) in enumerate(zip(edges, self.inline, strict=True))
+                      if not ok}
+
+    def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
+             ) -> torch.Tensor:
+        """Bytes [lo, hi) of a tensor of edge ``i``, hashed (inline edges) and decoded."""
+        raw = e.file.read_bytes(e.file.by_name[info.name], lo, hi)
+        if self.inline[i]:
+            self.pending.append(self.pool.submit(self.hashers[i].update, raw))
+        return bytes_to_flat(raw, info.dtype)
+
+    def bound(self) -> None:
+        """At most two pieces an edge waiting to be hashed (memory stays bounded)."""
+        keep = 2 * len(self.edges)
+        for f in self.pending[:-keep]:
+            f.result()
+        del self.pending[:-keep]
+
+    def digests(self) -> list[str]:
+        """Every edge's sha256, each signature verified (a failing one refused)."""
+        for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
+                                            strict=True)):
+            sig = e.signature()
+            if ok and sig is not None:
+                self.pending.append(self.pool.submit(_snapshot_then_update, self.prefixes, i,
+                                                     hs, sig))
+        for f in self.pending:
+            f.result()
+        out = []
+        for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
+                                            strict=True)):
+            if ok:
+                sig = e.signature()
+                prefix = self.prefixes[i] if sig is not None else hs
+                check = check_signature(e.header.signer, sig, prefix.digest())
+                sha = hs.hexdigest()
+            else:
+                sha, check = self.apart[i].result()
+            require_valid(str(e.path), check)
+            out.append(sha)
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+
+
+_SCREEN_ROOM = 192  # header bytes reserved per edge for the screening record
+
+
+def _screening_record(screen: Screening, opts: MergeOptions, weights: list[float],
+                      chosen: list[float]) -> ScreeningRecord:
+    return ScreeningRecord(
+        measure=screen.measure, max_update_ratio=screen.ratio_limit,
+        update_norms=screen.norms, ratios_to_median_of_others=screen.ratios,
+        outliers=tuple(screen.outliers), dropped=tuple(screen.outliers),
+        max_weight=opts.max_weight, capped=weights != chosen)
+
+
+def _snapshot_then_update(prefixes: dict[int, Any], i: int, hs: Any, sig: bytes) -> None:
+    """On the hashing thread, in order: the digest state before the signature, then it."""
+    prefixes[i] = hs.copy()
+    hs.update(sig)
+
+
+def _same_layout(e: Checkpoint, order: list[TensorInfo]) -> bool:
+    """Its tensors sit at the same offsets as the first edge's, so one in-order read of the
+    tensors hashes the whole file (the signature, if any, last)."""
+    mine = [(t.start, t.name) for t in e.file.tensors if t.name != SIGNATURE_TENSOR]
+    return mine == [(t.start, t.name) for t in order] and (
+        SIGNATURE_TENSOR not in e.file.by_name or e.signature() is not None)
+
+
+def _check_buffer_piece(name: str, parts: list[torch.Tensor], edges: list[Checkpoint]) -> None:
+    """BatchNorm running variances are averages of squares: a negative one is forged."""
+    if not name.endswith("running_var"):
+        return
+    for e, p in zip(edges, parts, strict=True):
+        if p.numel() and float(p.min()) < 0:
+            raise ClaimError(str(e.path), f"tensor {name!r}", "has a negative running variance")
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """Elements [lo, hi) of one model tensor across the edges, with their upward state."""
+
+    info: TensorInfo
+    item: int  # bytes an element
+    lo: int
+    hi: int
+    parts: list[torch.Tensor]
+    ups: list[dict[str, torch.Tensor]]
+
+
+def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
+    """Elements [lo, hi) of a float32 state tensor (addressed by element, whatever the
+    dtype of the model tensor it belongs to)."""
+    info = ck.file.by_name.get(name)
+    if info is None or info.dtype != "F32":
+        raise FedrcError(f"{ck.path}: lacks float32 state tensor {name!r}")
+    return bytes_to_flat(ck.file.read_bytes(info, lo * 4, hi * 4), "F32")
+
+
+def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan, base: Checkpoint | None,
+                     edges: list[Checkpoint], norms: list[float]
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
+    and its new state pieces. Adds each edge's squared update (parameters only) to
+    ``norms``."""
+    info, item = piece.info, piece.item
+    node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS)
+    start = None
+    state: dict[str, torch.Tensor] = {}
+    if base is not None:
+        start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
+                                                   piece.lo * item, piece.hi * item), info.dtype)
+        if node.param:
+            state = {key: _f32_piece(base, state_name(key, info.name), piece.lo, piece.hi)
+                     for key in plan.cloud_keys}
+    for p, w, tau, up in zip(piece.parts, plan.weights, plan.steps, piece.ups, strict=True):
+        node.add(p, w, tau, up)
+    if node.param:
+        # in the stored dtype: a screen against a 10x limit needs no float64 sums, and the
+        # widening copy doubled the cost of merging (never in place: p's bytes are hashed).
+        # Without a base, the parameters' own norm is what can be screened.
+        for i, p in enumerate(piece.parts):
+            d = p - start if start is not None else p
+            norms[i] += float(torch.dot(d, d)) if d.dtype in (torch.float32, torch.float64) \
+                else float(torch.dot(d.float(), d.float()))
+    if not node.sum_is_finite():
+        _refuse_non_finite(info.name, edges)
+    fin = node.finish(start, state, {})
+    return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
+        if node.param else {}
+
+
+def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:
+    """Each edge carries exactly the state its strategy hands up (float32, one per
+    parameter, of the parameter's shape) and the header fields its cloud rule needs."""
+    for e in edges:
+        for name in strategy.edge_fields:
+            value = getattr(e.header, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+                raise ClaimError(str(e.path), name, f"{value!r}: strategy {strategy.name} "
+                                 f"needs it (> 0) in every edge header (formats/checkpoint.md "
+                                 "§3)")
+        tensors = {t.name: t for t in e.file.tensors if t.name != SIGNATURE_TENSOR}
+        want = {state_name(key, t.name): t.shape for t in tensors.values()
+                if is_parameter(t.name, t.dtype in FLOATS) for key in strategy.upward()}
+        have = {n for n in tensors if n.startswith(STATE_PREFIX)}
+        for name in sorted(have ^ set(want)):
+            raise FedrcError(f"{e.path}: {'unexpected' if name in have else 'missing'} "
+                             f"state tensor {name!r} for strategy {strategy.name}")
+        for name, shape in want.items():
+            if tensors[name].dtype != "F32" or tensors[name].shape != shape:
+                raise FedrcError(f"{e.path}: state tensor {name!r} is not float32 of its "
+                                 "parameter's shape")
+
+
+def _pooled_labels(edges: list[Checkpoint]) -> tuple[int, ...] | None:
+    """The label histogram pooled over the edges (FedIR's global target), when every edge
+    reports one."""
+    hists = [e.header.label_pixels for e in edges]
+    if any(h is None for h in hists):
+        return None
+    classes = edges[0].header.model.num_classes
+    for e, h in zip(edges, hists, strict=True):
+        if h is not None and len(h) != classes:
+            raise ClaimError(str(e.path), "label_pixels", f"has {len(h)} classes, the model "
+                             f"{classes}")
+    return tuple(sum(col) for col in zip(*(h for h in hists if h is not None), strict=True))
+
+
+def _refuse_non_finite(name: str, edges: list[Checkpoint]) -> None:
+    """The weighted sum of tensor ``name`` is not finite: the child that holds a NaN or an
+    infinity is named (the float64 sum of float32 values cannot overflow otherwise)."""
+    for e in edges:
+        t = e.read(name)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise FedrcError(f"{e.path}: tensor {name!r} has non-finite values")
+    raise FedrcError(f"tensor {name!r}: the weighted sum overflows")

@@ -1,0 +1,49 @@
+"""One node's aggregation of one tensor (or a piece of it) over its children: the edge's
+over its vehicles in each edge round, the cloud's over its edges, streamed in pieces.
+
+Both tiers go through this one class, so which tensors get the strategy's server rule is
+decided in one place (``is_parameter``: floating, not a BatchNorm buffer); the rest are
+``BufferAggregate``'s (weighted mean of floats, maximum of counters). The sums are float64
+(``WeightedMean``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from .base import BufferAggregate, Child, Finished, Strategy, Tier, WeightedMean, is_parameter
+
+if TYPE_CHECKING:
+    import torch
+
+
+class NodeAggregation:
+    """The aggregation of tensor ``name`` at one node of ``tier``: children are added one
+    at a time (``add``), then ``finish`` gives the node's model, state and upward tensors."""
+
+    def __init__(self, strategy: Strategy, tier: Tier, name: str, floating: bool) -> None:
+        self.name = name
+        self.param = is_parameter(name, floating)
+        self._agg: WeightedMean = strategy.aggregator(tier) if self.param else BufferAggregate()
+
+    def add(self, value: torch.Tensor, weight: float, steps: float = 0.0,
+            up: Mapping[str, torch.Tensor] | None = None) -> None:
+        """One child's tensor (or piece) with its weight, its optimizer steps and (for a
+        parameter) the state it hands up."""
+        self._agg.add(value, Child(weight, steps, (up or {}) if self.param else {}))
+
+    def sum_is_finite(self) -> bool:
+        """Whether the float64 weighted sum is finite: a NaN or infinity in any child
+        propagates into it (even at weight 0), so one check covers them all."""
+        avg = self._agg.avg
+        return avg is None or not avg.is_floating_point() or math.isfinite(float(avg.sum()))
+
+    def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
+               carried: Mapping[str, torch.Tensor]) -> Finished:
+        """The node's result, from the model its children started from, its own state and
+        what earlier edge rounds handed up (state and carried apply to parameters only)."""
+        if not self.param:
+            return self._agg.finish(start, {}, {})
+        return self._agg.finish(start, state, carried)
