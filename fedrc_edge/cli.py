@@ -6,6 +6,7 @@ Exit status: 0 ok, 2 usage, 3 bad or inconsistent input (one `error:` line), 1 o
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 from collections.abc import Callable
@@ -881,6 +882,193 @@ def export(
     emit(res.to_json(), as_json, "\n".join(lines))
 
 
+cloud_app = typer.Typer(no_args_is_help=True, help="The cloud of a federation that runs "
+                        "itself through a shared folder or bucket (formats/federation.md).")
+edge_app = typer.Typer(no_args_is_help=True, help="An edge of a federation that runs itself "
+                       "through a shared folder or bucket (formats/federation.md).")
+app.add_typer(cloud_app, name="cloud")
+app.add_typer(edge_app, name="edge")
+OnceOpt = Annotated[bool, typer.Option("--once", help="Do at most one step, then exit (for "
+                                                       "cron or a Kubernetes CronJob).")]
+IntervalOpt = Annotated[float, typer.Option(help="Seconds between polls when not --once.")]
+FedArg = Annotated[PathOrURL, typer.Argument(**LOCS, help="The federation: a folder (a "
+                                                          "shared mount) or a URL prefix.")]
+
+
+@cloud_app.command("start")
+def cloud_start(
+    fed: FedArg,
+    base: Annotated[PathOrURL, typer.Option("--base", **LOC, help="Round 0's global "
+                                                                  "checkpoint (fedrc init).")],
+    quorum: Annotated[int | None, typer.Option(help="Close a round as soon as K edges have "
+                                                    "contributed (default: every edge on "
+                                                    "the roster, or 2 without one).")] = None,
+    deadline: Annotated[str | None, typer.Option(help="After this long (e.g. 6h) since the "
+                                                      "previous round closed, close with "
+                                                      "what arrived.")] = None,
+    min_edges: Annotated[int, typer.Option(help="Edges a round needs to close at its "
+                                                "deadline (or after refusals).")] = 1,
+    rounds: Annotated[int | None, typer.Option(help="End the federation after this "
+                                                    "round.")] = None,
+    trusted_keys: TrustedKeysOpt = None,
+    sign_key: SignKeyOpt = None,
+    eval_logs: Annotated[list[PathOrURL] | None, typer.Option(
+        "--eval-logs", **LOC, help="Labelled logs the cloud scores each new global on "
+                                   "(repeatable); the metrics go into the round record.")
+    ] = None,
+    max_update_ratio: Annotated[float, typer.Option(help="merge's update screen.")] = 10.0,
+    drop_outliers: Annotated[bool, typer.Option("--drop-outliers", help="Leave screened "
+                                                "edges out instead of refusing them.")] = False,
+    max_weight: Annotated[float | None, typer.Option(help="Cap any one edge's weight.")
+                          ] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Start a federation at FED: round 0's global (a copy of --base), and the manifest
+    with the rules (signed with --sign-key). An existing federation is refused: starting
+    again is a new FED."""
+    from .cloud.runner import start_federation
+    from .formats.federation import Rules
+    from .option_values import duration, integer, number
+
+    roster = _roster(trusted_keys)
+    edges = None if roster is None else len(set(roster.fingerprints) - {"cloud"})
+    rules = Rules(integer("--quorum", quorum if quorum is not None else (edges or 2), 1),
+                  integer("--min-edges", min_edges, 1),
+                  None if deadline is None else duration("--deadline", deadline),
+                  None if rounds is None else integer("--rounds", rounds, 1),
+                  number("--max-update-ratio", max_update_ratio, 0.0, low_open=True),
+                  drop_outliers,
+                  None if max_weight is None else number("--max-weight", max_weight, 0.0,
+                                                         1.0, low_open=True))
+    manifest = start_federation(fed, base, rules, roster, _sign_key(sign_key),
+                                list(eval_logs or []))
+    emit({"federation": str(fed), "round": 0, "base_sha256": manifest.base_sha256,
+          "rules": rules.to_json(), "signed": manifest.signer is not None}, as_json,
+         f"started federation {fed}: round 0 is {manifest.base_sha256[:16]}..., quorum "
+         f"{rules.quorum}" + (f", deadline {deadline}" if deadline else "")
+         + (f", {rules.rounds} rounds" if rules.rounds else ""))
+
+
+@cloud_app.command("run")
+def cloud_run(
+    fed: FedArg,
+    sign_key: SignKeyOpt = None,
+    device: DeviceOpt = "auto",
+    once: OnceOpt = False,
+    interval: IntervalOpt = 60.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Close rounds as their quorum (or deadline) is met: merge exactly the edges that
+    contributed, with merge's checks and screening, publish the next global, and record
+    who was merged, refused or late. One line per action; stops when the federation ends,
+    or at SIGTERM."""
+    from .cloud.runner import CloudAction, CloudOptions, cloud_step
+    from .formats.federation import Layout, read_manifest
+    from .option_values import number
+    from .polling import poll
+
+    number("--interval", interval, 0.0)
+    opts = CloudOptions(_sign_key(sign_key), device)
+    manifest = read_manifest(Layout(storage.location(fed)))
+    log = logging.getLogger("fedrc")
+
+    def say(action: CloudAction) -> None:
+        log.info(f"{_utc_now()} cloud {action.action}: {action.message}")
+
+    last = poll(lambda: cloud_step(fed, opts, say=lambda line: log.info(
+                    f"{_utc_now()} cloud: {line}"), manifest=manifest),
+                lambda a: a.action == "federation-ended", once, interval, say)
+    if as_json:
+        emit(last.to_json(), True, "")
+
+
+@edge_app.command("run")
+def edge_run(
+    fed: FedArg,
+    logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS, help="This edge's log "
+                                                       "folders (one subfolder a vehicle).")],
+    edge_id: Annotated[str, typer.Option("--edge-id", help="This edge's id (e.g. the city).")],
+    local_epochs: Annotated[int | None, typer.Option(help="tau_1 as epochs.")] = None,
+    local_steps: Annotated[int | None, typer.Option(help="tau_1 as optimizer steps.")] = None,
+    edge_rounds: Annotated[int, typer.Option(help="tau_2: edge aggregations a round.")] = 1,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
+    state_dir: Annotated[PathOrURL | None, typer.Option(**LOC, help="Strategy state between "
+                                                        "rounds.")] = None,
+    label_space: LabelSpaceOpt = None,
+    seed: Annotated[int, typer.Option(help="Seed of shuffling, augmentation, dropout.")] = 0,
+    device: DeviceOpt = "auto",
+    stats_cache: Annotated[PathOrURL | None, typer.Option(**LOC, help="Statistics cache.")
+                           ] = None,
+    trusted_keys: TrustedKeysOpt = None,
+    sign_key: SignKeyOpt = None,
+    allow_splits: AllowSplitsOpt = False,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    once: OnceOpt = False,
+    interval: IntervalOpt = 60.0,
+    config: ConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Contribute to each round of the federation at FED: find the newest global, verify
+    it, run the same ingest as `fedrc ingest` from it, and publish the edge checkpoint into
+    the round (create-only: a second instance of this edge is told and exits 0). Stops when
+    the federation ends, or at SIGTERM."""
+    from .edge.edge_round import IngestOptions
+    from .edge.executors import make_executor
+    from .edge.runner import EdgeAction, edge_step
+    from .edge.training import TrainConfig
+    from .formats.federation import Layout, read_manifest
+    from .labels import SPACES
+    from .option_values import number
+    from .polling import poll
+    from .vehicle_logs.fleet import ReadOptions, default_cache_dir
+
+    known_name("label space", label_space, SPACES)
+    number("--interval", interval, 0.0)
+    cfg = TrainConfig(None, batch_size, lr, local_epochs=local_epochs,
+                      local_steps=local_steps)
+    opts = IngestOptions(edge_id, cfg, edge_rounds, seed, device, state_dir,
+                         ReadOptions(label_space=label_space,
+                                     cache_dir=stats_cache or default_cache_dir()),
+                         sign_key=_sign_key(sign_key), roster=_roster(trusted_keys),
+                         allow_splits=allow_splits)
+    layout = Layout(storage.location(fed))
+    manifest = read_manifest(layout)
+    manifest.verify(str(layout.manifest), opts.roster)
+    log = logging.getLogger("fedrc")
+
+    def say(action: EdgeAction) -> None:
+        log.info(f"{_utc_now()} edge {edge_id} {action.action}: {action.message}")
+
+    ex = make_executor(executor, ray_address)
+    try:
+        last = poll(lambda: edge_step(fed, logdirs, replace(opts, executor=ex),
+                                      manifest=manifest),
+                    lambda a: a.action == "federation-ended", once, interval, say)
+    finally:
+        ex.close()
+    if as_json:
+        emit(last.to_json(), True, "")
+
+
+def _utc_now() -> str:
+    """The time a runner's log line starts with (UTC, seconds)."""
+    import time
+
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+@app.command("status")
+def status(fed: FedArg, as_json: JsonOpt = False) -> None:
+    """The federation at a glance: its rules, the current round, and per round the global's
+    sha256 and each edge's status (merged, refused, late, pending) and weight."""
+    from .federation_status import federation_status, status_lines
+
+    doc = federation_status(fed)
+    emit(doc, as_json, "\n".join(status_lines(doc)))
+
+
 keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.",
                        context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(keys_app, name="keys")
@@ -915,7 +1103,7 @@ def keys_show(
 
 
 ROOT_OPTIONS_WITH_VALUE = ("--log-file", "--storage-option")
-CONFIGURABLE = ("init", "ingest", "merge", "stats", "evaluate", "predict", "simulate")
+CONFIGURABLE = ("init", "ingest", "merge", "stats", "evaluate", "predict", "simulate", "edge")
 
 
 def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]:
@@ -944,10 +1132,15 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 
             commands: dict[str, Callable[..., Any]] = {
                 "init": init, "ingest": ingest, "merge": merge, "stats": stats,
-                "evaluate": evaluate, "predict": predict, "simulate": simulate}
+                "evaluate": evaluate, "predict": predict, "simulate": simulate,
+                "edge": edge_run}
             fn = commands[command]
-            return argv[: i + 1] + rest[:j] + rest[j + drop:], {
-                command: command_defaults(fn, path)}
+            defaults: dict[str, Any] = command_defaults(fn, path)
+            if command == "edge":  # `edge run`: the map nests under the group
+                if not rest or rest[0] != "run":
+                    raise UsageError("--config is taken by `fedrc edge run`")
+                defaults = {"run": defaults}
+            return argv[: i + 1] + rest[:j] + rest[j + drop:], {command: defaults}
     return argv, None
 
 

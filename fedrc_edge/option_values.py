@@ -43,3 +43,19 @@ def check_ident(what: str, ident: str, error: type[Exception] = UsageError) -> s
         raise error(f"{what} {shown} must be 1 to {MAX_IDENT} characters without control "
                     "characters")
     return ident
+
+
+_UNITS = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+
+
+def duration(option: str, text: str) -> float:
+    """Seconds from ``90``, ``90s``, ``30m``, ``6h`` or ``2d`` (positive, finite)."""
+    t = text.strip().lower()
+    unit = _UNITS.get(t[-1:], None)
+    digits = t[:-1] if unit is not None else t
+    try:
+        value = float(digits) * (unit or 1.0)
+    except ValueError:
+        raise UsageError(f"{option} must be a duration such as 90s, 30m, 6h or 2d, got "
+                         f"{text!r}") from None
+    return number(option, value, 0.0, low_open=True)

@@ -87,6 +87,19 @@ def local_path(loc: Location) -> Path | None:
     return loc if isinstance(loc, Path) else None
 
 
+MAX_NAME = 200  # characters of an encoded id in a file name
+
+
+def encode_id(ident: str) -> str:
+    """An injective, filesystem-safe name for an id: percent-encoding (``%`` itself
+    escaped), or for very long ids ``%~`` and their sha256 (percent-encoding never writes
+    ``%~``)."""
+    enc = urllib.parse.quote(ident, safe="")
+    if enc in (".", "..") or len(enc) > MAX_NAME:
+        return "%~" + hashlib.sha256(ident.encode("utf-8", "surrogatepass")).hexdigest()
+    return enc
+
+
 def join(loc: Location, *names: str) -> Location:
     """``loc`` / names, for a path or a URL."""
     loc = location(loc)
@@ -425,6 +438,28 @@ def sha256(loc: Location, etag: str | None = None) -> str:
     return h.hexdigest()
 
 
+def read_if_present(loc: Location, limit: int) -> bytes | None:
+    """A small file's bytes in one request (a ranged GET of at most ``limit`` + 1 bytes on
+    a store, no HEAD first), or None when there is none; refused past ``limit`` bytes.
+    What a poller that runs every minute reads its pointers with."""
+    loc = location(loc)
+    local = local_path(loc)
+    try:
+        if local is not None:
+            with open(local, "rb") as fh:
+                data = fh.read(limit + 1)
+        else:
+            fs, path = filesystem(str(loc))
+            data = fs.cat_file(path, start=0, end=limit + 1)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        return None
+    except OSError as exc:
+        raise FedrcError(f"{loc}: {exc}") from exc
+    if len(data) > limit:
+        raise FedrcError(f"{loc}: more than the {limit} bytes allowed")
+    return bytes(data)
+
+
 def read_bytes(loc: Location, limit: int) -> bytes:
     """A small file's bytes; refused past ``limit`` bytes."""
     with Source(loc, prefetch=False) as src:
@@ -540,6 +575,48 @@ def create_exclusive(url: str, data: bytes) -> bool:
     except FileExistsError:
         return False
     return True
+
+
+def copy_file(src: Location, dst: Location, force: bool = False) -> None:
+    """Copy a file or object to another location of any kind, streamed (memory bounded by
+    the read blocks), atomic and create-only unless ``force``."""
+    out = output(dst, force=force)
+    try:
+        with Source(src) as source:
+            for piece in source.chunks():
+                out.write(piece)
+        out.commit()
+    except BaseException:
+        out.abort()
+        raise
+
+
+def create_only(loc: Location, data: bytes) -> bool:
+    """Write a small file or object only if none is there (a no-clobber link locally, one
+    conditional put on S3); False when one exists, whoever wrote it and whenever."""
+    local = local_path(location(loc))
+    if local is None:
+        return create_exclusive(str(loc), data)
+    try:
+        write_bytes(local, data, force=False)
+    except FedrcError:
+        if info(local) is not None:
+            return False
+        raise
+    return True
+
+
+def files(folder: Location, suffix: str) -> list[Location]:
+    """The files directly in a folder (objects under a prefix) whose names end with
+    ``suffix``, sorted; a writer's hidden temp files are not among them. One listing."""
+    local = local_path(location(folder))
+    if local is None:
+        return [f for f in find(str(folder), suffix)
+                if "/" not in str(f)[len(str(folder).rstrip("/")) + 1:]]
+    if not local.is_dir():
+        return []
+    return sorted(p for p in local.iterdir()
+                  if p.name.endswith(suffix) and not p.name.startswith(".") and p.is_file())
 
 
 def remove(loc: Location, recursive: bool = False) -> None:

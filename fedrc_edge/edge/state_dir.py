@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import re
 import shutil
 import socket
-import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -42,25 +40,14 @@ from ..errors import FedrcError
 from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, write_file
-from ..storage import Location, location
+from ..storage import Location, encode_id, location
 
 META = "fedrc-state"
 POINTER = "CURRENT"
 LOCK = "LOCK"
 ROUNDS = "rounds"
-_MAX_NAME = 200
 REPAIR = ("restore it from a backup, or move the whole state folder aside to start this "
           "edge's state afresh")
-
-
-def encode_id(ident: str) -> str:
-    """An injective, filesystem-safe name for an id: percent-encoding (``%`` itself
-    escaped), or for very long ids ``%~`` and their sha256 (percent-encoding never writes
-    ``%~``)."""
-    enc = urllib.parse.quote(ident, safe="")
-    if enc in (".", "..") or len(enc) > _MAX_NAME:
-        return "%~" + hashlib.sha256(ident.encode("utf-8", "surrogatepass")).hexdigest()
-    return enc
 
 
 def state_file_name(kind: str, ident: str) -> str:

@@ -1,0 +1,87 @@
+"""The edge's side of a federation that runs itself (`fedrc edge run`).
+
+``edge_step`` is one idempotent step: it finds the newest global (``CURRENT``, checked
+against the globals), and if this edge has not contributed to the round that global opened,
+runs the same ingest as `fedrc ingest` from it and publishes the edge checkpoint into the
+round create-only, so two instances of one edge id never both count: the second is told so.
+An idle step (already contributed, waiting for the cloud) costs three small requests
+(formats/federation.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from .. import storage
+from ..errors import FedrcError
+from ..formats.federation import Layout, Manifest, read_manifest, read_pointer
+from ..progress import ProgressSink
+from ..storage import location
+from .edge_round import IngestOptions, ingest
+
+
+@dataclass(frozen=True)
+class EdgeAction:
+    """What one step did: ``contributed`` (to ``round``), ``nothing-to-do`` (contributed
+    already, by this or another instance) or ``federation-ended``; one line for the log."""
+
+    action: str
+    round: int
+    message: str
+    path: str | None = None
+    sha256: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"action": self.action, "round": self.round, "message": self.message,
+                "path": self.path, "sha256": self.sha256}
+
+
+def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOptions,
+              progress: ProgressSink | None = None, manifest: Manifest | None = None
+              ) -> EdgeAction:
+    """One step of edge ``opts.edge_id``. ``opts.roster`` is the cloud's key (the manifest
+    and every global must be signed by it); ``manifest`` (immutable) may be passed back in
+    by a caller that polls."""
+    layout = Layout(location(fed))
+    if manifest is None:
+        manifest = read_manifest(layout)
+        manifest.verify(str(layout.manifest), opts.roster)
+    rules = manifest.rules
+    r = read_pointer(layout).round
+    me = opts.edge_id
+    while True:
+        if rules.rounds is not None and r >= rules.rounds:
+            return EdgeAction("federation-ended", r, f"federation ended: round {r} of "
+                              f"{rules.rounds} closed")
+        mine = layout.edge_path(r + 1, me)
+        if storage.info(mine) is not None:
+            return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: edge {me} has "
+                              "contributed; waiting for the cloud to close it", str(mine))
+        if storage.info(layout.global_path(r + 1)) is None:
+            break
+        r += 1  # CURRENT is behind the globals (a cloud stopped before moving it)
+    storage.ensure_folder(layout.edges_folder(r + 1))
+    _sweep(mine)
+    try:
+        written = ingest(logdirs, layout.global_path(r), mine, replace(opts, force=False),
+                         progress)
+    except FedrcError:
+        if storage.info(mine) is None:
+            raise
+        return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: another instance of edge "
+                          f"{me} contributed first; this one's checkpoint was not published",
+                          str(mine))
+    return EdgeAction("contributed", r + 1, f"round {r + 1}: contributed {mine} (trained "
+                      f"from round {r}'s global)", written.path, written.sha256)
+
+
+def _sweep(out: storage.Location) -> None:
+    """Temp files of this edge's contribution a killed instance left (local folders)."""
+    local = storage.local_path(out)
+    if local is not None:
+        from ..atomic import sweep_stale_temps
+
+        sweep_stale_temps(local)
