@@ -5,6 +5,7 @@ as a remote store would be (no client is mocked)."""
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -52,12 +53,26 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def requests_in(log: Path) -> list[str]:
+    """The HTTP requests the server logged (one werkzeug line each: METHOD PATH), in order."""
+    out = []
+    text = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text(errors="replace"))  # werkzeug's colours
+    for line in text.splitlines():
+        _, quote, rest = line.partition('"')
+        method = rest.split(" ", 1)[0]
+        if quote and method in ("GET", "HEAD", "PUT", "POST", "DELETE"):
+            out.append(" ".join(rest.split(" ")[:2]))
+    return [r for r in out if not r.split(" ")[1].startswith("/moto-api")]
+
+
 @contextmanager
-def s3_server() -> Iterator[S3Server]:
-    """Start the server, wait until it answers, stop it at the end."""
+def s3_server(log: Path | None = None) -> Iterator[S3Server]:
+    """Start the server, wait until it answers, stop it at the end; with ``log``, its
+    request log goes there (``requests_in`` reads it)."""
     port = _free_port()
+    sink = open(log, "w") if log is not None else subprocess.DEVNULL  # noqa: SIM115
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
-                             str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             str(port)], stdout=subprocess.DEVNULL, stderr=sink,
                             env={**os.environ, **CREDENTIALS})
     endpoint = f"http://127.0.0.1:{port}"
     try:
@@ -74,3 +89,5 @@ def s3_server() -> Iterator[S3Server]:
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+        if log is not None:
+            sink.close()  # type: ignore[union-attr]

@@ -10,7 +10,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ from fedrc_edge.errors import FedrcError
 from fedrc_edge.formats.checkpoint import load_all
 from fedrc_edge.formats.federation import Layout, Rules, read_pointer
 
-from .s3_server import CREDENTIALS, S3Server, s3_server
+from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
 
 ROOT = Path(__file__).resolve().parents[1]
 EDGES = ("A", "B", "C")
@@ -80,8 +80,17 @@ class Fed:
     """A federation on one kind of store, driven by `fedrc` processes."""
 
     def __init__(self, root: str, env: dict[str, str], work: Path, keys: Path,
-                 logs: Path) -> None:
+                 logs: Path, requests: Callable[[], list[str]] | None = None) -> None:
         self.root, self.env, self.work, self.keys, self.logs = root, env, work, keys, logs
+        self.requests = requests  # the store's requests so far (S3: moto's log)
+        self.idle: dict[str, list[str]] = {}
+
+    def idle_poll(self, name: str, step: Callable[[], dict[str, Any]], action: str) -> None:
+        """A poll with nothing to do; with a request log, the requests it made."""
+        before = [] if self.requests is None else self.requests()
+        assert step()["action"] == action
+        if self.requests is not None:
+            self.idle[name] = self.requests()[len(before):]
 
     def popen(self, args: list[str]) -> subprocess.Popen[str]:
         return subprocess.Popen([sys.executable, "-m", "fedrc_edge.cli", *args], cwd=ROOT,
@@ -128,10 +137,11 @@ def _federation(fed: Fed, tamper: Any, late: Any, fetch: Any) -> dict[str, Any]:
     assert sorted(raced) == ["contributed", "nothing-to-do"]
     assert fed.edge("A")["action"] == "contributed"
     assert fed.edge("C")["action"] == "contributed"
-    assert fed.edge("C")["action"] == "nothing-to-do"  # an idle poll
+    fed.idle_poll("edge", lambda: fed.edge("C"), "nothing-to-do")
     assert fed.cloud()["action"] == "closed"
     # round 2: C offline; B's checkpoint tampered after it was published
     assert fed.edge("A")["action"] == "contributed"
+    fed.idle_poll("cloud", fed.cloud, "waiting")  # 1 of 2 in
     tamper(fed.edge("B")["path"])
     closed = fed.cloud()
     assert closed["action"] == "closed" and closed["round"] == 2
@@ -143,7 +153,8 @@ def _federation(fed: Fed, tamper: Any, late: Any, fetch: Any) -> dict[str, Any]:
     assert fed.edge("A")["action"] == "federation-ended"
     assert fed.cloud()["action"] == "federation-ended"
     status = fed.run(["status", fed.root, "--json"])
-    return {"status": status, "final": fetch(f"{fed.root}/rounds/000003/global.fedrc")}
+    return {"status": status, "final": fetch(f"{fed.root}/rounds/000003/global.fedrc"),
+            "idle": fed.idle}
 
 
 def _check(result: dict[str, Any], by_hand: dict[str, torch.Tensor]) -> None:
@@ -186,21 +197,26 @@ def test_a_federation_on_a_local_folder(tmp_path: Path, keys: Path, example_logs
 
 
 @pytest.fixture(scope="module")
-def store() -> Iterator[S3Server]:
+def store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[S3Server, Path]]:
     pytest.importorskip("s3fs", reason="s3fs is in the test extras")
-    with s3_server() as srv:
+    log = tmp_path_factory.mktemp("moto") / "requests.log"
+    with s3_server(log) as srv:
         srv.client().create_bucket(Bucket="fed")
-        yield srv
+        yield srv, log
 
 
-def test_a_federation_on_s3(tmp_path: Path, keys: Path, example_logs: Path, store: S3Server,
-                            by_hand: dict[str, torch.Tensor],
+def test_a_federation_on_s3(tmp_path: Path, keys: Path, example_logs: Path,
+                            store: tuple[S3Server, Path], by_hand: dict[str, torch.Tensor],
                             monkeypatch: pytest.MonkeyPatch) -> None:
-    for k, v in {**CREDENTIALS, "AWS_ENDPOINT_URL": store.endpoint}.items():
+    """The same federation through a bucket; an idle poll of an edge (it has contributed)
+    and of the cloud (the quorum is not in) each costs at most 3 requests, counted in the
+    S3 server's own log."""
+    server, log = store
+    for k, v in {**CREDENTIALS, "AWS_ENDPOINT_URL": server.endpoint}.items():
         monkeypatch.setenv(k, v)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    fed = Fed("s3://fed/run", env, tmp_path, keys, example_logs)
-    c = store.client()
+    fed = Fed("s3://fed/run", env, tmp_path, keys, example_logs, lambda: requests_in(log))
+    c = server.client()
 
     def key_of(url: str) -> str:
         return url.removeprefix("s3://fed/")
@@ -221,6 +237,9 @@ def test_a_federation_on_s3(tmp_path: Path, keys: Path, example_logs: Path, stor
 
     result = _federation(fed, tamper, late, fetch)
     _check(result, by_hand)
+    print(f"idle polls: {result['idle']}")
+    assert 0 < len(result["idle"]["edge"]) <= 3, result["idle"]
+    assert 0 < len(result["idle"]["cloud"]) <= 3, result["idle"]
     keys_in = sorted(o["Key"] for o in c.list_objects_v2(Bucket="fed")["Contents"])
     assert [k for k in keys_in if k.endswith("global.fedrc")] == [
         f"run/rounds/{r:06d}/global.fedrc" for r in range(4)]
