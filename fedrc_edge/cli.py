@@ -1022,6 +1022,7 @@ def edge_run(
     from .labels import SPACES
     from .option_values import number
     from .polling import poll
+    from .progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
     known_name("label space", label_space, SPACES)
@@ -1043,9 +1044,11 @@ def edge_run(
 
     ex = make_executor(executor, ray_address)
     try:
-        last = poll(lambda: edge_step(fed, logdirs, replace(opts, executor=ex),
-                                      manifest=manifest),
-                    lambda a: a.action == "federation-ended", once, interval, say)
+        with progress(f"fedrc edge run {edge_id}", not as_json) as sink:
+            last = poll(lambda: edge_step(
+                fed, logdirs, replace(opts, executor=ex), sink, manifest,
+                lambda line: log.info(f"{_utc_now()} edge {edge_id}: {line}")),
+                lambda a: a.action == "federation-ended", once, interval, say)
     finally:
         ex.close()
     if as_json:
@@ -1147,6 +1150,7 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
     from .formats.provenance import set_command
+    from .polling import Stopped
 
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)
@@ -1158,6 +1162,10 @@ def main(argv: list[str] | None = None) -> int:
         if _interrupted(exc):  # typer turns Ctrl-C into a silent exit 130
             raise KeyboardInterrupt from None
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except Stopped:
+        sys.stderr.write("stopped: SIGTERM; whatever was being written was not published; "
+                         "run the same command again to resume\n")
+        return 143
     except FedrcError as exc:
         sys.stderr.write(f"error: {one_line(str(exc))}\n")
         return exc.exit_code

@@ -15,17 +15,19 @@ from fedrc_edge.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["init", "stats", "ingest", "merge", "evaluate", "inspect", "import", "simulate",
             "report", "demo", "models", "strategies", "keys new", "keys show", "predict",
-            "export"]
+            "export", "cloud start", "cloud run", "edge run", "status"]
 INTRO = """# `fedrc` command reference
 
-All commands read files and write files; none stays running. Every command that reports
+All commands read files and write files; only `cloud run` and `edge run` stay running, as
+pollers (each with `--once` for a scheduler). Every command that reports
 takes `--json` (one JSON document on stdout; progress bars go to stderr). Outputs are written
 atomically and never replace an existing file without `--force`.
 
 Exit status: `0` ok, `2` wrong use (unknown option, contradicting flags), `3` bad or
 inconsistent input (one line `error: ...`, no traceback), `130` interrupted (Ctrl-C: one
-line `interrupted: ...`; outputs are atomic, so nothing is left half-written), `1` anything
-else (set `FEDRC_DEBUG=1` for a traceback).
+line `interrupted: ...`; outputs are atomic, so nothing is left half-written), `143`
+stopped by SIGTERM (`cloud run`, `edge run`: one line `stopped: ...`, nothing half-written
+published), `1` anything else (set `FEDRC_DEBUG=1` for a traceback).
 
 The golden scenarios in `scenarios/` are replayed by `tests/test_cli_scenarios.py`; their
 expected outputs are in `golden/` (volatile fields such as times and hashes are masked).

@@ -313,3 +313,48 @@ def test_an_edge_refuses_a_manifest_not_signed_by_the_cloud(tmp_path: Path, keys
     assert main(["edge", "run", str(fed), str(example_logs / "city-a"), "--edge-id", "A",
                  "--once"]) == 3
     assert "signature check failed" in capsys.readouterr().err
+
+
+def _poller(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "fedrc_edge.cli", *args], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(p: subprocess.Popen[str], text: str) -> str:
+    """stderr lines until one holds ``text``."""
+    assert p.stderr is not None
+    seen = ""
+    while text not in seen:
+        line = p.stderr.readline()
+        assert line, seen
+        seen += line
+    return seen
+
+
+def test_sigterm_stops_a_poller_cleanly(tmp_path: Path, example_logs: Path) -> None:
+    """SIGTERM while an edge runner sleeps between polls, and while it trains: exit 143
+    with one line, no contribution half-written, no temp file; the next run resumes."""
+    fed, _ = _started(tmp_path, Rules(quorum=2))
+    edge = ["edge", "run", str(fed), str(example_logs / "city-a"), "--edge-id", "A",
+            "--local-steps", "200", "--stats-cache", str(tmp_path / "cache"),
+            "--interval", "3600"]
+    p = _poller(edge)
+    _wait_for(p, "training from")  # the vehicles are training now
+    p.send_signal(15)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143 and "stopped: SIGTERM" in err, err
+    assert not (fed / "rounds" / "000001" / "edges" / "A.fedrc").exists()
+    assert not [q for q in fed.rglob("*") if q.name.endswith(".tmp")]
+    _ok(["edge", "run", str(fed), str(example_logs / "city-a"), "--edge-id", "A",
+         *TRAIN, "--stats-cache", str(tmp_path / "cache"), "--once"])
+    p = _poller(edge)
+    _wait_for(p, "nothing-to-do")  # now asleep until the next poll
+    p.send_signal(15)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and "stopped: SIGTERM" in err, err
+    cloud = _poller(["cloud", "run", str(fed), "--interval", "3600"])
+    _wait_for(cloud, "waiting")
+    cloud.send_signal(15)
+    _, err = cloud.communicate(timeout=60)
+    assert cloud.returncode == 143, err

@@ -10,7 +10,7 @@ An idle step (already contributed, waiting for the cloud) costs three small requ
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -40,8 +40,8 @@ class EdgeAction:
 
 
 def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOptions,
-              progress: ProgressSink | None = None, manifest: Manifest | None = None
-              ) -> EdgeAction:
+              progress: ProgressSink | None = None, manifest: Manifest | None = None,
+              say: Callable[[str], None] | None = None) -> EdgeAction:
     """One step of edge ``opts.edge_id``. ``opts.roster`` is the cloud's key (the manifest
     and every global must be signed by it); ``manifest`` (immutable) may be passed back in
     by a caller that polls."""
@@ -65,6 +65,8 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
         r += 1  # CURRENT is behind the globals (a cloud stopped before moving it)
     storage.ensure_folder(layout.edges_folder(r + 1))
     _sweep(mine)
+    if say is not None:
+        say(f"round {r + 1}: edge {me} training from round {r}'s global")
     try:
         written = ingest(logdirs, layout.global_path(r), mine, replace(opts, force=False),
                          progress)
