@@ -36,6 +36,7 @@ from fedrc_edge.strategies import (
     make_strategy,
     state_name,
 )
+from fedrc_edge.strategies.node import NodeAggregation
 
 from .helpers import header
 
@@ -471,3 +472,61 @@ def test_scaffold_gradient_control_is_the_mean_raw_gradient() -> None:
     expect = sum(seen) / 4  # type: ignore[operator]
     assert torch.allclose(res.client.state["c"]["w"].double(), expect, atol=1e-6)
     assert torch.allclose(res.client.up["dc"]["w"].double(), expect, atol=1e-6)
+
+
+def _feddyn_two_tiers(tau2: int, rounds: int, alpha: float = 1.0) -> torch.Tensor:
+    """FedDyn at two tiers through the product's classes (client hooks, one
+    NodeAggregation a tier, start_model), 2 edges x 2 quadratic vehicles
+    f(w) = 1/2 sum_i a_i (w_i - b_i)^2 with unequal weights, each local problem solved
+    exactly: argmin f - <g, w> + alpha/2 |w - s|^2 = (a b + g + alpha s) / (a + alpha).
+    Returns the model the next round's vehicles would start from."""
+    strategy = make_strategy("feddyn", params={"alpha": alpha, "max_grad_norm": 0.0})
+    a = [[torch.tensor([1.0, 0.5]), torch.tensor([4.0, 2.0])],
+         [torch.tensor([2.0, 3.0]), torch.tensor([0.5, 1.0])]]
+    b = [[torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 3.0])],
+         [torch.tensor([2.0, 0.5]), torch.tensor([-3.0, 1.0])]]
+    p_edge, p_veh = [0.7, 0.3], [[0.2, 0.8], [0.6, 0.4]]
+    zero = torch.zeros(2, dtype=torch.float64)
+    w, hbar = zero, zero
+    g = [[zero, zero], [zero, zero]]
+    h_edge: list[dict[str, torch.Tensor]] = [{}, {}]
+    for _ in range(rounds):
+        cloud = NodeAggregation(strategy, "cloud", "w", True)
+        start = strategy.start_model({"w": w}, {"hbar": {"w": hbar}})["w"]
+        for e in range(2):
+            s, state, carried = start, h_edge[e], {}
+            for _ in range(tau2):
+                node = NodeAggregation(strategy, "edge", "w", True, {"hbar": hbar})
+                for v in range(2):
+                    ctx = ClientContext({"w": s}, {"g": {"w": g[e][v]}}, {}, [1], [1], None,
+                                        0.1)
+                    hooks = strategy.client(ctx)
+                    solved = (a[e][v].double() * b[e][v].double() + g[e][v] + alpha * s) / (
+                        a[e][v].double() + alpha)
+                    g[e][v] = hooks.finish({"w": solved}, 1).state["g"]["w"].double()
+                    node.add(solved, p_veh[e][v], 1.0)
+                fin = node.finish(s, state, carried)
+                state = {k: t.double() for k, t in fin.state.items()}
+                carried = fin.up
+                s = fin.model if fin.next_start is None else fin.next_start
+            h_edge[e] = state
+            cloud.add(fin.model, p_edge[e], 1.0, {"h": fin.up["h"]})
+        done = cloud.finish(w, {"hbar": hbar}, {})
+        w, hbar = done.model, done.state["hbar"].double()
+    return strategy.start_model({"w": w}, {"hbar": {"w": hbar}})["w"]
+
+
+@pytest.mark.parametrize("tau2", [1, 2, 4])
+def test_feddyn_reaches_the_optimum_at_every_tau2(tau2: int) -> None:
+    """The weighted optimum sum_e p_e sum_k p_k f_k, in closed form (w_i = sum P a b / sum
+    P a per coordinate, P = p_e p_k): reached whatever the number of edge rounds (before the
+    intermediate rounds restarted from avg - h_e/alpha: 0.28 away at tau_2 = 2)."""
+    P = [0.7 * 0.2, 0.7 * 0.8, 0.3 * 0.6, 0.3 * 0.4]
+    a = [[1.0, 0.5], [4.0, 2.0], [2.0, 3.0], [0.5, 1.0]]
+    b = [[1.0, -2.0], [-1.0, 3.0], [2.0, 0.5], [-3.0, 1.0]]
+    star = torch.tensor([sum(P[k] * a[k][i] * b[k][i] for k in range(4))
+                         / sum(P[k] * a[k][i] for k in range(4)) for i in range(2)],
+                        dtype=torch.float64)
+    got = _feddyn_two_tiers(tau2, 400 if tau2 <= 2 else 1500)
+    # the floor: h and g are kept in float32 between rounds, as in the files
+    assert float((got - star).norm()) < 1e-5, (tau2, float((got - star).norm()))

@@ -416,7 +416,8 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weights: Sequenc
     for r2 in range(rounds):
         jobs = [edge.job(v, frames[v.id], start, veh_state.get(v.id, {}), r2) for v in vehicles]
         results = edge.executor.train(jobs, edge.model, edge.step_reporter(r2))
-        nodes = {k: NodeAggregation(edge.strategy, "edge", k, t.is_floating_point())
+        nodes = {k: NodeAggregation(edge.strategy, "edge", k, t.is_floating_point(),
+                                    {key: ts[k] for key, ts in edge.down.items() if k in ts})
                  for k, t in start.items()}
         for v, p, res in zip(vehicles, weights, results, strict=True):
             for k, node in nodes.items():

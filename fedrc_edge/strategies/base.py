@@ -294,8 +294,11 @@ class Strategy:
         """Whether the rule at ``tier`` reads the model the children started from."""
         return False
 
-    def aggregator(self, tier: Tier) -> WeightedMean:
-        """A fresh aggregation of one parameter (or piece) at ``tier``."""
+    def aggregator(self, tier: Tier, down: Mapping[str, torch.Tensor] | None = None
+                   ) -> WeightedMean:
+        """A fresh aggregation of one parameter (or piece) at ``tier``; ``down`` is the
+        cloud's state the node's children started from (at an edge: what the global
+        checkpoint carries for this parameter)."""
         return WeightedMean()
 
     def needs_base(self) -> bool:

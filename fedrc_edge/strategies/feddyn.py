@@ -74,18 +74,34 @@ def _server_correction(alpha: float, avg: torch.Tensor, start: torch.Tensor,
 
 class EdgeServer(WeightedMean):
     """The server with the clients: h update; the client average written, the server model
-    started from."""
+    started from.
 
-    def __init__(self, alpha: float) -> None:
+    Below a cloud that averages (``hbar`` given: the global checkpoint's), an intermediate
+    edge round's vehicles start from avg - (hbar + h - h0)/alpha, h0 being the edge's h
+    when the global round began: the global correction plus what this edge's own correction
+    moved since. At the federation's fixed point h_e is that edge's gradient, not zero, so
+    restarting from avg - h/alpha (the one-tier rule) pushed tau_2 >= 2 off the optimum for
+    good (0.32 away at tau_2 = 2 and 0.36 at 4 in tests/test_strategies.py; 1e-6 now, the
+    float32 floor of the state)."""
+
+    def __init__(self, alpha: float, hbar: torch.Tensor | None = None) -> None:
         super().__init__()
         self.alpha = alpha
+        self.hbar = hbar
 
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
                carried: Mapping[str, torch.Tensor]) -> Finished:
         avg = self.mean()
         h = _server_correction(self.alpha, avg, need(start, "feddyn"), state)
         h32 = h.float()
-        return Finished(avg, {"h": h32}, {"h": h32}, next_start=avg - h / self.alpha)
+        if self.hbar is None:
+            return Finished(avg, {"h": h32}, {"h": h32}, next_start=avg - h / self.alpha)
+        # h0 rides along the edge rounds in what each hands the next (never written)
+        h0 = wide(carried["h0"]) if "h0" in carried else (
+            wide(state["h"]) if "h" in state else h.new_zeros(h.shape))
+        shift = wide(self.hbar) + h - h0
+        return Finished(avg, {"h": h32}, {"h": h32, "h0": h0},
+                        next_start=avg - shift / self.alpha)
 
 
 class CloudAverage(WeightedMean):
@@ -159,7 +175,8 @@ class FedDyn(Strategy):
     def needs_start(self, tier: Tier) -> bool:
         return self.acts_at(tier)
 
-    def aggregator(self, tier: Tier) -> WeightedMean:
+    def aggregator(self, tier: Tier, down: Mapping[str, torch.Tensor] | None = None
+                   ) -> WeightedMean:
         if tier == "edge":
-            return EdgeServer(self.num("alpha"))
+            return EdgeServer(self.num("alpha"), (down or {}).get("hbar"))
         return CloudServer(self.num("alpha")) if self.tiers == "both" else CloudAverage()

@@ -1,7 +1,9 @@
 """FedNova (Wang et al. 2020): updates normalised by each child's optimizer steps.
 
 w = w_start - tau_eff * sum_k p_k (w_start - w_k) / tau_k with tau_eff = sum_k p_k tau_k, at
-both tiers (an edge reports its effective steps in its header)."""
+both tiers (an edge reports its effective steps in its header). The normaliser is the
+paper's for SGD-type local solvers; under Adam (whose steps are normalised by the optimiser)
+it is a heuristic (formats/strategies.md)."""
 
 from __future__ import annotations
 
@@ -50,5 +52,6 @@ class FedNova(Strategy):
     def needs_start(self, tier: Tier) -> bool:
         return True
 
-    def aggregator(self, tier: Tier) -> WeightedMean:
+    def aggregator(self, tier: Tier, down: Mapping[str, torch.Tensor] | None = None
+                   ) -> WeightedMean:
         return NovaAggregate()

@@ -13,10 +13,13 @@ if TYPE_CHECKING:
 class _Proximal(ClientHooks):
     def __init__(self, start: Tensors, mu: float) -> None:
         self.start, self.mu = start, mu
+        self._dev: Tensors = {}  # the start weights on the parameters' device, copied once
 
     def extra_loss(self, params: Tensors) -> torch.Tensor | None:
+        if not self._dev:
+            self._dev = {k: self.start[k].to(p.device) for k, p in params.items()}
         return (self.mu / 2) * sum(  # type: ignore[return-value]
-            (p - self.start[k]).pow(2).sum() for k, p in params.items())
+            (p - self._dev[k]).pow(2).sum() for k, p in params.items())
 
 
 class FedProx(Strategy):

@@ -23,10 +23,14 @@ class NodeAggregation:
     """The aggregation of tensor ``name`` at one node of ``tier``: children are added one
     at a time (``add``), then ``finish`` gives the node's model, state and upward tensors."""
 
-    def __init__(self, strategy: Strategy, tier: Tier, name: str, floating: bool) -> None:
+    def __init__(self, strategy: Strategy, tier: Tier, name: str, floating: bool,
+                 down: Mapping[str, torch.Tensor] | None = None) -> None:
+        """``down``: the cloud's state for this tensor that the node's children started from
+        (an edge's: the global checkpoint's)."""
         self.name = name
         self.param = is_parameter(name, floating)
-        self._agg: WeightedMean = strategy.aggregator(tier) if self.param else BufferAggregate()
+        self._agg: WeightedMean = strategy.aggregator(tier, down) if self.param \
+            else BufferAggregate()
 
     def add(self, value: torch.Tensor, weight: float, steps: float = 0.0,
             up: Mapping[str, torch.Tensor] | None = None) -> None:

@@ -8,9 +8,10 @@ dc = sum_k p_k (c_k+ - c_k) over its vehicles and edge rounds; the cloud sets
 c <- c + sum_e p_e dc_e. The model is averaged at both tiers (global step size 1).
 
 c_k+ (``control``): ``gradients`` (default) is the mean of the raw minibatch gradients the
-vehicle saw, on the gradient scale whatever the local optimiser (option I's estimate without
-its extra pass); ``option-ii`` is the paper's c_k - c + (w_start - w_k)/(K lr), which is on
-the gradient scale only for plain SGD."""
+vehicle saw along its local trajectory, on the gradient scale whatever the local optimiser:
+under plain SGD exactly option II's value (not option I's, the gradient at the server model,
+which needs an extra pass); ``option-ii`` is the paper's c_k - c + (w_start - w_k)/(K lr),
+which is on the gradient scale only for plain SGD."""
 
 from __future__ import annotations
 
@@ -111,5 +112,6 @@ class Scaffold(Strategy):
     def client(self, ctx: ClientContext) -> ClientHooks:
         return _Controlled(ctx, str(self.values["control"]))
 
-    def aggregator(self, tier: Tier) -> WeightedMean:
+    def aggregator(self, tier: Tier, down: Mapping[str, torch.Tensor] | None = None
+                   ) -> WeightedMean:
         return CloudControl() if tier == "cloud" else EdgeSum()

@@ -8,7 +8,13 @@ sees edges that already moved by their own momentum, about 1/(1-beta)^2 times Fe
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
 from .base import Strategy, Tier, WeightedMean
+
+if TYPE_CHECKING:
+    import torch
 
 
 class ServerOptimizer(Strategy):
@@ -24,7 +30,8 @@ class ServerOptimizer(Strategy):
     def needs_start(self, tier: Tier) -> bool:
         return self.acts_at(tier)
 
-    def aggregator(self, tier: Tier) -> WeightedMean:
+    def aggregator(self, tier: Tier, down: Mapping[str, torch.Tensor] | None = None
+                   ) -> WeightedMean:
         return self.rule() if self.acts_at(tier) else WeightedMean()
 
     def rule(self) -> WeightedMean:
