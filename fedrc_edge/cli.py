@@ -514,6 +514,24 @@ def metrics_lines(doc: dict[str, Any]) -> list[str]:
     return lines
 
 
+def group_lines(doc: dict[str, Any]) -> list[str]:
+    """The per-folder table of `evaluate --by-folder`, and the worst folder per metric."""
+    def f(v: float | None) -> str:
+        return "     -" if v is None else f"{v:6.2f}"
+
+    lines = [f"{'folder':<20} {'frames':>6} {'mIoU':>6} {'mF1':>6} {'mIoU':>6} {'mF1':>6}"
+             "   (paper | dataset)"]
+    for name, g in doc["groups"].items():
+        lines.append(f"{name:<20} {g['frames']:>6} {f(g['paper']['mIoU'])} "
+                     f"{f(g['paper']['mF1'])} {f(g['dataset']['mIoU'])} "
+                     f"{f(g['dataset']['mF1'])}")
+    for definition in ("paper", "dataset"):
+        worst = doc["worst"][definition]
+        lines.append(f"worst ({definition}): " + ", ".join(
+            f"{metric} {w['value']:.2f} in {w['group']}" for metric, w in worst.items()))
+    return lines
+
+
 @app.command()
 def ingest(
     logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS, help="This edge's log folders "
@@ -633,6 +651,9 @@ def evaluate(
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --confusion "
                                                         "PNG.")] = False,
     trusted_keys: TrustedKeysOpt = None,
+    by_folder: Annotated[bool, typer.Option(
+        "--by-folder", help="Also score each immediate subfolder of each log folder (a city "
+                            "or a sequence) as its own group, and name the worst.")] = False,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -651,8 +672,11 @@ def evaluate(
         sink.phase("evaluation", len(find_logs(logdirs)), "logs")
         doc = do_eval(checkpoint, logdirs, label_space, device, _topics(image_topic, mask_topic),
                       progress=lambda note: sink.advance(1, storage.name(note)),
-                      limits=_limits(max_pixels, max_chunk_bytes), roster=_roster(trusted_keys))
+                      limits=_limits(max_pixels, max_chunk_bytes), roster=_roster(trusted_keys),
+                      by_folder=by_folder)
     lines = metrics_lines(doc)
+    if by_folder:
+        lines += group_lines(doc)
     if confusion is not None:
         from .report import plot_confusion
 

@@ -34,12 +34,16 @@ def evaluate(
     progress: Callable[[str], None] | None = None,
     limits: DecodeLimits = DEFAULT_LIMITS,
     roster: Roster | None = None,
+    by_folder: bool = False,
 ) -> dict[str, Any]:
     """Score a checkpoint on labelled logs: mIoU, mPrecision, mRecall and mF1 in percent,
     per class and overall, by the paper's per-image mean (Eq. 17) and the dataset-level
     confusion matrix (returned too, [truth][prediction]). The checkpoint's signature is
     verified (a changed byte is refused); with ``roster``, its signer must be registered
-    for its id."""
+    for its id. With ``by_folder``, each immediate subfolder of each log folder (a city or
+    a sequence, as the importers' splits are laid out) is scored as its own group too
+    (``groups``, by folder name: subfolders of one name under two log folders are one
+    group), and ``worst`` names the lowest group per metric and definition."""
     loaded = load_checkpoint_model(checkpoint, roster)
     header, model = loaded.header, loaded.model
     m = header.model
@@ -47,9 +51,14 @@ def evaluate(
     model.to(dev).eval()
     size = m.input_size
     metrics = SegmentationMetrics(m.num_classes)
+    groups: dict[str, SegmentationMetrics] = {}
     skipped = 0
     logs = find_logs(logdirs)
     for lf in logs:
+        into = [metrics]
+        if by_folder:
+            into.append(groups.setdefault(lf.folder_vehicle,
+                                          SegmentationMetrics(m.num_classes)))
         name = space_name or peek_metadata(lf.path, limits=limits).get("label_space")
         if name not in SPACES:
             raise FedrcError(f"{lf.path}: label space unknown; pass --label-space")
@@ -61,25 +70,48 @@ def evaluate(
         for frame in log.frames():
             pending.append(frame)
             if len(pending) == BATCH:
-                _predict(model, pending, space, size, dev, metrics)
+                _predict(model, pending, space, size, dev, into)
                 pending = []
         if pending:
-            _predict(model, pending, space, size, dev, metrics)
+            _predict(model, pending, space, size, dev, into)
         skipped += log.report.skipped
         if progress:
             progress(str(lf.path))
     if metrics.images == 0:
         raise FedrcError("no labelled frames to evaluate")
     classes = list(SPACES[m.label_space].classes)
-    return {"checkpoint": str(checkpoint), "round": header.round, "frames": metrics.images,
-            "skipped": skipped, "classes": classes, "paper": metrics.paper(),
-            "dataset": metrics.dataset(),
-            "confusion": metrics.total.tolist()}  # [ground truth][prediction] pixel counts
+    doc = {"checkpoint": str(checkpoint), "round": header.round, "frames": metrics.images,
+           "skipped": skipped, "classes": classes, "paper": metrics.paper(),
+           "dataset": metrics.dataset(),
+           "confusion": metrics.total.tolist()}  # [ground truth][prediction] pixel counts
+    if by_folder:
+        doc["groups"] = {name: {"frames": g.images, "paper": g.paper(), "dataset": g.dataset()}
+                         for name, g in sorted(groups.items()) if g.images}
+        doc["worst"] = worst_groups(doc["groups"])
+    return doc
+
+
+SUMMARY_METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
+
+
+def worst_groups(groups: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per definition and metric, the group with the lowest value (ties: the first by
+    name) and that value; a metric no group defines is left out."""
+    out: dict[str, dict[str, Any]] = {}
+    for definition in ("paper", "dataset"):
+        out[definition] = {}
+        for metric in SUMMARY_METRICS:
+            scored = [(g[definition][metric], name) for name, g in groups.items()
+                      if g[definition][metric] is not None]
+            if scored:
+                value, name = min(scored)
+                out[definition][metric] = {"group": name, "value": value}
+    return out
 
 
 @torch.no_grad()
 def _predict(model: torch.nn.Module, frames: list[Frame], space: Any, size: tuple[int, int],
-             dev: torch.device, metrics: SegmentationMetrics) -> None:
+             dev: torch.device, into: list[SegmentationMetrics]) -> None:
     samples = [preprocess(f.image, f.mask, space, size) for f in frames]
     x, _ = to_tensors(samples)
     with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dev.type == "cuda"):
@@ -89,4 +121,6 @@ def _predict(model: torch.nn.Module, frames: list[Frame], space: Any, size: tupl
         up = F.interpolate(logits[i:i + 1], size=(h, w), mode="bilinear", align_corners=False)
         # numpy's argmax: first maximum on ties, and far faster than torch's over dim 1
         pred = np.argmax(up[0].cpu().numpy(), axis=0)
-        metrics.add(pred, space.lut[f.mask])
+        gt = space.lut[f.mask]
+        for metrics in into:
+            metrics.add(pred, gt)

@@ -43,6 +43,7 @@ def load_rows(out: Path) -> list[dict[str, Any]]:
         for r in csv.DictReader(fh):
             row: dict[str, Any] = dict(r)
             row["seed"], row["round"] = int(r["seed"]), int(r["round"])
+            row["group"] = r.get("group") or ""  # tables written before groups: the whole set
             if horizon is not None and row["round"] > horizon:
                 continue
             for m in (*METRICS, *LITERAL):
@@ -52,12 +53,39 @@ def load_rows(out: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def curves(rows: list[dict[str, Any]], definition: str) -> dict[str, dict[int, dict[int, Any]]]:
-    """strategy -> seed -> round -> row."""
+def curves(rows: list[dict[str, Any]], definition: str, group: str = ""
+           ) -> dict[str, dict[int, dict[int, Any]]]:
+    """strategy -> seed -> round -> row, of one test group ("": the whole test set)."""
     out: dict[str, dict[int, dict[int, Any]]] = {}
     for r in rows:
-        if r["definition"] == definition:
+        if r["definition"] == definition and r.get("group", "") == group:
             out.setdefault(r["strategy"], {}).setdefault(r["seed"], {})[r["round"]] = r
+    return out
+
+
+def groups_of(rows: list[dict[str, Any]]) -> list[str]:
+    """The test groups (cities, sequences) the table scores, sorted."""
+    return sorted({r.get("group", "") for r in rows} - {""})
+
+
+def worst_group_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per run, round and definition, a row of the worst group: each metric the lowest
+    over the groups (a federation across cities is judged by its worst city), its group
+    ``worst``."""
+    by_key: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        if r.get("group", ""):
+            by_key.setdefault((r["strategy"], r["seed"], r["round"], r["definition"]),
+                              []).append(r)
+    out = []
+    for (strat, seed, rnd, definition), group in sorted(by_key.items()):
+        row: dict[str, Any] = {"strategy": strat, "seed": seed, "round": rnd,
+                               "definition": definition, "group": "worst",
+                               "covers": group[0].get("covers", "")}
+        for m in (*METRICS, *LITERAL):
+            values = [g[m] for g in group if not math.isnan(g[m])]
+            row[m] = min(values) if values else math.nan
+        out.append(row)
     return out
 
 
@@ -357,6 +385,35 @@ def _rtt_json(rtt: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _by_group(rows: list[dict[str, Any]], definition: str, at: int | None,
+              doc: dict[str, Any]) -> list[str]:
+    """Each test group's final mIoU and mF1 per algorithm, the worst group marked, and the
+    rounds-to-target of the worst group's curve (the lowest group at every round)."""
+    names = groups_of(rows)
+    if not names:
+        return []
+    tables = {g: final_table(curves(rows, definition, g), at) for g in names}
+    worst_rows = [r for r in worst_group_rows(rows) if r["definition"] == definition]
+    worst = curves(worst_rows, definition, "worst")
+    rtt = rounds_to_target(worst)
+    doc["groups"] = {g: t for g, t in tables.items()}
+    doc["worst_group"] = {"final": final_table(worst, at), "rounds_to_target": _rtt_json(rtt)}
+    md = ["### Per test group (city or sequence): final mIoU / mF1, mean over seeds, %", "",
+          "| algorithm | " + " | ".join(names) + " | worst |",
+          "|---|" + "---|" * (len(names) + 1)]
+    for strat in sorted(tables[names[0]]):
+        cells = {g: tables[g][strat]["mIoU"]["mean"] for g in names if strat in tables[g]}
+        low = min(cells, key=lambda g: cells[g]) if cells else None
+        md.append(f"| {strat} | " + " | ".join(
+            (f"**{tables[g][strat]['mIoU']['mean']:.2f}** / " if g == low else
+             f"{tables[g][strat]['mIoU']['mean']:.2f} / ")
+            + f"{tables[g][strat]['mF1']['mean']:.2f}" if strat in tables[g] else "n/a"
+            for g in names) + f" | {low} |")
+    md += ["", "Bold: the algorithm's worst group. Rounds to target of the worst group's "
+           "curve (at each round, the lowest group's value):", ""]
+    return md + _rtt_md(rtt)[2:] + [""]
+
+
 def write_report(out: str | Path) -> dict[str, Any]:
     out = Path(out)
     rows = load_rows(out)
@@ -375,6 +432,7 @@ def write_report(out: str | Path) -> dict[str, Any]:
             "rounds_to_target": _rtt_json(rtt), "final": table, "curves_png": png.name}
         md += [f"## {definition} definition", "", f"![convergence]({png.name})", ""]
         md += _final_md(table) + [""] + _rtt_md(rtt) + [""]
+        md += _by_group(rows, definition, rtt.get("horizon"), doc["definitions"][definition])
     stats_file = out / "stats.json"
     if stats_file.is_file():
         png = out / "gaussians.png"

@@ -41,7 +41,7 @@ from .weights import child_weights
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
 COLUMNS = ("run", "strategy", "seed", "round", "definition", *METRICS, *LITERAL, "covers",
-           "seconds")
+           "seconds", "group")  # group: a test subfolder (a city, a sequence); "" the whole set
 
 
 @dataclass(frozen=True)
@@ -237,12 +237,15 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
 
 
 def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[dict[str, Any]]:
-    """A round's rows of metrics.csv, one per definition."""
+    """A round's rows of metrics.csv, one per definition for the whole test set (group "")
+    and for each of its subfolders (``evaluate --by-folder``'s groups)."""
+    scored = [("", ev), *sorted((ev.get("groups") or {}).items())]
     return [{"run": run.dirname, "strategy": run.label, "seed": run.seed, "round": rnd,
-             "definition": definition, "seconds": f"{secs:.2f}",
-             **{m: ev[definition][m] for m in (*METRICS, *LITERAL)},
-             "covers": "/".join(str(ev[definition]["covers"][m]) for m in (*METRICS, *LITERAL))}
-            for definition in ("paper", "dataset")]
+             "definition": definition, "seconds": f"{secs:.2f}", "group": group,
+             **{m: doc[definition][m] for m in (*METRICS, *LITERAL)},
+             "covers": "/".join(str(doc[definition]["covers"][m])
+                                for m in (*METRICS, *LITERAL))}
+            for group, doc in scored for definition in ("paper", "dataset")]
 
 
 def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
@@ -314,7 +317,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
             for _ in ex.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
                 pass
             merged = merge(edges, nxt, MergeOptions(base_path=g, force=True))
-            ev = evaluate(nxt, [exp.test], device=dev)
+            ev = evaluate(nxt, [exp.test], device=dev, by_folder=True)
             if tensorboard is not None:
                 _track_round(tensorboard, run.dirname, rnd, ev, merged.header)
             secs = time.perf_counter() - t0

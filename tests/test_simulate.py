@@ -49,8 +49,12 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path,
     assert "everything done already: 8 rounds of 4 runs" in capsys.readouterr().err
     with open(out / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 2 * 2 * 2 * 2  # strategies x seeds x rounds x definitions
+    whole = [r for r in rows if r["group"] == ""]
+    assert len(whole) == 2 * 2 * 2 * 2  # strategies x seeds x rounds x definitions
     assert {r["definition"] for r in rows} == {"paper", "dataset"}
+    # and the same for each test subfolder (a city here): evaluate --by-folder's groups
+    assert sorted({r["group"] for r in rows} - {""}) == ["city-a", "city-b"]
+    assert len(rows) == 3 * len(whole)
     for name in ("convergence-paper.png", "convergence-dataset.png", "gaussians.png",
                  "report.md", "report.json", "confusion-fedavg.png", "confusion-fedrc.png"):
         assert (out / name).is_file()
@@ -58,7 +62,9 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path,
     assert not (out / "fedrc-seed0" / "r001").exists()  # old edge files cleaned up
     (out / "report.md").unlink()
     assert main(["report", str(out)]) == 0
-    assert "Rounds to 95%" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "Rounds to 95%" in report and "Per test group" in report
+    assert "| fedrc | " in report.split("Per test group")[1]
 
 
 def test_rounds_to_target_hand_computed() -> None:
@@ -98,7 +104,7 @@ def test_shards_share_one_output_folder(tmp_path: Path, example_logs: Path) -> N
     assert main(["simulate", str(exp), "--shard", "2/2"]) == 0
     with open(tmp_path / "out" / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
-    keys = [(r["run"], r["round"], r["definition"]) for r in rows]
+    keys = [(r["run"], r["round"], r["definition"]) for r in rows if r["group"] == ""]
     assert len(keys) == len(set(keys)) == 2 * 2 * 1 * 2
     assert {r["run"] for r in rows} == {"fedavg-seed0", "fedavg-seed1", "fedrc-seed0",
                                         "fedrc-seed1"}
