@@ -35,6 +35,23 @@ def _emit(pairs: Iterable[tuple[str, JSONValue]], extra: Extra) -> dict[str, JSO
     return out
 
 
+class _Plain:
+    """A record whose fields are all required JSON values (plus ``extra``): read and written
+    field by field, in declaration order."""
+
+    extra: Extra
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
+        """From the schema-checked JSON object."""
+        known = _known(cls)
+        return cls(*(obj[k] for k in known), _extra(obj, known))  # type: ignore[call-arg]
+
+    def to_json(self) -> dict[str, JSONValue]:
+        """The JSON object."""
+        return _emit(((k, getattr(self, k)) for k in _known(type(self))), self.extra)
+
+
 @dataclass(frozen=True)
 class ModelRecord:
     """``model``: which network, its classes, their label space, its input size (H, W)."""
@@ -83,7 +100,7 @@ class StrategyRecord:
 
 
 @dataclass(frozen=True)
-class GaussianRecord:
+class GaussianRecord(_Plain):
     """``stats``: a node's image Gaussian as it reports it (n images, mean, variance); the
     cloud checks it before it weighs (``cloud.screening``)."""
 
@@ -91,15 +108,6 @@ class GaussianRecord:
     mean: float
     var: float
     extra: Extra = ()
-
-    @classmethod
-    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
-        """From the schema-checked JSON object."""
-        return cls(obj["n"], obj["mean"], obj["var"], _extra(obj, _known(cls)))
-
-    def to_json(self) -> dict[str, JSONValue]:
-        """The JSON object."""
-        return _emit((("n", self.n), ("mean", self.mean), ("var", self.var)), self.extra)
 
 
 @dataclass(frozen=True)
@@ -184,25 +192,16 @@ _CHILD_FIELDS = _known(ChildRecord)
 
 
 @dataclass(frozen=True)
-class BaseRef:
+class BaseRef(_Plain):
     """``base``: the global checkpoint a node trained from (its sha256 and round)."""
 
     sha256: str
     round: int
     extra: Extra = ()
 
-    @classmethod
-    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
-        """From the schema-checked JSON object."""
-        return cls(obj["sha256"], obj["round"], _extra(obj, _known(cls)))
-
-    def to_json(self) -> dict[str, JSONValue]:
-        """The JSON object."""
-        return _emit((("sha256", self.sha256), ("round", self.round)), self.extra)
-
 
 @dataclass(frozen=True)
-class Signer:
+class Signer(_Plain):
     """``signer``: who signed the file (Ed25519; formats/signing.md)."""
 
     algorithm: str
@@ -210,20 +209,9 @@ class Signer:
     fingerprint: str
     extra: Extra = ()
 
-    @classmethod
-    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
-        """From the schema-checked JSON object."""
-        return cls(obj["algorithm"], obj["public_key"], obj["fingerprint"],
-                   _extra(obj, _known(cls)))
-
-    def to_json(self) -> dict[str, JSONValue]:
-        """The JSON object."""
-        return _emit((("algorithm", self.algorithm), ("public_key", self.public_key),
-                      ("fingerprint", self.fingerprint)), self.extra)
-
 
 @dataclass(frozen=True)
-class InputRecord:
+class InputRecord(_Plain):
     """One input of the command that wrote the file: its role, path, sha256 and size."""
 
     role: str
@@ -231,17 +219,6 @@ class InputRecord:
     sha256: str
     bytes: int
     extra: Extra = ()
-
-    @classmethod
-    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
-        """From the schema-checked JSON object."""
-        return cls(obj["role"], obj["path"], obj["sha256"], obj["bytes"],
-                   _extra(obj, _known(cls)))
-
-    def to_json(self) -> dict[str, JSONValue]:
-        """The JSON object."""
-        return _emit((("role", self.role), ("path", self.path), ("sha256", self.sha256),
-                      ("bytes", self.bytes)), self.extra)
 
 
 @dataclass(frozen=True)
