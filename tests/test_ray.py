@@ -141,7 +141,8 @@ name = "fedavg"
 ''')
     assert main(["simulate", str(exp)]) == 0
     with open(tmp_path / "out" / "metrics.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 2  # one round, both definitions
+        rows = [r for r in csv.DictReader(fh) if r["group"] == ""]  # the whole test set
+        assert len(rows) == 2  # one round, both definitions
 
 
 def test_ray_address_needs_the_ray_executor(capsys: pytest.CaptureFixture[str],

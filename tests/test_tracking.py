@@ -63,7 +63,7 @@ def test_simulate_events_are_metrics_csv(tmp_path: Path, example_logs: Path) -> 
     assert main(["simulate", str(exp), "--tensorboard", str(tb)]) == 0
     got = _scalars(tb / "fedrc-seed0")
     with open(tmp_path / "out" / "metrics.csv") as fh:
-        rows = list(csv.DictReader(fh))
+        rows = [r for r in csv.DictReader(fh) if r["group"] == ""]  # the whole test set
     for row in rows:
         for m in ("mIoU", "mF1"):
             pts = dict(got[f"{row['definition']}/{m}"])
