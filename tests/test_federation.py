@@ -6,6 +6,7 @@ ingest` and `fedrc merge` on the same participating edges, never from the runner
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -358,3 +359,55 @@ def test_sigterm_stops_a_poller_cleanly(tmp_path: Path, example_logs: Path) -> N
     cloud.send_signal(15)
     _, err = cloud.communicate(timeout=60)
     assert cloud.returncode == 143, err
+
+
+def test_two_cloud_runs_at_once_publish_one_global(tmp_path: Path, example_logs: Path
+                                                   ) -> None:
+    """Two `cloud run --once` started together on a round whose quorum is in: one global,
+    one record, both exit 0, and the global is the merge of the two contributions."""
+    fed, _ = _started(tmp_path, Rules(quorum=2))
+    for edge, logs in (("A", "city-a"), ("B", "city-b")):
+        _ok(["edge", "run", str(fed), str(example_logs / logs), "--edge-id", edge, *TRAIN,
+             "--once", "--stats-cache", str(tmp_path / "cache")])
+    runs = [_poller(["cloud", "run", str(fed), "--once", "--json"]) for _ in range(2)]
+    actions = []
+    for p in runs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        actions.append(json.loads(out)["action"])
+    assert "closed" in actions
+    r1 = fed / "rounds" / "000001"
+    assert sorted(q.name for q in r1.iterdir()) == ["edges", "global.fedrc", "record.json"]
+    record = json.loads((r1 / "record.json").read_text())
+    assert sorted((e["id"], e["status"]) for e in record["edges"]) == [
+        ("A", "merged"), ("B", "merged")]
+    assert record["global_sha256"] == hashlib.sha256((r1 / "global.fedrc").read_bytes()
+                                                     ).hexdigest()
+
+
+def test_eval_logs_put_the_new_globals_metrics_in_the_record(tmp_path: Path,
+                                                             example_logs: Path) -> None:
+    """`cloud start --eval-logs`: each round's record holds the new global's metrics, the
+    ones `fedrc evaluate` prints for it."""
+    g0 = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+         "--input-size", SIZE, "--out", str(g0)])
+    fed = tmp_path / "fed"
+    _ok(["cloud", "start", str(fed), "--base", str(g0), "--quorum", "1", "--eval-logs",
+         str(example_logs / "test")])
+    cfg = tmp_path / "edge.toml"  # edge run takes --config as ingest does
+    cfg.write_text(f'edge_id = "A"\nlocal_steps = 1\nstats_cache = "{tmp_path / "cache"}"\n')
+    _ok(["edge", "run", str(fed), str(example_logs / "city-a"), "--config", str(cfg),
+         "--once"])
+    assert (fed / "rounds" / "000001" / "edges" / "A.fedrc").is_file()
+    _ok(["cloud", "run", str(fed), "--once"])
+    record = json.loads((fed / "rounds" / "000001" / "record.json").read_text())
+    out = subprocess.run([sys.executable, "-m", "fedrc_edge.cli", "evaluate",
+                          str(fed / "rounds" / "000001" / "global.fedrc"),
+                          str(example_logs / "test"), "--json"], capture_output=True,
+                         text=True, check=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    scores = json.loads(out.stdout)
+    assert record["metrics"]["frames"] == scores["frames"]
+    for definition in ("paper", "dataset"):
+        assert record["metrics"][definition]["mIoU"] == scores[definition]["mIoU"]
