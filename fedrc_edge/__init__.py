@@ -5,11 +5,14 @@ The supported library API (the CLI is a thin layer over it, making the same deci
 - ``init_global(out, model, label_space, strategy)``: the round-0 global checkpoint.
 - ``ingest(logdirs, base, out, IngestOptions(edge_id, TrainConfig(...)))``: an edge's round.
 - ``merge(edge_paths, out, MergeOptions(base_path=...))``: the cloud's round.
+  These three return what they wrote: ``path``, ``sha256`` and the typed ``header``
+  (``formats.header.Header``); ``merge``'s result adds its ``warnings``.
 - ``evaluate(checkpoint, logdirs)``: mIoU, mPrecision, mRecall, mF1 (both definitions).
 - ``predict(checkpoint, logdirs, out)``: a Foxglove-ready MCAP of predictions.
 - ``export(checkpoint, onnx_path)``: the model as vehicles run it (ONNX / TorchScript).
 - ``build_model(name, num_classes)``, ``preprocess(image, mask, space, size)``,
-  ``load_state_dict(path)``, ``read_header(path)``, ``make_strategy(name)``.
+  ``load_state_dict(path)``, ``read_header(path)`` (the typed header; ``.to_json()`` the
+  JSON object as written), ``make_strategy(name)``.
 
 Everything is imported on first use, so ``import fedrc_edge`` does not import torch. No
 module has the name of a function of this API: the edge's round is
