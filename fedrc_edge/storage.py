@@ -577,6 +577,16 @@ def create_exclusive(url: str, data: bytes) -> bool:
     return True
 
 
+def sweep_temps(out: Location) -> None:
+    """Remove the temp files of output ``out`` that writers which died left beside it (a
+    local folder; on a store an upload never completed is no object)."""
+    local = local_path(location(out))
+    if local is not None and local.parent.is_dir():
+        from .atomic import sweep_stale_temps
+
+        sweep_stale_temps(local)
+
+
 def copy_file(src: Location, dst: Location, force: bool = False) -> None:
     """Copy a file or object to another location of any kind, streamed (memory bounded by
     the read blocks), atomic and create-only unless ``force``."""

@@ -136,10 +136,6 @@ class Merged(Written):
 
     warnings: tuple[str, ...] = ()
 
-    def to_json(self) -> dict[str, Any]:
-        """For --json and scripts: path, sha256, header and warnings."""
-        return {**super().to_json(), "warnings": list(self.warnings)}
-
 
 def merge(
     edge_paths: Sequence[str | Path],

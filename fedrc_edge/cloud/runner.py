@@ -207,7 +207,7 @@ def _merge_round(layout: Layout, manifest: Manifest, ptr: Pointer, r: int,
         max_update_ratio=manifest.rules.max_update_ratio,
         drop_outliers=manifest.rules.drop_outliers, max_weight=manifest.rules.max_weight)
     out = layout.global_path(r)
-    _sweep(out)
+    storage.sweep_temps(out)
     while len(kept) >= manifest.rules.min_edges and kept:
         try:
             return merge(kept, out, merge_opts)
@@ -248,16 +248,6 @@ def _id_of_name(path: Location) -> str:
     return urllib.parse.unquote(storage.name(path).removesuffix(".fedrc"))
 
 
-def _sweep(out: Location) -> None:
-    """Temp files of ``out`` that a killed writer left (local folders; on a store an
-    upload never completed is no object)."""
-    local = storage.local_path(out)
-    if local is not None and local.parent.is_dir():
-        from ..atomic import sweep_stale_temps
-
-        sweep_stale_temps(local)
-
-
 def _record_round(layout: Layout, manifest: Manifest, r: int, closed_by: str,
                   opts: CloudOptions, clock: Callable[[], float], sha: str | None
                   ) -> RoundRecord:
@@ -271,7 +261,7 @@ def _record_round(layout: Layout, manifest: Manifest, r: int, closed_by: str,
     metrics = _evaluate(layout.global_path(r), manifest.eval_logs, opts.device)
     record = RoundRecord(r, sha or storage.sha256(layout.global_path(r)), clock(), closed_by,
                          tuple(edges), metrics)
-    _sweep(layout.record_path(r))
+    storage.sweep_temps(layout.record_path(r))
     if not storage.create_only(layout.record_path(r), record.to_bytes()):
         found = read_record(layout, r)
         assert found is not None

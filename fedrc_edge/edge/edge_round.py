@@ -14,7 +14,6 @@ import torch
 from .. import storage
 from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import (
-    STATE_PREFIX,
     Written,
     check_model_fit,
     open_checkpoint,
@@ -115,12 +114,6 @@ class Base:
     sha256: str
     size: int  # bytes
     tensors: dict[str, torch.Tensor]
-
-    @property
-    def model_tensors(self) -> dict[str, torch.Tensor]:
-        """The model's tensors (strategy state and signature left out)."""
-        return {k: t for k, t in self.tensors.items()
-                if not k.startswith(STATE_PREFIX)}
 
 
 def open_base(path: str | Path, roster: Roster | None = None) -> Base:

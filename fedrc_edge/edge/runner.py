@@ -64,7 +64,7 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
             break
         r += 1  # CURRENT is behind the globals (a cloud stopped before moving it)
     storage.ensure_folder(layout.edges_folder(r + 1))
-    _sweep(mine)
+    storage.sweep_temps(mine)
     if say is not None:
         say(f"round {r + 1}: edge {me} training from round {r}'s global")
     try:
@@ -79,11 +79,3 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
     return EdgeAction("contributed", r + 1, f"round {r + 1}: contributed {mine} (trained "
                       f"from round {r}'s global)", written.path, written.sha256)
 
-
-def _sweep(out: storage.Location) -> None:
-    """Temp files of this edge's contribution a killed instance left (local folders)."""
-    local = storage.local_path(out)
-    if local is not None:
-        from ..atomic import sweep_stale_temps
-
-        sweep_stale_temps(local)

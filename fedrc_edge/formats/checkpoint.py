@@ -267,10 +267,6 @@ class Written:
     sha256: str
     header: Header
 
-    def to_json(self) -> dict[str, Any]:
-        """For --json and scripts: path, sha256 and the header's JSON object."""
-        return {"path": self.path, "sha256": self.sha256, "header": self.header.to_json()}
-
 
 @dataclass
 class StagedCheckpoint:
