@@ -18,7 +18,9 @@ from .errors import FedrcError
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
-TARGET = 0.95
+TARGET = 0.95  # rounds-to-target: this fraction of FedAvg's best mean ...
+HOLD = 3  # ... held this many consecutive rounds
+SENSITIVITY = ((0.90, 0.95, 0.98), (1, 3, 5))  # the targets and holds of the sensitivity table
 
 
 def _horizon(out: Path) -> int | None:
@@ -29,8 +31,10 @@ def _horizon(out: Path) -> int | None:
         return None
     import tomllib
 
-    value = tomllib.loads(exp.read_text()).get("rounds")
-    return int(value) if value is not None else None
+    raw = tomllib.loads(exp.read_text())
+    values = [raw.get("rounds")] + [s.get("rounds") for s in raw.get("strategy", [])]
+    given = [int(v) for v in values if v is not None]
+    return max(given) if given else None
 
 
 def load_rows(out: Path) -> list[dict[str, Any]]:
@@ -89,35 +93,44 @@ def worst_group_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def last_round(seeds: dict[int, dict[int, Any]]) -> int:
+    """The last round every seed of one algorithm has."""
+    return min(max(series) for series in seeds.values())
+
+
 def horizon(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
             ) -> tuple[int, int | None]:
     """The comparison's last round: where the baseline's mean mIoU plateaus (under 0.2
-    points a round over 5 rounds), or the last round every run has (the cap); and the
-    plateau round itself (None if the cap came first)."""
-    cap = min(max(series) for seeds in c.values() for series in seeds.values())
+    points a round over 5 rounds), or the last round every run of the baseline has (the
+    cap); and the plateau round itself (None if the cap came first). Algorithms run for
+    fewer rounds (an experiment entry's own ``rounds``) are censored at their last round."""
     if baseline not in c:
-        return cap, None
+        return min(last_round(seeds) for seeds in c.values()), None
+    cap = last_round(c[baseline])
     mean = mean_curve([{r: row["mIoU"] for r, row in series.items()}
                        for series in c[baseline].values()])
     flat = plateau_round({r: v for r, v in mean.items() if r <= cap})
     return (flat if flat is not None else cap), flat
 
 
-def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
-                     ) -> dict[str, Any]:
-    """Per metric: the target (95% of the best of the baseline's mean curve within the
-    horizon) and every algorithm's rounds-to-target over its seeds (held 3 rounds, censored
-    at the horizon), with FedRC's reduction of the Kaplan-Meier median against FedAvg's."""
+def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg",
+                     fraction: float = TARGET, hold: int = HOLD,
+                     metrics: tuple[str, ...] = METRICS) -> dict[str, Any]:
+    """Per metric: the target (``fraction`` of the best of the baseline's mean curve within
+    the horizon) and every algorithm's rounds-to-target over its seeds (held ``hold``
+    rounds, censored at the horizon or at the algorithm's own last round if earlier), with
+    FedRC's reduction of the Kaplan-Meier median against FedAvg's."""
     if baseline not in c:
         return {}
     h, flat = horizon(c, baseline)
     result: dict[str, Any] = {"horizon": h, "plateau": flat}
-    for m in METRICS:
+    for m in metrics:
         mean = mean_curve([{r: row[m] for r, row in series.items()}
                            for series in c[baseline].values()])
-        target = TARGET * max(v for r, v in mean.items() if r <= h)
+        target = fraction * max(v for r, v in mean.items() if r <= h)
         per = {strat: reached({seed: {r: row[m] for r, row in series.items()}
-                               for seed, series in seeds.items()}, target, h)
+                               for seed, series in seeds.items()}, target,
+                              min(h, last_round(seeds)), hold)
                for strat, seeds in c.items()}
         result[m] = {"target": target, "rounds": per,
                      "fedrc_reduction": reduction(per[baseline], per["fedrc"])
@@ -130,13 +143,13 @@ def final_table(c: dict[str, dict[int, dict[int, Any]]], at: int | None = None
     """Per algorithm, mean and std over seeds at round ``at`` (default: each run's last)."""
     table: dict[str, dict[str, Any]] = {}
     for strat, seeds in c.items():
-        last = [series[at if at is not None and at in series else max(series)]
-                for series in seeds.values()]
+        used = min(at, last_round(seeds)) if at is not None else last_round(seeds)
+        last = [series[used] for series in seeds.values()]
         table[strat] = {m: {"mean": statistics.fmean(r[m] for r in last),
                             "std": statistics.stdev(r[m] for r in last) if len(last) > 1
                             else 0.0} for m in (*METRICS, *LITERAL)}
         table[strat]["seeds"] = len(last)
-        table[strat]["round"] = at if at is not None else max(max(s) for s in seeds.values())
+        table[strat]["round"] = used
         table[strat]["covers"] = sorted({r.get("covers", "") for r in last})
     return table
 
@@ -351,7 +364,7 @@ def _rtt_md(rtt: dict[str, Any]) -> list[str]:
     if not rtt:
         return []
     h, flat = rtt["horizon"], rtt["plateau"]
-    md = ["### Rounds to 95% of FedAvg's best, held 3 rounds", "",
+    md = [f"### Rounds to {TARGET:.0%} of FedAvg's best, held {HOLD} rounds", "",
           f"Horizon: round {h} ("
           + ("FedAvg's mean mIoU plateaued there: under 0.2 points a round over 5 rounds"
              if flat is not None else "the cap: FedAvg had not plateaued by then")
@@ -383,6 +396,86 @@ def _rtt_json(rtt: dict[str, Any]) -> dict[str, Any]:
         out[m] = {"target": rtt[m]["target"], "fedrc_reduction": rtt[m]["fedrc_reduction"],
                   "rounds": {k: v.to_json() for k, v in rtt[m]["rounds"].items()}}
     return out
+
+
+def sensitivity(c: dict[str, dict[int, dict[int, Any]]], metric: str = "mIoU"
+                ) -> list[dict[str, Any]]:
+    """FedRC's reduction of the median rounds-to-target against FedAvg's for every target
+    fraction and hold of ``SENSITIVITY``: how much the headline figure owes to the choice
+    of 95% held 3 rounds."""
+    out = []
+    fractions, holds = SENSITIVITY
+    for fraction in fractions:
+        for hold in holds:
+            rtt = rounds_to_target(c, fraction=fraction, hold=hold, metrics=(metric,))
+            if not rtt or "fedrc" not in rtt[metric]["rounds"]:
+                continue
+            per = rtt[metric]["rounds"]
+            out.append({"target": fraction, "hold": hold, "value": rtt[metric]["target"],
+                        "fedavg": per["fedavg"], "fedrc": per["fedrc"],
+                        "reduction": rtt[metric]["fedrc_reduction"]})
+    return out
+
+
+def _reached_text(r: Reached) -> str:
+    return f"{r.text(r.median())} ({r.censored}/{len(r.by_seed)} censored)"
+
+
+def _sensitivity_md(rows: list[dict[str, Any]], metric: str = "mIoU") -> list[str]:
+    if not rows:
+        return []
+    md = [f"### Sensitivity of FedRC's reduction ({metric}) to the target and the hold", "",
+          "| target | hold | value | FedAvg median R | FedRC median R | reduction |",
+          "|---|---|---|---|---|---|"]
+    for r in rows:
+        red = r["reduction"]
+        md.append(f"| {r['target']:.0%} | {r['hold']} | {r['value']:.2f} | "
+                  f"{_reached_text(r['fedavg'])} | {_reached_text(r['fedrc'])} | "
+                  f"{_fmt(red, True) if red is not None else 'n/a (a median is censored)'} |")
+    return md + [""]
+
+
+def compositions(table: dict[str, dict[str, Any]], weighting: str = "fedrc"
+                 ) -> list[dict[str, Any]]:
+    """Each server rule run both with its own weighting and with ``weighting`` (labels
+    ``X`` and ``X+fedrc``): both final rows, side by side."""
+    suffix = f"+{weighting}"
+    return [{"rule": name[:-len(suffix)], "default": table[name[:-len(suffix)]],
+             "composed": row} for name, row in sorted(table.items())
+            if name.endswith(suffix) and name[:-len(suffix)] in table]
+
+
+def _compositions_md(pairs: list[dict[str, Any]]) -> list[str]:
+    if not pairs:
+        return []
+    md = ["### Server rules with their own weighting and with FedRC's (mIoU / mF1, mean "
+          "± std over seeds), %", "",
+          "| rule | round | own weighting | FedRC weighting | Δ mIoU |", "|---|---|---|---|---|"]
+    for p in pairs:
+        d, f = p["default"], p["composed"]
+        md.append(f"| {p['rule']} | {f['round']} | {d['mIoU']['mean']:.2f} ± "
+                  f"{d['mIoU']['std']:.2f} / {d['mF1']['mean']:.2f} | {f['mIoU']['mean']:.2f} "
+                  f"± {f['mIoU']['std']:.2f} / {f['mF1']['mean']:.2f} | "
+                  f"{f['mIoU']['mean'] - d['mIoU']['mean']:+.2f} |")
+    return md + [""]
+
+
+def _short_final(c: dict[str, dict[int, dict[int, Any]]], h: int | None,
+                 doc: dict[str, Any]) -> list[str]:
+    """Where some algorithms ran fewer rounds: every algorithm's final table at the
+    shortest runs' last round (a fair comparison of all), and the compositions there."""
+    short = min(last_round(seeds) for seeds in c.values())
+    table = final_table(c, short)
+    pairs = compositions(table)
+    doc["compositions"] = [{"rule": p["rule"], "round": p["composed"]["round"],
+                            "default": p["default"], "composed": p["composed"]}
+                           for p in pairs]
+    if h is None or short >= h:
+        return _compositions_md(pairs)
+    doc["final_at_shortest"] = table
+    md = _final_md(table)
+    md[0] = f"### Every algorithm at round {short} (the shortest runs' last round)"
+    return md + [""] + _compositions_md(pairs)
 
 
 def _by_group(rows: list[dict[str, Any]], definition: str, at: int | None,
@@ -431,7 +524,13 @@ def write_report(out: str | Path) -> dict[str, Any]:
         doc["definitions"][definition] = {
             "rounds_to_target": _rtt_json(rtt), "final": table, "curves_png": png.name}
         md += [f"## {definition} definition", "", f"![convergence]({png.name})", ""]
-        md += _final_md(table) + [""] + _rtt_md(rtt) + [""]
+        md += _final_md(table) + [""] + _short_final(c, rtt.get("horizon"),
+                                                       doc["definitions"][definition])
+        md += _rtt_md(rtt) + [""]
+        sens = sensitivity(c)
+        doc["definitions"][definition]["sensitivity"] = [
+            {**r, "fedavg": r["fedavg"].to_json(), "fedrc": r["fedrc"].to_json()} for r in sens]
+        md += _sensitivity_md(sens)
         md += _by_group(rows, definition, rtt.get("horizon"), doc["definitions"][definition])
     stats_file = out / "stats.json"
     if stats_file.is_file():

@@ -49,6 +49,7 @@ class RunSpec:
     label: str  # e.g. "fedprox(0.005)"
     strategy: dict[str, Any]
     seed: int
+    rounds: int  # this entry's ``rounds``, else the file's
 
     @property
     def dirname(self) -> str:
@@ -70,12 +71,14 @@ class Experiment:
         return int(self.raw.get("rounds", 10))
 
     def runs(self) -> list[RunSpec]:
-        """One run per strategy entry and seed; an entry's seeds may override the file's."""
+        """One run per strategy entry and seed; an entry's seeds and rounds may override the
+        file's (a longer horizon for the algorithms the comparison turns on)."""
         out = []
         for s in self.raw["strategy"]:
             label = s.get("label") or strategy_of(s).label()
             for seed in s.get("seeds", self.raw.get("seeds", [0])):
-                out.append(RunSpec(str(label), dict(s), int(seed)))
+                out.append(RunSpec(str(label), dict(s), int(seed),
+                                   int(s.get("rounds", self.rounds))))
         return out
 
     def train_config(self) -> TrainConfig:
@@ -92,7 +95,7 @@ class Experiment:
 def strategy_of(entry: dict[str, Any]) -> Strategy:
     """The strategy of an experiment's ``[[strategy]]`` entry (its own keys aside)."""
     params = {k: v for k, v in entry.items()
-              if k not in ("name", "weighting", "label", "tiers", "seeds")}
+              if k not in ("name", "weighting", "label", "tiers", "seeds", "rounds")}
     try:
         return make_strategy(entry["name"], entry.get("weighting"), params, entry.get("tiers"))
     except UsageError as exc:  # a bad value in a file is bad input, not wrong use
@@ -261,12 +264,12 @@ def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
         log_merge(events, header)
 
 
-def _say_resume(say: Callable[[str], None], runs: list[Any], rounds: int,
+def _say_resume(say: Callable[[str], None], runs: list[RunSpec],
                 done: set[tuple[str, int]]) -> None:
     """One line on a rerun: what the output folder already holds, so that a resumed or an
     already finished experiment reads as such in the log."""
-    total = len(runs) * rounds
-    have = sum((run.dirname, rnd) in done for run in runs for rnd in range(1, rounds + 1))
+    total = sum(run.rounds for run in runs)
+    have = sum((run.dirname, rnd) in done for run in runs for rnd in range(1, run.rounds + 1))
     if have == total and total:
         say(f"everything done already: {total} rounds of {len(runs)} runs are in the output "
             "folder; rebuilding the report only")
@@ -284,7 +287,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
     done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
     t_start = time.perf_counter()
     mine = [run for i, run in enumerate(exp.runs()) if i % n == k - 1]
-    _say_resume(say, mine, exp.rounds, done)
+    _say_resume(say, mine, done)
     for run in mine:
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
@@ -295,7 +298,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
                         (int(r.get("input_size", [64, 96])[0]),
                          int(r.get("input_size", [64, 96])[1])),
                         seed=run.seed, backbone_weights=r.get("backbone_weights"))
-        for rnd in range(1, exp.rounds + 1):
+        for rnd in range(1, run.rounds + 1):
             nxt = rdir / f"global-r{rnd:03d}.fedrc"
             if nxt.is_file() and (run.dirname, rnd) in done:
                 g = nxt
@@ -323,7 +326,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
             secs = time.perf_counter() - t0
             _record_round(exp.out, run.dirname, run.label, rnd, _metric_rows(run, rnd, secs, ev),
                           ev)
-            say(f"{run.label} seed {run.seed} round {rnd}/{exp.rounds}: mIoU "
+            say(f"{run.label} seed {run.seed} round {rnd}/{run.rounds}: mIoU "
                 f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
                 f"{secs:.1f} s")
             if str(r.get("keep", "globals")) == "globals" and rnd > 1:

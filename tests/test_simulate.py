@@ -109,3 +109,15 @@ def test_shards_share_one_output_folder(tmp_path: Path, example_logs: Path) -> N
     assert {r["run"] for r in rows} == {"fedavg-seed0", "fedavg-seed1", "fedrc-seed0",
                                         "fedrc-seed1"}
     assert main(["simulate", str(exp), "--shard", "3/2"]) == 2
+
+
+def test_an_entry_has_its_own_rounds_and_its_weighting_in_its_label(tmp_path: Path,
+                                                                      example_logs: Path) -> None:
+    from fedrc_edge.simulation import load_experiment
+
+    exp = _experiment(tmp_path, example_logs, 3)
+    exp.write_text(exp.read_text() + '[[strategy]]\nname = "feddyn"\nweighting = "fedrc"\n'
+                   'rounds = 1\nseeds = [4]\n')
+    runs = {(r.label, r.seed): r.rounds for r in load_experiment(exp).runs()}
+    assert runs == {("fedavg", 0): 3, ("fedavg", 1): 3, ("fedrc", 0): 3, ("fedrc", 1): 3,
+                    ("feddyn+fedrc", 4): 1}

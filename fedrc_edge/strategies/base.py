@@ -264,13 +264,16 @@ class Strategy:
         return out
 
     def label(self) -> str:
-        """A short name with the values that differ from the defaults, for reports."""
+        """A short name with the values that differ from the defaults, for reports; a
+        weighting other than the algorithm's own is appended (``feddyn+fedrc``: FedDyn's
+        server rule with FedRC's weights)."""
         diff = [f"{p.name}={self.values[p.name]:g}" if isinstance(self.values[p.name], float)
                 else f"{p.name}={self.values[p.name]}" for p in self.params
                 if self.values[p.name] != p.default]
         if self.tiers != self.default_tiers:
             diff.append(f"tiers={self.tiers}")
-        return self.name + (f"({', '.join(diff)})" if diff else "")
+        weighted = f"+{self.weighting}" if self.weighting != self.default_weighting else ""
+        return self.name + (f"({', '.join(diff)})" if diff else "") + weighted
 
     # -- the client side ---------------------------------------------------------------
     def client(self, ctx: ClientContext) -> ClientHooks:

@@ -1,0 +1,78 @@
+"""The report's sensitivity table, its table at the shortest runs' last round and its
+composition table, on curves whose rounds-to-target are worked out by hand below."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from fedrc_edge.report import write_report
+from fedrc_edge.simulation import COLUMNS, LITERAL, METRICS
+
+# FedAvg never gains under 1 point a round over 5 rounds, so the horizon is the cap, 8;
+# the best of its mean is 51: targets 45.9 (90%), 48.45 (95%), 49.98 (98%).
+CURVES = {
+    "fedavg": [10, 20, 30, 40, 45, 48, 50, 51],
+    "fedrc": [20, 40, 46, 49, 50, 51, 52, 52],
+    "feddyn": [5, 10, 15, 20],  # an entry with rounds = 4
+    "feddyn+fedrc": [6, 12, 18, 24],
+}
+
+
+def _table(out: Path) -> None:
+    out.mkdir()
+    (out / "experiment.toml").write_text('rounds = 8\n[[strategy]]\nname = "feddyn"\n'
+                                         'rounds = 4\n')
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for strat, values in CURVES.items():
+            for seed in (0, 1):
+                for rnd, v in enumerate(values, start=1):
+                    for definition in ("paper", "dataset"):
+                        w.writerow({"run": f"{strat}-seed{seed}", "strategy": strat,
+                                    "seed": seed, "round": rnd, "definition": definition,
+                                    **{m: v for m in (*METRICS, *LITERAL)}, "group": ""})
+
+
+def test_sensitivity_rounds_by_hand(tmp_path: Path) -> None:
+    _table(tmp_path / "x")
+    doc = write_report(tmp_path / "x")
+    rows = {(r["target"], r["hold"]): r for r in doc["definitions"]["paper"]["sensitivity"]}
+    assert len(rows) == 9
+    # 90%: FedAvg first >= 45.9 at round 6 (6, 7, 8 hold 3; 5 rounds run past the cap),
+    # FedRC at round 3 (46, 49, 50, 51, 52 hold 5)
+    assert rows[(0.90, 1)]["fedavg"]["median"] == 6 and rows[(0.90, 1)]["fedrc"]["median"] == 3
+    assert rows[(0.90, 3)]["reduction"] == (6 - 3) / 6
+    assert rows[(0.90, 5)]["fedavg"]["censored"] == 2 and rows[(0.90, 5)]["reduction"] is None
+    assert rows[(0.90, 5)]["fedrc"]["median"] == 3
+    # 95%: 48.45 first at 7 for FedAvg (only 2 rounds left: hold 3 censored), 4 for FedRC
+    assert abs(rows[(0.95, 1)]["value"] - 48.45) < 1e-9
+    assert rows[(0.95, 1)]["reduction"] == (7 - 4) / 7
+    assert rows[(0.95, 3)]["fedavg"]["censored"] == 2 and rows[(0.95, 5)]["fedrc"]["median"] == 4
+    # 98%: 49.98 at 7 for FedAvg, 5 for FedRC (5..9 runs past the cap: hold 5 censored)
+    assert rows[(0.98, 1)]["reduction"] == (7 - 5) / 7
+    assert rows[(0.98, 5)]["fedrc"]["censored"] == 2
+    md = (tmp_path / "x" / "report.md").read_text()
+    assert "| 90% | 1 | 45.90 | 6 (0/2 censored) | 3 (0/2 censored) | 50.0% |" in md
+    assert "| 95% | 3 | 48.45 | > 8 (2/2 censored) | 4 (0/2 censored) | n/a" in md
+
+
+def test_short_runs_compared_at_their_last_round(tmp_path: Path) -> None:
+    _table(tmp_path / "x")
+    doc = write_report(tmp_path / "x")
+    paper = doc["definitions"]["paper"]
+    # the final table at the horizon (8) gives the 4-round entries at their own last round
+    assert paper["final"]["fedavg"]["round"] == 8 and paper["final"]["feddyn"]["round"] == 4
+    at4 = paper["final_at_shortest"]
+    assert at4["fedavg"]["mIoU"]["mean"] == 40 and at4["fedrc"]["mIoU"]["mean"] == 49
+    (pair,) = paper["compositions"]
+    assert pair["rule"] == "feddyn" and pair["round"] == 4
+    assert (pair["default"]["mIoU"]["mean"], pair["composed"]["mIoU"]["mean"]) == (20, 24)
+    md = (tmp_path / "x" / "report.md").read_text()
+    assert "| feddyn | 4 | 20.00 ± 0.00 / 20.00 | 24.00 ± 0.00 / 24.00 | +4.00 |" in md
+    # a 4-round run is censored at its own last round, not at the horizon
+    rtt = paper["rounds_to_target"]["mIoU"]["rounds"]["feddyn"]
+    assert rtt["horizon"] == 4 and rtt["censored"] == 2
+    json.dumps(doc)
