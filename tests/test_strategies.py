@@ -186,16 +186,17 @@ def _federation(tmp_path: Path, strategy: dict[str, Any], cloud_state: tuple[str
                 upward: tuple[str, ...], steps: list[float] | None = None,
                 dtype: torch.dtype = torch.float32
                 ) -> tuple[Path, list[Path], dict[str, Any]]:
-    """A base global checkpoint and two edges (n 30 and 10: proportions 3/4, 1/4) with
-    random models and state; returns them and the arrays to compute expectations from."""
+    """A base global checkpoint and two edges (n 30 and 10: proportions 3/4, 1/4; Gaussians
+    (30, 100, 20) and (10, 80, 20)) with random models and state; returns them and the
+    arrays to compute expectations from. The weighting is the strategy entry's."""
+    weighting = str(strategy.get("weighting", "proportion"))
     base_t = _random_model(0, dtype)
     names = _params(base_t)
     g = torch.Generator().manual_seed(9)
     for key in cloud_state:
         for k in names:
             base_t[state_name(key, k)] = torch.rand(base_t[k].shape, generator=g) * 0.01
-    bh = header(kind="global", ident="cloud", strategy=strategy["name"],
-                weighting="proportion")
+    bh = header(kind="global", ident="cloud", strategy=strategy["name"], weighting=weighting)
     bh.update(round=0, base=None, stats=None, children=[], strategy=strategy)
     base = tmp_path / "g0.fedrc"
     write_checkpoint(base, bh, base_t, force=False)
@@ -206,7 +207,7 @@ def _federation(tmp_path: Path, strategy: dict[str, Any], cloud_state: tuple[str
             for k in names:
                 t[state_name(key, k)] = torch.rand(t[k].shape, generator=g) - 0.5
         h = header(ident=f"e{i}", n=n, mean=mean, var=20.0, strategy=strategy["name"],
-                   weighting="proportion", base_sha=sha256_file(base))
+                   weighting=weighting, base_sha=sha256_file(base))
         h["strategy"] = strategy
         h["round"] = 1
         h["base"]["round"] = 0
