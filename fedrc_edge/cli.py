@@ -22,6 +22,7 @@ from .storage import PathOrURL
 
 if TYPE_CHECKING:
     from .formats.checkpoint import Written
+    from .strategies.robust import RobustRule
 
 app = typer.Typer(
     add_completion=True,
@@ -63,6 +64,25 @@ ConfigOpt = Annotated[
                                   "unknown keys are refused."),
 ]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
+RobustOpt = Annotated[
+    str | None,
+    typer.Option(help="A robust rule in place of the weighted mean (formats/strategies.md): "
+                      "clip (each update to --clip-factor times the lower median update "
+                      "norm, then weighted), median (weighted coordinate-wise), trimmed-mean "
+                      "(--trim-beta of the values cut by count at each end, the rest "
+                      "weighted) or multi-krum (--krum-f, --krum-m).")]
+ClipFactorOpt = Annotated[float | None, typer.Option(
+    help="--robust clip: the bound, in lower-median update norms (default 2).")]
+TrimBetaOpt = Annotated[float | None, typer.Option(
+    help="--robust trimmed-mean: the fraction cut at each end, in [0, 0.5) (default 0.25).")]
+KrumFOpt = Annotated[int | None, typer.Option(
+    help="--robust multi-krum: the liars tolerated, f (default 1).")]
+KrumMOpt = Annotated[int | None, typer.Option(
+    help="--robust multi-krum: the children kept, m (default n - f).")]
+MinUpdateScaleOpt = Annotated[float, typer.Option(
+    help="The smallest yardstick of the update screen and of the clip bound, as a fraction "
+         "of the norm of the model started from: edges sending (nearly) nothing cannot "
+         "make an honest edge look large.")]
 SignKeyOpt = Annotated[
     Path | None,
     typer.Option("--sign-key", **LOCAL, help="Sign the checkpoint with this Ed25519 private key "
@@ -127,6 +147,21 @@ def emit_written(res: Written, node: str, lines: list[str], as_json: bool) -> No
     lines.append(f"{node}: n={st.n} mean={st.mean:.4f} var={st.var:.4f}")
     emit({"path": res.path, "sha256": res.sha256, "round": h.round, "stats": st.to_json(),
           "children": [c.to_json() for c in h.children]}, as_json, "\n".join(lines))
+
+
+def _robust(rule: str | None, clip_factor: float | None, trim_beta: float | None,
+            krum_f: int | None, krum_m: int | None) -> RobustRule | None:
+    """The robust rule the options name; a parameter of another rule is wrong use."""
+    from .strategies.robust import make_robust
+
+    params = {"clip_factor": clip_factor, "trim_beta": trim_beta, "krum_f": krum_f,
+              "krum_m": krum_m}
+    if rule is None:
+        given = [k for k, v in params.items() if v is not None]
+        if given:
+            raise UsageError(f"--{given[0].replace('_', '-')} needs --robust")
+        return None
+    return make_robust(rule, params)
 
 
 def _version(value: bool) -> None:
@@ -335,6 +370,12 @@ def merge(
     sign_key: SignKeyOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
+    robust: RobustOpt = None,
+    clip_factor: ClipFactorOpt = None,
+    trim_beta: TrimBetaOpt = None,
+    krum_f: KrumFOpt = None,
+    krum_m: KrumMOpt = None,
+    min_update_scale: MinUpdateScaleOpt = 0.01,
     tensorboard: TensorboardOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -348,7 +389,8 @@ def merge(
 
     opts = MergeOptions(base, force, _sign_key(sign_key), _roster(trusted_keys),
                         max_update_ratio, drop_outliers, max_weight, allow_shared_logs,
-                        tensorboard)
+                        tensorboard, min_update_scale,
+                        _robust(robust, clip_factor, trim_beta, krum_f, krum_m))
     res = do_merge(list(edges), out, opts)
     warn(list(res.warnings))
     h = res.header
@@ -589,6 +631,11 @@ def ingest(
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
+    robust: RobustOpt = None,
+    clip_factor: ClipFactorOpt = None,
+    trim_beta: TrimBetaOpt = None,
+    krum_f: KrumFOpt = None,
+    krum_m: KrumMOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
     tensorboard: TensorboardOpt = None,
@@ -615,7 +662,8 @@ def ingest(
                                      limits=_limits(max_pixels, max_chunk_bytes)), force,
                          _sign_key(sign_key), _roster(trusted_keys), allow_splits=allow_splits,
                          allow_label_loss=allow_label_loss, tensorboard=tensorboard,
-                         strategy=strategy, weighting=weighting)
+                         strategy=strategy, weighting=weighting,
+                         robust=_robust(robust, clip_factor, trim_beta, krum_f, krum_m))
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:

@@ -69,5 +69,5 @@ def log_merge(events: EventLog, header: Header) -> None:
         return
     for ident, norm in (screen.update_norms or {}).items():
         events.scalar(f"update_norm/{ident}", norm, rnd)
-    for ident, ratio in (screen.ratios_to_median_of_others or {}).items():
+    for ident, ratio in screen.ratios().items():
         events.scalar(f"update_ratio/{ident}", ratio, rnd)

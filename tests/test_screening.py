@@ -34,12 +34,27 @@ def test_cap_weights_by_hand() -> None:
 
 
 def test_screen_updates_by_hand() -> None:
-    s = screen_updates({"a": 1.0, "b": 2.0, "c": 100.0}, 10.0)
-    # c against median(1, 2) = 1.5; a against median(2, 100) = 51; b against 50.5
-    assert s.ratios == pytest.approx({"a": 1 / 51, "b": 2 / 50.5, "c": 100 / 1.5})
+    s = screen_updates({"parameters": {"a": 1.0, "b": 2.0, "c": 100.0}}, 10.0)
+    # every edge against the lower median of all three, 2
+    assert s.ratios == pytest.approx({"a": 0.5, "b": 1.0, "c": 50.0})
     assert s.outliers == ["c"]
-    assert screen_updates({"a": 1.0}, 10.0).outliers == []  # nothing to compare with
-    assert screen_updates({"a": 1.0, "b": 10.0}, 10.0).outliers == []  # the limit itself holds
+    assert screen_updates({"parameters": {"a": 1.0}}, 10.0).outliers == []  # nothing to compare
+    # two edges: the lower median is the smaller; the limit itself holds
+    assert screen_updates({"parameters": {"a": 1.0, "b": 10.0}}, 10.0).outliers == []
+    assert screen_updates({"parameters": {"a": 1.0, "b": 10.5}}, 10.0).outliers == ["b"]
+    # two colluders of four cannot raise the lower median (the median of the others, 500.5
+    # for each of them, let both through)
+    s = screen_updates({"parameters": {"a": 1.0, "b": 1.2, "c": 1000.0, "d": 1000.0}}, 10.0)
+    assert s.outliers == ["c", "d"] and s.groups["parameters"].yardstick == 1.2
+    # two zero-update sybils cannot make the honest edge the outlier: the floor holds
+    sybil = {"parameters": {"a": 0.0, "b": 0.0, "c": 3.0}}
+    assert screen_updates(sybil, 10.0).outliers == ["c"]  # no floor: 1e308 x
+    s = screen_updates(sybil, 10.0, {"parameters": 0.5})
+    assert s.outliers == [] and s.ratios["c"] == 6.0
+    # a buffer group is screened by its own yardstick, and names the group
+    s = screen_updates({"parameters": {"a": 1.0, "b": 1.0, "c": 1.0},
+                        "running_mean": {"a": 0.1, "b": 0.2, "c": 30.0}}, 10.0)
+    assert s.outliers == ["c"] and s.reasons["c"] == ("running_mean", 150.0)
 
 
 def _claims(**kw: Any) -> dict[str, Any]:
@@ -207,7 +222,7 @@ def test_update_screening_on_the_example_logs(tmp_path: Path, example_logs: Path
         assert main(["merge", *map(str, edges), "--base", str(g), "--out", str(nxt)]) == 0
         screening = read_header(nxt).to_json()["screening"]
         assert screening["outliers"] == [] and screening["dropped"] == []
-        ratios += screening["ratios_to_median_of_others"].values()
+        ratios += screening["ratios_to_median"].values()
         g_prev, g = g, nxt
     assert max(ratios) < 10
     h, tensors = load_all(edges[0])
@@ -226,7 +241,7 @@ def test_update_screening_on_the_example_logs(tmp_path: Path, example_logs: Path
     h_out = read_header(out).to_json()
     assert [c["id"] for c in h_out["children"]] == ["city-b"]
     assert h_out["screening"]["dropped"] == ["city-a"]
-    assert h_out["screening"]["ratios_to_median_of_others"]["city-a"] > 1e5
+    assert h_out["screening"]["ratios_to_median"]["city-a"] > 1e5
     _, honest = load_all(edges[1])
     _, merged = load_all(out)
     assert all(torch.equal(merged[k], honest[k]) for k in honest)  # city-b alone, weight 1
@@ -261,9 +276,9 @@ def test_max_weight_caps_and_records(tmp_path: Path) -> None:
 def test_merge_without_a_base_screens_parameter_norms(tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     """Without --base the update cannot be measured, so each edge's own parameter norm is
-    screened against the others' median: x1e6 is refused (by hand: every parameter of an
-    edge is its scale, so the ratio is 1e6 / median(1, 1.5) = 8e5), and says which screen
-    ran on stderr."""
+    screened against the lower median of all: x1e6 is refused (by hand: every parameter of
+    an edge is its scale, so the ratio is 1e6 / 1.5 = 6.67e5), and says which screen ran on
+    stderr."""
     a = _write(tmp_path, "a.fedrc", header(ident="a", n=10, mean=100.0, var=40.0),
                model_tensors(1.0))
     b = _write(tmp_path, "b.fedrc", header(ident="b", n=30, mean=60.0, var=20.0),
@@ -279,10 +294,10 @@ def test_merge_without_a_base_screens_parameter_norms(tmp_path: Path,
     assert "no --base: screened each edge's parameter norm" in err
     rec = read_header(out).to_json()["screening"]
     assert rec["measure"] == "parameters" and rec["dropped"] == ["c"]
-    assert rec["ratios_to_median_of_others"]["c"] == pytest.approx(8e5, rel=1e-4)  # f32 sums
+    assert rec["ratios_to_median"]["c"] == pytest.approx(1e6 / 1.5, rel=1e-4)  # f32 sums
     assert [k["id"] for k in read_header(out).to_json()["children"]] == ["a", "b"]
     capsys.readouterr()
     assert main(["merge", str(a), str(b), "--out", str(tmp_path / "g2.fedrc")]) == 0
     rec = read_header(tmp_path / "g2.fedrc").to_json()["screening"]
-    assert rec["outliers"] == [] and rec["ratios_to_median_of_others"] == pytest.approx(
-        {"a": 1 / 1.5, "b": 1.5}, rel=1e-4)
+    assert rec["outliers"] == [] and rec["ratios_to_median"] == pytest.approx(
+        {"a": 1.0, "b": 1.5}, rel=1e-4)

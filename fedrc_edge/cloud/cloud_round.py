@@ -7,7 +7,6 @@ one tensor per edge); each edge's sha256 is computed from the same reads, in fil
 from __future__ import annotations
 
 import hashlib
-import math
 import struct
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -17,7 +16,7 @@ from typing import Any
 
 import torch
 
-from ..errors import FedrcError
+from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import (
     META_KEY,
     STATE_PREFIX,
@@ -43,6 +42,7 @@ from ..option_values import number
 from ..stats import Gaussian
 from ..strategies import Strategy, is_parameter, state_name, strategy_from_json
 from ..strategies.node import NodeAggregation
+from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
 from ..tracking import EventLog, log_merge, require_tensorboard, run_folder
 from ..weights import ChildWeights, child_weights
 from .screening import (
@@ -72,9 +72,16 @@ class MergeOptions:
     max_weight: float | None = None
     allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
     tensorboard: Path | None = None  # TensorBoard runs: the cloud's weights by round
+    # the screen's floor: this fraction of the base's norm, per group of tensors
+    min_update_scale: float = 0.01
+    robust: RobustRule | None = None  # a robust rule in place of the weighted mean
 
     def __post_init__(self) -> None:
         number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
+        number("--min-update-scale", self.min_update_scale, 0.0, 1.0)
+        if self.robust is not None and self.robust.needs_start and self.base_path is None:
+            raise UsageError(f"--robust {self.robust.name} measures updates: it needs --base "
+                             "(the global checkpoint the edges started from)")
         if self.max_weight is not None:
             number("--max-weight", self.max_weight, 0.0, 1.0, low_open=True)
         if self.tensorboard is not None:
@@ -234,27 +241,81 @@ def _merge_warnings(edges: list[Checkpoint], base: Checkpoint | None, opts: Merg
 def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                     out: str | Path, opts: MergeOptions) -> Merged:
     """Merge, screening update norms in the same pass; when an edge is screened out, the
-    pass is aborted and (with ``drop_outliers``) redone without it."""
+    pass is aborted and (with ``drop_outliers``) redone without it. A robust rule that
+    needs the whole set's measures (clip, Multi-Krum) gets them from a first pass, which
+    screens too."""
     warnings = _merge_warnings(edges, base, opts)
-    first = _merge(edges, base, strategy, out, opts, None)
+    measures, screened = None, None
+    if opts.robust is not None and (opts.robust.needs_start or opts.robust.needs_distances):
+        measures = _measure(edges, base, opts)
+        screened = _screen(measures, edges, base, opts)
+        if screened.outliers:
+            edges = _without_outliers(edges, screened, opts, warnings)
+            measures = _measure(edges, base, opts)
+    if opts.robust is not None:
+        warnings += opts.robust.check_children(len(edges))
+    first = _merge(edges, base, strategy, out, opts, screened, measures)
     if first.written is not None:
         return Merged(**vars(first.written), warnings=tuple(warnings))
-    screen = first.screen
+    kept = _without_outliers(edges, first.screen, opts, warnings)
+    again = _merge(kept, base, strategy, out, opts, first.screen, None)
+    assert again.written is not None  # a screened pass is never screened again
+    return Merged(**vars(again.written), warnings=tuple(warnings))
+
+
+def _without_outliers(edges: list[Checkpoint], screen: Screening, opts: MergeOptions,
+                      warnings: list[str]) -> list[Checkpoint]:
+    """The edges the screen kept (with ``drop_outliers``); the worst outlier refused
+    otherwise."""
     if not opts.drop_outliers:
-        worst = max(screen.outliers, key=lambda i: screen.ratios[i])
+        worst = max(screen.outliers, key=lambda i: screen.reasons[i][1])
+        group, ratio = screen.reasons[worst]
         path = next(e.path for e in edges if e.header.id == worst)
         what = "update" if screen.measure == "update" else "parameters"
-        raise ClaimError(str(path), what, f"norm {screen.norms[worst]:.6g} is "
-                         f"{screen.ratios[worst]:.3g}x the median of the other edges' (limit "
-                         f"{screen.ratio_limit:g}, --max-update-ratio); pass --drop-outliers "
-                         "to leave it out")
+        gs = screen.groups[group]
+        raise ClaimError(str(path), what if group == "parameters" else f"{what} of {group}",
+                         f"norm {gs.norms[worst]:.6g} is {ratio:.3g}x the lower median of the "
+                         f"edges' ({gs.yardstick:.6g}; limit {screen.ratio_limit:g}, "
+                         "--max-update-ratio); pass --drop-outliers to leave it out")
     kept = [e for e in edges if e.header.id not in screen.outliers]
     if not kept:
         raise FedrcError("every edge was screened out")
     warnings.append(f"left out screened edge(s): {', '.join(screen.outliers)}")
-    again = _merge(kept, base, strategy, out, opts, screen)
-    assert again.written is not None  # a screened pass is never screened again
-    return Merged(**vars(again.written), warnings=tuple(warnings))
+    return kept
+
+
+def _measure(edges: list[Checkpoint], base: Checkpoint | None, opts: MergeOptions
+             ) -> SetMeasures:
+    """The first pass of a rule that needs the set's measures: every edge's update norms
+    (and pairwise distances) in pieces, the edges read once more than a plain merge."""
+    assert opts.robust is not None
+    measures = SetMeasures(len(edges), opts.robust.needs_distances)
+    for info in edges[0].file.tensors:
+        if info.name.startswith(STATE_PREFIX) or info.name == SIGNATURE_TENSOR:
+            continue
+        group = group_of(info.name, info.dtype in FLOATS)
+        if group is None:
+            continue
+        item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
+        count = _numel(info.shape)
+        for a in range(0, max(count, 1), CHUNK):
+            b = min(count, a + CHUNK)
+            parts = [bytes_to_flat(e.file.read_bytes(e.file.by_name[info.name], a * item,
+                                                     b * item), info.dtype) for e in edges]
+            start = None if base is None else bytes_to_flat(base.file.read_bytes(
+                base.file.by_name[info.name], a * item, b * item), info.dtype)
+            measures.add(group, parts, start)
+    measures.set_floors(opts.min_update_scale)
+    return measures
+
+
+def _screen(measures: SetMeasures, edges: list[Checkpoint], base: Checkpoint | None,
+            opts: MergeOptions) -> Screening:
+    """The update screen over the measures of a pass."""
+    ids = [e.header.id for e in edges]
+    return screen_updates({g: dict(zip(ids, measures.norm(g), strict=True))
+                           for g in measures.norms}, opts.max_update_ratio, measures.floors,
+                          "update" if base is not None else "parameters")
 
 
 @dataclass(frozen=True)
@@ -294,13 +355,15 @@ def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
 
 
 def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
-           out: str | Path, opts: MergeOptions, screened: Screening | None) -> _Pass:
+           out: str | Path, opts: MergeOptions, screened: Screening | None,
+           measures: SetMeasures | None) -> _Pass:
     """One pass: the global's header (edge hashes to come), every tensor streamed in
     pieces, the edges' hashes and signatures from the same reads, the screen, then the
-    header written last."""
+    header written last. ``measures``: the set's, for a rule that needs them first."""
     stats = [_edge_gaussian(e) for e in edges]
     cw = child_weights(stats)
     plan = _plan(edges, strategy, opts, cw.chosen(strategy.weighting))
+    robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
     hashing = _Hashing(edges, plan.order)
     writer = None
@@ -308,19 +371,17 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
         writer = StreamWriter(out, plan.specs, {META_KEY: dumps_header(header)},
                               force=opts.force, signer=opts.sign_key,
                               reserve=_SCREEN_ROOM * (len(edges) + 2))
-        norms = _stream(edges, base, strategy, plan, hashing, writer)
+        seen = _stream(edges, base, strategy, plan, hashing, writer, robust)
         digests = hashing.digests()
-        screen = screen_updates(dict(zip((e.header.id for e in edges),
-                                         (math.sqrt(n) for n in norms), strict=True)),
-                                opts.max_update_ratio,
-                                "update" if base is not None else "parameters")
+        seen.set_floors(opts.min_update_scale)
+        screen = _screen(seen, edges, base, opts)
         if screen.outliers and screened is None:
             writer.abort()
             return _Pass(None, screen)
         header = _with_digests(header, digests)
         if base is not None or len(edges) > 1:
             header = replace(header, screening=_screening_record(
-                screened or screen, opts, plan.weights, plan.chosen))
+                screened or screen, opts, plan.weights, plan.chosen, robust))
         out_sha = writer.finish({META_KEY: dumps_header(header)}, digest=True)
         assert out_sha is not None
     except BaseException:
@@ -375,11 +436,21 @@ def _with_digests(header: Header, digests: list[str]) -> Header:
                    provenance=replace(header.provenance, inputs=inputs))
 
 
+def _robust_plan(rule: RobustRule | None, measures: SetMeasures | None, plan: _Plan,
+                 edges: list[Checkpoint]) -> RobustPlan | None:
+    """The robust rule's decisions for this pass (None: the plain weighted mean)."""
+    if rule is None:
+        return None
+    ids = [e.header.id for e in edges]
+    return rule.plan(measures or SetMeasures(len(edges)), plan.weights, ids)
+
+
 def _stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
-            plan: _Plan, hashing: _Hashing, writer: StreamWriter) -> list[float]:
+            plan: _Plan, hashing: _Hashing, writer: StreamWriter,
+            robust: RobustPlan | None) -> SetMeasures:
     """Every model tensor in pieces across the edges, aggregated and written in file order
-    (the cloud's state after its parameter); returns each edge's squared update norm."""
-    norms = [0.0] * len(edges)
+    (the cloud's state after its parameter); returns each edge's update norms by group."""
+    norms = SetMeasures(len(edges))
     for info in plan.order:
         param = is_parameter(info.name, info.dtype in FLOATS)
         item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
@@ -394,7 +465,8 @@ def _stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             piece = _Piece(info, item, a, b, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
                  for key in strategy.upward()} if param else {} for e in edges])
-            new, new_state = _aggregate_piece(strategy, piece, plan, base, edges, norms)
+            new, new_state = _aggregate_piece(strategy, piece, plan, base, edges, norms,
+                                              robust)
             writer.write_part(new, b >= count)
             for key, part in new_state.items():
                 state_parts[key].append(part)
@@ -465,16 +537,21 @@ class _Hashing:
         self.pool.shutdown(wait=True)
 
 
-_SCREEN_ROOM = 192  # header bytes reserved per edge for the screening record
+_SCREEN_ROOM = 768  # header bytes reserved per edge for the screening record
 
 
 def _screening_record(screen: Screening, opts: MergeOptions, weights: list[float],
-                      chosen: list[float]) -> ScreeningRecord:
+                      chosen: list[float], robust: RobustPlan | None) -> ScreeningRecord:
+    params = screen.groups.get("parameters")
     return ScreeningRecord(
         measure=screen.measure, max_update_ratio=screen.ratio_limit,
-        update_norms=screen.norms, ratios_to_median_of_others=screen.ratios,
-        outliers=tuple(screen.outliers), dropped=tuple(screen.outliers),
-        max_weight=opts.max_weight, capped=weights != chosen)
+        update_norms=screen.norms, outliers=tuple(screen.outliers),
+        dropped=tuple(screen.outliers), max_weight=opts.max_weight, capped=weights != chosen,
+        ratios_to_median=screen.ratios,
+        yardstick=params.yardstick if params is not None else None,
+        min_update_scale=opts.min_update_scale,
+        buffers={g: gs.to_json() for g, gs in screen.groups.items() if g != "parameters"},
+        robust=robust.record if robust is not None else None)
 
 
 def _snapshot_then_update(prefixes: dict[int, Any], i: int, hs: Any, sig: bytes) -> None:
@@ -529,13 +606,14 @@ def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
 
 
 def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan, base: Checkpoint | None,
-                     edges: list[Checkpoint], norms: list[float]
+                     edges: list[Checkpoint], seen: SetMeasures, robust: RobustPlan | None
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
-    and its new state pieces. Adds each edge's squared update (parameters only) to
-    ``norms``."""
+    and its new state pieces. Adds each edge's squared update norm to ``seen``; a robust
+    rule scales, re-weighs or replaces the weighted mean (``robust``)."""
     info, item = piece.info, piece.item
     node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS)
+    group = group_of(info.name, info.dtype in FLOATS)
     start = None
     state: dict[str, torch.Tensor] = {}
     if base is not None:
@@ -544,19 +622,20 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan, base: Check
         if node.param:
             state = {key: _f32_piece(base, state_name(key, info.name), piece.lo, piece.hi)
                      for key in plan.cloud_keys}
-    for p, w, tau, up in zip(piece.parts, plan.weights, plan.steps, piece.ups, strict=True):
+    seen.add(group, piece.parts, start)  # without a base: the values' own norm
+    values = piece.parts if robust is None else [
+        robust.value(group, i, p, start) for i, p in enumerate(piece.parts)]
+    weights = plan.weights if robust is None else robust.weights
+    for p, w, tau, up in zip(values, weights, plan.steps, piece.ups, strict=True):
         node.add(p, w, tau, up)
-    if node.param:
-        # in the stored dtype: a screen against a 10x limit needs no float64 sums, and the
-        # widening copy doubled the cost of merging (never in place: p's bytes are hashed).
-        # Without a base, the parameters' own norm is what can be screened.
-        for i, p in enumerate(piece.parts):
-            d = p - start if start is not None else p
-            norms[i] += float(torch.dot(d, d)) if d.dtype in (torch.float32, torch.float64) \
-                else float(torch.dot(d.float(), d.float()))
     if not node.sum_is_finite():
         _refuse_non_finite(info.name, edges)
-    fin = node.finish(start, state, {})
+    center = None
+    if robust is not None and robust.rule is not None and robust.rule.coordinatewise \
+            and group is not None:
+        center = robust.rule.center(torch.stack([v.double() for v in values]),
+                                    torch.tensor(weights, dtype=torch.float64))
+    fin = node.finish(start, state, {}, center)
     return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
         if node.param else {}
 

@@ -138,37 +138,71 @@ def cap_weights(weights: Sequence[float], cap: float) -> list[float]:
 
 
 @dataclass
-class Screening:
-    """The norm screen over one merge: ‖edge − base‖ (``measure`` "update") or, without a
-    base, ‖edge‖ ("parameters"), each against the other edges' median."""
+class GroupScreen:
+    """One group of tensors (``parameters``, ``running_mean``, ``running_var``) screened
+    across the edges: each edge's norm, the yardstick and each edge's ratio to it."""
 
-    ratio_limit: float
     norms: dict[str, float]
-    measure: str = "update"
+    yardstick: float
     ratios: dict[str, float] = field(default_factory=dict)
-    outliers: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"measure": self.measure, "max_update_ratio": self.ratio_limit,
-                "update_norms": self.norms, "ratios_to_median_of_others": self.ratios,
-                "outliers": self.outliers}
+        return {"norms": self.norms, "yardstick": self.yardstick, "ratios": self.ratios}
 
 
-def screen_updates(norms: Mapping[str, float], ratio_limit: float,
+@dataclass
+class Screening:
+    """The norm screen over one merge: per group of tensors, ‖edge − base‖ (``measure``
+    "update") or, without a base, ‖edge‖ ("parameters"), each against the group's yardstick:
+    the lower median of all the edges' norms, never below the group's floor."""
+
+    ratio_limit: float
+    groups: dict[str, GroupScreen]
+    measure: str = "update"
+    outliers: list[str] = field(default_factory=list)
+    reasons: dict[str, tuple[str, float]] = field(default_factory=dict)  # edge: worst group
+
+    @property
+    def norms(self) -> dict[str, float]:
+        """The parameters' norms (the update norms of the record)."""
+        return self.groups["parameters"].norms if "parameters" in self.groups else {}
+
+    @property
+    def ratios(self) -> dict[str, float]:
+        return self.groups["parameters"].ratios if "parameters" in self.groups else {}
+
+
+def _ratio(norm: float, yardstick: float) -> float:
+    if yardstick > 0:
+        ratio = norm / yardstick
+    else:
+        ratio = math.inf if norm > 0 else 1.0
+    return ratio if math.isfinite(ratio) else 1e308
+
+
+def screen_updates(norms: Mapping[str, Mapping[str, float]], ratio_limit: float,
+                   floors: Mapping[str, float] | None = None,
                    measure: str = "update") -> Screening:
-    """Flag every edge whose norm exceeds ``ratio_limit`` times the median norm of the
-    other edges. One edge alone has nothing to be compared with and is never flagged."""
+    """Flag every edge whose norm in some group exceeds ``ratio_limit`` times that group's
+    yardstick: the lower median of all the edges' norms (edges inflating theirs cannot raise
+    it while they are at most half the set, as they could "the median of the others", which
+    counts a colluder's partner), and at least the group's floor (edges sending nothing
+    cannot lower it to zero and make an honest edge the outlier). One edge alone has nothing
+    to be compared with and is never flagged."""
     if not ratio_limit > 0:
         raise FedrcError(f"--max-update-ratio must be positive, got {ratio_limit}")
-    out = Screening(ratio_limit, dict(norms), measure)
-    ids = list(norms)
-    for ident in ids:
-        others = [norms[o] for o in ids if o != ident]
-        if not others:
+    out = Screening(ratio_limit, {}, measure)
+    for group, by_edge in norms.items():
+        values = list(by_edge.values())
+        floor = (floors or {}).get(group, 0.0)
+        gs = GroupScreen(dict(by_edge), max(statistics.median_low(values), floor)
+                         if values else floor)
+        out.groups[group] = gs
+        if len(values) < 2:
             continue
-        median = statistics.median(others)
-        ratio = norms[ident] / median if median > 0 else (math.inf if norms[ident] > 0 else 1.0)
-        out.ratios[ident] = ratio if math.isfinite(ratio) else 1e308
-        if ratio > ratio_limit:
-            out.outliers.append(ident)
+        for ident, norm in by_edge.items():
+            ratio = gs.ratios[ident] = _ratio(norm, gs.yardstick)
+            if ratio > ratio_limit and ratio > out.reasons.get(ident, ("", 0.0))[1]:
+                out.reasons[ident] = (group, ratio)
+    out.outliers = [i for i in next(iter(norms.values()), {}) if i in out.reasons]
     return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,6 +33,7 @@ from ..storage import Location, location
 from ..strategies import ClientContext, Strategy, is_parameter, state_name, strategy_from_json
 from ..strategies.base import KeyedTensors
 from ..strategies.node import NodeAggregation
+from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
 from ..tracking import EventLog, require_tensorboard, run_folder
 from ..vehicle_logs.fleet import (
     FleetStats,
@@ -78,9 +79,12 @@ class IngestOptions:
     # a base that says otherwise is refused (exit 2)
     strategy: str | None = None
     weighting: str | None = None
+    robust: RobustRule | None = None  # a robust rule over the vehicles in place of the mean
+    min_update_scale: float = 0.01  # the clip bound's floor: this fraction of the start's norm
 
     def __post_init__(self) -> None:
         integer("--seed", self.seed)
+        number("--min-update-scale", self.min_update_scale, 0.0, 1.0)
         integer("--edge-rounds", self.edge_rounds, 1)
         number("min_label_fraction", self.min_label_fraction, 0.0, 1.0)
         number("warn_label_fraction", self.warn_label_fraction, 0.0, 1.0)
@@ -179,7 +183,8 @@ def _ingest(logdirs: Sequence[str | Path], base: Base, out: Location, opts: Inge
                                           strict=True)],
                  _global_label_pixels(base.header, base.where),
                  (opts.seed, base.header.round, opts.edge_id), progress, opts.executor,
-                 (base.header.model.name, base.header.model.num_classes))
+                 (base.header.model.name, base.header.model.num_classes),
+                 robust=opts.robust, min_update_scale=opts.min_update_scale)
     frames = {v.id: _vehicle_frames(v, train, opts) for v in fleet.vehicles}
     if progress is not None:
         progress.phase("training", opts.edge_rounds * sum(
@@ -302,6 +307,8 @@ def _edge_header(base: Base, fleet: FleetStats, edge: _Edge, done: _Rounds,
               "label_space": opts.read.label_space,
               "logdirs": [str(d) for d in logdirs],
               "strategy_notes": strategy.round_notes(edge.global_hist is not None)}
+    if edge.robust is not None:
+        config["robust"] = {**edge.robust.to_json(), "edge_rounds": edge.robust_records}
     inputs = [file_input("base", base.where, base.sha256)]
     inputs += [file_input("log", f.path, f.sha256) for f in fleet.files]
     return Header(
@@ -342,6 +349,9 @@ class _Edge:
     executor: Executor
     model_id: tuple[str, int]  # name, classes
     events: EventLog | None = None  # TensorBoard: each vehicle's loss, lr, samples/s
+    robust: RobustRule | None = None
+    min_update_scale: float = 0.01
+    robust_records: list[dict[str, object]] = field(default_factory=list)  # per edge round
 
     def track(self, vid: str, res: TrainResult, first_step: int, r2: int) -> None:
         """A vehicle's round in the event log: its loss at every optimizer step (numbered
@@ -408,13 +418,20 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weights: Sequenc
     out, effective = start, 0.0
     for r2 in range(rounds):
         jobs = [edge.job(v, frames[v.id], start, veh_state.get(v.id, {}), r2) for v in vehicles]
-        results = edge.executor.train(jobs, edge.model, edge.step_reporter(r2))
+        results: Iterable[TrainResult] = edge.executor.train(jobs, edge.model,
+                                                             edge.step_reporter(r2))
         nodes = {k: NodeAggregation(edge.strategy, "edge", k, t.is_floating_point(),
                                     {key: ts[k] for key, ts in edge.down.items() if k in ts})
                  for k, t in start.items()}
-        for v, p, res in zip(vehicles, weights, results, strict=True):
+        robust, values = None, {}
+        if edge.robust is not None:  # every vehicle's model at once (else one at a time)
+            results = list(results)
+            robust = _vehicles_robust_plan(edge, vehicles, weights, results, start)
+            values = _robust_values(robust, start, results)
+        wts = list(weights) if robust is None else robust.weights
+        for i, (v, p, res) in enumerate(zip(vehicles, wts, results, strict=True)):
             for k, node in nodes.items():
-                node.add(res.state[k], p, res.steps,
+                node.add(values[k][i] if k in values else res.state[k], p, res.steps,
                          {key: t[k] for key, t in res.client.up.items()} if node.param else None)
             effective += p * res.steps
             edge.track(v.id, res, records[v.id].steps, r2)
@@ -422,8 +439,53 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weights: Sequenc
             records[v.id].loss = res.loss
             if res.client.state:
                 veh_state[v.id] = res.client.state
-        out, start, edge_state, carried = _finish_edge_round(nodes, start, edge_state, carried)
+        centers = _robust_centers(robust, values, wts, start)
+        out, start, edge_state, carried = _finish_edge_round(nodes, start, edge_state, carried,
+                                                             centers)
     return _Rounds(out, edge_state, veh_state, carried, records, effective)
+
+
+def _vehicles_robust_plan(edge: _Edge, vehicles: Sequence[VehicleStats],
+                          weights: Sequence[float], results: Sequence[TrainResult],
+                          start: dict[str, torch.Tensor]) -> RobustPlan:
+    """The edge's robust rule over its vehicles this edge round, from their updates (every
+    vehicle's whole model is in memory here: no pieces)."""
+    assert edge.robust is not None
+    for warning in edge.robust.check_children(len(vehicles)):
+        logging.getLogger("fedrc").warning(f"warning: {warning}")
+    measures = SetMeasures(len(vehicles), edge.robust.needs_distances)
+    for k, t in start.items():
+        measures.add(group_of(k, t.is_floating_point()),
+                     [res.state[k].reshape(-1) for res in results], t.reshape(-1))
+    measures.set_floors(edge.min_update_scale)
+    plan = edge.robust.plan(measures, weights, [v.id for v in vehicles])
+    edge.robust_records.append(plan.record)
+    return plan
+
+
+def _robust_values(robust: RobustPlan, start: dict[str, torch.Tensor],
+                   results: Sequence[TrainResult]) -> dict[str, list[torch.Tensor]]:
+    """Each floating tensor's vehicle values as the rule sees them (clip: scaled back)."""
+    out = {}
+    for k, t in start.items():
+        group = group_of(k, t.is_floating_point())
+        if group is not None:
+            out[k] = [robust.value(group, i, res.state[k], t).to(t.dtype)
+                      for i, res in enumerate(results)]
+    return out
+
+
+def _robust_centers(robust: RobustPlan | None, values: dict[str, list[torch.Tensor]],
+                    weights: Sequence[float], start: dict[str, torch.Tensor]
+                    ) -> dict[str, torch.Tensor]:
+    """A coordinate-wise rule's value of each floating tensor (none for the others)."""
+    if robust is None or robust.rule is None or not robust.rule.coordinatewise:
+        return {}
+    import torch
+
+    w = torch.tensor(list(weights), dtype=torch.float64)
+    return {k: robust.rule.center(torch.stack([v.reshape(-1).double() for v in vs]), w
+                                  ).reshape(start[k].shape) for k, vs in values.items()}
 
 
 def _check_labels(vehicles: Sequence[VehicleStats], header: Header) -> None:
@@ -471,10 +533,11 @@ def _global_label_pixels(header: Header, where: str) -> list[int] | None:
 
 def _finish_edge_round(
     nodes: dict[str, NodeAggregation], start: dict[str, torch.Tensor], state: KeyedTensors,
-    carried: KeyedTensors,
+    carried: KeyedTensors, centers: dict[str, torch.Tensor],
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], KeyedTensors, KeyedTensors]:
     """One edge aggregation: the model written, the model the next edge round starts from,
-    the edge's new state and what goes up to the cloud, all in the model's dtypes."""
+    the edge's new state and what goes up to the cloud, all in the model's dtypes
+    (``centers``: a coordinate-wise robust rule's values, in place of the means)."""
     out: dict[str, torch.Tensor] = {}
     nxt: dict[str, torch.Tensor] = {}
     new_state: KeyedTensors = {}
@@ -482,7 +545,7 @@ def _finish_edge_round(
     for k, node in nodes.items():
         mine = {key: t[k] for key, t in state.items()} if node.param else {}
         fin = node.finish(start[k], mine, {key: t[k] for key, t in carried.items()}
-                          if node.param else {})
+                          if node.param else {}, centers.get(k))
         dtype = start[k].dtype
         out[k] = fin.model.to(dtype)
         nxt[k] = out[k] if fin.next_start is None else fin.next_start.to(dtype)

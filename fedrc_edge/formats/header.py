@@ -269,12 +269,21 @@ class ScreeningRecord:
     measure: str | None = None
     max_update_ratio: float | None = None
     update_norms: Mapping[str, float] | None = None
-    ratios_to_median_of_others: Mapping[str, float] | None = None
+    ratios_to_median_of_others: Mapping[str, float] | None = None  # written before 0.3
     outliers: tuple[str, ...] | None = None
     dropped: tuple[str, ...] | None = None
     max_weight: float | None = None
     capped: bool | None = None
+    ratios_to_median: Mapping[str, float] | None = None  # to the yardstick (lower median)
+    yardstick: float | None = None
+    min_update_scale: float | None = None
+    buffers: Mapping[str, JSONValue] | None = None  # per buffer group: norms, yardstick, ratios
+    robust: Mapping[str, JSONValue] | None = None  # the robust rule and what it decided
     extra: Extra = ()
+
+    def ratios(self) -> Mapping[str, float]:
+        """Each edge's ratio to the yardstick, whichever version wrote the record."""
+        return self.ratios_to_median or self.ratios_to_median_of_others or {}
 
     @classmethod
     def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:

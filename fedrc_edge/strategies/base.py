@@ -178,6 +178,11 @@ class WeightedMean:
             raise FedrcError("no child delivered this tensor")
         return self.avg
 
+    def use_center(self, center: torch.Tensor) -> None:
+        """A robust rule's centre (a median, a trimmed mean) in place of the weighted mean;
+        the children's other sums (upward state, steps) stay as added."""
+        self.avg = center.double()
+
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
                carried: Mapping[str, torch.Tensor]) -> Finished:
         """The node's result from the children's sums, the model they started from, the

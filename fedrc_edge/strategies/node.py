@@ -45,9 +45,14 @@ class NodeAggregation:
         return avg is None or not avg.is_floating_point() or math.isfinite(float(avg.sum()))
 
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
-               carried: Mapping[str, torch.Tensor]) -> Finished:
+               carried: Mapping[str, torch.Tensor], center: torch.Tensor | None = None
+               ) -> Finished:
         """The node's result, from the model its children started from, its own state and
-        what earlier edge rounds handed up (state and carried apply to parameters only)."""
+        what earlier edge rounds handed up (state and carried apply to parameters only).
+        ``center``: a robust rule's value of the floats in place of their weighted mean."""
+        if center is not None and (self.param or self._agg.avg is not None
+                                   and self._agg.avg.is_floating_point()):
+            self._agg.use_center(center)
         if not self.param:
             return self._agg.finish(start, {}, {})
         return self._agg.finish(start, state, carried)

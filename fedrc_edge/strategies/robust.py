@@ -1,0 +1,324 @@
+"""Robust aggregation rules, composed with any weighting and any strategy (pure math).
+
+A node (an edge over its vehicles, the cloud over its edges) aggregates with its strategy's
+rule over the weighted sum Σ p_k w_k. A robust rule changes what goes into that sum, so that
+f lying children cannot move it far, and leaves the strategy's rule to act on the result
+(formats/strategies.md, "Robust rules"):
+
+- ``clip`` (Sun et al. 2019, "Can you really backdoor federated learning?", norm
+  thresholding): each child's update u_k = w_k - w_start is scaled to at most K times the
+  lower median update norm of the set (all children, by count: a scale that up to n/2
+  liars inflating theirs cannot raise, never below a floor that liars sending nothing
+  cannot lower), then weighted as usual. Each group of tensors (parameters, BatchNorm running means,
+  running variances) has its own norms and its own median.
+- ``median`` (Yin et al. 2018, coordinate-wise median): per coordinate, the weighted median
+  of the children's values (the value where the cumulative weight reaches one half; with
+  uniform weights the ordinary median, as Flower's ``aggregate_median``). It holds while
+  the liars' weight is under one half: with claimed weights, cap them (``--max-weight``).
+- ``trimmed-mean`` (Yin et al. 2018, coordinate-wise trimmed mean, β): per coordinate, the
+  ⌊βn⌋ largest and ⌊βn⌋ smallest values are dropped by count (as Flower's
+  ``aggregate_trimmed_avg``), whatever weights they claim, and the rest are averaged with
+  their weights, renormalised. It holds against up to ⌊βn⌋ liars.
+- ``multi-krum`` (Blanchard et al. 2017, f, m): each child's score is the sum of its squared
+  distances to its n - f - 2 nearest others (over the parameters); the m best-scored
+  children are kept and averaged with their weights, renormalised (with proportion weights,
+  Flower's ``aggregate_krum``). The guarantee needs n > 2f + 2.
+
+Clip and Multi-Krum need measures of the whole set first (norms, pairwise distances: a pass
+over every child's parameters); median and trimmed mean act on one piece of one tensor at a
+time but need every child's piece at once (n values a coordinate, sorted).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar
+
+from ..errors import FedrcError, UsageError
+from ..option_values import integer, number
+from .base import is_buffer, is_parameter
+
+if TYPE_CHECKING:
+    import torch
+
+RULES = ("clip", "median", "trimmed-mean", "multi-krum")
+TIE_TOL = 1e-12  # cumulative weights this close to one half are a tie (averaged)
+
+
+def group_of(name: str, floating: bool) -> str | None:
+    """The group whose norms a tensor's update adds to: ``parameters``, ``running_mean``
+    or ``running_var``; None for counters (never scaled; the maximum is taken)."""
+    if is_parameter(name, floating):
+        return "parameters"
+    if floating and is_buffer(name):
+        return name.rsplit(".", 1)[-1]
+    return None
+
+
+@dataclass
+class SetMeasures:
+    """What the set-level rules need, summed over every piece of every tensor: each child's
+    squared update norm per group and (Multi-Krum) the pairwise squared distances of the
+    children's parameters."""
+
+    children: int
+    distances: bool = False
+    norms: dict[str, list[float]] = field(default_factory=dict)
+    pairwise: list[list[float]] | None = None
+    floors: dict[str, float] = field(default_factory=dict)  # the smallest yardstick a group has
+    base: dict[str, float] = field(default_factory=dict)  # squared norm of the start, by group
+
+    def add(self, group: str | None, parts: Sequence[torch.Tensor],
+            start: torch.Tensor | None) -> None:
+        """One piece of one tensor across the children (and the piece they started from)."""
+        import torch
+
+        if group is None:
+            return
+        # in the stored dtype: a screen or a clip bound needs no float64 sums, and the
+        # widening copy doubled the cost of merging (never in place: the parts are hashed)
+        diffs = [p - start if start is not None else p for p in parts]
+        sq = self.norms.setdefault(group, [0.0] * self.children)
+        for i, d in enumerate(diffs):
+            d = d if d.dtype in (torch.float32, torch.float64) else d.float()
+            sq[i] += float(torch.dot(d, d))
+        if start is not None:
+            s = start if start.dtype in (torch.float32, torch.float64) else start.float()
+            self.base[group] = self.base.get(group, 0.0) + float(torch.dot(s, s))
+        if self.distances and group == "parameters":
+            if self.pairwise is None:
+                self.pairwise = [[0.0] * self.children for _ in range(self.children)]
+            rows = torch.stack([d.double() for d in diffs])
+            dist = torch.cdist(rows, rows).square().tolist()  # direct differences, n <= 25
+            for i in range(self.children):
+                for j in range(self.children):
+                    self.pairwise[i][j] += dist[i][j]
+
+    def set_floors(self, min_update_scale: float) -> None:
+        """Each group's floor: ``min_update_scale`` times the norm of what the children
+        started from (an update that small is no yardstick for the others)."""
+        self.floors = {g: min_update_scale * math.sqrt(v) for g, v in self.base.items()}
+
+    def norm(self, group: str) -> list[float]:
+        return [math.sqrt(v) for v in self.norms.get(group, [0.0] * self.children)]
+
+    def yardstick(self, group: str) -> float:
+        """The group's typical update norm: the lower median of all children's (liars who
+        inflate theirs cannot raise it while they are at most half the set), never below the
+        group's floor (so that liars who send nothing cannot lower it to zero)."""
+        return max(statistics.median_low(self.norm(group)), self.floors.get(group, 0.0))
+
+
+@dataclass(frozen=True)
+class RobustPlan:
+    """A rule's decisions for one aggregation: per child, the factor its update is scaled
+    by in each group (clip), and the weights (Multi-Krum's renormalised over the kept)."""
+
+    weights: list[float]
+    scales: dict[str, list[float]] = field(default_factory=dict)
+    kept: list[int] | None = None
+    record: dict[str, object] = field(default_factory=dict)
+    rule: RobustRule | None = None  # a coordinate-wise rule's centre replaces the mean
+
+    def value(self, group: str | None, i: int, part: torch.Tensor,
+              start: torch.Tensor | None) -> torch.Tensor:
+        """Child ``i``'s piece as the aggregation sees it (its update scaled back)."""
+        scale = self.scales.get(group or "", None)
+        if scale is None or scale[i] == 1.0:
+            return part
+        assert start is not None  # clip needs the start (checked when the rule is chosen)
+        return start.double() + (part.double() - start.double()) * scale[i]
+
+
+class RobustRule:
+    """One robust rule with its parameter values (subclasses: one per rule)."""
+
+    name: ClassVar[str]
+    needs_start: ClassVar[bool] = False  # measures updates, so needs the model started from
+    needs_distances: ClassVar[bool] = False
+    coordinatewise: ClassVar[bool] = False  # replaces the weighted mean per coordinate
+
+    def plan(self, measures: SetMeasures, weights: Sequence[float],
+             ids: Sequence[str]) -> RobustPlan:
+        """The rule's decisions from the whole set's measures."""
+        return RobustPlan(list(weights), record=self.to_json(), rule=self)
+
+    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Per coordinate (column) of ``values`` (children x elements), the robust value."""
+        raise NotImplementedError
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.name}
+
+    def check_children(self, n: int) -> list[str]:
+        """Refuses a set the rule cannot act on; returns warnings for one it acts on
+        without its guarantee."""
+        return []
+
+
+class Clip(RobustRule):
+    name = "clip"
+    needs_start = True
+
+    def __init__(self, factor: float = 2.0) -> None:
+        self.factor = number("--clip-factor", factor, 0.0, low_open=True)
+
+    def plan(self, measures: SetMeasures, weights: Sequence[float],
+             ids: Sequence[str]) -> RobustPlan:
+        scales: dict[str, list[float]] = {}
+        bounds: dict[str, float] = {}
+        for group in measures.norms:
+            norms = measures.norm(group)
+            bound = self.factor * measures.yardstick(group)
+            bounds[group] = bound
+            scales[group] = [1.0 if n <= bound else bound / n for n in norms]
+        record = {**self.to_json(), "bounds": bounds,
+                  "scales": {g: dict(zip(ids, s, strict=True)) for g, s in scales.items()}}
+        return RobustPlan(list(weights), scales, record=record, rule=self)
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.name, "clip_factor": self.factor}
+
+
+def _sorted_with_weights(values: torch.Tensor, weights: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    import torch
+
+    ordered, idx = torch.sort(values.double(), dim=0)
+    w = weights.double()[:, None].expand_as(values)
+    return ordered, torch.gather(w, 0, idx)
+
+
+def weighted_median(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Per column, the smallest value whose cumulative weight reaches half the total; on an
+    exact tie (the cumulative weight is one half), the mean of it and the next value."""
+    import torch
+
+    ordered, w = _sorted_with_weights(values, weights)
+    cum = torch.cumsum(w, dim=0)
+    half = float(weights.double().sum()) / 2
+    reach = cum >= half - TIE_TOL * 2 * half
+    first = torch.argmax(reach.to(torch.int8), dim=0)
+    low = torch.gather(ordered, 0, first[None, :])[0]
+    tie = (torch.gather(cum, 0, first[None, :])[0] - half).abs() <= TIE_TOL * 2 * half
+    nxt = torch.gather(ordered, 0, (first + 1).clamp(max=values.shape[0] - 1)[None, :])[0]
+    return torch.where(tie, (low + nxt) / 2, low)
+
+
+class Median(RobustRule):
+    name = "median"
+    coordinatewise = True
+
+    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        return weighted_median(values, weights)
+
+
+class TrimmedMean(RobustRule):
+    name = "trimmed-mean"
+    coordinatewise = True
+
+    def __init__(self, beta: float = 0.25) -> None:
+        self.beta = number("--trim-beta", beta, 0.0, 0.5)
+        if self.beta >= 0.5:
+            raise UsageError(f"--trim-beta must be below 0.5, got {beta!r}")
+
+    def cut(self, n: int) -> int:
+        return int(self.beta * n)
+
+    def check_children(self, n: int) -> list[str]:
+        if self.cut(n) == 0:
+            return [f"trimmed-mean: beta {self.beta:g} trims no value of {n} children "
+                    f"(floor(beta n) = 0): it is the weighted mean"]
+        return []
+
+    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        ordered, w = _sorted_with_weights(values, weights)
+        k = self.cut(values.shape[0])
+        import torch
+
+        kept, kw = ordered[k:values.shape[0] - k], w[k:values.shape[0] - k]
+        total = kw.sum(dim=0)
+        safe = torch.where(total > 0, total, torch.ones_like(total))
+        # every kept weight 0 (children of weight 0): the kept values' plain mean
+        return torch.where(total > 0, (kept * kw).sum(dim=0) / safe, kept.mean(dim=0))
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.name, "trim_beta": self.beta}
+
+
+class MultiKrum(RobustRule):
+    name = "multi-krum"
+    needs_distances = True
+
+    def __init__(self, f: int = 1, m: int = 0) -> None:
+        self.f = integer("--krum-f", f, 0)
+        self.m = integer("--krum-m", m, 0)
+
+    def keep(self, n: int) -> int:
+        return self.m if self.m else n - self.f
+
+    def check_children(self, n: int) -> list[str]:
+        if n < self.f + 3 or not 1 <= self.keep(n) <= n:
+            raise FedrcError(f"multi-krum with f = {self.f}, m = {self.keep(n)} needs at least "
+                             f"f + 3 = {self.f + 3} children and 1 <= m <= n; got {n}")
+        if n <= 2 * self.f + 2:
+            return [f"multi-krum: {n} children, f = {self.f}: Blanchard et al.'s guarantee "
+                    f"needs n > 2f + 2 = {2 * self.f + 2}"]
+        return []
+
+    def scores(self, pairwise: Sequence[Sequence[float]]) -> list[float]:
+        """Each child's sum of squared distances to its n - f - 2 nearest others."""
+        n = len(pairwise)
+        near = n - self.f - 2
+        return [math.fsum(sorted(pairwise[i][j] for j in range(n) if j != i)[:near])
+                for i in range(n)]
+
+    def plan(self, measures: SetMeasures, weights: Sequence[float],
+             ids: Sequence[str]) -> RobustPlan:
+        assert measures.pairwise is not None
+        scores = self.scores(measures.pairwise)
+        m = self.keep(len(scores))
+        kept = sorted(sorted(range(len(scores)), key=lambda i: (scores[i], i))[:m])
+        total = math.fsum(weights[i] for i in kept)
+        new = [(weights[i] / total if total > 0 else 1.0 / m) if i in kept else 0.0
+               for i in range(len(weights))]
+        record = {**self.to_json(), "scores": dict(zip(ids, scores, strict=True)),
+                  "kept": [ids[i] for i in kept]}
+        return RobustPlan(new, kept=kept, record=record, rule=self)
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.name, "krum_f": self.f, "krum_m": self.m}
+
+
+def make_robust(name: str | None, params: Mapping[str, object] | None = None
+                ) -> RobustRule | None:
+    """A robust rule by name (None: the plain weighted mean) with its parameters:
+    ``clip_factor``; ``trim_beta``; ``krum_f``, ``krum_m``. Bad values are wrong use."""
+    if name is None:
+        return None
+    p = {k: v for k, v in (params or {}).items() if v is not None}
+    allowed = {"clip": ("clip_factor",), "median": (), "trimmed-mean": ("trim_beta",),
+               "multi-krum": ("krum_f", "krum_m")}
+    if name not in allowed:
+        raise UsageError(f"unknown robust rule {name!r}; choose one of {', '.join(RULES)}")
+    extra = sorted(set(p) - set(allowed[name]))
+    if extra:
+        raise UsageError(f"robust rule {name} takes no " + ", ".join(
+            "--" + k.replace("_", "-") for k in extra))
+    if name == "clip":
+        return Clip(p.get("clip_factor", 2.0))  # type: ignore[arg-type]
+    if name == "median":
+        return Median()
+    if name == "trimmed-mean":
+        return TrimmedMean(p.get("trim_beta", 0.25))  # type: ignore[arg-type]
+    return MultiKrum(p.get("krum_f", 1), p.get("krum_m", 0))  # type: ignore[arg-type]
+
+
+def robust_from_json(obj: Mapping[str, object]) -> RobustRule | None:
+    """The rule a header or an option file records (``{"rule": ..., params}``)."""
+    rule = obj.get("rule")
+    return make_robust(str(rule) if rule is not None else None,
+                       {k: v for k, v in obj.items() if k != "rule"})
