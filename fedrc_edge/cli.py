@@ -164,6 +164,10 @@ def _robust(rule: str | None, clip_factor: float | None, trim_beta: float | None
     return make_robust(rule, params)
 
 
+def _robust_json(rule: RobustRule | None) -> dict[str, object] | None:
+    return None if rule is None else rule.to_json()
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"fedrc {__version__}")
@@ -353,7 +357,8 @@ def merge(
     max_update_ratio: Annotated[
         float, typer.Option(help="Refuse an edge whose update norm |edge - base| (without "
                                  "--base: its parameter norm |edge|) exceeds this many times "
-                                 "the median of the other edges'.")
+                                 "the lower median of all the edges' (parameters, running "
+                                 "means and running variances each by their own).")
     ] = 10.0,
     drop_outliers: Annotated[
         bool, typer.Option("--drop-outliers", help="Leave screened edges out (recorded in the "
@@ -993,6 +998,11 @@ def cloud_start(
                                                 "edges out instead of refusing them.")] = False,
     max_weight: Annotated[float | None, typer.Option(help="Cap any one edge's weight.")
                           ] = None,
+    robust: RobustOpt = None,
+    clip_factor: ClipFactorOpt = None,
+    trim_beta: TrimBetaOpt = None,
+    krum_f: KrumFOpt = None,
+    krum_m: KrumMOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Start a federation at FED: round 0's global (a copy of --base), and the manifest
@@ -1011,7 +1021,8 @@ def cloud_start(
                   number("--max-update-ratio", max_update_ratio, 0.0, low_open=True),
                   drop_outliers,
                   None if max_weight is None else number("--max-weight", max_weight, 0.0,
-                                                         1.0, low_open=True))
+                                                         1.0, low_open=True),
+                  _robust_json(_robust(robust, clip_factor, trim_beta, krum_f, krum_m)))
     manifest = start_federation(fed, base, rules, roster, _sign_key(sign_key),
                                 list(eval_logs or []))
     emit({"federation": str(fed), "round": 0, "base_sha256": manifest.base_sha256,

@@ -40,6 +40,7 @@ from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
 from ..storage import Location, location
+from ..strategies.robust import robust_from_json
 from .cloud_round import Merged, MergeOptions, merge
 
 Say = Callable[[str], None]
@@ -205,7 +206,9 @@ def _merge_round(layout: Layout, manifest: Manifest, ptr: Pointer, r: int,
         base_path=layout.global_path(ptr.round), sign_key=opts.sign_key,
         roster=manifest.roster_of(f"{layout.root} (manifest roster)"),
         max_update_ratio=manifest.rules.max_update_ratio,
-        drop_outliers=manifest.rules.drop_outliers, max_weight=manifest.rules.max_weight)
+        drop_outliers=manifest.rules.drop_outliers, max_weight=manifest.rules.max_weight,
+        robust=None if manifest.rules.robust is None else robust_from_json(
+            manifest.rules.robust))
     out = layout.global_path(r)
     storage.sweep_temps(out)
     while len(kept) >= manifest.rules.min_edges and kept:

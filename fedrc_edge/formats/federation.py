@@ -80,19 +80,25 @@ class Rules:
     max_update_ratio: float = 10.0
     drop_outliers: bool = False
     max_weight: float | None = None
+    robust: Mapping[str, Any] | None = None  # the merge's robust rule: {"rule": ..., params}
 
     def to_json(self) -> dict[str, Any]:
-        return {"quorum": self.quorum, "min_edges": self.min_edges,
-                "deadline_s": self.deadline_s, "rounds": self.rounds,
-                "max_update_ratio": self.max_update_ratio,
-                "drop_outliers": self.drop_outliers, "max_weight": self.max_weight}
+        out: dict[str, Any] = {
+            "quorum": self.quorum, "min_edges": self.min_edges, "deadline_s": self.deadline_s,
+            "rounds": self.rounds, "max_update_ratio": self.max_update_ratio,
+            "drop_outliers": self.drop_outliers, "max_weight": self.max_weight}
+        if self.robust is not None:
+            out["robust"] = dict(self.robust)
+        return out
 
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> Rules:
+        robust = obj.get("robust")  # optional: manifests before robust rules have none
         return cls(int(obj["quorum"]), int(obj["min_edges"]), _opt_float(obj["deadline_s"]),
                    None if obj["rounds"] is None else int(obj["rounds"]),
                    float(obj["max_update_ratio"]), bool(obj["drop_outliers"]),
-                   _opt_float(obj["max_weight"]))
+                   _opt_float(obj["max_weight"]),
+                   dict(robust) if isinstance(robust, Mapping) else None)
 
 
 def _opt_float(value: Any) -> float | None:
