@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_bytes
+from .attacks import Attack
 from .cloud.cloud_round import MergeOptions, merge
 from .cloud.first_global import init_global
 from .config_files import packaged_schema, read_toml, validate
@@ -34,6 +35,7 @@ from .errors import FedrcError, UsageError
 from .evaluation import evaluate
 from .formats.header import Header
 from .strategies import Strategy, make_strategy
+from .strategies.robust import RobustRule, robust_from_json
 from .tracking import EventLog, log_merge, require_tensorboard, run_folder
 from .vehicle_logs.fleet import ReadOptions, fleet_stats
 from .weights import child_weights
@@ -92,10 +94,42 @@ class Experiment:
                            optimizer=str(r.get("optimizer", "adam")))
 
 
+# the keys of a [[strategy]] entry that are not the algorithm's parameters
+ENTRY_KEYS = ("name", "weighting", "label", "tiers", "seeds", "rounds", "robust", "attack",
+              "max_update_ratio")
+
+
+@dataclass(frozen=True)
+class RunRules:
+    """How one run's rounds aggregate beyond its strategy: its robust rule and at which
+    tiers, its update screen, and the edges that lie (robustness experiments)."""
+
+    robust: RobustRule | None = None
+    robust_tiers: str = "cloud"
+    max_update_ratio: float = 10.0
+    attack: Attack | None = None
+
+    def at(self, tier: str) -> RobustRule | None:
+        return self.robust if self.robust_tiers in (tier, "both") else None
+
+
+def run_rules(entry: dict[str, Any], raw: dict[str, Any]) -> RunRules:
+    """The entry's ``robust``, ``attack`` and ``max_update_ratio`` (else the file's)."""
+    spec = dict(entry.get("robust") or raw.get("robust") or {})
+    try:
+        robust = robust_from_json(spec) if spec else None
+    except UsageError as exc:
+        raise FedrcError(f"[[strategy]] {entry['name']!r}: robust: {exc}") from exc
+    attack = entry.get("attack")
+    return RunRules(robust, str(spec.get("tiers", "cloud")),
+                    float(entry.get("max_update_ratio", raw.get("max_update_ratio", 10.0))),
+                    Attack.from_json(attack) if attack else None)
+
+
 def strategy_of(entry: dict[str, Any]) -> Strategy:
     """The strategy of an experiment's ``[[strategy]]`` entry (its own keys aside)."""
     params = {k: v for k, v in entry.items()
-              if k not in ("name", "weighting", "label", "tiers", "seeds", "rounds")}
+              if k not in ENTRY_KEYS}
     try:
         return make_strategy(entry["name"], entry.get("weighting"), params, entry.get("tiers"))
     except UsageError as exc:  # a bad value in a file is bad input, not wrong use
@@ -239,6 +273,16 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return ingest([edir], base, out, opts).path
 
 
+def _attack(rules: RunRules, written: list[Path], base: Path, rnd: int) -> None:
+    """The lying edges' checkpoints of this round, rewritten (just after they were
+    trained: a resumed round whose edge files exist was attacked already)."""
+    if rules.attack is None:
+        return
+    for e in written:
+        if rules.attack.applies(e.stem, rnd):
+            rules.attack.apply(e, base)
+
+
 def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[dict[str, Any]]:
     """A round's rows of metrics.csv, one per definition for the whole test set (group "")
     and for each of its subfolders (``evaluate --by-folder``'s groups)."""
@@ -289,6 +333,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
     mine = [run for i, run in enumerate(exp.runs()) if i % n == k - 1]
     _say_resume(say, mine, done)
     for run in mine:
+        rules = run_rules(run.strategy, r)
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
         g = rdir / "global-r000.fedrc"
@@ -313,13 +358,17 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
                                      state_dir=rdir / "state" / edir.name,
                                      read=ReadOptions(cache_dir=exp.out / "stats-cache"),
                                      force=True,
-                                     frame_cache=frames if ex.name == "local" else None)
+                                     frame_cache=frames if ex.name == "local" else None,
+                                     robust=rules.at("edge"))
                 if not e.is_file():
                     todo.append((edir, g, e, opts))
                 edges.append(e)
             for _ in ex.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
                 pass
-            merged = merge(edges, nxt, MergeOptions(base_path=g, force=True))
+            _attack(rules, [job[2] for job in todo], g, rnd)
+            merged = merge(edges, nxt, MergeOptions(base_path=g, force=True,
+                                                    max_update_ratio=rules.max_update_ratio,
+                                                    robust=rules.at("cloud")))
             ev = evaluate(nxt, [exp.test], device=dev, by_folder=True)
             if tensorboard is not None:
                 _track_round(tensorboard, run.dirname, rnd, ev, merged.header)

@@ -121,3 +121,34 @@ def test_an_entry_has_its_own_rounds_and_its_weighting_in_its_label(tmp_path: Pa
     runs = {(r.label, r.seed): r.rounds for r in load_experiment(exp).runs()}
     assert runs == {("fedavg", 0): 3, ("fedavg", 1): 3, ("fedrc", 0): 3, ("fedrc", 1): 3,
                     ("feddyn+fedrc", 4): 1}
+
+
+def test_an_attacked_run_and_a_robust_rule(tmp_path: Path, example_logs: Path) -> None:
+    """``attack`` rewrites city-a's checkpoint from round 2 (x1000 its update), with the
+    screen off the global follows it; ``robust = {rule = "clip"}`` bounds it to 2 x the
+    lower median update norm (city-b's, honest), recorded in the global's header."""
+    from fedrc_edge.formats.checkpoint import load_all, read_header
+
+    exp = _experiment(tmp_path, example_logs, 2)
+    text = exp.read_text().split("[[strategy]]")[0].replace("seeds = [0, 1]", "seeds = [0]")
+    attack = 'attack = {edges = ["city-a"], kind = "scale", factor = 1000.0, from_round = 2}'
+    exp.write_text(text + 'max_update_ratio = 1e9\n'
+                   '[[strategy]]\nname = "fedavg"\nlabel = "honest"\n'
+                   f'[[strategy]]\nname = "fedavg"\nlabel = "attacked"\n{attack}\n'
+                   f'[[strategy]]\nname = "fedavg"\nlabel = "clipped"\n{attack}\n'
+                   'robust = {rule = "clip", clip_factor = 2.0}\n')
+    assert main(["simulate", str(exp)]) == 0
+    out = tmp_path / "out"
+
+    def step(run: str) -> float:
+        _, g1 = load_all(out / f"{run}-seed0" / "global-r001.fedrc")
+        _, g2 = load_all(out / f"{run}-seed0" / "global-r002.fedrc")
+        return sum(float((g2[k].double() - g1[k].double()).square().sum())
+                   for k in g1 if k.endswith(".weight")) ** 0.5
+
+    honest, attacked, clipped = step("honest"), step("attacked"), step("clipped")
+    assert attacked > 100 * honest
+    assert clipped < 3 * honest
+    rec = read_header(out / "clipped-seed0" / "global-r002.fedrc").screening
+    assert rec is not None and rec.robust is not None and rec.robust["rule"] == "clip"
+    assert rec.robust["scales"]["parameters"]["city-b"] == 1.0  # type: ignore[index]
