@@ -1,7 +1,10 @@
 """`merge` of N edge checkpoints of the ResNet-50 model vs reading and hashing the same files
-(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N). Three
-merges: plain; with --base (update screening reads the base and computes every edge's
-update norm); and signed edges checked against a roster, output signed.
+(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N). Merges:
+plain; with --base (update screening reads the base and computes every edge's update
+norm); signed edges checked against a roster, output signed; and the robust rules (with
+--base), each also as a ratio to the plain merge of the same run: clip with no edge over
+its bound (K = 3: one pass), clip with edges over it (K = 1: the pass is redone with the
+scales), median, trimmed mean and Multi-Krum (a first pass for the distances).
 
     python benchmarks/bench_merge.py [N ...]    (default: 2 8)
 """
@@ -36,9 +39,16 @@ def status_kb(key):  # VmHWM, unlike ru_maxrss, is not inherited from the parent
             if line.startswith(key + ":"):
                 return int(line.split()[1])
 mode, out, edges = sys.argv[1], sys.argv[2], sys.argv[3:]
+from fedrc_edge.strategies.robust import make_robust
+ROBUST = {"clip": ("clip", {"clip_factor": 3.0}), "clip-bound": ("clip", {"clip_factor": 1.0}),
+          "median": ("median", {}), "trimmed": ("trimmed-mean", {"trim_beta": 0.25}),
+          "krum": ("multi-krum", {"krum_f": 1})}
 opts = MergeOptions()
 if mode == "screen":
     opts = MergeOptions(base_path=Path(edges[0]).parent / "base.fedrc")
+elif mode in ROBUST:
+    opts = MergeOptions(base_path=Path(edges[0]).parent / "base.fedrc",
+                        robust=make_robust(*ROBUST[mode]))
 elif mode == "signed":
     keys = Path(edges[0]).parent / "keys"
     opts = MergeOptions(roster=load_roster(keys), sign_key=load_signing_key(keys / "cloud.key"))
@@ -51,6 +61,7 @@ print(json.dumps({"wall": wall, "rss_before_kb": before, "peak_kb": peak}))
 """
 
 
+ROBUST_MODES = ("clip", "clip-bound", "median", "trimmed", "krum")  # CHILD's ROBUST
 MODEL = {"name": "deeplabv3plus-resnet50", "num_classes": 19,
          "label_space": "cityscapes-trainid", "input_size": [512, 1024]}
 
@@ -109,13 +120,17 @@ def main() -> None:
         signed.mkdir()
         edges = {"plain": make_edges(plain, max(counts), False),
                  "signed": make_edges(signed, max(counts), True)}
+        for mode in ROBUST_MODES:
+            edges[mode] = edges["plain"]
         edges["screen"] = edges["plain"]
         size = edges["plain"][0].stat().st_size
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
-            for mode in ("plain", "screen", "signed"):
+            plain_wall = None
+            for mode in ("plain", "screen", "signed", *ROBUST_MODES):
                 sub = edges[mode][:n]
-                read = sub + ([sub[0].parent / "base.fedrc"] if mode == "screen" else [])
+                read = sub + ([sub[0].parent / "base.fedrc"] if mode not in ("plain", "signed")
+                              else [])
                 read_and_hash(read)  # warm the page cache for both sides alike
                 base = min(read_and_hash(read) for _ in range(3))
                 out = Path(tmp) / f"global-{n}-{mode}.fedrc"
@@ -128,9 +143,11 @@ def main() -> None:
                     runs.append(json.loads(res.stdout))
                 r = min(runs, key=lambda x: x["wall"])
                 grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
-                print(f"{n} edges, {mode:<6}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
-                      f" -> {r['wall'] / base:.2f}x; memory beyond the idle process "
-                      f"{grown / 2**20:7.1f} MiB = {grown / size:.2f}x one checkpoint")
+                plain_wall = plain_wall or r["wall"]
+                print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
+                      f" -> {r['wall'] / base:.2f}x, {r['wall'] / plain_wall:.2f}x the plain "
+                      f"merge; memory beyond the idle process {grown / 2**20:7.1f} MiB = "
+                      f"{grown / size:.2f}x one checkpoint")
 
 
 if __name__ == "__main__":

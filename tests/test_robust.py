@@ -399,3 +399,17 @@ def test_ingest_median_over_the_vehicles(tmp_path: Path, example_logs: Path, g0:
         if rule is not None:
             assert res.header.provenance.config["robust"]["rule"] == "median"  # type: ignore[index]
     assert errors[None] > 100 and errors["median"] < 0.6
+
+
+def test_clip_with_no_edge_over_its_bound_is_the_plain_merge(tmp_path: Path) -> None:
+    """Clip runs in the merge's one pass; when no edge is over K x the lower median (K large
+    here) nothing is redone and the global is the plain merge's, bit for bit."""
+    base, edges, _ = _fleet(tmp_path, 4)
+    _merged(base, edges, tmp_path / "plain.fedrc")
+    h = _merged(base, edges, tmp_path / "clip.fedrc", "clip", clip_factor=50.0)
+    _, plain = load_all(tmp_path / "plain.fedrc")
+    _, clipped = load_all(tmp_path / "clip.fedrc")
+    assert all(torch.equal(plain[k], clipped[k]) for k in plain)
+    assert h.screening is not None and h.screening.robust is not None
+    scales = h.screening.robust["scales"]
+    assert all(x == 1.0 for g in scales.values() for x in g.values())  # type: ignore[union-attr]

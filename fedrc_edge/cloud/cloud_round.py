@@ -241,12 +241,12 @@ def _merge_warnings(edges: list[Checkpoint], base: Checkpoint | None, opts: Merg
 def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                     out: str | Path, opts: MergeOptions) -> Merged:
     """Merge, screening update norms in the same pass; when an edge is screened out, the
-    pass is aborted and (with ``drop_outliers``) redone without it. A robust rule that
-    needs the whole set's measures (clip, Multi-Krum) gets them from a first pass, which
-    screens too."""
+    pass is aborted and (with ``drop_outliers``) redone without it. Clip runs in that one
+    pass and is redone with the pass's norms only if some edge is over its bound;
+    Multi-Krum gets its distances from a first pass, which screens too."""
     warnings = _merge_warnings(edges, base, opts)
     measures, screened = None, None
-    if opts.robust is not None and (opts.robust.needs_start or opts.robust.needs_distances):
+    if opts.robust is not None and opts.robust.needs_distances:
         measures = _measure(edges, base, opts)
         screened = _screen(measures, edges, base, opts)
         if screened.outliers:
@@ -254,13 +254,15 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
             measures = _measure(edges, base, opts)
     if opts.robust is not None:
         warnings += opts.robust.check_children(len(edges))
-    first = _merge(edges, base, strategy, out, opts, screened, measures)
-    if first.written is not None:
-        return Merged(**vars(first.written), warnings=tuple(warnings))
-    kept = _without_outliers(edges, first.screen, opts, warnings)
-    again = _merge(kept, base, strategy, out, opts, first.screen, None)
-    assert again.written is not None  # a screened pass is never screened again
-    return Merged(**vars(again.written), warnings=tuple(warnings))
+    done = _merge(edges, base, strategy, out, opts, screened, measures)
+    if done.written is None and screened is None and done.screen.outliers:
+        edges = _without_outliers(edges, done.screen, opts, warnings)
+        screened = done.screen
+        done = _merge(edges, base, strategy, out, opts, screened, None)
+    if done.written is None:  # clip: an edge is over the bound the pass measured
+        done = _merge(edges, base, strategy, out, opts, screened or done.screen, done.seen)
+    assert done.written is not None  # a pass with the set's measures is never redone
+    return Merged(**vars(done.written), warnings=tuple(warnings))
 
 
 def _without_outliers(edges: list[Checkpoint], screen: Screening, opts: MergeOptions,
@@ -286,8 +288,8 @@ def _without_outliers(edges: list[Checkpoint], screen: Screening, opts: MergeOpt
 
 def _measure(edges: list[Checkpoint], base: Checkpoint | None, opts: MergeOptions
              ) -> SetMeasures:
-    """The first pass of a rule that needs the set's measures: every edge's update norms
-    (and pairwise distances) in pieces, the edges read once more than a plain merge."""
+    """The first pass of Multi-Krum: every edge's update norms and pairwise distances in
+    pieces, the edges read once more than a plain merge."""
     assert opts.robust is not None
     measures = SetMeasures(len(edges), opts.robust.needs_distances)
     for info in edges[0].file.tensors:
@@ -320,11 +322,12 @@ def _screen(measures: SetMeasures, edges: list[Checkpoint], base: Checkpoint | N
 
 @dataclass(frozen=True)
 class _Pass:
-    """One pass over the edges: the checkpoint written, or (None) the screen that stopped
-    it before its header was written."""
+    """One pass over the edges: the checkpoint written, or (None) the screen or the clip
+    bound that stopped it before its header was written, with what the pass measured."""
 
     written: Written | None
     screen: Screening
+    seen: SetMeasures | None = None
 
 
 @dataclass(frozen=True)
@@ -377,7 +380,14 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
         screen = _screen(seen, edges, base, opts)
         if screen.outliers and screened is None:
             writer.abort()
-            return _Pass(None, screen)
+            return _Pass(None, screen, seen)
+        if robust is not None and measures is None and opts.robust is not None \
+                and opts.robust.needs_start:
+            # clip, optimistically in one pass: right if no edge is over the bound
+            robust = opts.robust.plan(seen, plan.weights, [e.header.id for e in edges])
+            if any(x < 1.0 for scales in robust.scales.values() for x in scales):
+                writer.abort()
+                return _Pass(None, screen, seen)
         header = _with_digests(header, digests)
         if base is not None or len(edges) > 1:
             header = replace(header, screening=_screening_record(
