@@ -71,6 +71,7 @@ def test_the_readme_blocks_run_as_written(tmp_path: Path,
     signed = _commands(_section("### Between untrusted machines"))
     _run_block(signed, try_dir, logs)
     assert (try_dir / "g1-signed.fedrc").is_file() and (try_dir / "roster.toml").is_file()
+    assert (try_dir / "g1-clipped.fedrc").is_file()
     federation = _commands(_section("## Run a federation").split("As a systemd service")[0])
     assert [c.split()[1] for c in federation] == ["cloud", "edge", "cloud", "status"]
     _run_block(federation, try_dir, logs)

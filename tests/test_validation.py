@@ -88,6 +88,36 @@ def test_merge_options_are_checked(tmp_path: Path, edges: list[Path], option: st
     assert not (tmp_path / "g.fedrc").exists()
 
 
+@pytest.mark.parametrize("rule, option, value, words", [
+    ("trimmed-mean", "--trim-beta", "nan", "--trim-beta must be a finite number in [0, 0.5]"),
+    ("trimmed-mean", "--trim-beta", "0.5", "--trim-beta must be below 0.5"),
+    ("clip", "--clip-factor", "inf", "--clip-factor must be a finite number in (0, inf)"),
+    ("clip", "--clip-factor", "0", "--clip-factor must be a finite number in (0, inf)"),
+    ("multi-krum", "--krum-f", "-1", "--krum-f must be an integer in [0, "),
+    ("median", "--krum-f", "1", "robust rule median takes no --krum-f"),
+    ("bulyan", "--krum-f", "1", "unknown robust rule 'bulyan'"),
+])
+def test_robust_rule_parameters_are_checked(tmp_path: Path, edges: list[Path], rule: str,
+                                            option: str, value: str, words: str) -> None:
+    """On the command line and in a --config file alike (exit 2, nothing written)."""
+    base = ["merge", *map(str, edges), "--out", str(tmp_path / "g.fedrc"),
+            "--base", str(edges[0])]
+    _refused([*base, "--robust", rule, option, value], 2, words)
+    config = tmp_path / "merge.toml"
+    config.write_text(f'robust = "{rule}"\n{option[2:].replace("-", "_")} = {value}\n')
+    _refused([*base, "--config", str(config)], 2, words)
+    assert not (tmp_path / "g.fedrc").exists()
+
+
+def test_a_manifest_carries_its_robust_rule_and_an_older_one_has_none() -> None:
+    from fedrc_edge.formats.federation import Rules
+
+    rules = Rules(3, robust={"rule": "trimmed-mean", "trim_beta": 0.25})
+    assert Rules.from_json(rules.to_json()) == rules
+    old = Rules(3).to_json()
+    assert "robust" not in old and Rules.from_json(old).robust is None
+
+
 def test_init_seed_and_input_size(tmp_path: Path) -> None:
     base = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11"]
     _refused([*base, "--seed", "99999999999999999999", "--out", str(tmp_path / "a.fedrc")], 2,
