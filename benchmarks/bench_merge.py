@@ -6,7 +6,7 @@ norm); signed edges checked against a roster, output signed; and the robust rule
 its bound (K = 3: one pass), clip with edges over it (K = 1: the pass is redone with the
 scales), median, trimmed mean and Multi-Krum (a first pass for the distances).
 
-    python benchmarks/bench_merge.py [N ...]    (default: 2 8)
+    python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...]    (default: 2 8, all)
 """
 
 from __future__ import annotations
@@ -112,7 +112,13 @@ def read_and_hash(paths: list[Path]) -> float:
 
 
 def main() -> None:
-    counts = [int(a) for a in sys.argv[1:]] or [2, 8]
+    args = sys.argv[1:]
+    modes = ("plain", "screen", "signed", *ROBUST_MODES)
+    if "--modes" in args:  # --modes plain,clip: a subset (plain first: the ratios' baseline)
+        at = args.index("--modes")
+        modes = tuple(args[at + 1].split(","))
+        del args[at:at + 2]
+    counts = [int(a) for a in args] or [2, 8]
     print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
         plain, signed = Path(tmp) / "plain", Path(tmp) / "signed"
@@ -127,7 +133,7 @@ def main() -> None:
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
             plain_wall = None
-            for mode in ("plain", "screen", "signed", *ROBUST_MODES):
+            for mode in modes:
                 sub = edges[mode][:n]
                 read = sub + ([sub[0].parent / "base.fedrc"] if mode not in ("plain", "signed")
                               else [])

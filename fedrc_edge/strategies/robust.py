@@ -70,6 +70,7 @@ class SetMeasures:
     pairwise: list[list[float]] | None = None
     floors: dict[str, float] = field(default_factory=dict)  # the smallest yardstick a group has
     base: dict[str, float] = field(default_factory=dict)  # squared norm of the start, by group
+    _buffer: torch.Tensor | None = field(default=None, repr=False)
 
     def add(self, group: str | None, parts: Sequence[torch.Tensor],
             start: torch.Tensor | None) -> None:
@@ -80,11 +81,14 @@ class SetMeasures:
             return
         # in the stored dtype: a screen or a clip bound needs no float64 sums, and the
         # widening copy doubled the cost of merging (never in place: the parts are hashed)
-        diffs = [p - start if start is not None else p for p in parts]
         sq = self.norms.setdefault(group, [0.0] * self.children)
-        for i, d in enumerate(diffs):
+        keep = self.distances and group == "parameters"
+        diffs = []
+        for i, p in enumerate(parts):
+            d = p if start is None else self._diff(p, start, fresh=keep)
             d = d if d.dtype in (torch.float32, torch.float64) else d.float()
             sq[i] += float(torch.dot(d, d))
+            diffs.append(d)
         if start is not None:
             s = start if start.dtype in (torch.float32, torch.float64) else start.float()
             self.base[group] = self.base.get(group, 0.0) + float(torch.dot(s, s))
@@ -96,6 +100,17 @@ class SetMeasures:
             for i in range(self.children):
                 for j in range(self.children):
                     self.pairwise[i][j] += dist[i][j]
+
+    def _diff(self, p: torch.Tensor, start: torch.Tensor, fresh: bool) -> torch.Tensor:
+        """p - start, into a buffer reused across pieces (a fresh one when kept)."""
+        import torch
+
+        buf = self._buffer
+        if fresh or buf is None or buf.shape != p.shape or buf.dtype != p.dtype:
+            buf = torch.empty_like(p)
+            if not fresh:
+                self._buffer = buf
+        return torch.sub(p, start, out=buf)
 
     def set_floors(self, min_update_scale: float) -> None:
         """Each group's floor: ``min_update_scale`` times the norm of what the children
@@ -185,26 +200,27 @@ class Clip(RobustRule):
 
 def _sorted_with_weights(values: torch.Tensor, weights: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each coordinate's children sorted (a row per coordinate: elements x children, the
+    layout torch sorts twice as fast as children x elements), with their weights."""
     import torch
 
-    ordered, idx = torch.sort(values.double(), dim=0)
-    w = weights.double()[:, None].expand_as(values)
-    return ordered, torch.gather(w, 0, idx)
+    ordered, idx = torch.sort(values.double().T.contiguous(), dim=1)
+    return ordered, weights.double()[idx]
 
 
 def weighted_median(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Per column, the smallest value whose cumulative weight reaches half the total; on an
-    exact tie (the cumulative weight is one half), the mean of it and the next value."""
+    """Per column of ``values`` (children x elements), the smallest value whose cumulative
+    weight reaches half the total; on an exact tie (the cumulative weight is one half), the
+    mean of it and the next value."""
     import torch
 
     ordered, w = _sorted_with_weights(values, weights)
-    cum = torch.cumsum(w, dim=0)
+    cum = torch.cumsum(w, dim=1)
     half = float(weights.double().sum()) / 2
-    reach = cum >= half - TIE_TOL * 2 * half
-    first = torch.argmax(reach.to(torch.int8), dim=0)
-    low = torch.gather(ordered, 0, first[None, :])[0]
-    tie = (torch.gather(cum, 0, first[None, :])[0] - half).abs() <= TIE_TOL * 2 * half
-    nxt = torch.gather(ordered, 0, (first + 1).clamp(max=values.shape[0] - 1)[None, :])[0]
+    first = torch.argmax((cum >= half - TIE_TOL * 2 * half).to(torch.int8), dim=1)[:, None]
+    low = torch.gather(ordered, 1, first)[:, 0]
+    tie = (torch.gather(cum, 1, first)[:, 0] - half).abs() <= TIE_TOL * 2 * half
+    nxt = torch.gather(ordered, 1, (first + 1).clamp(max=values.shape[0] - 1))[:, 0]
     return torch.where(tie, (low + nxt) / 2, low)
 
 
@@ -239,11 +255,11 @@ class TrimmedMean(RobustRule):
         k = self.cut(values.shape[0])
         import torch
 
-        kept, kw = ordered[k:values.shape[0] - k], w[k:values.shape[0] - k]
-        total = kw.sum(dim=0)
+        kept, kw = ordered[:, k:values.shape[0] - k], w[:, k:values.shape[0] - k]
+        total = kw.sum(dim=1)
         safe = torch.where(total > 0, total, torch.ones_like(total))
         # every kept weight 0 (children of weight 0): the kept values' plain mean
-        return torch.where(total > 0, (kept * kw).sum(dim=0) / safe, kept.mean(dim=0))
+        return torch.where(total > 0, (kept * kw).sum(dim=1) / safe, kept.mean(dim=1))
 
     def to_json(self) -> dict[str, object]:
         return {"rule": self.name, "trim_beta": self.beta}
