@@ -273,6 +273,55 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return ingest([edir], base, out, opts).path
 
 
+def _honest_twin(exp: Experiment, run: RunSpec) -> RunSpec | None:
+    """The run this one is, round for round, until its attack starts: the same entry but
+    for its attack and its label, the same seed."""
+    def same(entry: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in entry.items() if k not in ("attack", "label", "seeds")}
+
+    for other in exp.runs():
+        if other.seed == run.seed and "attack" not in other.strategy \
+                and same(other.strategy) == same(run.strategy):
+            return other
+    return None
+
+
+def _share_honest_rounds(exp: Experiment, run: RunSpec, rules: RunRules,
+                         done: set[tuple[str, int]], say: Callable[[str], None]
+                         ) -> set[tuple[str, int]]:
+    """An attacked run's rounds before its attack are its honest twin's (the same seeds,
+    code and files): copied when the twin has them, for a strategy that keeps no state
+    between rounds (its state folders could not be copied as of that round). Returns the
+    rounds copied."""
+    if rules.attack is None or rules.attack.from_round <= 1:
+        return set()
+    twin = _honest_twin(exp, run)
+    strategy = strategy_of(run.strategy)
+    if twin is None or strategy.vehicle_state or strategy.node_state("edge") \
+            or strategy.node_state("cloud"):
+        return set()
+    rounds = range(1, rules.attack.from_round)
+    src, dst = exp.out / twin.dirname, exp.out / run.dirname
+    if all((run.dirname, j) in done for j in rounds):
+        return set()
+    with _table_lock(exp.out):  # the twin may have run in this process or another shard
+        table = _read_metrics(exp.out / "metrics.csv")
+        have = {(x["run"], int(x["round"])) for x in table}
+        if not all((twin.dirname, j) in have and (src / f"global-r{j:03d}.fedrc").is_file()
+                   for j in rounds):
+            return set()
+        for j in (0, *rounds):
+            shutil.copyfile(src / f"global-r{j:03d}.fedrc", dst / f"global-r{j:03d}.fedrc")
+        table = [x for x in table
+                 if not (x["run"] == run.dirname and int(x["round"]) in rounds)]
+        copied = [{**x, "run": run.dirname, "strategy": run.label} for x in table
+                  if x["run"] == twin.dirname and int(x["round"]) in rounds]
+        _write_metrics(exp.out / "metrics.csv", table + copied)
+    say(f"{run.label} seed {run.seed}: rounds 1-{rounds[-1]} are {twin.label}'s (no attack "
+        "before its round " f"{rules.attack.from_round}), copied")
+    return {(run.dirname, j) for j in rounds}
+
+
 def _attack(rules: RunRules, written: list[Path], base: Path, rnd: int) -> None:
     """The lying edges' checkpoints of this round, rewritten (just after they were
     trained: a resumed round whose edge files exist was attacked already)."""
@@ -336,6 +385,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
         rules = run_rules(run.strategy, r)
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
+        done |= _share_honest_rounds(exp, run, rules, done, say)
         g = rdir / "global-r000.fedrc"
         if not g.is_file():
             init_global(g, str(r.get("model", "deeplabv3plus-tiny")),

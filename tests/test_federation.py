@@ -411,3 +411,28 @@ def test_eval_logs_put_the_new_globals_metrics_in_the_record(tmp_path: Path,
     assert record["metrics"]["frames"] == scores["frames"]
     for definition in ("paper", "dataset"):
         assert record["metrics"][definition]["mIoU"] == scores[definition]["mIoU"]
+
+
+def test_a_federation_merges_with_the_robust_rule_of_its_manifest(tmp_path: Path,
+                                                                  example_logs: Path) -> None:
+    """`cloud start --robust median`: the manifest carries the rule and every round's
+    merge applies it (recorded in the global's screening record)."""
+    g0 = tmp_path / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+         "--input-size", SIZE, "--out", str(g0)])
+    fed = tmp_path / "fed"
+    _ok(["cloud", "start", str(fed), "--base", str(g0), "--quorum", "2", "--robust",
+         "trimmed-mean", "--trim-beta", "0.25"])
+    manifest = json.loads((fed / "manifest.json").read_text())
+    assert manifest["rules"]["robust"] == {"rule": "trimmed-mean", "trim_beta": 0.25}
+    for edge in ("A", "B"):
+        _ok(["edge", "run", str(fed), str(example_logs / ("city-a" if edge == "A" else
+                                                          "city-b")),
+             "--edge-id", edge, "--local-steps", "1", "--stats-cache",
+             str(tmp_path / "cache"), "--once"])
+    _ok(["cloud", "run", str(fed), "--once"])
+    _, _ = load_all(fed / "rounds" / "000001" / "global.fedrc")
+    from fedrc_edge.formats.checkpoint import read_header
+
+    rec = read_header(fed / "rounds" / "000001" / "global.fedrc").screening
+    assert rec is not None and rec.robust == {"rule": "trimmed-mean", "trim_beta": 0.25}

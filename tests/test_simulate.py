@@ -146,6 +146,13 @@ def test_an_attacked_run_and_a_robust_rule(tmp_path: Path, example_logs: Path) -
         return sum(float((g2[k].double() - g1[k].double()).square().sum())
                    for k in g1 if k.endswith(".weight")) ** 0.5
 
+    # round 1 (before the attack) of the attacked run is the honest run's, copied
+    assert (out / "attacked-seed0" / "global-r001.fedrc").read_bytes() == (
+        out / "honest-seed0" / "global-r001.fedrc").read_bytes()
+    with open(out / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(int(x["round"]) for x in rows if x["run"] == "attacked-seed0"
+                  and x["group"] == "" and x["definition"] == "paper") == [1, 2]
     honest, attacked, clipped = step("honest"), step("attacked"), step("clipped")
     assert attacked > 100 * honest
     assert clipped < 3 * honest
