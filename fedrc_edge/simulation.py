@@ -273,6 +273,18 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return ingest([edir], base, out, opts).path
 
 
+def _first_global(rdir: Path, run: RunSpec, r: dict[str, Any]) -> Path:
+    """The run's round-0 global (written on its first start)."""
+    g = rdir / "global-r000.fedrc"
+    if not g.is_file():
+        size = r.get("input_size", [64, 96])
+        init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
+                    str(r.get("label_space", "camvid11")), strategy_of(run.strategy),
+                    (int(size[0]), int(size[1])), seed=run.seed,
+                    backbone_weights=r.get("backbone_weights"))
+    return g
+
+
 def _honest_twin(exp: Experiment, run: RunSpec) -> RunSpec | None:
     """The run this one is, round for round, until its attack starts: the same entry but
     for its attack and its label, the same seed."""
@@ -386,13 +398,7 @@ def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
         done |= _share_honest_rounds(exp, run, rules, done, say)
-        g = rdir / "global-r000.fedrc"
-        if not g.is_file():
-            init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
-                        str(r.get("label_space", "camvid11")), strategy_of(run.strategy),
-                        (int(r.get("input_size", [64, 96])[0]),
-                         int(r.get("input_size", [64, 96])[1])),
-                        seed=run.seed, backbone_weights=r.get("backbone_weights"))
+        g = _first_global(rdir, run, r)
         for rnd in range(1, run.rounds + 1):
             nxt = rdir / f"global-r{rnd:03d}.fedrc"
             if nxt.is_file() and (run.dirname, rnd) in done:

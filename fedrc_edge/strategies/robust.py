@@ -162,8 +162,11 @@ class RobustRule:
         return RobustPlan(list(weights), record=self.to_json(), rule=self)
 
     def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """Per coordinate (column) of ``values`` (children x elements), the robust value."""
-        raise NotImplementedError
+        """Per coordinate (column) of ``values`` (children x elements), the rule's value:
+        here the weighted mean (a rule that is not coordinate-wise changes the children's
+        values or weights instead)."""
+        w = weights.double()
+        return (values.double() * w[:, None]).sum(dim=0) / w.sum()
 
     def to_json(self) -> dict[str, object]:
         return {"rule": self.name}
