@@ -24,10 +24,17 @@ ROOT = Path(__file__).resolve().parents[1]
 HANG = 120  # seconds after which a run counts as hung: a bound, not a measurement
 
 
+def _default_sigint() -> None:
+    """In the child: Ctrl-C as a terminal gives it, whatever the suite inherited (a shell
+    starts background jobs with SIGINT ignored, and Python then never raises
+    KeyboardInterrupt)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _fedrc(args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "fedrc_edge", *args], cwd=ROOT, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            env={**os.environ, **(env or {})})
+                            env={**os.environ, **(env or {})}, preexec_fn=_default_sigint)
 
 
 def _wait_for(proc: subprocess.Popen[str], ready: object) -> None:
