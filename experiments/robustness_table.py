@@ -18,11 +18,16 @@ RULES = ("none", "clip", "median", "trimmed-mean", "multi-krum")
 
 
 def load(out: Path, definition: str) -> dict[str, dict[int, dict[int, float]]]:
-    """label -> seed -> round -> mIoU (the whole test set)."""
+    """label -> seed -> round -> mIoU (the whole test set), up to the experiment's rounds
+    (rows of an earlier, longer run are not part of it)."""
+    import tomllib
+
+    last = int(tomllib.loads((out / "experiment.toml").read_text())["rounds"])
     curves: dict[str, dict[int, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
     with open(out / "metrics.csv", newline="") as fh:
         for r in csv.DictReader(fh):
-            if r["definition"] == definition and not r.get("group"):
+            if r["definition"] == definition and not r.get("group") \
+                    and int(r["round"]) <= last:
                 curves[r["strategy"]][int(r["seed"])][int(r["round"])] = float(r["mIoU"])
     return curves
 

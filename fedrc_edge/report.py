@@ -284,7 +284,8 @@ def _confusions(runs: dict[str, Any], out: Path, doc: dict[str, Any]) -> list[st
     md = ["## Confusion matrices (final round, seeds summed; rows: ground truth)", ""]
     doc["confusion_png"] = {}
     for strategy, (matrix, classes) in sorted(by_strategy.items()):
-        png = out / f"confusion-{strategy}.png"
+        safe = "".join(c if c.isalnum() or c in "-_.+" else "_" for c in strategy)
+        png = out / f"confusion-{safe}.png"  # a label may hold "/" (e.g. "one-flip/median")
         plot_confusion(matrix.tolist(), classes, png, f"{strategy}: confusion, final round")
         doc["confusion_png"][strategy] = png.name
         md += [f"![{strategy}]({png.name})", ""]

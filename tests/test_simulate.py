@@ -135,7 +135,7 @@ def test_an_attacked_run_and_a_robust_rule(tmp_path: Path, example_logs: Path) -
     exp.write_text(text + 'max_update_ratio = 1e9\n'
                    '[[strategy]]\nname = "fedavg"\nlabel = "honest"\n'
                    f'[[strategy]]\nname = "fedavg"\nlabel = "attacked"\n{attack}\n'
-                   f'[[strategy]]\nname = "fedavg"\nlabel = "clipped"\n{attack}\n'
+                   f'[[strategy]]\nname = "fedavg"\nlabel = "attacked/clip"\n{attack}\n'
                    'robust = {rule = "clip", clip_factor = 2.0}\n')
     assert main(["simulate", str(exp)]) == 0
     out = tmp_path / "out"
@@ -153,9 +153,10 @@ def test_an_attacked_run_and_a_robust_rule(tmp_path: Path, example_logs: Path) -
         rows = list(csv.DictReader(fh))
     assert sorted(int(x["round"]) for x in rows if x["run"] == "attacked-seed0"
                   and x["group"] == "" and x["definition"] == "paper") == [1, 2]
-    honest, attacked, clipped = step("honest"), step("attacked"), step("clipped")
+    honest, attacked, clipped = step("honest"), step("attacked"), step("attacked_clip")
     assert attacked > 100 * honest
     assert clipped < 3 * honest
-    rec = read_header(out / "clipped-seed0" / "global-r002.fedrc").screening
+    assert (out / "confusion-attacked_clip.png").is_file()  # a label with "/" is a file name
+    rec = read_header(out / "attacked_clip-seed0" / "global-r002.fedrc").screening
     assert rec is not None and rec.robust is not None and rec.robust["rule"] == "clip"
     assert rec.robust["scales"]["parameters"]["city-b"] == 1.0  # type: ignore[index]
