@@ -413,3 +413,18 @@ def test_clip_with_no_edge_over_its_bound_is_the_plain_merge(tmp_path: Path) -> 
     assert h.screening is not None and h.screening.robust is not None
     scales = h.screening.robust["scales"]
     assert all(x == 1.0 for g in scales.values() for x in g.values())  # type: ignore[union-attr]
+
+
+def test_multi_krum_after_the_screen_left_an_edge_out(tmp_path: Path) -> None:
+    """The screen drops the x1000 edge in Multi-Krum's first pass; Krum then chooses among
+    the rest from the same measures: the global is the one Krum gives the six honest edges
+    merged on their own."""
+    base, edges, _ = _fleet(tmp_path, 7, _scaled(1, 1000.0))
+    opts = {"base_path": base, "drop_outliers": True, "force": True,
+            "robust": make_robust("multi-krum", {"krum_f": 1})}
+    h = merge(edges, tmp_path / "all.fedrc", MergeOptions(**opts)).header
+    assert h.screening is not None and h.screening.dropped == ("e0",)
+    merge(edges[1:], tmp_path / "six.fedrc", MergeOptions(**opts))
+    _, got = load_all(tmp_path / "all.fedrc")
+    _, six = load_all(tmp_path / "six.fedrc")
+    assert all(torch.equal(got[k], six[k]) for k in six)

@@ -250,8 +250,9 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
         measures = _measure(edges, base, opts)
         screened = _screen(measures, edges, base, opts)
         if screened.outliers:
-            edges = _without_outliers(edges, screened, opts, warnings)
-            measures = _measure(edges, base, opts)
+            kept = _without_outliers(edges, screened, opts, warnings)
+            measures = measures.keep([edges.index(e) for e in kept])
+            edges = kept
     if opts.robust is not None:
         warnings += opts.robust.check_children(len(edges))
     done = _merge(edges, base, strategy, out, opts, screened, measures)

@@ -11,7 +11,6 @@ passes; the docs say so.
 from __future__ import annotations
 
 import math
-import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +18,7 @@ from typing import Any
 from ..errors import ClaimError, FedrcError
 from ..formats.header import GaussianRecord, Header
 from ..stats import Gaussian, pool
+from ..strategies.robust import yardstick
 
 REL_TOL = 1e-9
 PIXEL_MAX = 255.0
@@ -194,9 +194,7 @@ def screen_updates(norms: Mapping[str, Mapping[str, float]], ratio_limit: float,
     out = Screening(ratio_limit, {}, measure)
     for group, by_edge in norms.items():
         values = list(by_edge.values())
-        floor = (floors or {}).get(group, 0.0)
-        gs = GroupScreen(dict(by_edge), max(statistics.median_low(values), floor)
-                         if values else floor)
+        gs = GroupScreen(dict(by_edge), yardstick(values, (floors or {}).get(group, 0.0)))
         out.groups[group] = gs
         if len(values) < 2:
             continue

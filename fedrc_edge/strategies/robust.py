@@ -58,6 +58,13 @@ def group_of(name: str, floating: bool) -> str | None:
     return None
 
 
+def yardstick(norms: Sequence[float], floor: float = 0.0) -> float:
+    """A set's typical update norm: the lower median of all its norms (liars who inflate
+    theirs cannot raise it while they are at most half the set), never below ``floor`` (so
+    that liars who send nothing cannot lower it to zero). The screen and clip share it."""
+    return max(statistics.median_low(norms), floor) if norms else floor
+
+
 @dataclass
 class SetMeasures:
     """What the set-level rules need, summed over every piece of every tensor: each child's
@@ -121,10 +128,18 @@ class SetMeasures:
         return [math.sqrt(v) for v in self.norms.get(group, [0.0] * self.children)]
 
     def yardstick(self, group: str) -> float:
-        """The group's typical update norm: the lower median of all children's (liars who
-        inflate theirs cannot raise it while they are at most half the set), never below the
-        group's floor (so that liars who send nothing cannot lower it to zero)."""
-        return max(statistics.median_low(self.norm(group)), self.floors.get(group, 0.0))
+        """The group's typical update norm (``yardstick``)."""
+        return yardstick(self.norm(group), self.floors.get(group, 0.0))
+
+    def keep(self, kept: Sequence[int]) -> SetMeasures:
+        """The measures of the children ``kept`` only (after a screen left some out): no
+        second read of the edges."""
+        out = SetMeasures(len(kept), self.distances, floors=dict(self.floors),
+                          base=dict(self.base))
+        out.norms = {g: [v[i] for i in kept] for g, v in self.norms.items()}
+        if self.pairwise is not None:
+            out.pairwise = [[self.pairwise[i][j] for j in kept] for i in kept]
+        return out
 
 
 @dataclass(frozen=True)
