@@ -1299,14 +1299,19 @@ INTERRUPTED = {
 
 
 def run() -> None:
-    """The console script: ``main``, with Ctrl-C as one line and exit 130. (``main`` itself
-    re-raises KeyboardInterrupt, so a caller's own Ctrl-C, pytest's say, is not swallowed.)"""
+    """The console script: ``main``, with Ctrl-C as one line and an end by SIGINT (status 130
+    in a shell; see ``interrupts``). (``main`` itself re-raises KeyboardInterrupt, so a
+    caller's own Ctrl-C, pytest's say, is not swallowed.)"""
+    from .interrupts import end_by_sigint, record_interrupts
+
+    record_interrupts()
     try:
         code = main()
     except KeyboardInterrupt:
         said = next((INTERRUPTED[a] for a in sys.argv[1:] if a in INTERRUPTED),
                     "interrupted: nothing written; run the same command again to start over")
         sys.stderr.write(said + "\n")
+        end_by_sigint()
         code = 130
     sys.exit(code)
 

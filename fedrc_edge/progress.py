@@ -3,7 +3,8 @@
 On a terminal: a bar with the total, the rate and an ETA. Elsewhere (cron, systemd, CI, a
 pipe): one plain line at most every 10 s (and at the end of each phase), with the count, the
 total, the elapsed time and an ETA. `--quiet` silences both; `--verbose`, ``FEDRC_LOG=LEVEL``
-and `--log-file FILE` choose what the ``fedrc`` logger writes where.
+and `--log-file FILE` choose what the ``fedrc`` logger writes where. Every tick is also where
+a Ctrl-C that Python dropped is raised again (``interrupts``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, Protocol
+
+from .interrupts import raise_if_interrupted
 
 LOG = logging.getLogger("fedrc")
 LINE_EVERY_S = 10.0
@@ -89,6 +92,7 @@ class LineProgress:
         self.printed = False
 
     def advance(self, n: int = 1, note: str | None = None) -> None:
+        raise_if_interrupted()
         self.done += n
         self.note = note or self.note
         now = time.monotonic()
@@ -150,6 +154,7 @@ class BarProgress:
                                       note="")
 
     def advance(self, n: int = 1, note: str | None = None) -> None:
+        raise_if_interrupted()
         if self.task is None:
             self.phase("", None, "")
         self.bar.update(self.task, advance=n, note=note or "")
@@ -163,7 +168,7 @@ class _Silent:
         pass
 
     def advance(self, n: int = 1, note: str | None = None) -> None:
-        pass
+        raise_if_interrupted()
 
     def close(self) -> None:
         pass

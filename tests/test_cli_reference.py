@@ -25,7 +25,8 @@ atomically and never replace an existing file without `--force`.
 
 Exit status: `0` ok, `2` wrong use (unknown option, contradicting flags), `3` bad or
 inconsistent input (one line `error: ...`, no traceback), `130` interrupted (Ctrl-C: one
-line `interrupted: ...`; outputs are atomic, so nothing is left half-written), `143`
+line `interrupted: ...`, then the process ends by SIGINT, as Ctrl-C'd programs do, so a shell
+reports 130 and a shell loop stops; outputs are atomic, so nothing is left half-written), `143`
 stopped by SIGTERM (`cloud run`, `edge run`: one line `stopped: ...`, nothing half-written
 published), `1` anything else (set `FEDRC_DEBUG=1` for a traceback).
 

@@ -1,5 +1,7 @@
-"""Ctrl-C and Ray's start: one line and exit 130 from the console script, KeyboardInterrupt
-from ``main`` in-process (a test's own Ctrl-C is never swallowed), and ``--executor ray``
+"""Ctrl-C and Ray's start: one line and an end by SIGINT (status 130 in a shell) from the
+console script, a Ctrl-C that Python dropped raised again at the next progress tick,
+KeyboardInterrupt from ``main`` in-process (a test's own Ctrl-C is never swallowed), and
+``--executor ray``
 without an address always on a fresh local runtime of its own, whatever cluster Ray's
 recorded-cluster file names, started only after the inputs are checked."""
 
@@ -81,7 +83,46 @@ def test_main_re_raises_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, g0: P
         main(["inspect", str(g0)])
 
 
-def test_ctrl_c_during_ingest_is_one_line_and_exit_130(tmp_path: Path, g0: Path,
+DROPPED = """
+import os, signal, weakref
+from fedrc_edge.interrupts import record_interrupts
+from fedrc_edge.progress import LineProgress
+
+record_interrupts()
+line = LineProgress("t")
+line.phase("training", 10, "steps")
+
+
+def callback(ref):  # Python ignores what a weakref callback raises
+    os.kill(os.getpid(), signal.SIGINT)
+    sum(range(1000))
+
+
+class Frame:
+    pass
+
+
+held = Frame()
+watch = weakref.ref(held, callback)
+del held
+print("carried on", flush=True)
+try:
+    line.advance()
+except KeyboardInterrupt:
+    print("raised again", flush=True)
+"""
+
+
+def test_a_ctrl_c_python_dropped_is_raised_at_the_next_progress_tick() -> None:
+    """The CI hang: Ctrl-C landed in importlib's module-lock callback during one of torch's
+    lazy imports, Python printed "Exception ignored" and training went on."""
+    proc = subprocess.run([sys.executable, "-c", DROPPED], cwd=ROOT, text=True,
+                          capture_output=True, timeout=HANG, preexec_fn=_default_sigint)
+    assert "Exception ignored" in proc.stderr and "KeyboardInterrupt" in proc.stderr
+    assert proc.stdout.splitlines() == ["carried on", "raised again"], proc.stderr
+
+
+def test_ctrl_c_during_ingest_is_one_line_and_an_end_by_sigint(tmp_path: Path, g0: Path,
                                                        example_logs: Path) -> None:
     out, cache = tmp_path / "e.fedrc", tmp_path / "cache"
     proc = _fedrc(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id",
@@ -89,7 +130,7 @@ def test_ctrl_c_during_ingest_is_one_line_and_exit_130(tmp_path: Path, g0: Path,
                    str(out)])
     _wait_for(proc, lambda: any(cache.glob("*.json")))  # statistics done: training now
     code, err = _interrupt(proc)
-    assert code == 130, err
+    assert code == -signal.SIGINT, err
     lines = err.strip().splitlines()
     assert lines[-1] == ("interrupted: nothing written; run the same command again to "
                          "start over"), lines
@@ -122,7 +163,7 @@ def test_ray_without_an_address_never_joins_a_recorded_cluster(
 
 
 @needs_ray
-def test_ctrl_c_while_ray_runs_is_one_line_and_exit_130(
+def test_ctrl_c_while_ray_runs_is_one_line_and_an_end_by_sigint(
         tmp_path: Path, g0: Path, example_logs: Path, stale_ray: dict[str, str]) -> None:
     out = tmp_path / "e.fedrc"
     proc = _fedrc(["ingest", str(example_logs / "city-a"), "--base", str(g0), "--edge-id",
@@ -130,6 +171,6 @@ def test_ctrl_c_while_ray_runs_is_one_line_and_exit_130(
                    str(tmp_path / "cache"), "--out", str(out)], stale_ray)
     _wait_for(proc, lambda: bool(_sessions(stale_ray)))
     code, err = _interrupt(proc)
-    assert code == 130, err
+    assert code == -signal.SIGINT, err
     assert err.strip().splitlines()[-1].startswith("interrupted: nothing written"), err
     assert not out.exists()
