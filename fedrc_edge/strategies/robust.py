@@ -44,7 +44,6 @@ from .base import is_buffer, is_parameter
 if TYPE_CHECKING:
     import torch
 
-RULES = ("clip", "median", "trimmed-mean", "multi-krum")
 TIE_TOL = 1e-12  # cumulative weights this close to one half are a tie (averaged)
 
 
@@ -167,6 +166,7 @@ class RobustRule:
     """One robust rule with its parameter values (subclasses: one per rule)."""
 
     name: ClassVar[str]
+    options: ClassVar[tuple[str, ...]] = ()  # its parameters, as option files name them
     needs_start: ClassVar[bool] = False  # measures updates, so needs the model started from
     needs_distances: ClassVar[bool] = False
     coordinatewise: ClassVar[bool] = False  # replaces the weighted mean per coordinate
@@ -194,10 +194,11 @@ class RobustRule:
 
 class Clip(RobustRule):
     name = "clip"
+    options = ("clip_factor",)
     needs_start = True
 
-    def __init__(self, factor: float = 2.0) -> None:
-        self.factor = number("--clip-factor", factor, 0.0, low_open=True)
+    def __init__(self, clip_factor: object = 2.0) -> None:
+        self.factor = number("--clip-factor", clip_factor, 0.0, low_open=True)
 
     def plan(self, measures: SetMeasures, weights: Sequence[float],
              ids: Sequence[str]) -> RobustPlan:
@@ -252,12 +253,13 @@ class Median(RobustRule):
 
 class TrimmedMean(RobustRule):
     name = "trimmed-mean"
+    options = ("trim_beta",)
     coordinatewise = True
 
-    def __init__(self, beta: float = 0.25) -> None:
-        self.beta = number("--trim-beta", beta, 0.0, 0.5)
+    def __init__(self, trim_beta: object = 0.25) -> None:
+        self.beta = number("--trim-beta", trim_beta, 0.0, 0.5)
         if self.beta >= 0.5:
-            raise UsageError(f"--trim-beta must be below 0.5, got {beta!r}")
+            raise UsageError(f"--trim-beta must be below 0.5, got {trim_beta!r}")
 
     def cut(self, n: int) -> int:
         return int(self.beta * n)
@@ -285,11 +287,12 @@ class TrimmedMean(RobustRule):
 
 class MultiKrum(RobustRule):
     name = "multi-krum"
+    options = ("krum_f", "krum_m")
     needs_distances = True
 
-    def __init__(self, f: int = 1, m: int = 0) -> None:
-        self.f = integer("--krum-f", f, 0)
-        self.m = integer("--krum-m", m, 0)
+    def __init__(self, krum_f: object = 1, krum_m: object = 0) -> None:
+        self.f = integer("--krum-f", krum_f, 0)
+        self.m = integer("--krum-m", krum_m, 0)
 
     def keep(self, n: int) -> int:
         return self.m if self.m else n - self.f
@@ -327,28 +330,25 @@ class MultiKrum(RobustRule):
         return {"rule": self.name, "krum_f": self.f, "krum_m": self.m}
 
 
+RULES: dict[str, type[RobustRule]] = {c.name: c for c in (Clip, Median, TrimmedMean,
+                                                           MultiKrum)}
+
+
 def make_robust(name: str | None, params: Mapping[str, object] | None = None
                 ) -> RobustRule | None:
-    """A robust rule by name (None: the plain weighted mean) with its parameters:
-    ``clip_factor``; ``trim_beta``; ``krum_f``, ``krum_m``. Bad values are wrong use."""
+    """A robust rule by name (None: the plain weighted mean) with its parameters
+    (``Rule.options``; None: the default). Bad names and values are wrong use."""
     if name is None:
         return None
-    p = {k: v for k, v in (params or {}).items() if v is not None}
-    allowed = {"clip": ("clip_factor",), "median": (), "trimmed-mean": ("trim_beta",),
-               "multi-krum": ("krum_f", "krum_m")}
-    if name not in allowed:
+    if name not in RULES:
         raise UsageError(f"unknown robust rule {name!r}; choose one of {', '.join(RULES)}")
-    extra = sorted(set(p) - set(allowed[name]))
+    rule = RULES[name]
+    given = {k: v for k, v in (params or {}).items() if v is not None}
+    extra = sorted(set(given) - set(rule.options))
     if extra:
         raise UsageError(f"robust rule {name} takes no " + ", ".join(
             "--" + k.replace("_", "-") for k in extra))
-    if name == "clip":
-        return Clip(p.get("clip_factor", 2.0))  # type: ignore[arg-type]
-    if name == "median":
-        return Median()
-    if name == "trimmed-mean":
-        return TrimmedMean(p.get("trim_beta", 0.25))  # type: ignore[arg-type]
-    return MultiKrum(p.get("krum_f", 1), p.get("krum_m", 0))  # type: ignore[arg-type]
+    return rule(**given)  # each constructor checks its values
 
 
 def robust_from_json(obj: Mapping[str, object]) -> RobustRule | None:
