@@ -1233,7 +1233,7 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
     from .formats.provenance import set_command
-    from .polling import Stopped
+    from .interrupts import Stopped
 
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)

@@ -84,17 +84,19 @@ def test_main_re_raises_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, g0: P
 
 
 DROPPED = """
-import os, signal, weakref
-from fedrc_edge.interrupts import record_interrupts
+import os, signal, sys, weakref
+from fedrc_edge.interrupts import Stopped, record_interrupts, stop_on_sigterm
+from fedrc_edge.polling import poll
 from fedrc_edge.progress import LineProgress
 
+SIGNAL = getattr(signal, sys.argv[1])
 record_interrupts()
 line = LineProgress("t")
 line.phase("training", 10, "steps")
 
 
 def callback(ref):  # Python ignores what a weakref callback raises
-    os.kill(os.getpid(), signal.SIGINT)
+    os.kill(os.getpid(), SIGNAL)
     sum(range(1000))
 
 
@@ -102,24 +104,40 @@ class Frame:
     pass
 
 
-held = Frame()
-watch = weakref.ref(held, callback)
-del held
-print("carried on", flush=True)
+def step():
+    held = Frame()
+    watch = weakref.ref(held, callback)
+    del held
+    print("carried on", flush=True)
+    if sys.argv[2] == "tick":
+        line.advance()
+    return "step done"
+
+
 try:
-    line.advance()
-except KeyboardInterrupt:
-    print("raised again", flush=True)
+    if SIGNAL == signal.SIGINT:
+        step()
+    else:
+        poll(step, lambda r: False, once=False, interval=3600, say=print)
+except (KeyboardInterrupt, Stopped) as exc:
+    print("raised again:", type(exc).__name__, flush=True)
 """
 
 
-def test_a_ctrl_c_python_dropped_is_raised_at_the_next_progress_tick() -> None:
+@pytest.mark.parametrize(("name", "where", "said"), [
+    ("SIGINT", "tick", ["carried on", "raised again: KeyboardInterrupt"]),
+    ("SIGTERM", "tick", ["carried on", "raised again: Stopped"]),
+    ("SIGTERM", "poll", ["carried on", "step done", "raised again: Stopped"])])
+def test_a_signal_python_dropped_is_raised_again(name: str, where: str, said: list[str]
+                                                 ) -> None:
     """The CI hang: Ctrl-C landed in importlib's module-lock callback during one of torch's
-    lazy imports, Python printed "Exception ignored" and training went on."""
-    proc = subprocess.run([sys.executable, "-c", DROPPED], cwd=ROOT, text=True,
+    lazy imports, Python printed "Exception ignored" and training went on. A progress tick
+    raises the signal again; a poller's step with no tick after it, the poller's loop (once
+    the step's line is said, and before it sleeps an hour)."""
+    proc = subprocess.run([sys.executable, "-c", DROPPED, name, where], cwd=ROOT, text=True,
                           capture_output=True, timeout=HANG, preexec_fn=_default_sigint)
-    assert "Exception ignored" in proc.stderr and "KeyboardInterrupt" in proc.stderr
-    assert proc.stdout.splitlines() == ["carried on", "raised again"], proc.stderr
+    assert "Exception ignored" in proc.stderr, proc.stderr
+    assert proc.stdout.splitlines() == said, proc.stderr
 
 
 def test_ctrl_c_during_ingest_is_one_line_and_an_end_by_sigint(tmp_path: Path, g0: Path,
