@@ -428,3 +428,36 @@ def test_multi_krum_after_the_screen_left_an_edge_out(tmp_path: Path) -> None:
     _, got = load_all(tmp_path / "all.fedrc")
     _, six = load_all(tmp_path / "six.fedrc")
     assert all(torch.equal(got[k], six[k]) for k in six)
+
+
+def test_clip_after_the_screen_left_an_edge_out_reads_twice(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch
+                                                           ) -> None:
+    """The screen drops the x1000 edge; clip then bounds the x3 edge from the aborted
+    pass's norms of the four kept: two passes over the edges, not three, and the global
+    the four merged on their own give."""
+    from fedrc_edge.cloud import cloud_round
+
+    base, edges, _ = _fleet(tmp_path, 5, lambda i, u: _params_times(u, 1000.0) if i == 0
+                            else _params_times(u, 3.0) if i == 1 else None)
+    passes = []
+    stream = cloud_round._stream
+
+    def counted(*args: Any) -> Any:
+        passes.append(len(args[0]))
+        return stream(*args)
+
+    monkeypatch.setattr(cloud_round, "_stream", counted)
+    opts = {"base_path": base, "drop_outliers": True, "force": True,
+            "robust": make_robust("clip", {"clip_factor": 1.5})}
+    h = merge(edges, tmp_path / "all.fedrc", MergeOptions(**opts)).header
+    assert passes == [5, 4]
+    assert h.screening is not None and h.screening.dropped == ("e0",)
+    assert h.screening.robust is not None
+    scales = h.screening.robust["scales"]["parameters"]  # type: ignore[index]
+    assert scales["e1"] < 1.0 and scales["e2"] == 1.0  # type: ignore[index]
+    merge(edges[1:], tmp_path / "four.fedrc", MergeOptions(**opts))
+    assert passes[2:] == [4, 4]  # alone: the optimistic pass, then the clipped one
+    _, got = load_all(tmp_path / "all.fedrc")
+    _, four = load_all(tmp_path / "four.fedrc")
+    assert all(torch.equal(got[k], four[k]) for k in four)

@@ -241,9 +241,10 @@ def _merge_warnings(edges: list[Checkpoint], base: Checkpoint | None, opts: Merg
 def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                     out: str | Path, opts: MergeOptions) -> Merged:
     """Merge, screening update norms in the same pass; when an edge is screened out, the
-    pass is aborted and (with ``drop_outliers``) redone without it. Clip runs in that one
-    pass and is redone with the pass's norms only if some edge is over its bound;
-    Multi-Krum gets its distances from a first pass, which screens too."""
+    pass is aborted and (with ``drop_outliers``) redone without it, with the aborted pass's
+    measures of the edges kept (so clip's bounds are known: two passes at most). Clip runs
+    in the one pass and is redone with the pass's norms only if some edge is over its
+    bound; Multi-Krum gets its distances from a first pass, which screens too."""
     warnings = _merge_warnings(edges, base, opts)
     measures, screened = None, None
     if opts.robust is not None and opts.robust.needs_distances:
@@ -257,9 +258,12 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
         warnings += opts.robust.check_children(len(edges))
     done = _merge(edges, base, strategy, out, opts, screened, measures)
     if done.written is None and screened is None and done.screen.outliers:
-        edges = _without_outliers(edges, done.screen, opts, warnings)
+        kept = _without_outliers(edges, done.screen, opts, warnings)
         screened = done.screen
-        done = _merge(edges, base, strategy, out, opts, screened, None)
+        assert done.seen is not None  # the aborted pass measured every edge
+        measures = done.seen.keep([edges.index(e) for e in kept])  # clip's bounds, known now
+        edges = kept
+        done = _merge(edges, base, strategy, out, opts, screened, measures)
     if done.written is None:  # clip: an edge is over the bound the pass measured
         done = _merge(edges, base, strategy, out, opts, screened or done.screen, done.seen)
     assert done.written is not None  # a pass with the set's measures is never redone
