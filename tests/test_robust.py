@@ -461,3 +461,20 @@ def test_clip_after_the_screen_left_an_edge_out_reads_twice(tmp_path: Path,
     _, got = load_all(tmp_path / "all.fedrc")
     _, four = load_all(tmp_path / "four.fedrc")
     assert all(torch.equal(got[k], four[k]) for k in four)
+
+
+def test_a_rule_is_checked_on_the_edges_the_screen_kept(tmp_path: Path) -> None:
+    """Trimmed mean with beta 0.2 cuts one value of five, none of the four left once the
+    screen drops the x1000 edge, and says so: the global is then the kept edges' mean."""
+    base, edges, _ = _fleet(tmp_path, 5, _scaled(1, 1000.0))
+    opts = {"base_path": base, "drop_outliers": True, "force": True}
+    res = merge(edges, tmp_path / "trim.fedrc",
+                MergeOptions(**opts, robust=make_robust("trimmed-mean", {"trim_beta": 0.2})))
+    assert [w for w in res.warnings if "trims no value" in w] == [
+        "trimmed-mean: beta 0.2 trims no value of 4 children (floor(beta n) = 0): it is the "
+        "weighted mean"]
+    merge(edges, tmp_path / "mean.fedrc", MergeOptions(**opts))
+    _, trimmed = load_all(tmp_path / "trim.fedrc")
+    _, mean = load_all(tmp_path / "mean.fedrc")
+    assert all(torch.allclose(trimmed[k].double(), mean[k].double(), rtol=1e-6, atol=1e-7)
+               for k in mean if mean[k].is_floating_point())

@@ -254,8 +254,7 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
             kept = _without_outliers(edges, screened, opts, warnings)
             measures = measures.keep([edges.index(e) for e in kept])
             edges = kept
-    if opts.robust is not None:
-        warnings += opts.robust.check_children(len(edges))
+    checked = opts.robust.check_children(len(edges)) if opts.robust is not None else []
     done = _merge(edges, base, strategy, out, opts, screened, measures)
     if done.written is None and screened is None and done.screen.outliers:
         kept = _without_outliers(edges, done.screen, opts, warnings)
@@ -263,11 +262,13 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
         assert done.seen is not None  # the aborted pass measured every edge
         measures = done.seen.keep([edges.index(e) for e in kept])  # clip's bounds, known now
         edges = kept
+        if opts.robust is not None:  # the rule acts on the edges kept
+            checked = opts.robust.check_children(len(edges))
         done = _merge(edges, base, strategy, out, opts, screened, measures)
     if done.written is None:  # clip: an edge is over the bound the pass measured
         done = _merge(edges, base, strategy, out, opts, screened or done.screen, done.seen)
     assert done.written is not None  # a pass with the set's measures is never redone
-    return Merged(**vars(done.written), warnings=tuple(warnings))
+    return Merged(**vars(done.written), warnings=tuple(warnings + checked))
 
 
 def _without_outliers(edges: list[Checkpoint], screen: Screening, opts: MergeOptions,
