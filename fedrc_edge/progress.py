@@ -4,7 +4,7 @@ On a terminal: a bar with the total, the rate and an ETA. Elsewhere (cron, syste
 pipe): one plain line at most every 10 s (and at the end of each phase), with the count, the
 total, the elapsed time and an ETA. `--quiet` silences both; `--verbose`, ``FEDRC_LOG=LEVEL``
 and `--log-file FILE` choose what the ``fedrc`` logger writes where. Every tick is also where
-a Ctrl-C that Python dropped is raised again (``interrupts``).
+a Ctrl-C or SIGTERM that Python dropped is raised again (``interrupts``).
 """
 
 from __future__ import annotations
