@@ -1,9 +1,9 @@
 """Ctrl-C and Ray's start: one line and an end by SIGINT (status 130 in a shell) from the
-console script, a Ctrl-C that Python dropped raised again at the next progress tick,
-KeyboardInterrupt from ``main`` in-process (a test's own Ctrl-C is never swallowed), and
-``--executor ray``
-without an address always on a fresh local runtime of its own, whatever cluster Ray's
-recorded-cluster file names, started only after the inputs are checked."""
+console script, a Ctrl-C or SIGTERM that Python dropped raised again at the next progress
+tick or poll, KeyboardInterrupt from ``main`` in-process (a test's own Ctrl-C is never
+swallowed), and ``--executor ray`` without an address always on a fresh local runtime of
+its own, whatever cluster Ray's recorded-cluster file names, started only after the inputs
+are checked."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def test_main_re_raises_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, g0: P
 
 DROPPED = """
 import os, signal, sys, weakref
-from fedrc_edge.interrupts import Stopped, record_interrupts, stop_on_sigterm
+from fedrc_edge.interrupts import Stopped, record_interrupts
 from fedrc_edge.polling import poll
 from fedrc_edge.progress import LineProgress
 

@@ -251,17 +251,13 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
         measures = _measure(edges, base, opts)
         screened = _screen(measures, edges, base, opts)
         if screened.outliers:
-            kept = _without_outliers(edges, screened, opts, warnings)
-            measures = measures.keep([edges.index(e) for e in kept])
-            edges = kept
+            edges, measures = _kept(edges, screened, measures, opts, warnings)
     checked = opts.robust.check_children(len(edges)) if opts.robust is not None else []
     done = _merge(edges, base, strategy, out, opts, screened, measures)
     if done.written is None and screened is None and done.screen.outliers:
-        kept = _without_outliers(edges, done.screen, opts, warnings)
         screened = done.screen
         assert done.seen is not None  # the aborted pass measured every edge
-        measures = done.seen.keep([edges.index(e) for e in kept])  # clip's bounds, known now
-        edges = kept
+        edges, measures = _kept(edges, screened, done.seen, opts, warnings)  # clip's bounds
         if opts.robust is not None:  # the rule acts on the edges kept
             checked = opts.robust.check_children(len(edges))
         done = _merge(edges, base, strategy, out, opts, screened, measures)
@@ -269,6 +265,14 @@ def _merge_screened(edges: list[Checkpoint], base: Checkpoint | None, strategy: 
         done = _merge(edges, base, strategy, out, opts, screened or done.screen, done.seen)
     assert done.written is not None  # a pass with the set's measures is never redone
     return Merged(**vars(done.written), warnings=tuple(warnings + checked))
+
+
+def _kept(edges: list[Checkpoint], screen: Screening, measures: SetMeasures,
+          opts: MergeOptions, warnings: list[str]) -> tuple[list[Checkpoint], SetMeasures]:
+    """The edges the screen kept and their measures from the pass that screened them (no
+    second read to measure them again)."""
+    kept = _without_outliers(edges, screen, opts, warnings)
+    return kept, measures.keep([edges.index(e) for e in kept])
 
 
 def _without_outliers(edges: list[Checkpoint], screen: Screening, opts: MergeOptions,
