@@ -1,15 +1,24 @@
 """Replays the golden command scenarios in cli/scenarios against the real CLI.
 
+What a scenario's golden output holds exactly and what within a tolerance is the scenario
+file's own statement (cli/scenarios/README.md): values that come out of training are
+compared with the relative tolerance the file names, everything else exactly. The suite
+also runs these scenarios under other numeric set-ups (``.ci/run``: no vector kernels, one
+thread), which round training's floats differently.
+
 Set FEDRC_UPDATE_GOLDEN=1 to rewrite cli/golden/ after a deliberate change.
 """
 
 from __future__ import annotations
 
 import io
+import fnmatch
 import json
+import math
 import os
 import re
 from contextlib import redirect_stderr, redirect_stdout
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +58,48 @@ def _normalise(obj: Any, subs: dict[str, str]) -> Any:
     return obj
 
 
+@dataclass(frozen=True)
+class Tolerance:
+    """A scenario's ``toleranced`` entry: dotted paths (``fnmatch`` patterns, ``[i]`` for a
+    list's items) whose numbers may differ from the golden file by ``rel`` relative."""
+
+    rel: float = 0.0
+    paths: tuple[str, ...] = ()
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Tolerance:
+        if obj is None:
+            return cls()
+        rel = float(obj["rel"])
+        assert 0 < rel < 1e-2, f"a tolerance of {rel} would hide real changes"
+        return cls(rel, tuple(obj["paths"]))
+
+    def covers(self, path: str) -> bool:
+        return any(fnmatch.fnmatchcase(path, p) for p in self.paths)
+
+
+def _differences(got: Any, want: Any, tol: Tolerance, path: str = "") -> list[str]:
+    """Where ``got`` differs from ``want``: exactly, except numbers at toleranced paths."""
+    if isinstance(want, dict) and isinstance(got, dict):
+        if set(got) != set(want):
+            return [f"{path or '.'}: keys {sorted(set(got) ^ set(want))} differ"]
+        return [d for k in sorted(want)
+                for d in _differences(got[k], want[k], tol, f"{path}.{k}" if path else k)]
+    if isinstance(want, list) and isinstance(got, list):
+        if len(got) != len(want):
+            return [f"{path}: {len(got)} items, golden {len(want)}"]
+        return [d for i, (g, w) in enumerate(zip(got, want, strict=True))
+                for d in _differences(g, w, tol, f"{path}[{i}]")]
+    numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (got, want))
+    if numbers and tol.covers(path):
+        if math.isclose(got, want, rel_tol=tol.rel, abs_tol=0.0):
+            return []
+        return [f"{path}: {got!r}, golden {want!r} (beyond rel {tol.rel:g})"]
+    if got != want or type(got) is not type(want):
+        return [f"{path}: {got!r}, golden {want!r}"]
+    return []
+
+
 def _keys(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _keys(v) for k, v in obj.items()}
@@ -64,6 +115,7 @@ def test_scenario(scenario: Path, tmp_path: Path, example_logs: Path,
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
     subs = {str(tmp_path): "$TMP", str(example_logs): "$EXAMPLES"}
     update = os.environ.get("FEDRC_UPDATE_GOLDEN") == "1"
+    tol = Tolerance.from_json(spec.get("toleranced"))
     for step in spec["steps"]:
         args = [a.replace("$TMP", str(tmp_path)).replace("$EXAMPLES", str(example_logs))
                 for a in step["run"]]
@@ -89,4 +141,22 @@ def test_scenario(scenario: Path, tmp_path: Path, example_logs: Path,
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(got, indent=2, sort_keys=True) + "\n")
             expected = json.loads(path.read_text())
-            assert got == expected, f"{where}: output differs from {path}"
+            diffs = _differences(got, expected, tol)
+            assert not diffs, f"{where}: output differs from {path}:\n" + "\n".join(diffs)
+
+
+def test_golden_comparison_is_exact_outside_the_toleranced_paths() -> None:
+    tol = Tolerance(1e-5, ("a.norms.*",))
+    want = {"a": {"norms": {"x": 61.8562746933}, "weight": 0.678423723828}, "ids": ["x"]}
+    near = {"a": {"norms": {"x": 61.8562700488}, "weight": 0.678423723828}, "ids": ["x"]}
+    assert _differences(near, want, tol) == []  # 7.5e-8 relative: another CPU's rounding
+    far = {"a": {"norms": {"x": 61.87}, "weight": 0.678423723828}, "ids": ["x"]}
+    assert _differences(far, want, tol) == ["a.norms.x: 61.87, golden 61.8562746933 "
+                                            "(beyond rel 1e-05)"]
+    moved = {"a": {"norms": {"x": 61.8562746933}, "weight": 0.678423723829}, "ids": ["x"]}
+    assert _differences(moved, want, tol) == ["a.weight: 0.678423723829, golden 0.678423723828"]
+    renamed = {"a": {"norms": {"y": 61.8562746933}, "weight": 0.678423723828}, "ids": ["x"]}
+    assert _differences(renamed, want, tol) == ["a.norms: keys ['x', 'y'] differ"]
+    assert _differences({**want, "ids": ["x", "y"]}, want, tol) == ["ids: 2 items, golden 1"]
+    assert _differences({**want, "ids": [1]}, {**want, "ids": [1.0]}, tol) == [
+        "ids[0]: 1, golden 1.0"]
