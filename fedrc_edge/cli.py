@@ -1003,11 +1003,15 @@ def cloud_start(
     trim_beta: TrimBetaOpt = None,
     krum_f: KrumFOpt = None,
     krum_m: KrumMOpt = None,
+    max_contributions: Annotated[int | None, typer.Option(
+        help="Contributions a round looks at, at most (default: the roster's edges, or "
+             "64 without one).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Start a federation at FED: round 0's global (a copy of --base), and the manifest
-    with the rules (signed with --sign-key). An existing federation is refused: starting
-    again is a new FED."""
+    with the rules (signed with --sign-key; then every object is sealed by its writer and
+    --trusted-keys names each party's key file). An existing federation is refused:
+    starting again is a new FED."""
     from .cloud.runner import start_federation
     from .formats.federation import Rules
     from .option_values import duration, integer, number
@@ -1022,7 +1026,9 @@ def cloud_start(
                   drop_outliers,
                   None if max_weight is None else number("--max-weight", max_weight, 0.0,
                                                          1.0, low_open=True),
-                  _robust_json(_robust(robust, clip_factor, trim_beta, krum_f, krum_m)))
+                  _robust_json(_robust(robust, clip_factor, trim_beta, krum_f, krum_m)),
+                  integer("--max-contributions", max_contributions if max_contributions
+                          is not None else (edges or 64), 1))
     manifest = start_federation(fed, base, rules, roster, _sign_key(sign_key),
                                 list(eval_logs or []))
     emit({"federation": str(fed), "round": 0, "base_sha256": manifest.base_sha256,
@@ -1146,12 +1152,14 @@ def _utc_now() -> str:
 
 
 @app.command("status")
-def status(fed: FedArg, as_json: JsonOpt = False) -> None:
-    """The federation at a glance: its rules, the current round, and per round the global's
-    sha256 and each edge's status (merged, refused, late, pending) and weight."""
+def status(fed: FedArg, trusted_keys: TrustedKeysOpt = None, as_json: JsonOpt = False) -> None:
+    """The federation at a glance: its rules and whom it trusts, the current round, per
+    round the global's sha256, each edge's status (merged, refused, late, pending) and
+    weight, and every foreign object its readers ignored. With --trusted-keys, a manifest
+    that is not the cloud's is refused, as the edges refuse it."""
     from .federation_status import federation_status, status_lines
 
-    doc = federation_status(fed)
+    doc = federation_status(fed, _roster(trusted_keys))
     emit(doc, as_json, "\n".join(status_lines(doc)))
 
 

@@ -12,57 +12,84 @@ from . import storage
 from .cloud.runner import round_outcomes
 from .formats.checkpoint import read_header
 from .formats.federation import (
+    MAX_IGNORED,
+    Current,
+    Ignored,
     Layout,
     Manifest,
-    Pointer,
+    current_round,
     read_manifest,
-    read_pointer,
     read_record,
+    read_round,
 )
+from .formats.signing import Roster
 from .storage import location
 
+TRUST_SIGNED = ("signed: every object is checked against the roster's keys; what no key "
+                "attributes is ignored")
+TRUST_UNSIGNED = "unsigned: trusts every writer of the folder or bucket"
 
-def federation_status(fed: str | Path) -> dict[str, Any]:
-    """Rules, the newest published global's round, and per round its global's sha256 and
-    every contribution with its status (merged, refused, late, pending) and weight."""
+
+def federation_status(fed: str | Path, roster: Roster | None = None) -> dict[str, Any]:
+    """Rules, the newest published global's round, and per round its global's sha256,
+    every contribution with its status (merged, refused, late, pending) and weight, and
+    the objects its readers ignored. With ``roster``, the manifest must be the cloud's
+    (as an edge given --trusted-keys checks it)."""
     layout = Layout(location(fed))
     manifest = read_manifest(layout)
-    ptr = read_pointer(layout)
-    newest = ptr.round
-    while storage.info(layout.global_path(newest + 1)) is not None:
+    if roster is not None:
+        manifest.verify(str(layout.manifest), roster)
+    cur = current_round(layout, manifest)
+    newest = cur.round
+    while read_round(layout, manifest, newest + 1).global_ is not None:
         newest += 1  # CURRENT is a hint: the globals are the truth
     rules = manifest.rules
     ended = rules.rounds is not None and newest >= rules.rounds
-    rounds = [{"round": 0, "global_sha256": manifest.base_sha256, "edges": []}]
-    rounds += [_closed_round(layout, r) for r in range(1, newest + 1)]
+    rounds = [{"round": 0, "global_sha256": manifest.base_sha256, "edges": [],
+               "ignored": [i.to_json() for i in read_round(layout, manifest, 0).ignored]}]
+    rounds += [_closed_round(layout, manifest, r) for r in range(1, newest + 1)]
     if not ended:
-        rounds.append(_open_round(layout, manifest, ptr, newest + 1))
+        rounds.append(_open_round(layout, manifest, cur, newest + 1))
     return {"federation": str(fed), "round": newest, "ended": ended,
-            "rules": rules.to_json(), "signed": manifest.signer is not None,
+            "rules": rules.to_json(), "signed": manifest.is_signed,
+            "trust": TRUST_SIGNED if manifest.is_signed else TRUST_UNSIGNED,
             "roster": None if manifest.roster is None else sorted(manifest.roster),
+            "ignored": [i.to_json() for i in cur.ignored],
             "rounds": rounds}
 
 
-def _closed_round(layout: Layout, r: int) -> dict[str, Any]:
-    record = read_record(layout, r)
-    head = read_header(layout.global_path(r))
-    edges = round_outcomes(layout, r, head, closed=True)
-    sha = record.global_sha256 if record is not None else storage.sha256(layout.global_path(r))
+def _closed_round(layout: Layout, manifest: Manifest, r: int) -> dict[str, Any]:
+    objs = read_round(layout, manifest, r)
+    assert objs.global_ is not None
+    record, foreign = read_record(manifest, objs)
+    head = read_header(objs.global_.loc)
+    edges, ignored = round_outcomes(manifest, objs, head, closed=True)
+    sha = record.global_sha256 if record is not None else storage.sha256(objs.global_.loc)
     doc: dict[str, Any] = {"round": r, "global_sha256": sha,
                            "edges": [e.to_json() for e in edges]}
     if record is not None:
         doc.update(closed_at=_utc(record.closed_at), closed_by=record.closed_by,
                    metrics=None if record.metrics is None else dict(record.metrics))
+    doc.update(_ignored([*ignored, *([foreign] if foreign else [])]))
     return doc
 
 
-def _open_round(layout: Layout, manifest: Manifest, ptr: Pointer, r: int) -> dict[str, Any]:
-    edges = round_outcomes(layout, r, None, closed=False)
+def _open_round(layout: Layout, manifest: Manifest, cur: Current, r: int) -> dict[str, Any]:
+    objs = read_round(layout, manifest, r)
+    edges, ignored = round_outcomes(manifest, objs, None, closed=False)
     rules = manifest.rules
     return {"round": r, "global_sha256": None, "edges": [e.to_json() for e in edges],
             "quorum": rules.quorum,
-            "deadline": None if rules.deadline_s is None or r != ptr.round + 1
-            else _utc(ptr.closed_at + rules.deadline_s)}
+            "deadline": None if rules.deadline_s is None or r != cur.round + 1
+            else _utc(cur.closed_at + rules.deadline_s), **_ignored(ignored)}
+
+
+def _ignored(ignored: list[Ignored]) -> dict[str, Any]:
+    """The first ``MAX_IGNORED`` foreign objects by name, and how many there were."""
+    out: dict[str, Any] = {"ignored": [i.to_json() for i in ignored[:MAX_IGNORED]]}
+    if len(ignored) > MAX_IGNORED:
+        out["ignored_count"] = len(ignored)
+    return out
 
 
 def _utc(t: float) -> str:
@@ -74,7 +101,9 @@ def status_lines(doc: dict[str, Any]) -> list[str]:
     rules = doc["rules"]
     lines = [f"federation {doc['federation']}: round {doc['round']}"
              + (" (ended)" if doc["ended"] else "")
-             + f"; rules: {json.dumps(rules, separators=(', ', ': '))}"]
+             + f"; rules: {json.dumps(rules, separators=(', ', ': '))}",
+             f"trust: {doc['trust']}"]
+    lines += [_ignored_line(i) for i in doc["ignored"]]
     for rd in doc["rounds"]:
         sha = rd["global_sha256"]
         head = f"round {rd['round']}: " + (f"global {sha[:16]}..." if sha else "open")
@@ -90,4 +119,11 @@ def status_lines(doc: dict[str, Any]) -> list[str]:
             weight = "" if e["weight"] is None else f" weight {e['weight']:.4f}"
             why = f" ({e['kind']}: {e['reason']})" if e.get("reason") else ""
             lines.append(f"  {e['id']:<20} {e['status']:<8}{weight} {e['sha256'][:16]}...{why}")
+        lines += [f"  {_ignored_line(i)}" for i in rd.get("ignored", [])]
+        if rd.get("ignored_count"):
+            lines.append(f"  ... {rd['ignored_count']} foreign objects in all")
     return lines
+
+
+def _ignored_line(i: dict[str, Any]) -> str:
+    return f"ignored ({i['why']}, {i['kind']}): {i['path']} claims {i['claims']}"

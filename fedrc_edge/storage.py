@@ -300,6 +300,50 @@ def find(loc: str, suffix: str) -> list[Location]:
     return sorted(f"{scheme}://{p}" for p in found if str(p).endswith(suffix))
 
 
+@dataclass(frozen=True)
+class Listed:
+    """One file under a listed folder: where it is, its path below the folder (``/``
+    between parts), and its size as the listing reports it."""
+
+    loc: Location
+    rel: str
+    size: int
+
+
+def listing(folder: Location) -> list[Listed]:
+    """Every file under ``folder`` at any depth, sorted by ``rel``, from one listing (one
+    paged request on a store, 1,000 names a page on S3; a walk of the folder locally); a
+    writer's hidden temp files and links are left out. Nothing is read: a reader decides
+    from names and sizes what it will open."""
+    loc = location(folder)
+    local = local_path(loc)
+    out: list[Listed] = []
+    if local is not None:
+        if not local.is_dir():
+            return []
+        for dirpath, dirnames, filenames in os.walk(local):
+            dirnames[:] = [d for d in dirnames if not d.startswith(".")]
+            for f in filenames:
+                p = Path(dirpath) / f
+                if f.startswith(".") or not p.is_file() or p.is_symlink():
+                    continue
+                out.append(Listed(p, p.relative_to(local).as_posix(), p.stat().st_size))
+        return sorted(out, key=lambda e: e.rel)
+    fs, path = filesystem(str(loc))
+    scheme = str(loc).partition("://")[0]
+    fs.invalidate_cache(path)
+    try:
+        found = fs.find(path, detail=True)
+    except OSError as exc:
+        raise FedrcError(f"{loc}: {exc}") from exc
+    root = path.rstrip("/") + "/"
+    for key, doc in sorted(found.items()):
+        if doc.get("type") != "file" or not key.startswith(root):
+            continue
+        out.append(Listed(f"{scheme}://{key}", key[len(root):], int(doc.get("size", 0))))
+    return out
+
+
 def subfolders(loc: Location) -> list[Location]:
     """The folders (prefixes) directly under ``loc``, sorted."""
     loc = location(loc)

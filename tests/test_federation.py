@@ -23,7 +23,14 @@ from fedrc_edge.cli import main
 from fedrc_edge.cloud.runner import CloudOptions, cloud_step, start_federation
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.formats.checkpoint import load_all
-from fedrc_edge.formats.federation import Layout, Rules, read_pointer
+from fedrc_edge.formats.federation import (
+    Layout,
+    Rules,
+    current_round,
+    read_manifest,
+    read_round,
+)
+from fedrc_edge.formats.signing import load_signing_key
 
 from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
 
@@ -146,7 +153,7 @@ def _federation(fed: Fed, tamper: Any, late: Any, fetch: Any) -> dict[str, Any]:
     tamper(fed.edge("B")["path"])
     closed = fed.cloud()
     assert closed["action"] == "closed" and closed["round"] == 2
-    late(f"{fed.root}/rounds/000001/global.fedrc", f"{fed.root}/rounds/000002/edges/C.fedrc")
+    late(*_sealed_paths(fed, 1, "C"))
     # round 3: everyone again, from round 2's global; then the federation has ended
     for e in EDGES:
         assert fed.edge(e)["action"] == "contributed"
@@ -154,8 +161,21 @@ def _federation(fed: Fed, tamper: Any, late: Any, fetch: Any) -> dict[str, Any]:
     assert fed.edge("A")["action"] == "federation-ended"
     assert fed.cloud()["action"] == "federation-ended"
     status = fed.run(["status", fed.root, "--json"])
-    return {"status": status, "final": fetch(f"{fed.root}/rounds/000003/global.fedrc"),
-            "idle": fed.idle}
+    final = read_round(Layout(fed.root), read_manifest(Layout(fed.root)), 3).global_
+    assert final is not None
+    return {"status": status, "final": fetch(str(final.loc)), "idle": fed.idle}
+
+
+def _sealed_paths(fed: Fed, r: int, edge: str) -> tuple[str, str]:
+    """Round r's global, and where ``edge`` (with its own key) puts its contribution to
+    round r + 1: the names no other party can compute."""
+    layout = Layout(fed.root)
+    manifest = read_manifest(layout)
+    found = read_round(layout, manifest, r).global_
+    assert found is not None
+    seal = manifest.seal_for(load_signing_key(fed.keys / f"{edge}.key"), r + 1,
+                             "contribution", edge)
+    return str(found.loc), str(layout.contribution_path(r + 1, edge, seal))
 
 
 def _check(result: dict[str, Any], by_hand: dict[str, torch.Tensor]) -> None:
@@ -186,14 +206,15 @@ def test_a_federation_on_a_local_folder(tmp_path: Path, keys: Path, example_logs
         Path(path).write_bytes(bytes(data))
 
     def late(base: str, out: str) -> None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
         _ok(["ingest", str(_logs(example_logs, "C")), "--base", base, "--edge-id", "C",
              *TRAIN, "--sign-key", str(keys / "C.key"), "--out", out])
 
     result = _federation(fed, tamper, late, Path)
     _check(result, by_hand)
     rounds = tmp_path / "fed" / "rounds"
-    assert sorted(p.relative_to(rounds).as_posix() for p in rounds.rglob("global.fedrc")) == [
-        f"{r:06d}/global.fedrc" for r in range(4)]
+    assert sorted(p.parent.name for p in rounds.rglob("global.*.fedrc")) == [
+        f"{r:06d}" for r in range(4)]
     assert not list((tmp_path / "fed").rglob("*.tmp"))
 
 
@@ -242,8 +263,8 @@ def test_a_federation_on_s3(tmp_path: Path, keys: Path, example_logs: Path,
     assert 0 < len(result["idle"]["edge"]) <= 3, result["idle"]
     assert 0 < len(result["idle"]["cloud"]) <= 3, result["idle"]
     keys_in = sorted(o["Key"] for o in c.list_objects_v2(Bucket="fed")["Contents"])
-    assert [k for k in keys_in if k.endswith("global.fedrc")] == [
-        f"run/rounds/{r:06d}/global.fedrc" for r in range(4)]
+    assert [k.split("/")[2] for k in keys_in if k.split("/")[-1].startswith("global.")] == [
+        f"{r:06d}" for r in range(4)]
     assert not c.list_multipart_uploads(Bucket="fed").get("Uploads")
 
 
@@ -269,7 +290,7 @@ def test_deadline_closes_with_what_arrived_on_the_cloud_clock(tmp_path: Path,
     assert late.action == "closed" and late.record is not None
     assert late.record.closed_by == "deadline"
     assert [e.id for e in late.record.edges] == ["A"]
-    assert read_pointer(Layout(fed)).round == 1
+    assert current_round(Layout(fed), read_manifest(Layout(fed))).round == 1
 
 
 def test_min_edges_holds_a_round_at_its_deadline(tmp_path: Path, example_logs: Path) -> None:
@@ -300,9 +321,12 @@ def test_an_edge_refuses_a_manifest_not_signed_by_the_cloud(tmp_path: Path, keys
                                                             ) -> None:
     g0 = tmp_path / "g0.fedrc"
     _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-         "--input-size", SIZE, "--out", str(g0), "--sign-key", str(keys / "cloud.key")])
+         "--input-size", SIZE, "--out", str(g0), "--sign-key", str(keys / "A.key")])
     fed = tmp_path / "fed"
-    _ok(["cloud", "start", str(fed), "--base", str(g0), "--sign-key", str(keys / "A.key")])
+    imposter = keys / "imposter.toml"  # a roster that gives edge A's key as the cloud's
+    imposter.write_text('cloud = "A.pub"\nB = "B.pub"\nC = "C.pub"\n')
+    _ok(["cloud", "start", str(fed), "--base", str(g0), "--sign-key", str(keys / "A.key"),
+         "--trusted-keys", str(imposter)])
     capsys.readouterr()
     assert main(["edge", "run", str(fed), str(example_logs / "city-a"), "--edge-id", "A",
                  "--trusted-keys", str(keys / "roster.toml"), "--once"]) == 3
@@ -399,7 +423,7 @@ def test_eval_logs_put_the_new_globals_metrics_in_the_record(tmp_path: Path,
     cfg.write_text(f'edge_id = "A"\nlocal_steps = 1\nstats_cache = "{tmp_path / "cache"}"\n')
     _ok(["edge", "run", str(fed), str(example_logs / "city-a"), "--config", str(cfg),
          "--once"])
-    assert (fed / "rounds" / "000001" / "edges" / "A.fedrc").is_file()
+    assert (fed / "rounds" / "000001" / "edges" / "A" / "contribution.fedrc").is_file()
     _ok(["cloud", "run", str(fed), "--once"])
     record = json.loads((fed / "rounds" / "000001" / "record.json").read_text())
     out = subprocess.run([sys.executable, "-m", "fedrc_edge.cli", "evaluate",

@@ -70,7 +70,7 @@ def test_killed_edge_run_contributes_once_and_whole(tmp_path: Path, started: Pat
     shutil.copytree(started, ref)
     run = server.run(_edge(ref, example_logs / "city-a", "A", cache))
     assert run["code"] == 0
-    mine = Path("rounds/000001/edges/A.fedrc")
+    mine = Path("rounds/000001/edges/A/contribution.fedrc")
     ref_tensors = load_all(ref / mine)[1]
     rng = random.Random(19)
     outcomes = {"killed before publishing": 0, "killed after publishing": 0, "finished": 0}

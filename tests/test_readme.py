@@ -75,7 +75,7 @@ def test_the_readme_blocks_run_as_written(tmp_path: Path,
     federation = _commands(_section("## Run a federation").split("As a systemd service")[0])
     assert [c.split()[1] for c in federation] == ["cloud", "edge", "cloud", "status"]
     _run_block(federation, try_dir, logs)
-    assert (try_dir / "fed" / "rounds" / "000001" / "global.fedrc").is_file()
+    assert len(list((try_dir / "fed" / "rounds" / "000001").glob("global.*.fedrc"))) == 1
     ray_block = _commands(_section("## An edge on a Ray cluster and an object store")
                           .split("Every argument that names logs")[0])
     assert any("pip install '.[ray]'" in c for c in ray_block)

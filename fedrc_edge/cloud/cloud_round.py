@@ -123,6 +123,13 @@ def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_lo
         check_disjoint_logs([(str(e.path), e.header) for e in edges])
 
 
+def check_edge_alone(e: Checkpoint, roster: Roster | None) -> None:
+    """The checks of one edge from its header alone (kind, claims, model, tensors, its
+    signer against the roster), as merge makes them: what a federation's cloud checks of
+    each contribution once, before any merge reads a tensor."""
+    _check_edges([e], roster, allow_shared_logs=True)
+
+
 def _check_edge_model(e: Checkpoint, h: Header) -> None:
     """The edge's model record, its claims, and its model tensors against that model."""
     where = str(e.path)

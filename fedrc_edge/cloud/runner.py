@@ -2,18 +2,18 @@
 
 ``start_federation`` writes round 0's global, ``CURRENT`` and, last, the manifest: a
 federation exists exactly when its manifest does. ``cloud_step`` is one idempotent step a
-scheduler can repeat: it closes the open round when its quorum is in (or its deadline has
-passed with enough edges), merging exactly the contributions it listed with today's merge,
-publishes the next global create-only, records the round, and moves ``CURRENT``. Every
-step starts from the files alone, so a cloud killed anywhere is resumed by running it again
-(formats/federation.md, "Commit protocol").
+scheduler can repeat: it lists the open round once, keeps the contributions their edges
+sealed (the rest is ignored, never counted), closes the round when its quorum is in (or
+its deadline has passed with enough edges), checks every contribution once from its size
+and header, merges the rest with today's merge, publishes the next global create-only under
+the cloud's sealed name, records the round, and moves ``CURRENT``. Every step starts from
+the files alone, so a cloud killed anywhere is resumed by running it again
+(formats/federation.md, "Commit protocol", "Threat model").
 """
 
 from __future__ import annotations
 
-import json
 import time
-import urllib.parse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,27 +23,36 @@ from .. import storage
 from ..errors import ClaimError, FedrcError, UsageError
 from ..formats.checkpoint import Written, open_checkpoint, read_header
 from ..formats.federation import (
+    MAX_IGNORED,
     MAX_SMALL,
+    Contribution,
+    Current,
     EdgeOutcome,
+    Ignored,
     Layout,
     Manifest,
     Pointer,
+    RoundObjects,
     RoundRecord,
     Rules,
+    current_round,
     read_manifest,
-    read_pointer,
     read_record,
     read_refusals,
+    read_round,
     write_pointer,
+    write_record,
+    write_refusals,
 )
 from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
 from ..storage import Location, location
 from ..strategies.robust import robust_from_json
-from .cloud_round import Merged, MergeOptions, merge
+from .cloud_round import Merged, MergeOptions, check_edge_alone, merge
 
 Say = Callable[[str], None]
+SIZE_FACTOR = 3  # a contribution holds the model and at most two models' worth of state
 
 
 def _quiet(_: str) -> None:
@@ -63,27 +72,44 @@ def start_federation(fed: str | Path, base: str | Path, rules: Rules,
         raise FedrcError(f"{fed}: a federation exists there already; starting again is a "
                          "new federation: give another folder or prefix")
     sha = _check_base(base, roster)
-    if sign_key is not None and roster is not None \
-            and roster.fingerprints.get(CLOUD_ID) != sign_key.signer_record().fingerprint:
-        raise UsageError(f"--sign-key is not the key {roster.source} registers for "
-                         f"{CLOUD_ID!r}: the edges would refuse every global")
-    g0 = layout.global_path(0)
+    manifest = _new_manifest(sha, rules, roster, sign_key, eval_logs)
+    g0 = layout.global_path(0, manifest.seal_for(sign_key, 0, "global", CLOUD_ID))
     storage.ensure_folder(storage.parent(g0))
-    found = storage.info(g0)
+    found = read_round(layout, manifest, 0).global_
     if found is None:
         storage.copy_file(location(base), g0)
-    elif storage.sha256(g0) != sha:
-        raise FedrcError(f"{g0}: an interrupted start left another base there; give the same "
-                         "--base, or start a new federation elsewhere")
-    write_pointer(layout, Pointer(0, sha, clock()))
-    manifest = Manifest(created_at(), sha, rules,
-                        None if roster is None else dict(roster.fingerprints),
-                        tuple(str(d) for d in eval_logs))
-    if sign_key is not None:
-        manifest = manifest.signed(sign_key)
+    elif storage.name(found.loc) != storage.name(g0) or storage.sha256(g0) != sha:
+        raise FedrcError(f"{found.loc}: an interrupted start left another base there; give "
+                         "the same --base, or start a new federation elsewhere")
+    write_pointer(layout, manifest, Pointer(0, storage.name(g0), sha, clock()), sign_key)
     if not storage.create_only(layout.manifest, manifest.to_bytes()):
         raise FedrcError(f"{fed}: another start created this federation meanwhile")
     return manifest
+
+
+def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: SigningKey | None,
+                  eval_logs: Sequence[str | Path]) -> Manifest:
+    """The manifest of a new federation: signed, with every party's public key, when the
+    cloud signs (then every object is sealed by its writer, so the roster must give keys,
+    not only fingerprints)."""
+    keys = None
+    if sign_key is not None:
+        if roster is None:
+            raise UsageError("a signed federation needs --trusted-keys: the roster of the "
+                             "keys that seal each edge's contributions")
+        if roster.fingerprints.get(CLOUD_ID) != sign_key.signer_record().fingerprint:
+            raise UsageError(f"--sign-key is not the key {roster.source} registers for "
+                             f"{CLOUD_ID!r}: the edges would refuse every global")
+        lacking = sorted(set(roster.fingerprints) - set(roster.public_keys))
+        if lacking:
+            raise UsageError(f"{roster.source}: {', '.join(map(repr, lacking))} given by "
+                             "fingerprint only; a federation's roster names each key file "
+                             "(readers check seals with the keys themselves)")
+        keys = dict(roster.public_keys)
+    manifest = Manifest(created_at(), sha, rules,
+                        None if roster is None else dict(roster.fingerprints),
+                        tuple(str(d) for d in eval_logs), keys=keys)
+    return manifest if sign_key is None else manifest.signed(sign_key)
 
 
 def _check_base(base: str | Path, roster: Roster | None) -> str:
@@ -114,7 +140,7 @@ class CloudAction:
         out: dict[str, Any] = {"action": self.action, "round": self.round,
                                "message": self.message}
         if self.record is not None:
-            out["record"] = json.loads(self.record.to_bytes())
+            out["record"] = self.record.body()
         return out
 
 
@@ -136,29 +162,33 @@ def cloud_step(fed: str | Path, opts: CloudOptions | None = None,
     layout = Layout(location(fed))
     manifest = manifest or read_manifest(layout)
     _check_sign_key(manifest, opts.sign_key, str(fed))
-    ptr = read_pointer(layout)
+    cur = current_round(layout, manifest)
     rules = manifest.rules
-    if rules.rounds is not None and ptr.round >= rules.rounds:
-        return CloudAction("federation-ended", ptr.round,
-                           f"federation ended: round {ptr.round} of {rules.rounds} closed")
-    r = ptr.round + 1
-    contributions = storage.files(layout.edges_folder(r), ".fedrc")
-    closed_by = _closes_by(rules, ptr, len(contributions), clock())
-    if closed_by is None:
-        return CloudAction("waiting", r, _waiting_line(rules, ptr, r, len(contributions)))
-    sha = None
-    if storage.info(layout.global_path(r)) is None:
-        published = _merge_round(layout, manifest, ptr, r, contributions, opts, say)
+    if rules.rounds is not None and cur.round >= rules.rounds:
+        return CloudAction("federation-ended", cur.round,
+                           f"federation ended: round {cur.round} of {rules.rounds} closed")
+    r = cur.round + 1
+    objs = read_round(layout, manifest, r)
+    closed_by = _closes_by(rules, cur, len(objs.contributions), clock())
+    if objs.global_ is None:
+        if closed_by is None:
+            return CloudAction("waiting", r, _waiting_line(rules, cur, r, objs))
+        published = _merge_round(layout, manifest, cur, objs, opts, say)
         if published is None:
             return CloudAction("waiting", r, f"round {r}: too few contributions left after "
                                f"refusals (at least {rules.min_edges}); waiting for more")
-        sha = published.sha256
-    record = _record_round(layout, manifest, r, closed_by, opts, clock, sha)
-    write_pointer(layout, Pointer(r, record.global_sha256, record.closed_at))
+        objs = read_round(layout, manifest, r)
+    assert objs.global_ is not None
+    record = _record_round(layout, manifest, objs, closed_by or "deadline", opts, clock)
+    write_pointer(layout, manifest, Pointer(r, storage.name(objs.global_.loc),
+                                            record.global_sha256, record.closed_at),
+                  opts.sign_key)
     merged = sum(e.status == "merged" for e in record.edges)
-    return CloudAction("closed", r, f"closed round {r} by {closed_by}: merged {merged} "
-                       f"edge(s), refused {sum(e.status == 'refused' for e in record.edges)}; "
-                       f"global sha256 {record.global_sha256}", record)
+    ignored = f", ignored {record.ignored_count} foreign object(s)" \
+        if record.ignored_count else ""
+    return CloudAction("closed", r, f"closed round {r} by {record.closed_by}: merged {merged} "
+                       f"edge(s), refused {sum(e.status == 'refused' for e in record.edges)}"
+                       f"{ignored}; global sha256 {record.global_sha256}", record)
 
 
 def _check_sign_key(manifest: Manifest, key: SigningKey | None, where: str) -> None:
@@ -175,133 +205,147 @@ def _check_sign_key(manifest: Manifest, key: SigningKey | None, where: str) -> N
                          f"(sha256:{manifest.signer.fingerprint})")
 
 
-def _closes_by(rules: Rules, ptr: Pointer, arrived: int, now: float) -> str | None:
+def _closes_by(rules: Rules, cur: Current, arrived: int, now: float) -> str | None:
     """``quorum`` or ``deadline`` when the open round closes now, else None."""
     if arrived >= rules.quorum:
         return "quorum"
-    if rules.deadline_s is not None and now >= ptr.closed_at + rules.deadline_s \
+    if rules.deadline_s is not None and now >= cur.closed_at + rules.deadline_s \
             and arrived >= rules.min_edges:
         return "deadline"
     return None
 
 
-def _waiting_line(rules: Rules, ptr: Pointer, r: int, arrived: int) -> str:
-    line = f"round {r}: {arrived} of {rules.quorum} edge(s) in"
+def _waiting_line(rules: Rules, cur: Current, r: int, objs: RoundObjects) -> str:
+    line = f"round {r}: {len(objs.contributions)} of {rules.quorum} edge(s) in"
     if rules.deadline_s is not None:
-        at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(ptr.closed_at + rules.deadline_s))
+        at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(cur.closed_at + rules.deadline_s))
         line += f"; deadline {at} (then at least {rules.min_edges} edge(s))"
+    if objs.ignored:
+        line += f"; ignored {len(objs.ignored)} foreign object(s)"
     return line
 
 
-def _merge_round(layout: Layout, manifest: Manifest, ptr: Pointer, r: int,
-                 contributions: list[Location], opts: CloudOptions, say: Say
-                 ) -> Merged | Written | None:
-    """Merge exactly the listed contributions into round r's global, leaving out (and
-    recording, one object each, before the global exists) every edge the merge refuses;
-    None when fewer than ``min_edges`` are left. Another cloud publishing the global first
-    ends this attempt without a second one (its global is returned)."""
-    refused = read_refusals(layout, r)
-    kept = [c for c in contributions if storage.name(c) not in refused]
-    merge_opts = MergeOptions(
-        base_path=layout.global_path(ptr.round), sign_key=opts.sign_key,
-        roster=manifest.roster_of(f"{layout.root} (manifest roster)"),
-        max_update_ratio=manifest.rules.max_update_ratio,
-        drop_outliers=manifest.rules.drop_outliers, max_weight=manifest.rules.max_weight,
-        robust=None if manifest.rules.robust is None else robust_from_json(
-            manifest.rules.robust))
-    out = layout.global_path(r)
+def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundObjects,
+                 opts: CloudOptions, say: Say) -> Merged | Written | None:
+    """Merge the round's contributions into its global, after one pass that checks each
+    from its size and header; every edge refused (then, or by the merge) is recorded
+    before the global exists, all refusals of a pass in one object. None when fewer than
+    ``min_edges`` are left. Another cloud publishing the global first ends this attempt
+    without a second one (its global is returned)."""
+    r = objs.round
+    refused, _ = read_refusals(manifest, objs)
+    roster = manifest.roster_of(f"{layout.root} (manifest roster)")
+    fresh = [_precheck(c, cur, roster) for c in objs.contributions if c.id not in refused]
+    for outcome in (o for o in fresh if isinstance(o, EdgeOutcome)):
+        refused[outcome.id] = outcome
+        say(f"round {r}: refused {outcome.id} ({outcome.kind}): {outcome.reason}")
+    if any(isinstance(o, EdgeOutcome) for o in fresh):
+        write_refusals(layout, manifest, r, list(refused.values()), opts.sign_key)
+    kept = [c for c in objs.contributions if c.id not in refused]
+    out = layout.global_path(r, manifest.seal_for(opts.sign_key, r, "global", CLOUD_ID))
+    merge_opts = _merge_options(manifest, cur, opts, roster)
     storage.sweep_temps(out)
     while len(kept) >= manifest.rules.min_edges and kept:
         try:
-            return merge(kept, out, merge_opts)
+            return merge([c.loc for c in kept], out, merge_opts)
         except FedrcError as exc:
-            culprit = next((c for c in kept if str(exc).startswith(f"{c}:")), None)
+            culprit = next((c for c in kept if str(exc).startswith(f"{c.loc}:")), None)
             if culprit is None:
                 if storage.info(out) is not None:
                     say(f"round {r}: another cloud run published the global first")
                     return Written(str(out), storage.sha256(out), read_header(out))
                 raise
             outcome = _refusal(culprit, exc)
-            storage.ensure_folder(layout.refusals_folder(r))
-            storage.create_only(layout.refusal_path(r, _id_of_name(culprit)),
-                                json.dumps(outcome.to_json()).encode())
+            refused[outcome.id] = outcome
+            write_refusals(layout, manifest, r, list(refused.values()), opts.sign_key)
             say(f"round {r}: refused {outcome.id} ({outcome.kind}): {outcome.reason}")
             kept.remove(culprit)
     return None
 
 
-def _refusal(path: Location, exc: FedrcError) -> EdgeOutcome:
-    """The record of a contribution the merge refused: its id (its header's when the
-    header can be read), sha256, a kind and the one-line reason."""
+def _merge_options(manifest: Manifest, cur: Current, opts: CloudOptions,
+                   roster: Roster | None) -> MergeOptions:
+    rules = manifest.rules
+    return MergeOptions(
+        base_path=cur.global_loc, sign_key=opts.sign_key, roster=roster,
+        max_update_ratio=rules.max_update_ratio, drop_outliers=rules.drop_outliers,
+        max_weight=rules.max_weight,
+        robust=None if rules.robust is None else robust_from_json(rules.robust))
+
+
+def _precheck(c: Contribution, cur: Current, roster: Roster | None) -> EdgeOutcome | None:
+    """A contribution checked once before any merge, from what costs no tensor read: its
+    size against the base's (from the listing), then its bounded header (merge's header
+    checks, its id against the folder's, its base against the round's global)."""
+    base = storage.info(cur.global_loc)
+    if base is not None and not base.size // SIZE_FACTOR <= c.size <= \
+            SIZE_FACTOR * base.size + (64 << 20):
+        return EdgeOutcome(c.id, "", "refused", None, f"{c.size} bytes, where round "
+                           f"{cur.round}'s global has {base.size}: not a contribution to it",
+                           "invalid")
+    try:
+        with open_checkpoint(c.loc) as ck:
+            check_edge_alone(ck, roster)
+            h = ck.header
+            if h.id != c.id:
+                raise FedrcError(f"{c.loc}: claims id {h.id!r} from {c.id!r}'s folder")
+            if cur.global_sha256 is not None and (h.base is None
+                                                  or h.base.sha256 != cur.global_sha256):
+                raise FedrcError(f"{c.loc}: did not train from round {cur.round}'s global")
+    except FedrcError as exc:
+        return _refusal(c, exc, sha="")
+    return None
+
+
+def _refusal(c: Contribution, exc: FedrcError, sha: str | None = None) -> EdgeOutcome:
+    """The record of a contribution refused: its id (its folder's), sha256 (when read
+    whole already), a kind and the one-line reason."""
     kind = "invalid"
     if isinstance(exc, TrustError):
         kind = exc.kind
     elif isinstance(exc, ClaimError):
         kind = "screened" if exc.field in ("update", "parameters") else "failed-claim"
-    try:
-        ident = read_header(path).id
-    except FedrcError:
-        ident = _id_of_name(path)
-    reason = str(exc).splitlines()[0][len(str(path)) + 2:][:500]
-    return EdgeOutcome(ident, storage.sha256(path), "refused", None, reason, kind)
+    reason = str(exc).splitlines()[0].removeprefix(f"{c.loc}: ")[:500]
+    return EdgeOutcome(c.id, storage.sha256(c.loc) if sha is None else sha, "refused", None,
+                       reason, kind)
 
 
-def _id_of_name(path: Location) -> str:
-    """The edge id a contribution's file name encodes (``edge.runner`` names it)."""
-    return urllib.parse.unquote(storage.name(path).removesuffix(".fedrc"))
-
-
-def _record_round(layout: Layout, manifest: Manifest, r: int, closed_by: str,
-                  opts: CloudOptions, clock: Callable[[], float], sha: str | None
-                  ) -> RoundRecord:
-    """Round r's record (create-only; one that exists is the record), from the global the
-    round published, the refusals, and what else sits in the round's folder."""
-    existing = read_record(layout, r)
+def _record_round(layout: Layout, manifest: Manifest, objs: RoundObjects, closed_by: str,
+                  opts: CloudOptions, clock: Callable[[], float]) -> RoundRecord:
+    """Round r's record (create-only under the cloud's sealed name; one the cloud signed
+    already is the record), from the global the round published, the refusals, and what
+    else sits in the round's folder."""
+    existing, _ = read_record(manifest, objs)
     if existing is not None:
         return existing
-    head = read_header(layout.global_path(r))
-    edges = round_outcomes(layout, r, head, closed=True)
-    metrics = _evaluate(layout.global_path(r), manifest.eval_logs, opts.device)
-    record = RoundRecord(r, sha or storage.sha256(layout.global_path(r)), clock(), closed_by,
-                         tuple(edges), metrics)
-    storage.sweep_temps(layout.record_path(r))
-    if not storage.create_only(layout.record_path(r), record.to_bytes()):
-        found = read_record(layout, r)
-        assert found is not None
-        return found
+    assert objs.global_ is not None
+    head = read_header(objs.global_.loc)
+    edges, ignored = round_outcomes(manifest, objs, head, closed=True)
+    metrics = _evaluate(objs.global_.loc, manifest.eval_logs, opts.device)
+    record = RoundRecord(objs.round, storage.sha256(objs.global_.loc), clock(), closed_by,
+                         tuple(edges), metrics, (), tuple(ignored[:MAX_IGNORED]), len(ignored))
+    if not write_record(layout, manifest, record, opts.sign_key):
+        found, _ = read_record(manifest, read_round(layout, manifest, objs.round))
+        if found is not None:
+            return found
     return record
 
 
-def round_outcomes(layout: Layout, r: int, head: Header | None, closed: bool
-                   ) -> list[EdgeOutcome]:
-    """Every contribution to round r: merged (the global's children, with weights), refused
-    (the refusal objects), and the rest late (the round is closed) or pending (it is open).
-    ``head`` is round r's global's header, when it exists."""
-    merged = {} if head is None else {c.sha256: c for c in head.children}
-    refused = read_refusals(layout, r)
-    out = [EdgeOutcome(c.id, c.sha256, "merged", c.weight)
-           for c in (head.children if head is not None else ()) if c.sha256 is not None]
-    out += sorted(refused.values(), key=lambda e: e.id)
-    paths = {str(i.path): i.sha256 for i in head.provenance.inputs if i.role == "edge"} \
-        if head is not None else {}
-    for path in storage.files(layout.edges_folder(r), ".fedrc"):
-        if storage.name(path) in refused:
+def round_outcomes(manifest: Manifest, objs: RoundObjects, head: Header | None, closed: bool
+                   ) -> tuple[list[EdgeOutcome], list[Ignored]]:
+    """Every contribution to a round: merged (the global's children, with weights), refused
+    (the refusal objects), and the rest late (the round is closed) or pending (it is open);
+    and every object ignored. ``head`` is the round's global's header, when it exists."""
+    refused, ignored = read_refusals(manifest, objs)
+    merged = {c.id: c for c in (head.children if head is not None else ())
+              if c.sha256 is not None}
+    out = [EdgeOutcome(c.id, c.sha256 or "", "merged", c.weight) for c in merged.values()]
+    out += sorted((e for i, e in refused.items() if i not in merged), key=lambda e: e.id)
+    for c in objs.contributions:
+        if c.id in merged or c.id in refused:
             continue
-        sha = paths.get(str(path))
-        if sha is not None and sha in merged:
-            continue
-        sha = sha or storage.sha256(path)
-        if sha in merged:
-            continue
-        out.append(EdgeOutcome(_header_id(path), sha, "late" if closed else "pending"))
-    return out
-
-
-def _header_id(path: Location) -> str:
-    try:
-        return read_header(path).id
-    except FedrcError:
-        return _id_of_name(path)
+        out.append(EdgeOutcome(c.id, storage.sha256(c.loc), "late" if closed else "pending"))
+    return out, [*objs.ignored, *ignored]
 
 
 def _evaluate(checkpoint: Location, logs: Sequence[str], device: str

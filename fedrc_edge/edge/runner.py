@@ -1,10 +1,12 @@
 """The edge's side of a federation that runs itself (`fedrc edge run`).
 
-``edge_step`` is one idempotent step: it finds the newest global (``CURRENT``, checked
-against the globals), and if this edge has not contributed to the round that global opened,
-runs the same ingest as `fedrc ingest` from it and publishes the edge checkpoint into the
-round create-only, so two instances of one edge id never both count: the second is told so.
-An idle step (already contributed, waiting for the cloud) costs three small requests
+``edge_step`` is one idempotent step: it finds the newest global (``CURRENT`` when the cloud
+signed it, then one listing of the next round, which also shows a newer global), and if this
+edge has not contributed to the round that global opened, runs the same ingest as `fedrc
+ingest` from it and publishes the edge checkpoint create-only under this edge's sealed name
+for that round, which nobody else can compute: two instances of one edge id race for one
+name and the second is told so, and no other party can take it first. An idle step
+(already contributed, waiting for the cloud) costs three small requests
 (formats/federation.md).
 """
 
@@ -17,7 +19,8 @@ from typing import Any
 
 from .. import storage
 from ..errors import FedrcError
-from ..formats.federation import Layout, Manifest, read_manifest, read_pointer
+from ..formats.checkpoint import read_header
+from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
 from ..progress import ProgressSink
 from ..storage import location
 from .edge_round import IngestOptions, ingest
@@ -50,26 +53,34 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
         manifest = read_manifest(layout)
         manifest.verify(str(layout.manifest), opts.roster)
     rules = manifest.rules
-    r = read_pointer(layout).round
+    cur = current_round(layout, manifest)
+    r, base = cur.round, cur.global_loc
     me = opts.edge_id
     while True:
         if rules.rounds is not None and r >= rules.rounds:
             return EdgeAction("federation-ended", r, f"federation ended: round {r} of "
                               f"{rules.rounds} closed")
-        mine = layout.edge_path(r + 1, me)
-        if storage.info(mine) is not None:
+        objs = read_round(layout, manifest, r + 1)
+        mine = layout.contribution_path(r + 1, me, manifest.seal_for(opts.sign_key, r + 1,
+                                                                    "contribution", me))
+        if objs.global_ is not None:
+            r, base = r + 1, objs.global_.loc  # CURRENT is behind the globals
+            continue
+        if any(storage.name(c.loc) == storage.name(mine) for c in objs.contributions
+               if c.id == me):
             return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: edge {me} has "
                               "contributed; waiting for the cloud to close it", str(mine))
-        if storage.info(layout.global_path(r + 1)) is None:
-            break
-        r += 1  # CURRENT is behind the globals (a cloud stopped before moving it)
-    storage.ensure_folder(layout.edges_folder(r + 1))
+        break
+    found = read_header(base).round
+    if found != r:
+        raise FedrcError(f"{base}: is round {found}'s global under round {r}'s name; "
+                         "refused (a global planted from another round)")
+    storage.ensure_folder(storage.parent(mine))
     storage.sweep_temps(mine)
     if say is not None:
         say(f"round {r + 1}: edge {me} training from round {r}'s global")
     try:
-        written = ingest(logdirs, layout.global_path(r), mine, replace(opts, force=False),
-                         progress)
+        written = ingest(logdirs, base, mine, replace(opts, force=False), progress)
     except FedrcError:
         if storage.info(mine) is None:
             raise
@@ -78,4 +89,3 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
                           str(mine))
     return EdgeAction("contributed", r + 1, f"round {r + 1}: contributed {mine} (trained "
                       f"from round {r}'s global)", written.path, written.sha256)
-

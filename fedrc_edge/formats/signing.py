@@ -15,7 +15,7 @@ import hashlib
 import os
 import stat
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -140,6 +140,7 @@ class Roster:
 
     source: str
     fingerprints: dict[str, str]
+    public_keys: dict[str, str] = field(default_factory=dict)  # raw key (hex), where known
 
     def check(self, where: str, ident: str, signer: SignatureCheck) -> None:
         """Refuse a file that is unsigned, signed by an unknown key, or by another id's key."""
@@ -160,9 +161,11 @@ def load_roster(path: str | Path) -> Roster:
     ``ID = "sha256:HEX"`` lines, or a folder of ``ID.pub`` files."""
     p = Path(path)
     fps: dict[str, str] = {}
+    keys: dict[str, str] = {}
     if p.is_dir():
         for pub in sorted(p.glob("*.pub")):
-            fps[pub.stem] = fingerprint(load_public_key(pub))
+            key = load_public_key(pub)
+            fps[pub.stem], keys[pub.stem] = fingerprint(key), _raw(key).hex()
     elif p.is_file():
         try:
             doc = tomllib.loads(read_small(p, "roster").decode("utf-8"))
@@ -171,7 +174,9 @@ def load_roster(path: str | Path) -> Roster:
         for ident, value in doc.items():
             if not isinstance(value, str):
                 raise FedrcError(f"{p}: {ident!r} must map to a key file or 'sha256:HEX'")
-            fps[ident] = _roster_entry(p, ident, value)
+            fps[ident], public = _roster_entry(p, ident, value)
+            if public is not None:
+                keys[ident] = public
     else:
         raise FedrcError(f"{p}: no such roster file or folder")
     if not fps:
@@ -182,17 +187,20 @@ def load_roster(path: str | Path) -> Roster:
         if first != ident:  # one key for two ids would let one signer speak as both
             raise FedrcError(f"{p}: key sha256:{fp} is registered for both {first!r} and "
                              f"{ident!r}; give every id its own key")
-    return Roster(str(p), fps)
+    return Roster(str(p), fps, keys)
 
 
-def _roster_entry(roster: Path, ident: str, value: str) -> str:
+def _roster_entry(roster: Path, ident: str, value: str) -> tuple[str, str | None]:
+    """A roster line's fingerprint, and the raw public key (hex) when it names a key file
+    (a ``sha256:`` line gives only the fingerprint)."""
     if value.startswith("sha256:"):
         hexpart = value[len("sha256:"):].lower()
         if len(hexpart) != 64 or any(c not in "0123456789abcdef" for c in hexpart):
             raise FedrcError(f"{roster}: {ident!r} has a malformed fingerprint")
-        return hexpart
+        return hexpart, None
     key_path = Path(value) if os.path.isabs(value) else roster.parent / value
-    return fingerprint(load_public_key(key_path))
+    key = load_public_key(key_path)
+    return fingerprint(key), _raw(key).hex()
 
 
 @dataclass(frozen=True)
