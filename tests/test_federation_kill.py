@@ -83,7 +83,7 @@ def test_killed_edge_run_contributes_once_and_whole(tmp_path: Path, started: Pat
                  "killed after publishing" if before else "killed before publishing"] += 1
         again = server.run(_edge(fed, example_logs / "city-a", "A", cache))
         assert again["code"] == 0
-        assert [p.name for p in (fed / mine).parent.iterdir()] == ["A.fedrc"]
+        assert [p.name for p in (fed / mine).parent.iterdir()] == ["contribution.fedrc"]
         assert _equal(load_all(fed / mine)[1], ref_tensors), after
         assert not _leftovers(fed), _leftovers(fed)
         shutil.rmtree(fed)

@@ -162,13 +162,12 @@ def cloud_step(fed: str | Path, opts: CloudOptions | None = None,
     layout = Layout(location(fed))
     manifest = manifest or read_manifest(layout)
     _check_sign_key(manifest, opts.sign_key, str(fed))
-    cur = current_round(layout, manifest)
+    cur, objs = _catch_up(layout, manifest, opts, say)
     rules = manifest.rules
     if rules.rounds is not None and cur.round >= rules.rounds:
         return CloudAction("federation-ended", cur.round,
                            f"federation ended: round {cur.round} of {rules.rounds} closed")
-    r = cur.round + 1
-    objs = read_round(layout, manifest, r)
+    r = objs.round
     closed_by = _closes_by(rules, cur, len(objs.contributions), clock())
     if objs.global_ is None:
         if closed_by is None:
@@ -191,11 +190,36 @@ def cloud_step(fed: str | Path, opts: CloudOptions | None = None,
                        f"{ignored}; global sha256 {record.global_sha256}", record)
 
 
+def _catch_up(layout: Layout, manifest: Manifest, opts: CloudOptions, say: Say
+              ) -> tuple[Current, RoundObjects]:
+    """The newest closed round and the open round's listing. ``CURRENT`` is a hint: every
+    round after it whose global and record the cloud published is closed (an old genuine
+    ``CURRENT`` planted again, or a cloud stopped before moving it), and ``CURRENT`` is
+    moved on; a global without its record is a step to finish (the caller does)."""
+    cur = current_round(layout, manifest)
+    start = cur.round
+    objs = read_round(layout, manifest, cur.round + 1)
+    while objs.global_ is not None:
+        record, _ = read_record(manifest, objs)
+        if record is None:
+            break
+        cur = Current(objs.round, objs.global_.loc, record.global_sha256, record.closed_at)
+        objs = read_round(layout, manifest, cur.round + 1)
+    if cur.round != start:
+        say(f"CURRENT named round {start}, but round {cur.round} is closed; moved it on")
+        write_pointer(layout, manifest, Pointer(cur.round, storage.name(cur.global_loc),
+                                                cur.global_sha256 or "", cur.closed_at),
+                      opts.sign_key)
+    return cur, objs
+
+
 def _check_sign_key(manifest: Manifest, key: SigningKey | None, where: str) -> None:
     if manifest.signer is None:
         if key is not None:
-            raise UsageError(f"{where}: the federation was started unsigned; its globals are "
-                             "not signed (drop --sign-key)")
+            raise UsageError(f"{where}: the manifest is unsigned, but --sign-key is given: "
+                             "either the federation was started unsigned (drop --sign-key) "
+                             "or its manifest was replaced (check it with fedrc status "
+                             "--trusted-keys)")
         return
     if key is None:
         raise UsageError(f"{where}: the federation's globals are signed: give --sign-key "

@@ -505,7 +505,9 @@ class _RoundSort:
                                         f"{self.r}", "over-cap"))
         return RoundObjects(self.r, self.globals[0] if self.globals else None,
                             self.records[0] if self.records else None,
-                            tuple(self.refusals), tuple(edges[:cap]), tuple(self.ignored))
+                            tuple(self.refusals), tuple(edges[:cap]),
+                            tuple(sorted(self.ignored, key=lambda i: (i.kind == "unknown-name",
+                                                                       i.path))))
 
 
 def read_record(manifest: Manifest, objs: RoundObjects) -> tuple[RoundRecord | None,

@@ -1,0 +1,226 @@
+"""A federation that survives a hostile participant (formats/federation.md §8): edge C holds
+credentials that can write anywhere in the federation's folder or bucket and writes by hand
+what issue 28 tried. The cloud and the honest edges A and B run as separate OS processes
+(`fedrc cloud run`, `fedrc edge run`, `fedrc status`), on a local folder and on moto's S3
+server. Each attack asserts what must follow: the honest edges merged, the global the
+cloud's, the planted object named by `status` as a foreign object, the flood bounded."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fedrc_edge.formats.checkpoint import read_header
+from fedrc_edge.formats.federation import Layout, read_manifest, read_round
+
+from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
+from .test_federation import EDGES, ROOT, SIZE, TRAIN, Fed, _logs, _ok, keys  # noqa: F401
+
+SEAL = "ab" * 64  # a name of a sealed shape whose seal does not verify
+FLOOD = 5000
+
+
+class Attacker:
+    """Edge C's hand on the store: it writes objects where it likes."""
+
+    def __init__(self, put: Callable[[str, bytes], None], get: Callable[[str], bytes],
+                 sparse: Callable[[str, int], None]) -> None:
+        self.put, self.get, self.sparse = put, get, sparse
+
+
+def _start(fed: Fed) -> None:
+    g0 = fed.work / "g0.fedrc"
+    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+         "--input-size", SIZE, "--out", str(g0), "--sign-key", str(fed.keys / "cloud.key")])
+    fed.run(["cloud", "start", fed.root, "--base", str(g0), "--quorum", "2", "--rounds", "3",
+             "--trusted-keys", str(fed.keys / "roster.toml"),
+             "--sign-key", str(fed.keys / "cloud.key"), "--json"])
+
+
+def _c_contribution(fed: Fed, base: str) -> bytes:
+    """C's own signed contribution to the round ``base`` opens, trained by hand."""
+    out = fed.work / f"c-{time.monotonic_ns()}.fedrc"
+    _ok(["ingest", str(_logs(fed.logs, "C")), "--base", _local(fed, base), "--edge-id", "C",
+         *TRAIN, "--sign-key", str(fed.keys / "C.key"), "--out", str(out),
+         "--stats-cache", str(fed.work / "cache")])
+    return out.read_bytes()
+
+
+def _local(fed: Fed, loc: str) -> str:
+    """A local copy of an object (ingest by hand reads local files here)."""
+    if "://" not in loc:
+        return loc
+    import fsspec
+
+    dst = fed.work / f"copy-{time.monotonic_ns()}.fedrc"
+    with fsspec.open(loc, "rb", endpoint_url=os.environ["AWS_ENDPOINT_URL"]) as src:
+        dst.write_bytes(src.read())
+    return str(dst)
+
+
+def _global(fed: Fed, r: int) -> str:
+    layout = Layout(fed.root)
+    found = read_round(layout, read_manifest(layout), r).global_
+    assert found is not None
+    return str(found.loc)
+
+
+def _ignored(status: dict[str, Any], r: int) -> dict[str, str]:
+    rd = next(x for x in status["rounds"] if x["round"] == r)
+    return {i["path"].rsplit("/rounds/", 1)[1]: i["kind"] for i in rd["ignored"]}
+
+
+def _scenario(fed: Fed, c: Attacker, requests: Callable[[], int] | None) -> dict[str, Any]:
+    _start(fed)
+    cloud_fp = json.loads(c.get("manifest.json"))["roster"]["cloud"]
+    # round 1: C plants a global (a merge of its own contribution, signed by C), a refusal
+    # of A, its own contribution in A's folder, a record, and a flood, before A and B
+    own = _c_contribution(fed, _global(fed, 0))
+    (fed.work / "c.fedrc").write_bytes(own)
+    _ok(["merge", str(fed.work / "c.fedrc"), "--sign-key", str(fed.keys / "C.key"),
+         "--out", str(fed.work / "c-global.fedrc")])
+    c.put("rounds/000001/global.fedrc", (fed.work / "c-global.fedrc").read_bytes())
+    c.put(f"rounds/000001/global.{SEAL}.fedrc", (fed.work / "c-global.fedrc").read_bytes())
+    c.put(f"rounds/000001/refused.0000000000000000.{SEAL}.json", json.dumps(
+        {"round": 1, "refused": [{"id": "A", "sha256": "0" * 64, "status": "refused",
+                                  "weight": None, "reason": "planted", "kind": "screened"}]}
+    ).encode())
+    c.put(f"rounds/000001/edges/A/{SEAL}.fedrc", own)
+    c.put("rounds/000001/edges/A/contribution.fedrc", own)
+    c.put(f"rounds/000001/record.{SEAL}.json", json.dumps(
+        {"round": 1, "global_sha256": "f" * 64, "closed_at": 0, "closed_by": "quorum",
+         "edges": [], "metrics": None, "warnings": []}).encode())
+    with ThreadPoolExecutor(16) as pool:
+        list(pool.map(lambda i: c.put(f"rounds/000001/edges/junk-{i:05d}.fedrc", b"x"),
+                      range(FLOOD)))
+    c.sparse(f"rounds/000001/edges/A/{'cd' * 64}.fedrc", 2 << 30)
+    assert fed.edge("A")["action"] == "contributed"  # C's copy in A's folder is not A's
+    assert fed.edge("A")["action"] == "nothing-to-do"  # its own sealed contribution is
+    assert fed.edge("B")["action"] == "contributed"
+    before = 0 if requests is None else requests()
+    t0 = time.monotonic()
+    closed = fed.cloud()
+    step_s = time.monotonic() - t0
+    step_requests = None if requests is None else requests() - before
+    assert closed["action"] == "closed" and closed["round"] == 1, closed
+    rec = closed["record"]
+    assert [(e["id"], e["status"]) for e in rec["edges"]] == [("A", "merged"), ("B", "merged")]
+    assert rec["ignored_count"] >= FLOOD + 7
+    head = read_header(_local(fed, _global(fed, 1)))
+    assert head.signer is not None and head.signer.fingerprint == cloud_fp
+    assert sorted(ch.id for ch in head.children) == ["A", "B"]
+    status = fed.run(["status", fed.root, "--json"])
+    planted = _ignored(status, 1)
+    for rel, kind in {"000001/global.fedrc": "bad-seal", f"000001/global.{SEAL}.fedrc":
+                      "bad-seal", f"000001/refused.0000000000000000.{SEAL}.json": "bad-seal",
+                      f"000001/edges/A/{SEAL}.fedrc": "bad-seal",
+                      "000001/edges/A/contribution.fedrc": "bad-seal",
+                      f"000001/record.{SEAL}.json": "bad-seal",
+                      "000001/edges/junk-00000.fedrc": "unknown-name"}.items():
+        assert planted.get(rel) == kind, (rel, planted.get(rel))
+    r1 = next(x for x in status["rounds"] if x["round"] == 1)
+    assert r1["ignored_count"] >= FLOOD + 7
+    assert {e["id"]: e["status"] for e in r1["edges"]} == {"A": "merged", "B": "merged"}
+    genuine_current = c.get("CURRENT")
+    # round 2: C replaces CURRENT by a round it made up; nothing ends, skips or rewinds
+    c.put("CURRENT", json.dumps({"round": 7, "global": "global.fedrc", "global_sha256":
+                                 "f" * 64, "closed_at": 0.0}).encode())
+    status = fed.run(["status", fed.root, "--json"])
+    assert status["round"] == 1 and not status["ended"]
+    assert [i["kind"] for i in status["ignored"]] == ["bad-signature"]
+    assert fed.edge("A")["action"] == "contributed"
+    assert fed.edge("B")["action"] == "contributed"
+    # ... and an unsigned manifest in place of the cloud's is refused by all, with why
+    manifest = c.get("manifest.json")
+    doc = json.loads(manifest)
+    c.put("manifest.json", json.dumps({**doc, "signer": None, "signature": None,
+                                       "rules": {**doc["rules"], "quorum": 1}}).encode())
+    refused = fed.popen(fed.edge_args("A"))
+    _, err = refused.communicate(timeout=300)
+    assert refused.returncode == 3 and "is not signed" in err, err
+    cloud = fed.popen(["cloud", "run", fed.root, "--sign-key", str(fed.keys / "cloud.key"),
+                       "--once"])
+    _, err = cloud.communicate(timeout=300)
+    assert cloud.returncode == 2 and "manifest is unsigned" in err, err
+    why = fed.popen(["status", fed.root, "--trusted-keys", str(fed.keys / "roster.toml")])
+    _, err = why.communicate(timeout=300)
+    assert why.returncode == 3 and "is not signed" in err, err
+    c.put("manifest.json", manifest)
+    assert fed.cloud()["round"] == 2
+    # round 3: C re-plants the old genuine CURRENT (a rollback) and round 1's genuine
+    # global in round 3's folder (mix and match); both are seen through
+    c.put("CURRENT", genuine_current)
+    g1_name = _global(fed, 1).rsplit("/", 1)[1]
+    c.put(f"rounds/000003/{g1_name}", c.get(f"rounds/000001/{g1_name}"))
+    for e in ("A", "B"):
+        done = fed.edge(e)
+        assert done["action"] == "contributed" and done["round"] == 3, done
+    closed = fed.cloud()
+    assert closed["action"] == "closed" and closed["round"] == 3
+    assert fed.edge("A")["action"] == "federation-ended"
+    status = fed.run(["status", fed.root, "--json"])
+    assert status["ended"] and _ignored(status, 3)[f"000003/{g1_name}"] == "bad-seal"
+    return {"flood_step_s": step_s, "flood_step_requests": step_requests}
+
+
+def test_a_hostile_edge_on_a_local_folder(tmp_path: Path, keys: Path,  # noqa: F811
+                                         example_logs: Path) -> None:
+    root = tmp_path / "fed"
+    fed = Fed(str(root), {**os.environ, "PYTHONPATH": str(ROOT)}, tmp_path, keys,
+              example_logs)
+
+    def put(rel: str, data: bytes) -> None:
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(data)
+
+    def sparse(rel: str, size: int) -> None:
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(p, "wb") as fh:
+            fh.truncate(size)
+
+    out = _scenario(fed, Attacker(put, lambda rel: (root / rel).read_bytes(), sparse), None)
+    print(f"flood step: {out['flood_step_s']:.1f} s")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[S3Server, Path]]:
+    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    log = tmp_path_factory.mktemp("moto") / "requests.log"
+    with s3_server(log) as srv:
+        srv.client().create_bucket(Bucket="fed")
+        yield srv, log
+
+
+def test_a_hostile_edge_on_s3(tmp_path: Path, keys: Path, example_logs: Path,  # noqa: F811
+                              store: tuple[S3Server, Path],
+                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same on a bucket; the flood's step is counted in the server's own request log
+    (its 'large' object is 64 MiB: moto holds objects in memory)."""
+    server, log = store
+    for k, v in {**CREDENTIALS, "AWS_ENDPOINT_URL": server.endpoint}.items():
+        monkeypatch.setenv(k, v)
+    fed = Fed("s3://fed/run", {**os.environ, "PYTHONPATH": str(ROOT)}, tmp_path, keys,
+              example_logs)
+    c = server.client()
+
+    def put(rel: str, data: bytes) -> None:
+        c.put_object(Bucket="fed", Key=f"run/{rel}", Body=data)
+
+    def get(rel: str) -> bytes:
+        return bytes(c.get_object(Bucket="fed", Key=f"run/{rel}")["Body"].read())
+
+    def large(rel: str, size: int) -> None:
+        put(rel, bytes(min(size, 64 << 20)))
+
+    out = _scenario(fed, Attacker(put, get, large), lambda: len(requests_in(log)))
+    print(f"flood step: {out['flood_step_s']:.1f} s, {out['flood_step_requests']} requests")
+    assert out["flood_step_requests"] <= 60, out
