@@ -15,7 +15,7 @@ from fedrc_edge.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["init", "stats", "ingest", "merge", "evaluate", "inspect", "import", "simulate",
             "report", "demo", "models", "strategies", "keys new", "keys show", "predict",
-            "export", "cloud start", "cloud run", "edge run", "status"]
+            "export", "cloud start", "cloud run", "cloud policy", "edge run", "status"]
 INTRO = """# `fedrc` command reference
 
 All commands read files and write files; only `cloud run` and `edge run` stay running, as

@@ -11,8 +11,8 @@ Set FEDRC_UPDATE_GOLDEN=1 to rewrite cli/golden/ after a deliberate change.
 
 from __future__ import annotations
 
-import io
 import fnmatch
+import io
 import json
 import math
 import os

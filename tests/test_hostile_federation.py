@@ -224,3 +224,80 @@ def test_a_hostile_edge_on_s3(tmp_path: Path, keys: Path, example_logs: Path,  #
     out = _scenario(fed, Attacker(put, get, large), lambda: len(requests_in(log)))
     print(f"flood step: {out['flood_step_s']:.1f} s, {out['flood_step_requests']} requests")
     assert out["flood_step_requests"] <= 60, out
+
+
+def _policy(fed: str, keys: Path) -> dict[str, Any]:  # noqa: F811
+    import io
+    from contextlib import redirect_stdout
+
+    from fedrc_edge.cli import main
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        assert main(["cloud", "policy", fed, "--trusted-keys", str(keys / "roster.toml"),
+                     "--principal", "A=arn:aws:iam::123456789012:user/edge-a",
+                     "--json"]) == 0
+    doc: dict[str, Any] = json.loads(buf.getvalue())
+    return doc
+
+
+def test_the_bucket_policy_gives_each_principal_one_statement(keys: Path) -> None:  # noqa: F811
+    doc = _policy("s3://fleet/fed", keys)
+    statements = doc["bucket_policy"]["Statement"]
+    assert len(statements) == 4  # cloud, A, B, C: one each
+    by = {s["Principal"]["AWS"]: s for s in statements}
+    assert by["arn:aws:iam::ACCOUNT-ID:user/fedrc-cloud"]["Effect"] == "Allow"
+    assert by["arn:aws:iam::ACCOUNT-ID:user/fedrc-cloud"]["Resource"] == "arn:aws:s3:::fleet/fed/*"
+    a = by["arn:aws:iam::123456789012:user/edge-a"]
+    assert a["Effect"] == "Deny" and a["NotResource"] == "arn:aws:s3:::fleet/fed/rounds/*/edges/A/*"
+    assert all(s["Sid"].isalnum() for s in statements)  # what AWS admits in a Sid
+    assert set(doc["iam"]) == {"cloud", "A", "B", "C"}
+    folder = _policy("/srv/fed", keys)
+    assert folder["bucket_policy"] is None
+    assert [(r["path"], r["owner"]) for r in folder["folders"]][2:] == [
+        (f"/srv/fed/rounds/RRRRRR/edges/{e}/", e) for e in EDGES]
+
+
+def test_moto_enforces_the_printed_iam_policies(tmp_path: Path, keys: Path) -> None:  # noqa: F811
+    """moto's IAM authorization mode (reset-auth to 0 actions without auth) enforces the
+    identity policies `fedrc cloud policy` prints: edge C's credentials cannot write edge
+    A's name, a global or the manifest; they can write C's own folder and read anything.
+    (moto evaluates identity policies, not bucket policies: the bucket policy's structure
+    is tested above.)"""
+    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
+    import urllib.request
+
+    import boto3
+    import botocore.exceptions
+
+    doc = _policy("s3://fed/run", keys)
+    with s3_server(tmp_path / "requests.log") as srv:
+        admin = {"endpoint_url": srv.endpoint, "region_name": "us-east-1",
+                 "aws_access_key_id": CREDENTIALS["AWS_ACCESS_KEY_ID"],
+                 "aws_secret_access_key": CREDENTIALS["AWS_SECRET_ACCESS_KEY"]}
+        iam = boto3.client("iam", **admin)
+        srv.client().create_bucket(Bucket="fed")
+        creds = {}
+        for who in ("cloud", "A", "C"):
+            iam.create_user(UserName=who)
+            iam.put_user_policy(UserName=who, PolicyName="fedrc",
+                                PolicyDocument=json.dumps(doc["iam"][who]))
+            k = iam.create_access_key(UserName=who)["AccessKey"]
+            creds[who] = boto3.client("s3", endpoint_url=srv.endpoint, region_name="us-east-1",
+                                      aws_access_key_id=k["AccessKeyId"],
+                                      aws_secret_access_key=k["SecretAccessKey"])
+        urllib.request.urlopen(urllib.request.Request(  # noqa: S310 (loopback)
+            f"{srv.endpoint}/moto-api/reset-auth", data=b"0", method="POST",
+            headers={"Content-Type": "text/plain"})).read()
+        c, cloud = creds["C"], creds["cloud"]
+        c.put_object(Bucket="fed", Key="run/rounds/000001/edges/C/x.fedrc", Body=b"mine")
+        cloud.put_object(Bucket="fed", Key="run/rounds/000001/global.x.fedrc", Body=b"g")
+        for key in ("run/rounds/000001/edges/A/x.fedrc", "run/rounds/000001/global.y.fedrc",
+                    "run/manifest.json", "run/CURRENT"):
+            with pytest.raises(botocore.exceptions.ClientError, match="AccessDenied"):
+                c.put_object(Bucket="fed", Key=key, Body=b"planted")
+        assert c.get_object(Bucket="fed", Key="run/rounds/000001/global.x.fedrc")["Body"
+                                                                                    ].read() == b"g"
+        listed = c.list_objects_v2(Bucket="fed", Prefix="run/")["Contents"]
+        assert sorted(o["Key"] for o in listed) == ["run/rounds/000001/edges/C/x.fedrc",
+                                                    "run/rounds/000001/global.x.fedrc"]
