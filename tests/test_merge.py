@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -162,3 +163,46 @@ def test_refuses_existing_output_without_force(tmp_path: Path) -> None:
     assert out.read_bytes() == before
     merge(edges, out, MergeOptions(force=True))
     assert read_header(out).to_json()["round"] == 1
+
+
+@pytest.mark.parametrize("mode", ["plain", "screened-signed", "median", "clip-redo"])
+def test_the_reader_thread_changes_no_bit(tmp_path: Path, example_logs: Path, mode: str,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The merge with a reader thread (pieces read, hashed and decoded ahead) writes the same
+    bytes as the merge that reads each piece in turn on one thread: plain, screened and
+    signed against a roster, a coordinate-wise robust rule, and clip redone after its first
+    pass. Pieces of 1,000 elements, so every tensor of the tiny model spans many."""
+    from fedrc_edge.cli import main
+    from fedrc_edge.cloud import cloud_round
+    from fedrc_edge.formats.signing import load_roster, load_signing_key
+    from fedrc_edge.strategies.robust import make_robust
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
+    monkeypatch.setattr(cloud_round, "CHUNK", 1000)
+    keys = tmp_path / "keys"
+    for who in ("cloud", "a", "b", "c"):
+        assert main(["keys", "new", "--out", str(keys / who)]) == 0
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(g0), "--sign-key",
+                 str(keys / "cloud.key")]) == 0
+    edges = []
+    for who, logs in (("a", "city-a/veh-a1"), ("b", "city-b"), ("c", "city-a/veh-a2")):
+        out = tmp_path / f"{who}.fedrc"
+        assert main(["ingest", str(example_logs / logs), "--base", str(g0), "--edge-id", who,
+                     "--local-steps", "1", "--sign-key", str(keys / f"{who}.key"),
+                     "--out", str(out)]) == 0
+        edges.append(out)
+    opts = {"plain": MergeOptions(),
+            "screened-signed": MergeOptions(base_path=g0, roster=load_roster(keys),
+                                            sign_key=load_signing_key(keys / "cloud.key")),
+            "median": MergeOptions(base_path=g0, robust=make_robust("median", {})),
+            "clip-redo": MergeOptions(base_path=g0, robust=make_robust(
+                "clip", {"clip_factor": 1.0}))}[mode]
+    shas = []
+    for prefetch in (0, 2, 1):
+        out = tmp_path / f"g1-{prefetch}.fedrc"
+        res = merge(edges, out, replace(opts, prefetch=prefetch))
+        shas.append((res.sha256, sha256_file(out)))
+    assert shas[0] == shas[1] == shas[2]
+    assert shas[0][0] == shas[0][1]

@@ -7,8 +7,10 @@ one tensor per edge); each edge's sha256 is computed from the same reads, in fil
 from __future__ import annotations
 
 import hashlib
+import queue
 import struct
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -38,7 +40,7 @@ from ..formats.signing import (
 )
 from ..guards import check_output, check_readable
 from ..models import check_model_header, check_model_tensors, tensor_specs
-from ..option_values import number
+from ..option_values import integer, number
 from ..stats import Gaussian
 from ..strategies import Strategy, is_parameter, state_name, strategy_from_json
 from ..strategies.node import NodeAggregation
@@ -75,10 +77,12 @@ class MergeOptions:
     # the screen's floor: this fraction of the base's norm, per group of tensors
     min_update_scale: float = 0.01
     robust: RobustRule | None = None  # a robust rule in place of the weighted mean
+    prefetch: int = 2  # pieces a reader thread reads ahead (0: read in turn, one thread)
 
     def __post_init__(self) -> None:
         number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
         number("--min-update-scale", self.min_update_scale, 0.0, 1.0)
+        integer("prefetch", self.prefetch, 0)
         if self.robust is not None and self.robust.needs_start and self.base_path is None:
             raise UsageError(f"--robust {self.robust.name} measures updates: it needs --base "
                              "(the global checkpoint the edges started from)")
@@ -391,7 +395,7 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
         writer = StreamWriter(out, plan.specs, {META_KEY: dumps_header(header)},
                               force=opts.force, signer=opts.sign_key,
                               reserve=_SCREEN_ROOM * (len(edges) + 2))
-        seen = _stream(edges, base, strategy, plan, hashing, writer, robust)
+        seen = _stream(edges, base, strategy, plan, hashing, writer, robust, opts.prefetch)
         digests = hashing.digests()
         seen.set_floors(opts.min_update_scale)
         screen = _screen(seen, edges, base, opts)
@@ -474,32 +478,104 @@ def _robust_plan(rule: RobustRule | None, measures: SetMeasures | None, plan: _P
 
 def _stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
             plan: _Plan, hashing: _Hashing, writer: StreamWriter,
-            robust: RobustPlan | None) -> SetMeasures:
+            robust: RobustPlan | None, prefetch: int) -> SetMeasures:
     """Every model tensor in pieces across the edges, aggregated and written in file order
-    (the cloud's state after its parameter); returns each edge's update norms by group."""
+    (the cloud's state after its parameter); returns each edge's update norms by group.
+    With ``prefetch`` > 0 a reader thread reads, hashes and decodes the next pieces (at most
+    ``prefetch`` in flight) while this thread aggregates one: file reads, sha256 and torch
+    all release the GIL, so on two cores they overlap."""
     norms = SetMeasures(len(edges))
+    state_parts: dict[str, list[torch.Tensor]] = {}
+    with _Prefetch(_pieces(edges, base, strategy, plan, hashing), prefetch) as pieces:
+        for piece in pieces:
+            info = piece.info
+            if piece.lo == 0:
+                state_parts = {k: [] for k in plan.cloud_keys} \
+                    if is_parameter(info.name, info.dtype in FLOATS) else {}
+            _check_buffer_piece(info.name, piece.parts, edges)
+            new, new_state = _aggregate_piece(strategy, piece, plan, edges, norms, robust)
+            writer.write_part(new, piece.last)
+            for key, part in new_state.items():
+                state_parts[key].append(part)
+            if piece.last:
+                for key in state_parts:
+                    writer.write(torch.cat(state_parts[key]).reshape(info.shape))
+    return norms
+
+
+def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+            plan: _Plan, hashing: _Hashing) -> Iterator[_Piece]:
+    """The pieces of every model tensor in file order, each edge's bytes hashed as read,
+    with the base's piece and state beside them."""
     for info in plan.order:
         param = is_parameter(info.name, info.dtype in FLOATS)
         item = info.nbytes // max(_numel(info.shape), 1) if info.nbytes else 1
         count = _numel(info.shape)
-        state_parts: dict[str, list[torch.Tensor]] = {k: [] for k in plan.cloud_keys} \
-            if param else {}
         for a in range(0, max(count, 1), CHUNK):
             b = min(count, a + CHUNK)
             parts = [hashing.read(i, e, info, a * item, b * item) for i, e in enumerate(edges)]
             hashing.bound()
-            _check_buffer_piece(info.name, parts, edges)
-            piece = _Piece(info, item, a, b, parts, [
+            start, state = None, {}
+            if base is not None:
+                start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
+                                                           a * item, b * item), info.dtype)
+                if param:
+                    state = {key: _f32_piece(base, state_name(key, info.name), a, b)
+                             for key in plan.cloud_keys}
+            yield _Piece(info, item, a, b, b >= count, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
-                 for key in strategy.upward()} if param else {} for e in edges])
-            new, new_state = _aggregate_piece(strategy, piece, plan, base, edges, norms,
-                                              robust)
-            writer.write_part(new, b >= count)
-            for key, part in new_state.items():
-                state_parts[key].append(part)
-        for key in state_parts:
-            writer.write(torch.cat(state_parts[key]).reshape(info.shape))
-    return norms
+                 for key in strategy.upward()} if param else {} for e in edges], start, state)
+
+
+class _Prefetch:
+    """Items of an iterator produced on a thread, at most ``depth`` ahead (0: here, in
+    turn). The producer's error is raised here; leaving early stops the producer."""
+
+    def __init__(self, items: Iterator[_Piece], depth: int) -> None:
+        self.items, self.depth = items, depth
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(depth, 1))
+        self.stop = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def __enter__(self) -> Iterator[_Piece]:
+        if self.depth == 0:
+            return self.items
+        self.thread = threading.Thread(target=self._produce, name="fedrc-merge-reader",
+                                       daemon=True)
+        self.thread.start()
+        return self._consume()
+
+    def _produce(self) -> None:
+        try:
+            for item in self.items:
+                if not self._put(("item", item)):
+                    return
+            self._put(("done", None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            self._put(("error", exc))
+
+    def _put(self, entry: tuple[str, Any]) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.queue.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _consume(self) -> Iterator[_Piece]:
+        while True:
+            kind, value = self.queue.get()
+            if kind == "done":
+                return
+            if kind == "error":
+                raise value
+            yield value
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join()
 
 
 class _Hashing:
@@ -619,8 +695,11 @@ class _Piece:
     item: int  # bytes an element
     lo: int
     hi: int
+    last: bool  # the tensor's last piece
     parts: list[torch.Tensor]
     ups: list[dict[str, torch.Tensor]]
+    start: torch.Tensor | None  # the base's piece, with --base
+    base_state: dict[str, torch.Tensor]  # the cloud's state pieces the base carries
 
 
 def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
@@ -632,23 +711,17 @@ def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
     return bytes_to_flat(ck.file.read_bytes(info, lo * 4, hi * 4), "F32")
 
 
-def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan, base: Checkpoint | None,
+def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan,
                      edges: list[Checkpoint], seen: SetMeasures, robust: RobustPlan | None
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
     and its new state pieces. Adds each edge's squared update norm to ``seen``; a robust
     rule scales, re-weighs or replaces the weighted mean (``robust``)."""
-    info, item = piece.info, piece.item
+    info = piece.info
     node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS)
     group = group_of(info.name, info.dtype in FLOATS)
-    start = None
-    state: dict[str, torch.Tensor] = {}
-    if base is not None:
-        start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
-                                                   piece.lo * item, piece.hi * item), info.dtype)
-        if node.param:
-            state = {key: _f32_piece(base, state_name(key, info.name), piece.lo, piece.hi)
-                     for key in plan.cloud_keys}
+    start = piece.start
+    state = piece.base_state if node.param else {}
     seen.add(group, piece.parts, start)  # without a base: the values' own norm
     values = piece.parts if robust is None else [
         robust.value(group, i, p, start) for i, p in enumerate(piece.parts)]
