@@ -478,3 +478,27 @@ def test_a_rule_is_checked_on_the_edges_the_screen_kept(tmp_path: Path) -> None:
     _, mean = load_all(tmp_path / "mean.fedrc")
     assert all(torch.allclose(trimmed[k].double(), mean[k].double(), rtol=1e-6, atol=1e-7)
                for k in mean if mean[k].is_floating_point())
+
+
+def test_rows_are_ordered_as_a_stable_sort_orders_them() -> None:
+    """``ordering.sort_rows`` (int64 keys sorted by NumPy) against ``torch.sort(stable=True)``:
+    the same values and the same children, ties (and -0 against +0) in the children's
+    order, for float32, float16 and bfloat16 pieces; float64 and very many children take
+    torch.sort itself."""
+    from fedrc_edge.strategies.ordering import sort_rows
+
+    torch.manual_seed(3)
+    for n, dtype in ((1, torch.float32), (2, torch.float32), (5, torch.float16),
+                     (8, torch.bfloat16), (13, torch.float32), (300, torch.float32),
+                     (7, torch.float64)):
+        v = torch.randn(n, 2000).to(dtype)
+        v[:, :200] = v[0, :200].clone()  # every child equal
+        v[:, 200:300] = torch.tensor([1.0, -1.0] * n, dtype=dtype)[:n, None]
+        v[:, 300:400] = 0.0
+        v[n // 2, 300:400] = -0.0
+        v[0, 400:410] = torch.tensor([3.4e38, -3.4e38] * 5, dtype=torch.float32).to(dtype)
+        got, idx = sort_rows(v)
+        want = torch.sort(v.double().T.contiguous(), dim=1, stable=True)
+        assert torch.equal(got, want.values), (n, dtype)
+        assert torch.equal(idx, want.indices), (n, dtype)
+        assert got.dtype == torch.float64 and idx.dtype == torch.int64

@@ -733,11 +733,19 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: _Plan,
     center = None
     if robust is not None and robust.rule is not None and robust.rule.coordinatewise \
             and group is not None:
-        center = robust.rule.center(torch.stack([v.double() for v in values]),
+        center = robust.rule.center(_stacked(values),
                                     torch.tensor(weights, dtype=torch.float64))
     fin = node.finish(start, state, {}, center)
     return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
         if node.param else {}
+
+
+def _stacked(values: list[torch.Tensor]) -> torch.Tensor:
+    """The children's pieces as one tensor (children x elements), in their own dtype when
+    they share one (a rule orders float32 fastest), else in float64."""
+    if len({v.dtype for v in values}) == 1:
+        return torch.stack(values)
+    return torch.stack([v.double() for v in values])
 
 
 def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:

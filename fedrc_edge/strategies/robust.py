@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, ClassVar
 from ..errors import FedrcError, UsageError
 from ..option_values import integer, number
 from .base import is_buffer, is_parameter
+from .ordering import sort_rows
 
 if TYPE_CHECKING:
     import torch
@@ -219,11 +220,9 @@ class Clip(RobustRule):
 
 def _sorted_with_weights(values: torch.Tensor, weights: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each coordinate's children sorted (a row per coordinate: elements x children, the
-    layout torch sorts twice as fast as children x elements), with their weights."""
-    import torch
-
-    ordered, idx = torch.sort(values.double().T.contiguous(), dim=1)
+    """Each coordinate's children sorted (a row per coordinate: elements x children;
+    ``ordering``), with their weights."""
+    ordered, idx = sort_rows(values)
     return ordered, weights.double()[idx]
 
 
