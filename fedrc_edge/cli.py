@@ -1006,6 +1006,9 @@ def cloud_start(
     max_contributions: Annotated[int | None, typer.Option(
         help="Contributions a round looks at, at most (default: the roster's edges, or "
              "64 without one).")] = None,
+    by_folder: Annotated[bool, typer.Option(
+        "--by-folder", help="With --eval-logs: also score each immediate subfolder (a "
+                            "city) as `fedrc evaluate --by-folder` does.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Start a federation at FED: round 0's global (a copy of --base), and the manifest
@@ -1029,13 +1032,21 @@ def cloud_start(
                   _robust_json(_robust(robust, clip_factor, trim_beta, krum_f, krum_m)),
                   integer("--max-contributions", max_contributions if max_contributions
                           is not None else (edges or 64), 1))
+    if by_folder and not eval_logs:
+        raise UsageError("--by-folder needs --eval-logs")
     manifest = start_federation(fed, base, rules, roster, _sign_key(sign_key),
-                                list(eval_logs or []))
+                                list(eval_logs or []), eval_by_folder=by_folder)
     emit({"federation": str(fed), "round": 0, "base_sha256": manifest.base_sha256,
           "rules": rules.to_json(), "signed": manifest.signer is not None}, as_json,
          f"started federation {fed}: round 0 is {manifest.base_sha256[:16]}..., quorum "
          f"{rules.quorum}" + (f", deadline {deadline}" if deadline else "")
          + (f", {rules.rounds} rounds" if rules.rounds else ""))
+
+
+MetricsFileOpt = Annotated[PathOrURL | None, typer.Option(
+    "--metrics-file", **LOC, help="After every step, write its state in Prometheus' text "
+                                  "format here (for the node exporter's textfile "
+                                  "collector).")]
 
 
 @cloud_app.command("run")
@@ -1045,12 +1056,18 @@ def cloud_run(
     device: DeviceOpt = "auto",
     once: OnceOpt = False,
     interval: IntervalOpt = 60.0,
+    status_page: Annotated[bool, typer.Option(
+        "--status-page", help="After each step that closes a round (and the first), write "
+                              "the status page into FED/status/.")] = False,
+    metrics_file: MetricsFileOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Close rounds as their quorum (or deadline) is met: merge exactly the edges that
     contributed, with merge's checks and screening, publish the next global, and record
     who was merged, refused or late. One line per action; stops when the federation ends,
     or at SIGTERM."""
+    import time
+
     from .cloud.runner import CloudAction, CloudOptions, cloud_step
     from .formats.federation import Layout, read_manifest
     from .option_values import number
@@ -1060,13 +1077,26 @@ def cloud_run(
     opts = CloudOptions(_sign_key(sign_key), device)
     manifest = read_manifest(Layout(storage.location(fed)))
     log = logging.getLogger("fedrc")
+    pages = [0]
 
     def say(action: CloudAction) -> None:
         log.info(f"{_utc_now()} cloud {action.action}: {action.message}")
 
-    last = poll(lambda: cloud_step(fed, opts, say=lambda line: log.info(
-                    f"{_utc_now()} cloud: {line}"), manifest=manifest),
-                lambda a: a.action == "federation-ended", once, interval, say)
+    def step() -> CloudAction:
+        started = time.time()
+        action = cloud_step(fed, opts, say=lambda line: log.info(
+            f"{_utc_now()} cloud: {line}"), manifest=manifest)
+        ended = time.time()
+        if status_page and (action.action == "closed" or not pages[0]):
+            _write_status_page(fed, ended)
+            pages[0] += 1
+        if metrics_file is not None:
+            from .federation_metrics import cloud_gauges, write_metrics
+
+            write_metrics(metrics_file, cloud_gauges(fed, manifest, action, started, ended))
+        return action
+
+    last = poll(step, lambda a: a.action == "federation-ended", once, interval, say)
     if as_json:
         emit(last.to_json(), True, "")
 
@@ -1129,6 +1159,7 @@ def edge_run(
     ray_address: RayAddressOpt = None,
     once: OnceOpt = False,
     interval: IntervalOpt = 60.0,
+    metrics_file: MetricsFileOpt = None,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -1136,6 +1167,8 @@ def edge_run(
     it, run the same ingest as `fedrc ingest` from it, and publish the edge checkpoint into
     the round (create-only: a second instance of this edge is told and exits 0). Stops when
     the federation ends, or at SIGTERM."""
+    import time
+
     from .edge.edge_round import IngestOptions
     from .edge.executors import make_executor
     from .edge.runner import EdgeAction, edge_step
@@ -1167,14 +1200,32 @@ def edge_run(
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc edge run {edge_id}", not as_json) as sink:
-            last = poll(lambda: edge_step(
-                fed, logdirs, replace(opts, executor=ex), sink, manifest,
-                lambda line: log.info(f"{_utc_now()} edge {edge_id}: {line}")),
-                lambda a: a.action == "federation-ended", once, interval, say)
+            def step() -> EdgeAction:
+                started = time.time()
+                action = edge_step(fed, logdirs, replace(opts, executor=ex), sink, manifest,
+                                   lambda line: log.info(f"{_utc_now()} edge {edge_id}: "
+                                                         f"{line}"))
+                if metrics_file is not None:
+                    from .federation_metrics import edge_gauges, write_metrics
+
+                    write_metrics(metrics_file, edge_gauges(fed, edge_id, action, started,
+                                                            time.time()))
+                return action
+
+            last = poll(step, lambda a: a.action == "federation-ended", once, interval, say)
     finally:
         ex.close()
     if as_json:
         emit(last.to_json(), True, "")
+
+
+def _write_status_page(fed: PathOrURL, when: float) -> None:
+    """The status page into FED/status/ (the cloud's to write)."""
+    from .federation_page import render, write
+    from .federation_status import federation_status
+
+    write(storage.join(storage.location(fed), "status"),
+          render(federation_status(fed), when, "the cloud's step (fedrc cloud run)"))
 
 
 def _utc_now() -> str:
@@ -1185,14 +1236,26 @@ def _utc_now() -> str:
 
 
 @app.command("status")
-def status(fed: FedArg, trusted_keys: TrustedKeysOpt = None, as_json: JsonOpt = False) -> None:
+def status(
+    fed: FedArg,
+    trusted_keys: TrustedKeysOpt = None,
+    html_dir: Annotated[PathOrURL | None, typer.Option(
+        "--html", **LOC, help="Also write the status page: DIR/index.html and its "
+                              "pictures (static, offline, no script).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
     """The federation at a glance: its rules and whom it trusts, the current round, per
     round the global's sha256, each edge's status (merged, refused, late, pending) and
     weight, and every foreign object its readers ignored. With --trusted-keys, a manifest
     that is not the cloud's is refused, as the edges refuse it."""
+    import time
+
+    from .federation_page import render, write
     from .federation_status import federation_status, status_lines
 
     doc = federation_status(fed, _roster(trusted_keys))
+    if html_dir is not None:
+        write(storage.location(html_dir), render(doc, time.time(), "fedrc status"))
     emit(doc, as_json, "\n".join(status_lines(doc)))
 
 

@@ -51,6 +51,7 @@ def federation_status(fed: str | Path, roster: Roster | None = None) -> dict[str
     if not ended:
         rounds.append(_open_round(layout, manifest, cur, newest + 1))
     return {"federation": str(fed), "round": newest, "ended": ended,
+            "started_at": manifest.created_at,
             "rules": rules.to_json(), "signed": manifest.is_signed,
             "trust": TRUST_SIGNED if manifest.is_signed else TRUST_UNSIGNED,
             "roster": None if manifest.roster is None else sorted(manifest.roster),

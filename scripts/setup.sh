@@ -21,6 +21,13 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
 fi
 "$pip" install -q $editable ".$extras"
 if [ -n "$extras" ]; then
+  # The status page's test drives Debian's chromium through Playwright (no browser
+  # download); as root with apt, it is installed here, elsewhere that test says it skips.
+  if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 \
+      && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+      >/dev/null
+  fi
   # Flower's own FedAvg/FedAvgM/FedAdam code is a test oracle. Its server requirements
   # (fastapi, sqlalchemy, uv, pinned click/typer/cryptography) would change this tool's
   # own dependencies, so flwr comes without them; pyproject's test extra lists what its

@@ -76,6 +76,12 @@ def test_the_readme_blocks_run_as_written(tmp_path: Path,
     assert [c.split()[1] for c in federation] == ["cloud", "edge", "cloud", "status"]
     _run_block(federation, try_dir, logs)
     assert len(list((try_dir / "fed" / "rounds" / "000001").glob("global.*.fedrc"))) == 1
+    watch = _commands(_section("## Watch a federation"))
+    assert [c.split()[1] for c in watch] == ["status", "cloud"]
+    _run_block(watch, try_dir, logs)
+    assert "data-status=\"merged\"" in (try_dir / "status-page" / "index.html").read_text()
+    assert (try_dir / "fed" / "status" / "index.html").is_file()
+    assert "fedrc_round{" in (try_dir / "fedrc-cloud.prom").read_text()
     ray_block = _commands(_section("## An edge on a Ray cluster and an object store")
                           .split("Every argument that names logs")[0])
     assert any("pip install '.[ray]'" in c for c in ray_block)

@@ -61,8 +61,8 @@ def _quiet(_: str) -> None:
 
 def start_federation(fed: str | Path, base: str | Path, rules: Rules,
                      roster: Roster | None = None, sign_key: SigningKey | None = None,
-                     eval_logs: Sequence[str | Path] = (), clock: Callable[[], float] = time.time
-                     ) -> Manifest:
+                     eval_logs: Sequence[str | Path] = (), clock: Callable[[], float] = time.time,
+                     eval_by_folder: bool = False) -> Manifest:
     """Create a federation at ``fed`` from the global checkpoint ``base``: round 0's global,
     ``CURRENT``, then the manifest (signed with ``sign_key``). An existing federation is
     refused; a start that was interrupted before its manifest is completed by the same
@@ -72,7 +72,7 @@ def start_federation(fed: str | Path, base: str | Path, rules: Rules,
         raise FedrcError(f"{fed}: a federation exists there already; starting again is a "
                          "new federation: give another folder or prefix")
     sha = _check_base(base, roster)
-    manifest = _new_manifest(sha, rules, roster, sign_key, eval_logs)
+    manifest = _new_manifest(sha, rules, roster, sign_key, eval_logs, eval_by_folder)
     g0 = layout.global_path(0, manifest.seal_for(sign_key, 0, "global", CLOUD_ID))
     storage.ensure_folder(storage.parent(g0))
     found = read_round(layout, manifest, 0).global_
@@ -88,7 +88,7 @@ def start_federation(fed: str | Path, base: str | Path, rules: Rules,
 
 
 def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: SigningKey | None,
-                  eval_logs: Sequence[str | Path]) -> Manifest:
+                  eval_logs: Sequence[str | Path], eval_by_folder: bool) -> Manifest:
     """The manifest of a new federation: signed, with every party's public key, when the
     cloud signs (then every object is sealed by its writer, so the roster must give keys,
     not only fingerprints)."""
@@ -108,7 +108,8 @@ def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: Signi
         keys = dict(roster.public_keys)
     manifest = Manifest(created_at(), sha, rules,
                         None if roster is None else dict(roster.fingerprints),
-                        tuple(str(d) for d in eval_logs), keys=keys)
+                        tuple(str(d) for d in eval_logs), keys=keys,
+                        eval_by_folder=eval_by_folder)
     return manifest if sign_key is None else manifest.signed(sign_key)
 
 
@@ -345,7 +346,8 @@ def _record_round(layout: Layout, manifest: Manifest, objs: RoundObjects, closed
     assert objs.global_ is not None
     head = read_header(objs.global_.loc)
     edges, ignored = round_outcomes(manifest, objs, head, closed=True)
-    metrics = _evaluate(objs.global_.loc, manifest.eval_logs, opts.device)
+    metrics = _evaluate(objs.global_.loc, manifest.eval_logs, opts.device,
+                        manifest.eval_by_folder)
     record = RoundRecord(objs.round, storage.sha256(objs.global_.loc), clock(), closed_by,
                          tuple(edges), metrics, (), tuple(ignored[:MAX_IGNORED]), len(ignored))
     if not write_record(layout, manifest, record, opts.sign_key):
@@ -372,14 +374,24 @@ def round_outcomes(manifest: Manifest, objs: RoundObjects, head: Header | None, 
     return out, [*objs.ignored, *ignored]
 
 
-def _evaluate(checkpoint: Location, logs: Sequence[str], device: str
+def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder: bool
               ) -> dict[str, Any] | None:
-    """The new global's metrics on the cloud's own logs (both definitions)."""
+    """The new global's metrics on the cloud's own logs (both definitions); with
+    ``by_folder``, each immediate subfolder's too (``groups``) and the lowest (``worst``),
+    as `fedrc evaluate --by-folder` gives them."""
     if not logs:
         return None
     from ..evaluation import evaluate
 
-    doc = evaluate(checkpoint, list(logs), device=device)
+    doc = evaluate(checkpoint, list(logs), device=device, by_folder=by_folder)
     keys = ("mIoU", "mPrecision", "mRecall", "mF1")
-    return {"frames": doc["frames"], "paper": {k: doc["paper"][k] for k in keys},
-            "dataset": {k: doc["dataset"][k] for k in keys}}
+    out: dict[str, Any] = {"frames": doc["frames"],
+                           "paper": {k: doc["paper"][k] for k in keys},
+                           "dataset": {k: doc["dataset"][k] for k in keys}}
+    if by_folder:
+        out["groups"] = {name: {"frames": g["frames"],
+                                "paper": {k: g["paper"][k] for k in keys},
+                                "dataset": {k: g["dataset"][k] for k in keys}}
+                         for name, g in doc["groups"].items()}
+        out["worst"] = doc["worst"]
+    return out

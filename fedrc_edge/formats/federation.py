@@ -137,6 +137,7 @@ class Manifest:
     signer: Signer | None = None
     signature: str | None = None
     keys: Mapping[str, str] | None = None  # {id: raw public key (hex)}: who seals what
+    eval_by_folder: bool = False  # score each new global on each subfolder of eval_logs too
 
     def body(self) -> dict[str, Any]:
         """The signed part: everything but the signature."""
@@ -144,7 +145,7 @@ class Manifest:
                 "base_sha256": self.base_sha256, "rules": self.rules.to_json(),
                 "roster": None if self.roster is None else dict(self.roster),
                 "keys": None if self.keys is None else dict(self.keys),
-                "eval_logs": list(self.eval_logs),
+                "eval_logs": list(self.eval_logs), "eval_by_folder": self.eval_by_folder,
                 "signer": None if self.signer is None else self.signer.to_json()}
 
     @property
@@ -239,7 +240,8 @@ def parse_manifest(data: bytes, where: str) -> Manifest:
                         tuple(str(x) for x in obj["eval_logs"]),
                         None if signer is None else Signer.from_json(signer),
                         None if obj["signature"] is None else str(obj["signature"]),
-                        None if keys is None else {str(k): str(v) for k, v in keys.items()})
+                        None if keys is None else {str(k): str(v) for k, v in keys.items()},
+                        bool(obj.get("eval_by_folder", False)))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise FedrcError(f"{where}: manifest field missing or malformed ({exc})") from None
 

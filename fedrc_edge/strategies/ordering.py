@@ -3,11 +3,11 @@ robust rules (median, trimmed mean) need of every piece of every tensor.
 
 ``torch.sort`` of a piece's 262,144 rows of a few values each costs about 50 ms for 8
 children, 8 times the rest of the merge, most of it per-row overhead. NumPy sorts such
-rows with vectorised sorting kernels about five times as fast, but gives no stable argsort
-at that speed; so each value becomes one int64 key that sorts as the value does, with the
-child's index in its low bits (ties, -0 and +0 among them, broken by the child's index), the keys are sorted in
-place, and values and children are decoded from them. The keys hold float32's order:
-values of another dtype (float64 tensors) go to ``torch.sort``.
+rows with vectorised sorting kernels several times as fast, but gives no stable argsort at
+that speed; so each value becomes one int64 key that sorts as the value does, with the
+child's index in its low bits (ties, -0 and +0 among them, broken by the child's index),
+the keys are sorted in place, and values and children are decoded from them. The keys
+hold float32's order: values of another dtype (float64 tensors) go to ``torch.sort``.
 """
 
 from __future__ import annotations
