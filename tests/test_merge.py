@@ -173,12 +173,13 @@ def test_the_reader_thread_changes_no_bit(tmp_path: Path, example_logs: Path, mo
     signed against a roster, a coordinate-wise robust rule, and clip redone after its first
     pass. Pieces of 1,000 elements, so every tensor of the tiny model spans many."""
     from fedrc_edge.cli import main
-    from fedrc_edge.cloud import cloud_round
+    from fedrc_edge.cloud import cloud_round, streaming
     from fedrc_edge.formats.signing import load_roster, load_signing_key
     from fedrc_edge.strategies.robust import make_robust
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
-    monkeypatch.setattr(cloud_round, "CHUNK", 1000)
+    monkeypatch.setattr(streaming, "CHUNK", 1000)  # the pass's pieces
+    monkeypatch.setattr(cloud_round, "CHUNK", 1000)  # Multi-Krum's first pass
     keys = tmp_path / "keys"
     for who in ("cloud", "a", "b", "c"):
         assert main(["keys", "new", "--out", str(keys / who)]) == 0

@@ -441,13 +441,13 @@ def test_clip_after_the_screen_left_an_edge_out_reads_twice(tmp_path: Path,
     base, edges, _ = _fleet(tmp_path, 5, lambda i, u: _params_times(u, 1000.0) if i == 0
                             else _params_times(u, 3.0) if i == 1 else None)
     passes = []
-    stream = cloud_round._stream
+    stream = cloud_round.stream
 
     def counted(*args: Any) -> Any:
         passes.append(len(args[0]))
         return stream(*args)
 
-    monkeypatch.setattr(cloud_round, "_stream", counted)
+    monkeypatch.setattr(cloud_round, "stream", counted)
     opts = {"base_path": base, "drop_outliers": True, "force": True,
             "robust": make_robust("clip", {"clip_factor": 1.5})}
     h = merge(edges, tmp_path / "all.fedrc", MergeOptions(**opts)).header

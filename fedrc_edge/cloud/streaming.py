@@ -1,0 +1,307 @@
+"""The merge's one pass over the edges' tensors, piece by piece (``cloud_round.merge``):
+a reader thread reads, hashes and decodes the next pieces while this thread aggregates one
+across the edges with the strategy's node aggregation (and a robust rule), and writes it.
+Each edge's sha256 comes from the same reads, on a second thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import queue
+import struct
+import threading
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from ..errors import ClaimError, FedrcError
+from ..formats.checkpoint import Checkpoint
+from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
+from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
+from ..strategies import Strategy, is_parameter, state_name
+from ..strategies.node import NodeAggregation
+from ..strategies.robust import RobustPlan, SetMeasures, group_of
+
+CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
+FLOATS = ("F64", "F32", "F16", "BF16")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How the edges combine: the cloud's weights (capped, and as chosen), their steps,
+    the model tensors in file order, and every tensor the global will hold."""
+
+    weights: list[float]
+    chosen: list[float]
+    steps: list[float]
+    order: list[TensorInfo]
+    specs: list[tuple[str, str, tuple[int, ...]]]
+    cloud_keys: tuple[str, ...]
+
+
+def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+            plan: Plan, hashing: Hashing, writer: StreamWriter,
+            robust: RobustPlan | None, prefetch: int) -> SetMeasures:
+    """Every model tensor in pieces across the edges, aggregated and written in file order
+    (the cloud's state after its parameter); returns each edge's update norms by group.
+    With ``prefetch`` > 0 a reader thread reads, hashes and decodes the next pieces (at most
+    ``prefetch`` in flight) while this thread aggregates one: file reads, sha256 and torch
+    all release the GIL, so on two cores they overlap."""
+    norms = SetMeasures(len(edges))
+    state_parts: dict[str, list[torch.Tensor]] = {}
+    with _Prefetch(_pieces(edges, base, strategy, plan, hashing), prefetch) as pieces:
+        for piece in pieces:
+            info = piece.info
+            if piece.lo == 0:
+                state_parts = {k: [] for k in plan.cloud_keys} \
+                    if is_parameter(info.name, info.dtype in FLOATS) else {}
+            _check_buffer_piece(info.name, piece.parts, edges)
+            new, new_state = _aggregate_piece(strategy, piece, plan, edges, norms, robust)
+            writer.write_part(new, piece.last)
+            for key, part in new_state.items():
+                state_parts[key].append(part)
+            if piece.last:
+                for key in state_parts:
+                    writer.write(torch.cat(state_parts[key]).reshape(info.shape))
+    return norms
+
+
+def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
+            plan: Plan, hashing: Hashing) -> Iterator[_Piece]:
+    """The pieces of every model tensor in file order, each edge's bytes hashed as read,
+    with the base's piece and state beside them."""
+    for info in plan.order:
+        param = is_parameter(info.name, info.dtype in FLOATS)
+        item = info.nbytes // max(numel(info.shape), 1) if info.nbytes else 1
+        count = numel(info.shape)
+        for a in range(0, max(count, 1), CHUNK):
+            b = min(count, a + CHUNK)
+            parts = [hashing.read(i, e, info, a * item, b * item) for i, e in enumerate(edges)]
+            hashing.bound()
+            start, state = None, {}
+            if base is not None:
+                start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
+                                                           a * item, b * item), info.dtype)
+                if param:
+                    state = {key: _f32_piece(base, state_name(key, info.name), a, b)
+                             for key in plan.cloud_keys}
+            yield _Piece(info, item, a, b, b >= count, parts, [
+                {key: _f32_piece(e, state_name(key, info.name), a, b)
+                 for key in strategy.upward()} if param else {} for e in edges], start, state)
+
+
+class _Prefetch:
+    """Items of an iterator produced on a thread, at most ``depth`` ahead (0: here, in
+    turn). The producer's error is raised here; leaving early stops the producer."""
+
+    def __init__(self, items: Iterator[_Piece], depth: int) -> None:
+        self.items, self.depth = items, depth
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(depth, 1))
+        self.stop = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def __enter__(self) -> Iterator[_Piece]:
+        if self.depth == 0:
+            return self.items
+        self.thread = threading.Thread(target=self._produce, name="fedrc-merge-reader",
+                                       daemon=True)
+        self.thread.start()
+        return self._consume()
+
+    def _produce(self) -> None:
+        try:
+            for item in self.items:
+                if not self._put(("item", item)):
+                    return
+            self._put(("done", None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            self._put(("error", exc))
+
+    def _put(self, entry: tuple[str, Any]) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.queue.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _consume(self) -> Iterator[_Piece]:
+        while True:
+            kind, value = self.queue.get()
+            if kind == "done":
+                return
+            if kind == "error":
+                raise value
+            yield value
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join()
+
+
+class Hashing:
+    """Each edge's sha256 from the reads the merge makes anyway, on a second thread: an
+    edge laid out as the first edge is hashed as its pieces are read (header first, its
+    signature last); any other edge is hashed by a read of its own."""
+
+    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo]) -> None:
+        self.edges = edges
+        self.inline = [_same_layout(e, order) for e in edges]
+        self.hashers = [hashlib.sha256() for _ in edges]
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        self.pending: list[Future[None]] = []
+        self.prefixes: dict[int, Any] = {}
+        for e, hs, ok in zip(edges, self.hashers, self.inline, strict=True):
+            if ok:
+                hs.update(struct.pack("<Q", len(e.file.header_bytes)) + e.file.header_bytes)
+        self.apart = {i: self.pool.submit(e.hash_and_verify)
+                      for i, (e, ok) in enumerate(zip(edges, self.inline, strict=True))
+                      if not ok}
+
+    def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
+             ) -> torch.Tensor:
+        """Bytes [lo, hi) of a tensor of edge ``i``, hashed (inline edges) and decoded."""
+        raw = e.file.read_bytes(e.file.by_name[info.name], lo, hi)
+        if self.inline[i]:
+            self.pending.append(self.pool.submit(self.hashers[i].update, raw))
+        return bytes_to_flat(raw, info.dtype)
+
+    def bound(self) -> None:
+        """At most two pieces an edge waiting to be hashed (memory stays bounded)."""
+        keep = 2 * len(self.edges)
+        for f in self.pending[:-keep]:
+            f.result()
+        del self.pending[:-keep]
+
+    def digests(self) -> list[str]:
+        """Every edge's sha256, each signature verified (a failing one refused)."""
+        for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
+                                            strict=True)):
+            sig = e.signature()
+            if ok and sig is not None:
+                self.pending.append(self.pool.submit(_snapshot_then_update, self.prefixes, i,
+                                                     hs, sig))
+        for f in self.pending:
+            f.result()
+        out = []
+        for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
+                                            strict=True)):
+            if ok:
+                sig = e.signature()
+                prefix = self.prefixes[i] if sig is not None else hs
+                check = check_signature(e.header.signer, sig, prefix.digest())
+                sha = hs.hexdigest()
+            else:
+                sha, check = self.apart[i].result()
+            require_valid(str(e.path), check)
+            out.append(sha)
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+
+
+def _snapshot_then_update(prefixes: dict[int, Any], i: int, hs: Any, sig: bytes) -> None:
+    """On the hashing thread, in order: the digest state before the signature, then it."""
+    prefixes[i] = hs.copy()
+    hs.update(sig)
+
+
+def _same_layout(e: Checkpoint, order: list[TensorInfo]) -> bool:
+    """Its tensors sit at the same offsets as the first edge's, so one in-order read of the
+    tensors hashes the whole file (the signature, if any, last)."""
+    mine = [(t.start, t.name) for t in e.file.tensors if t.name != SIGNATURE_TENSOR]
+    return mine == [(t.start, t.name) for t in order] and (
+        SIGNATURE_TENSOR not in e.file.by_name or e.signature() is not None)
+
+
+def _check_buffer_piece(name: str, parts: list[torch.Tensor], edges: list[Checkpoint]) -> None:
+    """BatchNorm running variances are averages of squares: a negative one is forged."""
+    if not name.endswith("running_var"):
+        return
+    for e, p in zip(edges, parts, strict=True):
+        if p.numel() and float(p.min()) < 0:
+            raise ClaimError(str(e.path), f"tensor {name!r}", "has a negative running variance")
+
+
+def numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """Elements [lo, hi) of one model tensor across the edges, with their upward state."""
+
+    info: TensorInfo
+    item: int  # bytes an element
+    lo: int
+    hi: int
+    last: bool  # the tensor's last piece
+    parts: list[torch.Tensor]
+    ups: list[dict[str, torch.Tensor]]
+    start: torch.Tensor | None  # the base's piece, with --base
+    base_state: dict[str, torch.Tensor]  # the cloud's state pieces the base carries
+
+
+def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
+    """Elements [lo, hi) of a float32 state tensor (addressed by element, whatever the
+    dtype of the model tensor it belongs to)."""
+    info = ck.file.by_name.get(name)
+    if info is None or info.dtype != "F32":
+        raise FedrcError(f"{ck.path}: lacks float32 state tensor {name!r}")
+    return bytes_to_flat(ck.file.read_bytes(info, lo * 4, hi * 4), "F32")
+
+
+def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
+                     edges: list[Checkpoint], seen: SetMeasures, robust: RobustPlan | None
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
+    and its new state pieces. Adds each edge's squared update norm to ``seen``; a robust
+    rule scales, re-weighs or replaces the weighted mean (``robust``)."""
+    info = piece.info
+    node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS)
+    group = group_of(info.name, info.dtype in FLOATS)
+    start = piece.start
+    state = piece.base_state if node.param else {}
+    seen.add(group, piece.parts, start)  # without a base: the values' own norm
+    values = piece.parts if robust is None else [
+        robust.value(group, i, p, start) for i, p in enumerate(piece.parts)]
+    weights = plan.weights if robust is None else robust.weights
+    for p, w, tau, up in zip(values, weights, plan.steps, piece.ups, strict=True):
+        node.add(p, w, tau, up)
+    if not node.sum_is_finite():
+        _refuse_non_finite(info.name, edges)
+    center = None
+    if robust is not None and robust.rule is not None and robust.rule.coordinatewise \
+            and group is not None:
+        center = robust.rule.center(_stacked(values),
+                                    torch.tensor(weights, dtype=torch.float64))
+    fin = node.finish(start, state, {}, center)
+    return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
+        if node.param else {}
+
+
+def _stacked(values: list[torch.Tensor]) -> torch.Tensor:
+    """The children's pieces as one tensor (children x elements), in their own dtype when
+    they share one (a rule orders float32 fastest), else in float64."""
+    if len({v.dtype for v in values}) == 1:
+        return torch.stack(values)
+    return torch.stack([v.double() for v in values])
+
+
+def _refuse_non_finite(name: str, edges: list[Checkpoint]) -> None:
+    """The weighted sum of tensor ``name`` is not finite: the child that holds a NaN or an
+    infinity is named (the float64 sum of float32 values cannot overflow otherwise)."""
+    for e in edges:
+        t = e.read(name)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise FedrcError(f"{e.path}: tensor {name!r} has non-finite values")
+    raise FedrcError(f"tensor {name!r}: the weighted sum overflows")
