@@ -1057,8 +1057,8 @@ def cloud_run(
     once: OnceOpt = False,
     interval: IntervalOpt = 60.0,
     status_page: Annotated[bool, typer.Option(
-        "--status-page", help="After each step that closes a round (and the first), write "
-                              "the status page into FED/status/.")] = False,
+        "--status-page", help="After every step, write the status page into FED/status/ "
+                              "(it says when the cloud's step last ran).")] = False,
     metrics_file: MetricsFileOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -1077,7 +1077,6 @@ def cloud_run(
     opts = CloudOptions(_sign_key(sign_key), device)
     manifest = read_manifest(Layout(storage.location(fed)))
     log = logging.getLogger("fedrc")
-    pages = [0]
 
     def say(action: CloudAction) -> None:
         log.info(f"{_utc_now()} cloud {action.action}: {action.message}")
@@ -1087,9 +1086,8 @@ def cloud_run(
         action = cloud_step(fed, opts, say=lambda line: log.info(
             f"{_utc_now()} cloud: {line}"), manifest=manifest)
         ended = time.time()
-        if status_page and (action.action == "closed" or not pages[0]):
+        if status_page:
             _write_status_page(fed, ended)
-            pages[0] += 1
         if metrics_file is not None:
             from .federation_metrics import cloud_gauges, write_metrics
 

@@ -53,7 +53,7 @@ def render(doc: Mapping[str, Any], generated_at: float, by: str) -> Page:
     body = [
         f"<h1>Federation <code>{_e(doc['federation'])}</code></h1>",
         f"<p class=\"muted\">Round {doc['round']}{' (ended)' if doc['ended'] else ''}. "
-        f"Page written {_utc(generated_at)} by {_e(by)}.</p>",
+        f"Page written {_utc(generated_at)} by {_e(by)}{_last_step(by, generated_at)}.</p>",
         _rules(doc), "<h2>Edges by round</h2>", _grid(rounds, edges), _last_seen(rounds, edges),
         "<h2>Rounds</h2>", _rounds_table(rounds, doc.get("started_at")),
         "<h2>Cloud weights by round</h2>",
@@ -68,6 +68,12 @@ def render(doc: Mapping[str, Any], generated_at: float, by: str) -> Page:
             f"<title>fedrc federation {_e(doc['federation'])}</title>"
             f"<style>{STYLE}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
     return Page(page, pictures)
+
+
+def _last_step(by: str, when: float) -> str:
+    """The cloud's step writes the page every time it runs, so the page's time is when
+    the cloud's step last ran."""
+    return f": the cloud's step last ran {_utc(when)}" if by.startswith("the cloud") else ""
 
 
 def write(out_dir: storage.Location, page: Page) -> None:

@@ -77,7 +77,7 @@ def watched(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dic
          "--local-steps", "1", "--sign-key", str(keys / "C.key"), "--out", str(late),
          "--stats-cache", str(d / "cache")])
     edge("A")  # round 3 open, A pending
-    _ok(cloud)  # waiting: the metrics file is rewritten, the page is not
+    _ok(cloud)  # waiting: the metrics file and the page are written again
     page = d / "page"
     _ok(["status", str(fed), "--html", str(page), "--json"])
     return {"fed": fed, "page": page, "dir": d}
@@ -131,6 +131,8 @@ def test_the_page_shows_every_edges_round_as_the_records_say(watched: dict[str, 
     assert "<script" not in html and "http://" not in html and "https://" not in html
     cloud_page = (watched["fed"] / "status" / "index.html").read_text()
     assert _cells(cloud_page)[("B", 2)][0] == "refused"  # the cloud's step wrote it too
+    assert "the cloud&#x27;s step last ran" in cloud_page or "the cloud's step last ran" in \
+        cloud_page
 
 
 def test_the_metrics_file_is_what_prometheus_reads(watched: dict[str, Any]) -> None:
