@@ -28,9 +28,4 @@ if [ -n "$extras" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
       >/dev/null
   fi
-  # Flower's own FedAvg/FedAvgM/FedAdam code is a test oracle. Its server requirements
-  # (fastapi, sqlalchemy, uv, pinned click/typer/cryptography) would change this tool's
-  # own dependencies, so flwr comes without them; pyproject's test extra lists what its
-  # strategy modules import.
-  "$pip" install -q --no-deps "flwr==1.42.0"
 fi

@@ -9,11 +9,13 @@ import os
 import re
 import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from fedrc_edge.cli import main
+from fedrc_edge.formats.checkpoint import read_header
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -50,6 +52,9 @@ def _run_block(lines: list[str], cwd: Path, logs: str) -> None:
             argv = shlex.split(cmd.replace("$logs", logs))[1:]
             with contextlib.redirect_stdout(io.StringIO()):
                 assert main(argv) == 0, line
+        elif cmd.startswith("python "):  # the activated venv's python: this one
+            subprocess.run([sys.executable, *shlex.split(cmd)[1:]], cwd=cwd, check=True,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
         else:
             subprocess.run(["bash", "-c", cmd], cwd=cwd, check=True)
 
@@ -88,6 +93,12 @@ def test_the_readme_blocks_run_as_written(tmp_path: Path,
     pytest.importorskip("ray", reason="Ray is in the test extras")
     _run_block(ray_block, try_dir, logs)
     assert (try_dir / "city-a-ray.fedrc").is_file()
+    flower = _commands(_section("## From Flower"))
+    assert [c.split()[0] for c in flower] == ["python", "fedrc", "fedrc"]
+    pytest.importorskip("flwr.simulation", reason="Flower is in the test extras")
+    _run_block(flower, try_dir, logs)
+    assert {c.id for c in read_header(try_dir / "g1-flower.fedrc").children} == {
+        "city-a", "city-b", "city-f"}
 
 
 def test_the_python_example_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

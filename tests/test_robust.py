@@ -488,7 +488,7 @@ def test_rows_are_ordered_as_a_stable_sort_orders_them() -> None:
     from fedrc_edge.strategies.ordering import sort_rows
 
     torch.manual_seed(3)
-    for n, dtype in ((1, torch.float32), (2, torch.float32), (5, torch.float16),
+    for n, dtype in ((1, torch.float32), (6, torch.float32), (7, torch.float16),
                      (8, torch.bfloat16), (13, torch.float32), (300, torch.float32),
                      (7, torch.float64)):
         v = torch.randn(n, 2000).to(dtype)

@@ -68,7 +68,10 @@ class MergeOptions:
     # the screen's floor: this fraction of the base's norm, per group of tensors
     min_update_scale: float = 0.01
     robust: RobustRule | None = None  # a robust rule in place of the weighted mean
-    prefetch: int = 2  # pieces a reader thread reads ahead (0: read in turn, one thread)
+    # pieces a reader thread reads ahead (0: read in turn). Off by default: on two cores the
+    # edges are already hashed on a second thread, and a third thread made the merge 5-15%
+    # slower (docs/benchmarks.md, 2026-12-18); on more cores it can overlap the reads too
+    prefetch: int = 0
 
     def __post_init__(self) -> None:
         number("--max-update-ratio", self.max_update_ratio, 0.0, low_open=True)
