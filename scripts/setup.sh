@@ -28,4 +28,14 @@ if [ -n "$extras" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
       >/dev/null
   fi
+  # Flower's own FedAvg/FedAvgM/FedAdam code is a test oracle here. Its pins (typer 0.20,
+  # under which this tool's --help prints "\[default: ...]", rich 14, protobuf 6) would
+  # change this tool's own dependencies, so in .venv flwr comes without them.
+  "$pip" install -q --no-deps "flwr==1.42.0"
+  # The flower extra is tested with its real dependencies in an environment of its own.
+  python3 -m venv .venv-flower
+  .venv-flower/bin/python -c "import torch" 2>/dev/null \
+    || .venv-flower/bin/pip install -q torch==2.13.0 \
+    || .venv-flower/bin/pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+  .venv-flower/bin/pip install -q -e ".[flower]" "pytest>=7"
 fi

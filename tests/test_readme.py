@@ -9,7 +9,6 @@ import os
 import re
 import shlex
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -52,9 +51,10 @@ def _run_block(lines: list[str], cwd: Path, logs: str) -> None:
             argv = shlex.split(cmd.replace("$logs", logs))[1:]
             with contextlib.redirect_stdout(io.StringIO()):
                 assert main(argv) == 0, line
-        elif cmd.startswith("python "):  # the activated venv's python: this one
-            subprocess.run([sys.executable, *shlex.split(cmd)[1:]], cwd=cwd, check=True,
-                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+        elif cmd.startswith("../.venv-flower/bin/python "):  # the repository's, as made
+            argv = [a.replace("../", f"{ROOT}/", 1) if a.startswith("../") else a
+                    for a in shlex.split(cmd)]
+            subprocess.run(argv, cwd=cwd, check=True)
         else:
             subprocess.run(["bash", "-c", cmd], cwd=cwd, check=True)
 
@@ -94,9 +94,11 @@ def test_the_readme_blocks_run_as_written(tmp_path: Path,
     _run_block(ray_block, try_dir, logs)
     assert (try_dir / "city-a-ray.fedrc").is_file()
     flower = _commands(_section("## From Flower"))
-    assert [c.split()[0] for c in flower] == ["python", "fedrc", "fedrc"]
-    pytest.importorskip("flwr.simulation", reason="Flower is in the test extras")
-    _run_block(flower, try_dir, logs)
+    assert [c.split()[0] for c in flower] == ["python3", "../.venv-flower/bin/python",
+                                              "fedrc", "fedrc"]
+    if not (ROOT / ".venv-flower" / "bin" / "python").is_file():
+        pytest.skip(".venv-flower is absent (scripts/setup.sh --test makes it)")
+    _run_block(flower[1:], try_dir, logs)  # the environment is the test set-up's
     assert {c.id for c in read_header(try_dir / "g1-flower.fedrc").children} == {
         "city-a", "city-b", "city-f"}
 

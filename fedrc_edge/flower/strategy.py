@@ -46,13 +46,14 @@ def _claims(msg: Message, weight_key: str) -> tuple[int, float, float] | str:
     if missing:
         return f"lacks {', '.join(missing)}"
     n, mean, var = metrics[weight_key], metrics[MEAN_KEY], metrics[VAR_KEY]
-    if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in (n, mean, var)):
-        return "num-examples, fedrc-mean and fedrc-var must be numbers"
-    if float(n) != int(n) or int(n) <= 0:
+    if not (isinstance(n, int | float) and isinstance(mean, int | float)
+            and isinstance(var, int | float)) or any(isinstance(x, bool) for x in (n, mean, var)):
+        return f"{weight_key}, {MEAN_KEY} and {VAR_KEY} must be numbers"
+    if not math.isfinite(n) or float(n) != int(n) or int(n) <= 0:
         return f"{weight_key} must be a positive integer, got {n!r}"
-    if not (math.isfinite(float(mean)) and math.isfinite(float(var))):
+    if not (math.isfinite(mean) and math.isfinite(var)):
         return f"non-finite Gaussian ({mean!r}, {var!r})"
-    if float(var) <= 0:
+    if var <= 0:
         return f"{VAR_KEY} must be positive, got {var!r}"
     return int(n), float(mean), float(var)
 
