@@ -408,6 +408,15 @@ class Source:
                 raise FedrcError(f"{self.loc}: changed or failed while reading: {exc}"
                                  ) from exc
 
+    def pread_into(self, view: memoryview, offset: int) -> int:
+        """Read into ``view`` at ``offset``; the bytes read (fewer only at the end). A
+        local file is read straight into the buffer (``preadv``: no intermediate copy)."""
+        if isinstance(self.loc, Path):
+            return os.preadv(self.stream.fileno(), [view], offset)
+        data = self.pread(len(view), offset)
+        view[: len(data)] = data
+        return len(data)
+
     def chunks(self, end: int | None = None, piece: int = HASH_CHUNK) -> Iterator[bytes]:
         """The bytes [0, end) in order, ``piece`` bytes at a time."""
         stop = self.size if end is None else end

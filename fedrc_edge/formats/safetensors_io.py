@@ -138,12 +138,11 @@ class SafetensorsFile:
         view = memoryview(data)
         pos = self.data_offset + info.start + start
         while view:
-            got = self.source.pread(len(view), pos)
+            got = self.source.pread_into(view, pos)
             if not got:
                 raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
-            view[: len(got)] = got
-            view = view[len(got):]
-            pos += len(got)
+            view = view[got:]
+            pos += got
         return data
 
     def read(self, name: str) -> torch.Tensor:
