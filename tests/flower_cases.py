@@ -25,19 +25,16 @@ from fedrc_edge.cli import main
 from fedrc_edge.flower import FedRC, FedRCAdam, gaussian_metrics, write_edge_checkpoint
 from fedrc_edge.formats.checkpoint import load_all, read_header
 
+from .test_merge import _fedrc_from_the_paper
+
 # (n, mean, var) each SuperNode reports; node 3's variance is 0: refused, never weighed
 CLAIMS = [(10, 120.0, 100.0), (30, 60.0, 30.0), (20, 95.0, 50.0), (5, 90.0, 0.0)]
 
 
 def _paper(kids: list[tuple[int, float, float]]) -> tuple[list[float], list[float]]:
-    """Eqs. 9, 14, 15 written out (DESIGN.md), and the proportions."""
-    n = sum(k[0] for k in kids)
-    mu = sum(k[0] * k[1] for k in kids) / n
-    var = sum(k[0] ** 2 * k[2] for k in kids) / n ** 2
-    d = [0.25 * (m - mu) ** 2 / (v + var) + 0.5 * math.log((v + var) / (2 * math.sqrt(v * var)))
-         for _, m, v in kids]
-    inv = [1 / x for x in d]
-    return [x / sum(inv) for x in inv], [k[0] / n for k in kids]
+    """Eqs. 9, 14, 15 written out (test_merge's), and the proportions."""
+    weights, _, _ = _fedrc_from_the_paper(kids)
+    return weights, [k[0] / sum(c[0] for c in kids) for k in kids]
 
 
 def _simulate(strategy: Any) -> dict[str, Any]:
@@ -94,6 +91,12 @@ def test_flowers_simulation_averages_with_the_papers_weights(fedrc_round: dict[s
         assert w == pytest.approx(weights[k], rel=1e-12)
     assert sorted(fedrc_round["metrics"]["fedrc-proportions"]) == pytest.approx(
         sorted(proportions), rel=1e-12)
+    n = sum(k[0] for k in good)  # the round's parent, Eq. 9
+    assert fedrc_round["metrics"]["num-examples"] == n
+    assert fedrc_round["metrics"]["fedrc-mean"] == pytest.approx(
+        sum(k[0] * k[1] for k in good) / n, rel=1e-12)
+    assert fedrc_round["metrics"]["fedrc-var"] == pytest.approx(
+        sum(k[0] ** 2 * k[2] for k in good) / n ** 2, rel=1e-12)
     expect_w = sum(w * (k + 1.0) for k, w in enumerate(weights))
     w_key, b_key = "w", "b"
     assert np.allclose(fedrc_round["arrays"][w_key], expect_w, rtol=1e-6, atol=0)

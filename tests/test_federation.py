@@ -121,6 +121,16 @@ class Fed:
     def edge(self, edge: str) -> dict[str, Any]:
         return self.run(self.edge_args(edge))
 
+    def start(self) -> None:
+        """A signed round-0 global and `cloud start` (quorum 2, three rounds, the roster)."""
+        g0 = self.work / "g0.fedrc"
+        _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+             "--input-size", SIZE, "--out", str(g0), "--sign-key",
+             str(self.keys / "cloud.key")])
+        self.run(["cloud", "start", self.root, "--base", str(g0), "--quorum", "2",
+                  "--rounds", "3", "--trusted-keys", str(self.keys / "roster.toml"),
+                  "--sign-key", str(self.keys / "cloud.key"), "--json"])
+
     def cloud(self) -> dict[str, Any]:
         return self.run(["cloud", "run", self.root, "--sign-key",
                          str(self.keys / "cloud.key"), "--once", "--json"])
@@ -129,12 +139,7 @@ class Fed:
 def _federation(fed: Fed, tamper: Any, late: Any, fetch: Any) -> dict[str, Any]:
     """The scenario; ``tamper(path)`` flips a byte of an object, ``late(base, out)`` writes a
     contribution by hand, ``fetch(path)`` returns a local copy of an object."""
-    g0 = fed.work / "g0.fedrc"
-    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-         "--input-size", SIZE, "--out", str(g0), "--sign-key", str(fed.keys / "cloud.key")])
-    fed.run(["cloud", "start", fed.root, "--base", str(g0), "--quorum", "2", "--rounds", "3",
-             "--trusted-keys", str(fed.keys / "roster.toml"),
-             "--sign-key", str(fed.keys / "cloud.key"), "--json"])
+    fed.start()
     # round 1: everyone, B twice at once (only one of them counts)
     first, second = fed.popen(fed.edge_args("B")), fed.popen(fed.edge_args("B"))
     raced = []

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,17 @@ from fedrc_edge.formats.checkpoint import read_header
 from fedrc_edge.formats.federation import Layout, read_manifest, read_round
 
 from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
-from .test_federation import EDGES, ROOT, SIZE, TRAIN, Fed, _logs, _ok, keys  # noqa: F401
+from .test_federation import (  # noqa: F401 (keys, store: fixtures)
+    EDGES,
+    ROOT,
+    SIZE,
+    TRAIN,
+    Fed,
+    _logs,
+    _ok,
+    keys,
+    store,
+)
 
 SEAL = "ab" * 64  # a name of a sealed shape whose seal does not verify
 FLOOD = 5000
@@ -33,15 +43,6 @@ class Attacker:
     def __init__(self, put: Callable[[str, bytes], None], get: Callable[[str], bytes],
                  sparse: Callable[[str, int], None]) -> None:
         self.put, self.get, self.sparse = put, get, sparse
-
-
-def _start(fed: Fed) -> None:
-    g0 = fed.work / "g0.fedrc"
-    _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-         "--input-size", SIZE, "--out", str(g0), "--sign-key", str(fed.keys / "cloud.key")])
-    fed.run(["cloud", "start", fed.root, "--base", str(g0), "--quorum", "2", "--rounds", "3",
-             "--trusted-keys", str(fed.keys / "roster.toml"),
-             "--sign-key", str(fed.keys / "cloud.key"), "--json"])
 
 
 def _c_contribution(fed: Fed, base: str) -> bytes:
@@ -78,7 +79,7 @@ def _ignored(status: dict[str, Any], r: int) -> dict[str, str]:
 
 
 def _scenario(fed: Fed, c: Attacker, requests: Callable[[], int] | None) -> dict[str, Any]:
-    _start(fed)
+    fed.start()
     cloud_fp = json.loads(c.get("manifest.json"))["roster"]["cloud"]
     # round 1: C plants a global (a merge of its own contribution, signed by C), a refusal
     # of A, its own contribution in A's folder, a record, and a flood, before A and B
@@ -191,17 +192,8 @@ def test_a_hostile_edge_on_a_local_folder(tmp_path: Path, keys: Path,  # noqa: F
     print(f"flood step: {out['flood_step_s']:.1f} s")
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[S3Server, Path]]:
-    pytest.importorskip("s3fs", reason="s3fs is in the test extras")
-    log = tmp_path_factory.mktemp("moto") / "requests.log"
-    with s3_server(log) as srv:
-        srv.client().create_bucket(Bucket="fed")
-        yield srv, log
-
-
 def test_a_hostile_edge_on_s3(tmp_path: Path, keys: Path, example_logs: Path,  # noqa: F811
-                              store: tuple[S3Server, Path],
+                              store: tuple[S3Server, Path],  # noqa: F811
                               monkeypatch: pytest.MonkeyPatch) -> None:
     """The same on a bucket; the flood's step is counted in the server's own request log
     (its 'large' object is 64 MiB: moto holds objects in memory)."""

@@ -86,6 +86,9 @@ class FedRCWeighting(FedAvg):
                          for m, (n, mu, var) in zip(kept, stats, strict=True)}
         arrays = _weighted_average([m.content for m in kept], cw.fedrc)
         metrics = self.train_metrics_aggr_fn([m.content for m in kept], self.weighted_by_key)
+        # the parent's Gaussian pooled by Eq. 9, not an average of the children's moments
+        metrics[self.weighted_by_key] = cw.parent.n
+        metrics[MEAN_KEY], metrics[VAR_KEY] = cw.parent.mean, cw.parent.var
         metrics["fedrc-node-ids"] = [int(m.metadata.src_node_id) for m in kept]
         metrics["fedrc-weights"] = list(cw.fedrc)
         metrics["fedrc-proportions"] = list(cw.proportion)
