@@ -1043,6 +1043,7 @@ def cloud_start(
          + (f", {rules.rounds} rounds" if rules.rounds else ""))
 
 
+STATUS_PAGE_EVERY_S = 600.0  # the page rebuilt from every round at most this often (idle)
 MetricsFileOpt = Annotated[PathOrURL | None, typer.Option(
     "--metrics-file", **LOC, help="After every step, write its state in Prometheus' text "
                                   "format here (for the node exporter's textfile "
@@ -1057,8 +1058,9 @@ def cloud_run(
     once: OnceOpt = False,
     interval: IntervalOpt = 60.0,
     status_page: Annotated[bool, typer.Option(
-        "--status-page", help="After every step, write the status page into FED/status/ "
-                              "(it says when the cloud's step last ran).")] = False,
+        "--status-page", help="Write the status page into FED/status/ after each step that "
+                              "closes a round, and at least every 10 minutes while polling "
+                              "(it says when the cloud's step ran).")] = False,
     metrics_file: MetricsFileOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -1075,8 +1077,11 @@ def cloud_run(
 
     number("--interval", interval, 0.0)
     opts = CloudOptions(_sign_key(sign_key), device)
-    manifest = read_manifest(Layout(storage.location(fed)))
+    layout = Layout(storage.location(fed))
+    manifest = read_manifest(layout)
+    manifest.verify(str(layout.manifest), None)  # a manifest changed after signing: refused
     log = logging.getLogger("fedrc")
+    last_page = [0.0]
 
     def say(action: CloudAction) -> None:
         log.info(f"{_utc_now()} cloud {action.action}: {action.message}")
@@ -1086,8 +1091,10 @@ def cloud_run(
         action = cloud_step(fed, opts, say=lambda line: log.info(
             f"{_utc_now()} cloud: {line}"), manifest=manifest)
         ended = time.time()
-        if status_page:
-            _write_status_page(fed, ended)
+        if status_page and (action.action == "closed"
+                            or ended - last_page[0] >= STATUS_PAGE_EVERY_S):
+            _write_status_page(fed, ended)  # each page reads every round: not every poll
+            last_page[0] = ended
         if metrics_file is not None:
             from .federation_metrics import cloud_gauges, write_metrics
 

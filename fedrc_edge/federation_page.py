@@ -71,9 +71,10 @@ def render(doc: Mapping[str, Any], generated_at: float, by: str) -> Page:
 
 
 def _last_step(by: str, when: float) -> str:
-    """The cloud's step writes the page every time it runs, so the page's time is when
-    the cloud's step last ran."""
-    return f": the cloud's step last ran {_utc(when)}" if by.startswith("the cloud") else ""
+    """The cloud's step writes the page after each close and at least every 10 minutes
+    while it runs (at every `--once` run), so the page's time says the step still runs."""
+    return (f": the cloud's step last ran {_utc(when)} (it rewrites this page at each close "
+            "and at least every 10 minutes)") if by.startswith("the cloud") else ""
 
 
 def write(out_dir: storage.Location, page: Page) -> None:

@@ -77,7 +77,7 @@ def watched(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dic
          "--local-steps", "1", "--sign-key", str(keys / "C.key"), "--out", str(late),
          "--stats-cache", str(d / "cache")])
     edge("A")  # round 3 open, A pending
-    _ok(cloud)  # waiting: the metrics file and the page are written again
+    _ok(cloud)  # waiting: the metrics file and (a new process) the page are written again
     page = d / "page"
     _ok(["status", str(fed), "--html", str(page), "--json"])
     return {"fed": fed, "page": page, "dir": d}
@@ -149,8 +149,10 @@ def test_the_metrics_file_is_what_prometheus_reads(watched: dict[str, Any]) -> N
             value["fedrc_edges_late"]) == (1, 1, 1)
     assert value["fedrc_edges_pending"] == 1  # A, in round 3
     assert cloud["fedrc_last_step_timestamp_seconds"][0].labels["action"] == "waiting"
-    assert value["fedrc_step_duration_seconds"] >= 0
-    assert abs(value["fedrc_round_closed_timestamp_seconds"] - time.time()) < 600
+    record = json.loads(next((watched["fed"] / "rounds" / "000002").glob("record.*.json")
+                             ).read_text())
+    assert value["fedrc_round_closed_timestamp_seconds"] == record["closed_at"]
+    assert "fedrc_step_duration_seconds" in value
     groups = {s.labels["group"] for s in cloud["fedrc_global_miou_percent"]}
     assert groups == {"all", "city-a", "city-b"}
     assert [s.labels["edge"] for s in cloud["fedrc_edge_weight"]] == ["A"]

@@ -150,6 +150,14 @@ def _scenario(fed: Fed, c: Attacker, requests: Callable[[], int] | None) -> dict
                        "--once"])
     _, err = cloud.communicate(timeout=300)
     assert cloud.returncode == 2 and "manifest is unsigned" in err, err
+    c.put("manifest.json", json.dumps({**doc, "rules": {**doc["rules"], "quorum": 1}}
+                                      ).encode())  # the cloud's signer, a changed rule
+    cloud = fed.popen(["cloud", "run", fed.root, "--sign-key", str(fed.keys / "cloud.key"),
+                       "--once"])
+    _, err = cloud.communicate(timeout=300)
+    assert cloud.returncode == 3 and "signature check failed" in err, err
+    c.put("manifest.json", json.dumps({**doc, "signer": None, "signature": None,
+                                       "rules": {**doc["rules"], "quorum": 1}}).encode())
     why = fed.popen(["status", fed.root, "--trusted-keys", str(fed.keys / "roster.toml")])
     _, err = why.communicate(timeout=300)
     assert why.returncode == 3 and "is not signed" in err, err

@@ -158,10 +158,13 @@ def cloud_step(fed: str | Path, opts: CloudOptions | None = None,
                clock: Callable[[], float] = time.time, say: Say = _quiet,
                manifest: Manifest | None = None) -> CloudAction:
     """One step: close the open round if its rules say so, else report what it waits for.
-    ``manifest`` (immutable) may be passed back in by a caller that polls."""
+    ``manifest`` (immutable, its signature checked) may be passed back in by a caller that
+    polls."""
     opts = opts or CloudOptions()
     layout = Layout(location(fed))
-    manifest = manifest or read_manifest(layout)
+    if manifest is None:
+        manifest = read_manifest(layout)
+        manifest.verify(str(layout.manifest), None)  # a changed manifest is refused
     _check_sign_key(manifest, opts.sign_key, str(fed))
     cur, objs = _catch_up(layout, manifest, opts, say)
     rules = manifest.rules
@@ -260,7 +263,9 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
     r = objs.round
     refused, _ = read_refusals(manifest, objs)
     roster = manifest.roster_of(f"{layout.root} (manifest roster)")
-    fresh = [_precheck(c, cur, roster) for c in objs.contributions if c.id not in refused]
+    base = storage.info(cur.global_loc)
+    fresh = [_precheck(c, cur, None if base is None else base.size, roster)
+             for c in objs.contributions if c.id not in refused]
     for outcome in (o for o in fresh if isinstance(o, EdgeOutcome)):
         refused[outcome.id] = outcome
         say(f"round {r}: refused {outcome.id} ({outcome.kind}): {outcome.reason}")
@@ -298,15 +303,15 @@ def _merge_options(manifest: Manifest, cur: Current, opts: CloudOptions,
         robust=None if rules.robust is None else robust_from_json(rules.robust))
 
 
-def _precheck(c: Contribution, cur: Current, roster: Roster | None) -> EdgeOutcome | None:
+def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Roster | None
+              ) -> EdgeOutcome | None:
     """A contribution checked once before any merge, from what costs no tensor read: its
     size against the base's (from the listing), then its bounded header (merge's header
     checks, its id against the folder's, its base against the round's global)."""
-    base = storage.info(cur.global_loc)
-    if base is not None and not base.size // SIZE_FACTOR <= c.size <= \
-            SIZE_FACTOR * base.size + (64 << 20):
+    if base_size is not None and not base_size // SIZE_FACTOR <= c.size <= \
+            SIZE_FACTOR * base_size + (64 << 20):
         return EdgeOutcome(c.id, "", "refused", None, f"{c.size} bytes, where round "
-                           f"{cur.round}'s global has {base.size}: not a contribution to it",
+                           f"{cur.round}'s global has {base_size}: not a contribution to it",
                            "invalid")
     try:
         with open_checkpoint(c.loc) as ck:
