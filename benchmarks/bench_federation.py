@@ -28,9 +28,9 @@ from common import machine
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fedrc_edge.atomic import sha256_file  # noqa: E402
 from fedrc_edge.cli import main  # noqa: E402
-from fedrc_edge.demo import example_logs  # noqa: E402
+from fedrc_edge.experiments.demo import example_logs  # noqa: E402
+from fedrc_edge.files.atomic import sha256_file  # noqa: E402
 from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint  # noqa: E402
 from tests.s3_server import CREDENTIALS, requests_in, s3_server  # noqa: E402
 

@@ -27,7 +27,7 @@ from fedrc_edge.cloud.first_global import init_global
 from fedrc_edge.edge.edge_round import IngestOptions, ingest
 from fedrc_edge.edge.frames import VehicleFrames, to_tensors
 from fedrc_edge.edge.training import TrainConfig, batches
-from fedrc_edge.labels import SPACES
+from fedrc_edge.maths.labels import SPACES
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import make_strategy
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, find_logs

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from common import best, machine
 
-from fedrc_edge.stats import image_moments, image_sums
+from fedrc_edge.maths.stats import image_moments, image_sums
 
 
 def naive(img: np.ndarray) -> tuple[float, float]:

@@ -17,10 +17,10 @@ from common import machine
 
 from fedrc_edge.edge.frames import VehicleFrames
 from fedrc_edge.edge.training import TrainConfig, train_vehicle
-from fedrc_edge.labels import SPACES
+from fedrc_edge.experiments.synthetic import write_example_logs
+from fedrc_edge.maths.labels import SPACES
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import ClientHooks
-from fedrc_edge.synthetic import write_example_logs
 
 STEPS = 12
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from common import machine
 
 from fedrc_edge.cli import main
-from fedrc_edge.demo import example_logs
+from fedrc_edge.experiments.demo import example_logs
 from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fedrc_edge.synthetic import write_example_logs
+from fedrc_edge.experiments.synthetic import write_example_logs
 
 
 def main() -> None:

@@ -30,8 +30,9 @@ __version__ = "0.1.0"
 _API = {
     "init_global": "cloud.first_global", "ingest": "edge.edge_round",
     "IngestOptions": "edge.edge_round", "merge": "cloud.cloud_round",
-    "MergeOptions": "cloud.cloud_round", "evaluate": "evaluation", "predict": "prediction",
-    "PredictOptions": "prediction", "export": "model_export", "build_model": "models",
+    "MergeOptions": "cloud.cloud_round", "evaluate": "applications.evaluation",
+    "predict": "applications.prediction", "PredictOptions": "applications.prediction",
+    "export": "applications.model_export", "build_model": "models",
     "preprocess": "edge.frames", "load_state_dict": "formats.checkpoint",
     "read_header": "formats.checkpoint", "make_strategy": "strategies",
     "TrainConfig": "edge.training",

@@ -16,9 +16,10 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from . import __version__, storage
+from . import __version__
 from .errors import FedrcError, UsageError
-from .storage import PathOrURL
+from .files import storage
+from .files.storage import PathOrURL
 
 if TYPE_CHECKING:
     from .formats.checkpoint import Written
@@ -203,7 +204,7 @@ def _root(
     Progress goes to stderr: a bar on a terminal, a plain line at most every 10 s elsewhere.
     FEDRC_LOG=DEBUG|INFO|WARNING|ERROR sets the stderr level; FEDRC_DEBUG=1 shows tracebacks.
     """
-    from .progress import configure_logging
+    from .runtime.progress import configure_logging
 
     if quiet and verbose:
         raise UsageError("--quiet and --verbose contradict each other")
@@ -317,7 +318,7 @@ def init(
 ) -> None:
     """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
     from .cloud.first_global import init_global
-    from .labels import SPACES
+    from .maths.labels import SPACES
     from .models import MODELS
     from .strategies import ALGORITHMS, make_strategy
 
@@ -419,7 +420,7 @@ def inspect(
 ) -> None:
     """Show a checkpoint's header and signature, or a vehicle log's vehicle, topics, pairs
     and damage."""
-    from .inspect import inspect_file
+    from .applications.inspect import inspect_file
 
     doc, human = inspect_file(file, _limits(max_pixels, max_chunk_bytes))
     emit(doc, as_json, human)
@@ -483,8 +484,8 @@ def stats(
     """Gaussian statistics of each vehicle's labelled frames and the FedRC weights an edge
     would use, with every file's damage (truncation, lost chunks, skipped frames)."""
     from .edge.executors import make_executor
-    from .labels import SPACES
-    from .progress import progress
+    from .maths.labels import SPACES
+    from .runtime.progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir, find_logs, fleet_stats
 
     known_name("label space", label_space, SPACES)
@@ -653,8 +654,8 @@ def ingest(
     from .edge.edge_round import ingest as do_ingest
     from .edge.executors import make_executor
     from .edge.training import TrainConfig
-    from .labels import SPACES
-    from .progress import progress
+    from .maths.labels import SPACES
+    from .runtime.progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
     known_name("label space", label_space, SPACES)
@@ -713,9 +714,9 @@ def evaluate(
     """mIoU, mPrecision, mRecall and mF1 in percent, overall and per class: the paper's
     per-image means (Eq. 17) and the standard dataset-level confusion-matrix figures. A
     signed checkpoint whose signature fails is refused."""
-    from .evaluation import evaluate as do_eval
-    from .guards import check_output
-    from .progress import progress
+    from .applications.evaluation import evaluate as do_eval
+    from .files.guards import check_output
+    from .runtime.progress import progress
     from .vehicle_logs.fleet import find_logs
 
     if confusion is not None:
@@ -731,7 +732,7 @@ def evaluate(
     if by_folder:
         lines += group_lines(doc)
     if confusion is not None:
-        from .report import plot_confusion
+        from .experiments.report import plot_confusion
 
         plot_confusion(doc["confusion"], doc["classes"], confusion,
                        f"{storage.name(storage.location(checkpoint))}: confusion over "
@@ -762,9 +763,9 @@ def predict(
     image, the predicted class ids (mono8), a colour overlay, and where a mask exists the
     ground truth, an error image (green right, red wrong) and the frame's metrics, on the
     input's timestamps."""
-    from .prediction import PredictOptions
-    from .prediction import predict as do_predict
-    from .progress import progress
+    from .applications.prediction import PredictOptions
+    from .applications.prediction import predict as do_predict
+    from .runtime.progress import progress
     from .vehicle_logs.fleet import find_logs
 
     opts = PredictOptions(label_space, device, _topics(image_topic, mask_topic),
@@ -794,7 +795,7 @@ def demo(
 ) -> None:
     """The whole loop on the bundled example logs: init, ingest on two cities, merge,
     evaluate; about 5 s on 2 idle CPU cores, once installed."""
-    from .demo import run_demo
+    from .experiments.demo import run_demo
 
     if rounds < 1:
         raise UsageError("--rounds must be at least 1")
@@ -860,7 +861,7 @@ def simulate(
 ) -> None:
     """Run strategies x seeds x rounds of init, ingest per edge, merge and evaluate through
     the same files and code as those commands; resumable; writes metrics.csv and the report."""
-    from .simulation import simulate as run_sim
+    from .experiments.simulation import simulate as run_sim
 
     try:
         k, n = (int(v) for v in shard.split("/"))
@@ -882,7 +883,7 @@ def report(
 ) -> None:
     """Rebuild the report (curves, rounds-to-target, final table, Gaussians) from
     metrics.csv."""
-    from .report import write_report
+    from .experiments.report import write_report
 
     doc = write_report(out)
     emit(doc, as_json, f"report: {doc['markdown']}")
@@ -949,7 +950,7 @@ def export(
     mean/std, label space and classes) recorded in the file's metadata. This is how the
     global model goes back to the fleet; a signed checkpoint whose signature fails is
     refused."""
-    from .model_export import export as do_export
+    from .applications.model_export import export as do_export
 
     res = do_export(checkpoint, onnx, torchscript, force, _roster(trusted_keys))
     m = res.metadata
@@ -1017,7 +1018,7 @@ def cloud_start(
     starting again is a new FED."""
     from .cloud.runner import start_federation
     from .formats.federation import Rules
-    from .option_values import duration, integer, number
+    from .maths.option_values import duration, integer, number
 
     roster = _roster(trusted_keys)
     edges = None if roster is None else len(set(roster.fingerprints) - {"cloud"})
@@ -1072,8 +1073,8 @@ def cloud_run(
 
     from .cloud.runner import CloudAction, CloudOptions, cloud_step
     from .formats.federation import Layout, read_manifest
-    from .option_values import number
-    from .polling import poll
+    from .maths.option_values import number
+    from .runtime.polling import poll
 
     number("--interval", interval, 0.0)
     opts = CloudOptions(_sign_key(sign_key), device)
@@ -1096,7 +1097,7 @@ def cloud_run(
             _write_status_page(fed, ended)  # each page reads every round: not every poll
             last_page[0] = ended
         if metrics_file is not None:
-            from .federation_metrics import cloud_gauges, write_metrics
+            from .federation.metrics_file import cloud_gauges, write_metrics
 
             write_metrics(metrics_file, cloud_gauges(fed, manifest, action, started, ended))
         return action
@@ -1179,10 +1180,10 @@ def edge_run(
     from .edge.runner import EdgeAction, edge_step
     from .edge.training import TrainConfig
     from .formats.federation import Layout, read_manifest
-    from .labels import SPACES
-    from .option_values import number
-    from .polling import poll
-    from .progress import progress
+    from .maths.labels import SPACES
+    from .maths.option_values import number
+    from .runtime.polling import poll
+    from .runtime.progress import progress
     from .vehicle_logs.fleet import ReadOptions, default_cache_dir
 
     known_name("label space", label_space, SPACES)
@@ -1211,7 +1212,7 @@ def edge_run(
                                    lambda line: log.info(f"{_utc_now()} edge {edge_id}: "
                                                          f"{line}"))
                 if metrics_file is not None:
-                    from .federation_metrics import edge_gauges, write_metrics
+                    from .federation.metrics_file import edge_gauges, write_metrics
 
                     write_metrics(metrics_file, edge_gauges(fed, edge_id, action, started,
                                                             time.time()))
@@ -1226,8 +1227,8 @@ def edge_run(
 
 def _write_status_page(fed: PathOrURL, when: float) -> None:
     """The status page into FED/status/ (the cloud's to write)."""
-    from .federation_page import render, write
-    from .federation_status import federation_status
+    from .federation.page import render, write
+    from .federation.status import federation_status
 
     write(storage.join(storage.location(fed), "status"),
           render(federation_status(fed), when, "the cloud's step (fedrc cloud run)"))
@@ -1255,8 +1256,8 @@ def status(
     that is not the cloud's is refused, as the edges refuse it."""
     import time
 
-    from .federation_page import render, write
-    from .federation_status import federation_status, status_lines
+    from .federation.page import render, write
+    from .federation.status import federation_status, status_lines
 
     doc = federation_status(fed, _roster(trusted_keys))
     if html_dir is not None:
@@ -1323,7 +1324,7 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
             if not path:
                 raise UsageError("--config needs a file")
             drop = 1 if "=" in token else 2
-            from .config_files import command_defaults
+            from .files.config_files import command_defaults
 
             commands: dict[str, Callable[..., Any]] = {
                 "init": init, "ingest": ingest, "merge": merge, "stats": stats,
@@ -1342,7 +1343,7 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
     from .formats.provenance import set_command
-    from .interrupts import Stopped
+    from .runtime.interrupts import Stopped
 
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)
@@ -1411,7 +1412,7 @@ def run() -> None:
     """The console script: ``main``, with Ctrl-C as one line and an end by SIGINT (status 130
     in a shell; see ``interrupts``). (``main`` itself re-raises KeyboardInterrupt, so a
     caller's own Ctrl-C, pytest's say, is not swallowed.)"""
-    from .interrupts import end_by_sigint, record_interrupts
+    from .runtime.interrupts import end_by_sigint, record_interrupts
 
     record_interrupts()
     try:

@@ -26,7 +26,7 @@ def camvid() -> Path:
 
 @pytest.fixture(scope="session")
 def example_logs() -> Path:
-    from fedrc_edge.demo import example_logs as logs
+    from fedrc_edge.experiments.demo import example_logs as logs
 
     return logs()
 

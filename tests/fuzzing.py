@@ -378,7 +378,7 @@ def run_one(worker: Worker, corpus: Corpus, campaign: Campaign, rng: random.Rand
 def build_corpus(work: Path) -> Corpus:
     """Example logs in three compressions and a real edge checkpoint of the tiny model."""
     from fedrc_edge.cli import main
-    from fedrc_edge.demo import example_logs
+    from fedrc_edge.experiments.demo import example_logs
     from fedrc_edge.vehicle_logs.reader import VehicleLog
     from fedrc_edge.vehicle_logs.writer import LabelledFrame, write_vehicle_log
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fedrc_edge.stats import Gaussian
+from fedrc_edge.maths.stats import Gaussian
 
 
 def frames(n: int, seed: int = 0, h: int = 24, w: int = 32, classes: int = 11

@@ -11,8 +11,8 @@ import safetensors.torch
 import torch
 
 import fedrc_edge
-from fedrc_edge.atomic import sha256_file
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import (
     load_state_dict,
     open_checkpoint,

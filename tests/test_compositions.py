@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import torch
 
-from fedrc_edge.stats import Gaussian
+from fedrc_edge.maths.stats import Gaussian
+from fedrc_edge.maths.weights import child_weights
 from fedrc_edge.strategies import Child, make_strategy, state_name
-from fedrc_edge.weights import child_weights
 
 from .test_merge import _fedrc_from_the_paper
 from .test_strategies import BIG, PARAM, _federation, _merged, _np

@@ -69,7 +69,7 @@ def test_experiment_and_partition_files_refuse_unknown_keys(
 
 
 def test_every_algorithms_parameters_are_allowed_in_experiment_files() -> None:
-    from fedrc_edge.simulation import experiment_schema
+    from fedrc_edge.experiments.simulation import experiment_schema
 
     props = experiment_schema()["properties"]["strategy"]["items"]["properties"]
     assert {"server_lr", "beta_1", "beta_2", "tau", "mu", "alpha", "beta", "max_grad_norm"} \

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fedrc_edge.convergence import Reached, held_round, plateau_round, reached, reduction
+from fedrc_edge.maths.convergence import Reached, held_round, plateau_round, reached, reduction
 
 
 def test_plateau_is_under_0_2_points_a_round_over_5_rounds() -> None:

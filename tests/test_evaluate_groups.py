@@ -43,7 +43,7 @@ def test_groups_are_the_folders_scored_alone(tmp_path: Path, example_logs: Path)
 
 def test_the_worst_group_curve_is_the_lowest_group_at_every_round() -> None:
     """Two cities, two rounds: the worst row takes each metric's minimum (by hand)."""
-    from fedrc_edge.report import worst_group_rows
+    from fedrc_edge.experiments.report import worst_group_rows
 
     def row(group: str, rnd: int, miou: float, mf1: float) -> dict:  # type: ignore[type-arg]
         return {"strategy": "fedrc", "seed": 0, "round": rnd, "definition": "paper",

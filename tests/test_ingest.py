@@ -16,7 +16,7 @@ from fedrc_edge.edge.frames import VehicleFrames
 from fedrc_edge.edge.training import TrainConfig, batches
 from fedrc_edge.errors import FedrcError, UsageError
 from fedrc_edge.formats.checkpoint import load_all, read_header
-from fedrc_edge.labels import SPACES
+from fedrc_edge.maths.labels import SPACES
 from fedrc_edge.strategies import make_strategy
 from fedrc_edge.strategies.fedir import importance_weights
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats

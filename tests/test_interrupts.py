@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge import inspect as inspect_module
+from fedrc_edge.applications import inspect as inspect_module
 from fedrc_edge.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,9 +85,9 @@ def test_main_re_raises_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, g0: P
 
 DROPPED = """
 import os, signal, sys, weakref
-from fedrc_edge.interrupts import Stopped, record_interrupts
-from fedrc_edge.polling import poll
-from fedrc_edge.progress import LineProgress
+from fedrc_edge.runtime.interrupts import Stopped, record_interrupts
+from fedrc_edge.runtime.polling import poll
+from fedrc_edge.runtime.progress import LineProgress
 
 SIGNAL = getattr(signal, sys.argv[1])
 record_interrupts()

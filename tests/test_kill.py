@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from fedrc_edge.atomic import sha256_file
 from fedrc_edge.cli import main
+from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, open_checkpoint
 from fedrc_edge.formats.safetensors_io import SafetensorsFile
 

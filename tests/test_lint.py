@@ -71,4 +71,4 @@ def test_no_import_cycles() -> None:
     for m in sorted(deps):
         if m not in seen:
             visit(m)
-    assert "fedrc_edge.work" in deps["fedrc_edge.vehicle_logs.fleet"]  # the parser sees it
+    assert "fedrc_edge.runtime.work" in deps["fedrc_edge.vehicle_logs.fleet"]  # the parser sees it

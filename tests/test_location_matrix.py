@@ -24,8 +24,8 @@ import safetensors.torch
 import torch
 from mcap.reader import make_reader
 
-from fedrc_edge import storage
 from fedrc_edge.cli import main
+from fedrc_edge.files import storage
 
 from .s3_server import CREDENTIALS, S3Server, s3_server
 
@@ -68,7 +68,7 @@ def store(tmp_path_factory: pytest.TempPathFactory, example_logs_dir: Path
 
 @pytest.fixture(scope="module")
 def example_logs_dir() -> Path:
-    from fedrc_edge.demo import example_logs
+    from fedrc_edge.experiments.demo import example_logs
 
     return example_logs()
 

@@ -10,9 +10,9 @@ import pytest
 import safetensors.torch
 import torch
 
-from fedrc_edge.atomic import sha256_file
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, read_header
 
 from .helpers import model_tensors, write_edge

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fedrc_edge.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES
-from fedrc_edge.metrics import SegmentationMetrics, confusion
+from fedrc_edge.maths.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES
+from fedrc_edge.maths.metrics import SegmentationMetrics, confusion
 
 
 def _two_images() -> SegmentationMetrics:

@@ -15,9 +15,9 @@ from typing import Any
 import pytest
 import torch
 
-from fedrc_edge import storage
 from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.files import storage
 from fedrc_edge.formats.checkpoint import load_all
 
 from .s3_server import CREDENTIALS, S3Server, s3_server

@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from fedrc_edge.cli import main
 from fedrc_edge.formats.checkpoint import load_state_dict
-from fedrc_edge.labels import PALETTES
+from fedrc_edge.maths.labels import PALETTES
 from fedrc_edge.models import build_model
 from fedrc_edge.vehicle_logs.writer import LabelledFrame, write_vehicle_log
 

@@ -13,11 +13,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fedrc_edge import progress as progress_module
 from fedrc_edge.cli import main
 from fedrc_edge.edge.frames import Sample
 from fedrc_edge.edge.training import TrainConfig, batches, planned_steps
-from fedrc_edge.progress import LineProgress, configure_logging
+from fedrc_edge.runtime import progress as progress_module
+from fedrc_edge.runtime.progress import LineProgress, configure_logging
 
 
 class _Frames:

@@ -71,7 +71,7 @@ def test_ray_tasks_read_logs_from_s3_with_the_storage_options(
     """Workers of a runtime that was already up get `--storage-option`s with each task (the
     endpoint and keys here are nowhere else: not in the workers' environment)."""
     pytest.importorskip("s3fs", reason="s3fs is in the test extras")
-    from fedrc_edge import storage
+    from fedrc_edge.files import storage
 
     from .s3_server import CREDENTIALS, s3_server
 

@@ -9,7 +9,7 @@ import math
 
 import matplotlib.pyplot as plt
 
-from fedrc_edge.report import (
+from fedrc_edge.experiments.report import (
     METRICS,
     confusion_figure,
     convergence_figure,

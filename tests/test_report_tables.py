@@ -7,8 +7,8 @@ import csv
 import json
 from pathlib import Path
 
-from fedrc_edge.report import write_report
-from fedrc_edge.simulation import COLUMNS, LITERAL, METRICS
+from fedrc_edge.experiments.report import write_report
+from fedrc_edge.experiments.simulation import COLUMNS, LITERAL, METRICS
 
 # FedAvg never gains under 1 point a round over 5 rounds, so the horizon is the cap, 8;
 # the best of its mean is 51: targets 45.9 (90%), 48.45 (95%), 49.98 (98%).

@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 import torch
 
-from fedrc_edge.atomic import sha256_file
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.edge.edge_round import IngestOptions, ingest
 from fedrc_edge.edge.training import TrainConfig, TrainResult
 from fedrc_edge.errors import FedrcError
+from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, write_checkpoint
 from fedrc_edge.formats.header import Header
 from fedrc_edge.strategies import is_parameter

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from fedrc_edge.cli import main
-from fedrc_edge.report import rounds_to_target
+from fedrc_edge.experiments.report import rounds_to_target
 
 
 def _experiment(tmp_path: Path, logs: Path, rounds: int) -> Path:
@@ -87,7 +87,7 @@ def test_rounds_to_target_hand_computed() -> None:
 
 def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,
                                                            example_logs: Path) -> None:
-    from fedrc_edge.simulation import load_experiment
+    from fedrc_edge.experiments.simulation import load_experiment
 
     src = Path(__file__).resolve().parents[1] / "examples" / "example-experiment.toml"
     copy = tmp_path / "elsewhere" / "exp.toml"
@@ -113,7 +113,7 @@ def test_shards_share_one_output_folder(tmp_path: Path, example_logs: Path) -> N
 
 def test_an_entry_has_its_own_rounds_and_its_weighting_in_its_label(tmp_path: Path,
                                                                       example_logs: Path) -> None:
-    from fedrc_edge.simulation import load_experiment
+    from fedrc_edge.experiments.simulation import load_experiment
 
     exp = _experiment(tmp_path, example_logs, 3)
     exp.write_text(exp.read_text() + '[[strategy]]\nname = "feddyn"\nweighting = "fedrc"\n'

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge import storage
 from fedrc_edge.cli import main
 from fedrc_edge.edge import state_dir
+from fedrc_edge.files import storage
 
 
 def _run(argv: list[str]) -> tuple[int, str]:

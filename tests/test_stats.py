@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fedrc_edge import stats
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.stats import Gaussian, image_moments, image_sums, pool, vehicle_gaussian
+from fedrc_edge.maths import stats
+from fedrc_edge.maths.stats import Gaussian, image_moments, image_sums, pool, vehicle_gaussian
 
 
 def _naive(img: np.ndarray) -> tuple[float, float]:

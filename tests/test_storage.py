@@ -10,7 +10,7 @@ from pathlib import Path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fedrc_edge import storage
+from fedrc_edge.files import storage
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, compute_file_stats
 
 

@@ -22,10 +22,10 @@ import pytest
 import torch
 from torch import nn
 
-from fedrc_edge.atomic import sha256_file
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.edge.training import TrainConfig, local_update
 from fedrc_edge.errors import FedrcError, UsageError
+from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, write_checkpoint
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import (

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import safetensors.torch
 
-from fedrc_edge import storage
 from fedrc_edge.cli import main, one_line
+from fedrc_edge.files import storage
 
 from .helpers import header, model_tensors
 

@@ -13,7 +13,7 @@ from mcap.writer import Writer as McapWriter
 
 from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES, label_space
+from fedrc_edge.maths.labels import CITYSCAPES_LABELID_TO_TRAINID, SPACES, label_space
 from fedrc_edge.vehicle_logs import fleet, reader
 from fedrc_edge.vehicle_logs.fleet import ReadOptions, fleet_stats
 from fedrc_edge.vehicle_logs.reader import VehicleLog
@@ -350,7 +350,7 @@ def test_decoding_threads_change_nothing(example_logs: Path) -> None:
     """The same statistics and the same training samples, in the same order, whether a log
     decodes on one thread or on a pool of three."""
     from fedrc_edge.edge.frames import VehicleFrames
-    from fedrc_edge.labels import SPACES
+    from fedrc_edge.maths.labels import SPACES
 
     one = fleet_stats([example_logs / "city-b"], ReadOptions(decode_threads=1)).to_json()
     three = fleet_stats([example_logs / "city-b"], ReadOptions(decode_threads=3)).to_json()

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.stats import Gaussian
-from fedrc_edge.weights import (
+from fedrc_edge.maths.stats import Gaussian
+from fedrc_edge.maths.weights import (
     bhattacharyya,
     child_weights,
     fedrc_weights,

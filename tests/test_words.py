@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from fedrc_edge import atomic
 from fedrc_edge.cli import main
+from fedrc_edge.files import atomic
 from fedrc_edge.formats.checkpoint import read_header
 
 
@@ -166,7 +166,7 @@ def test_a_wrong_label_space_override_is_said_and_refused(
     fix; with --allow-label-loss it trains and warns for each vehicle."""
     import numpy as np
 
-    from fedrc_edge.labels import label_space
+    from fedrc_edge.maths.labels import label_space
     from fedrc_edge.vehicle_logs.reader import VehicleLog
 
     lut = label_space("cityscapes-labelid").lut

@@ -25,7 +25,7 @@ import fedrc_edge as fe
 from fedrc_edge.edge.frames import preprocess, to_tensors
 from fedrc_edge.flower import FedRC, gaussian_metrics, write_edge_checkpoint
 from fedrc_edge.formats.signing import load_signing_key
-from fedrc_edge.labels import SPACES
+from fedrc_edge.maths.labels import SPACES
 from fedrc_edge.vehicle_logs.reader import VehicleLog
 
 LOGS = Path(fe.__file__).parent / "data" / "example_logs"

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from ..errors import FedrcError, UsageError
+from ..files.guards import check_output, check_readable
 from ..formats.checkpoint import (
     META_KEY,
     STATE_PREFIX,
@@ -31,14 +32,13 @@ from ..formats.signing import (
     SigningKey,
     require_valid,
 )
-from ..guards import check_output, check_readable
+from ..maths.option_values import integer, number
+from ..maths.stats import Gaussian
+from ..maths.weights import ChildWeights, child_weights
 from ..models import check_model_header, check_model_tensors, tensor_specs
-from ..option_values import integer, number
-from ..stats import Gaussian
+from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
 from ..strategies import Strategy, is_parameter, state_name, strategy_from_json
 from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
-from ..tracking import EventLog, log_merge, require_tensorboard, run_folder
-from ..weights import ChildWeights, child_weights
 from .screening import (
     ClaimError,
     Screening,

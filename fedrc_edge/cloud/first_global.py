@@ -7,15 +7,15 @@ from pathlib import Path
 import torch
 
 from ..errors import UsageError
+from ..files.guards import check_output
 from ..formats.checkpoint import Written, write_checkpoint
 from ..formats.header import Header, ModelRecord, StrategyRecord
 from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, SigningKey
-from ..guards import check_output
-from ..labels import default_input_size, target_space
+from ..maths.labels import default_input_size, target_space
+from ..maths.option_values import integer
 from ..models import build_model, load_backbone_weights
 from ..models.from_checkpoint import check_input_size
-from ..option_values import integer
 from ..strategies import Strategy, is_parameter, state_name
 
 

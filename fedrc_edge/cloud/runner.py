@@ -19,8 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .. import storage
 from ..errors import ClaimError, FedrcError, UsageError
+from ..files import storage
+from ..files.storage import Location, location
 from ..formats.checkpoint import Written, open_checkpoint, read_header
 from ..formats.federation import (
     MAX_IGNORED,
@@ -47,7 +48,6 @@ from ..formats.federation import (
 from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
-from ..storage import Location, location
 from ..strategies.robust import robust_from_json
 from .cloud_round import Merged, MergeOptions, check_edge_alone, merge
 
@@ -386,7 +386,7 @@ def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder:
     as `fedrc evaluate --by-folder` gives them."""
     if not logs:
         return None
-    from ..evaluation import evaluate
+    from ..applications.evaluation import evaluate
 
     doc = evaluate(checkpoint, list(logs), device=device, by_folder=by_folder)
     keys = ("mIoU", "mPrecision", "mRecall", "mF1")

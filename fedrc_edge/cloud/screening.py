@@ -17,7 +17,7 @@ from typing import Any
 
 from ..errors import ClaimError, FedrcError
 from ..formats.header import GaussianRecord, Header
-from ..stats import Gaussian, pool
+from ..maths.stats import Gaussian, pool
 from ..strategies.robust import yardstick
 
 REL_TOL = 1e-9

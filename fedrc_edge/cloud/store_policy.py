@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import UsageError
+from ..files.storage import encode_id
 from ..formats.signing import CLOUD_ID
-from ..storage import encode_id
 
 POLICY_VERSION = "2012-10-17"
 

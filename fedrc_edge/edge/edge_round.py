@@ -11,8 +11,10 @@ from pathlib import Path
 
 import torch
 
-from .. import storage
 from ..errors import FedrcError, UsageError
+from ..files import storage
+from ..files.guards import check_folder_writable, check_not_splits, check_output, check_readable
+from ..files.storage import Location, location
 from ..formats.checkpoint import (
     Written,
     check_model_fit,
@@ -22,19 +24,17 @@ from ..formats.checkpoint import (
 from ..formats.header import BaseRef, ChildRecord, FileRecord, GaussianRecord, Header
 from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, require_valid
-from ..guards import check_folder_writable, check_not_splits, check_output, check_readable
-from ..labels import check_compatible, label_space
+from ..maths.labels import check_compatible, label_space
+from ..maths.option_values import check_ident, integer, number
 from ..models import build_model
 from ..models.device import pick_device
 from ..models.from_checkpoint import check_input_size, check_model_values
-from ..option_values import check_ident, integer, number
-from ..progress import ProgressSink
-from ..storage import Location, location
+from ..runtime.progress import ProgressSink
+from ..runtime.tracking import EventLog, require_tensorboard, run_folder
 from ..strategies import ClientContext, Strategy, is_parameter, state_name, strategy_from_json
 from ..strategies.base import KeyedTensors
 from ..strategies.node import NodeAggregation
 from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
-from ..tracking import EventLog, require_tensorboard, run_folder
 from ..vehicle_logs.fleet import (
     FleetStats,
     KeepFrames,

@@ -16,10 +16,10 @@ import cv2
 import numpy as np
 import torch
 
-from .. import storage
-from ..labels import LabelSpace
-from ..resizing import resize_image, resize_mask
-from ..storage import Location
+from ..files import storage
+from ..files.storage import Location
+from ..maths.labels import LabelSpace
+from ..maths.resizing import resize_image, resize_mask
 from ..vehicle_logs.fleet import KeptFrames
 from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 from ..vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog

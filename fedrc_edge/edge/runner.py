@@ -17,12 +17,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from .. import storage
 from ..errors import FedrcError
+from ..files import storage
+from ..files.storage import location
 from ..formats.checkpoint import read_header
 from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
-from ..progress import ProgressSink
-from ..storage import location
+from ..runtime.progress import ProgressSink
 from .edge_round import IngestOptions, ingest
 
 

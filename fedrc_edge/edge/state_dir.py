@@ -35,12 +35,12 @@ from typing import Any
 
 import torch
 
-from .. import bounded_json, storage
 from ..errors import FedrcError
+from ..files import bounded_json, storage
+from ..files.storage import Location, encode_id, location
 from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, write_file
-from ..storage import Location, encode_id, location
 
 META = "fedrc-state"
 POINTER = "CURRENT"

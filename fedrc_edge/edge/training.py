@@ -17,8 +17,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import FedrcError, UsageError
-from ..labels import IGNORE
-from ..option_values import integer, number
+from ..maths.labels import IGNORE
+from ..maths.option_values import integer, number
 from ..strategies import ClientHooks, ClientOutput
 from .frames import Sample, VehicleFrames, augment, to_tensors
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FedrcError
-from ..stats import image_moments, image_sums, vehicle_gaussian
+from ..maths.stats import image_moments, image_sums, vehicle_gaussian
 
 
 def _images(items: Iterable[Any]) -> Iterable[np.ndarray]:

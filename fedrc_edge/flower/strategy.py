@@ -23,8 +23,8 @@ from flwr.app import Array, ArrayRecord, Message, MetricRecord
 from flwr.serverapp.strategy import FedAdam, FedAvg, FedAvgM
 from flwr.supercore import log
 
-from ..stats import Gaussian
-from ..weights import ChildWeights, child_weights
+from ..maths.stats import Gaussian
+from ..maths.weights import ChildWeights, child_weights
 
 MEAN_KEY = "fedrc-mean"
 VAR_KEY = "fedrc-var"

@@ -17,8 +17,8 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .. import bounded_json, storage
 from ..errors import FedrcError
+from ..files import bounded_json, storage
 from .header import Header
 from .safetensors_io import MAX_HEADER_BYTES, SafetensorsFile, StreamWriter, write_file
 

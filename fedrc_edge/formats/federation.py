@@ -21,9 +21,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from .. import bounded_json, storage
 from ..errors import FedrcError, UsageError
-from ..storage import Listed, Location, encode_id
+from ..files import bounded_json, storage
+from ..files.storage import Listed, Location, encode_id
 from .header import Signer
 from .seals import record_holds, seal, seal_holds, sign_record
 from .signing import CLOUD_ID, Roster, SignatureCheck, SigningKey, check_signature

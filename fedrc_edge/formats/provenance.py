@@ -9,8 +9,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from .. import __version__, storage
+from .. import __version__
 from ..errors import FedrcError
+from ..files import storage
 from .header import InputRecord, Provenance
 
 _command: list[str] | None = None

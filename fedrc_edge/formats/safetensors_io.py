@@ -17,8 +17,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING
 
-from .. import bounded_json, storage
 from ..errors import FedrcError
+from ..files import bounded_json, storage
 from .signing import SIGNATURE_BYTES, SIGNATURE_TENSOR, SigningKey
 
 if TYPE_CHECKING:

@@ -24,7 +24,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from ..errors import FedrcError
-from ..small_files import read_small
+from ..files.small_files import read_small
 from .header import Signer
 
 DOMAIN = b"fedrc-checkpoint-signature-v1\x00"
@@ -80,7 +80,7 @@ class SigningKey:
 def new_key_pair(out: str | Path, force: bool = False) -> tuple[Path, Path, str]:
     """Write ``OUT.key`` (PKCS#8 PEM, mode 0600) and ``OUT.pub`` (SubjectPublicKeyInfo PEM);
     returns both paths and the fingerprint. Existing files are kept unless ``force``."""
-    from ..atomic import write_bytes
+    from ..files.atomic import write_bytes
 
     base = Path(out)
     key_path, pub_path = base.with_name(base.name + ".key"), base.with_name(base.name + ".pub")

@@ -43,7 +43,7 @@ class Partition:
 
 def read_partition_file(path: Path) -> dict[str, Any]:
     """A partition file, validated against its schema (unknown keys refused)."""
-    from ..config_files import read_checked
+    from ..files.config_files import read_checked
 
     return read_checked(path, "partition", "partition")
 

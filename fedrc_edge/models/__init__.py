@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 def check_model_header(where: str, model: ModelRecord) -> None:
     """A header's model record names a known model whose class count is its label space's."""
-    from ..labels import SPACES
+    from ..maths.labels import SPACES
 
     if model.name not in MODELS:
         raise FedrcError(f"{where}: model.name: unknown model {model.name!r}; this tool "

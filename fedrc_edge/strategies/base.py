@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import STATE_PREFIX
-from ..weights import WEIGHTINGS
+from ..maths.weights import WEIGHTINGS
 
 if TYPE_CHECKING:
     import torch

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import FedrcError, UsageError
-from ..option_values import integer, number
+from ..maths.option_values import integer, number
 from .base import is_buffer, is_parameter
 from .ordering import sort_rows
 

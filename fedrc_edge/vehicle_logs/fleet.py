@@ -14,16 +14,16 @@ from typing import Any
 
 import numpy as np
 
-from .. import storage
 from ..errors import FedrcError
-from ..guards import check_distinct_logs, check_log_folders
-from ..labels import SPACES, LabelSpace, raw_histogram
-from ..labels import label_space as get_space
-from ..resizing import resize_image, resize_mask
-from ..stats import Gaussian, image_moments, image_sums, vehicle_gaussian
-from ..storage import Location, location
-from ..weights import ChildWeights, child_weights
-from ..work import Mapper, Processes, Serial
+from ..files import storage
+from ..files.guards import check_distinct_logs, check_log_folders
+from ..files.storage import Location, location
+from ..maths.labels import SPACES, LabelSpace, raw_histogram
+from ..maths.labels import label_space as get_space
+from ..maths.resizing import resize_image, resize_mask
+from ..maths.stats import Gaussian, image_moments, image_sums, vehicle_gaussian
+from ..maths.weights import ChildWeights, child_weights
+from ..runtime.work import Mapper, Processes, Serial
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 

@@ -15,8 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .. import bounded_json
 from ..errors import FedrcError
+from ..files import bounded_json
 from .limits import DEFAULT_LIMITS
 
 MAX_SIDE = 65535  # PNG and JPEG headers hold up to 2^31 and 2^16; --max-pixels bounds area

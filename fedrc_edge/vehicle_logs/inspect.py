@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from .. import storage
-from ..storage import Location
+from ..files import storage
+from ..files.storage import Location
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .reader import DEFAULT_TOPICS, Topics, VehicleLog
 

@@ -20,7 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification, InvalidValue
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
-from ..storage import location
+from ..files.storage import location
 from .images import FrameError, ImageMessage, decode_image, decode_mask, from_decoded, from_json
 from .limits import DEFAULT_LIMITS, DecodeLimits
 from .records import ScanResult, peek_metadata, scan

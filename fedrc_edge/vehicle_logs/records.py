@@ -29,7 +29,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from ..errors import FedrcError
-from ..storage import PEEK_BLOCK, DigestingReader, Location, Source, location
+from ..files.storage import PEEK_BLOCK, DigestingReader, Location, Source, location
 from .limits import DEFAULT_LIMITS, DecodeLimits
 
 MAGIC = b"\x89MCAP0\r\n"

@@ -15,8 +15,8 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from ..atomic import write_bytes
 from ..errors import FedrcError
+from ..files.atomic import write_bytes
 from .reader import IMAGE_TOPIC, MASK_TOPIC, META_NAME
 
 _TIME = "int32 sec\nuint32 nanosec\n"

@@ -9,7 +9,7 @@ import os
 import stat
 from pathlib import Path
 
-from .errors import FedrcError
+from ..errors import FedrcError
 
 CONFIG_BYTES = 16 << 20  # far above any hand-written TOML file
 

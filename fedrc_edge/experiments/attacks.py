@@ -10,10 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import FedrcError
-from .formats.checkpoint import load_all, write_checkpoint
-from .option_values import integer, number
-from .strategies import is_parameter
+from ..errors import FedrcError
+from ..formats.checkpoint import load_all, write_checkpoint
+from ..maths.option_values import integer, number
+from ..strategies import is_parameter
 
 KINDS = ("scale", "flip")
 

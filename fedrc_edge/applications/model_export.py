@@ -22,14 +22,15 @@ from typing import Any
 
 import torch
 
-from . import __version__, storage
-from .edge.frames import IMAGENET_MEAN, IMAGENET_STD
-from .errors import FedrcError
-from .formats.header import Header
-from .formats.signing import Roster
-from .guards import check_output
-from .labels import SPACES
-from .models.from_checkpoint import load_checkpoint_model
+from .. import __version__
+from ..edge.frames import IMAGENET_MEAN, IMAGENET_STD
+from ..errors import FedrcError
+from ..files import storage
+from ..files.guards import check_output
+from ..formats.header import Header
+from ..formats.signing import Roster
+from ..maths.labels import SPACES
+from ..models.from_checkpoint import load_checkpoint_model
 
 OPSET = 18
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FedrcError
+from ..errors import FedrcError
 
 IGNORE = 255
 

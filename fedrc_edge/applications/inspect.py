@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from . import storage
-from .errors import FedrcError
-from .formats.checkpoint import open_checkpoint
-from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
+from ..errors import FedrcError
+from ..files import storage
+from ..formats.checkpoint import open_checkpoint
+from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -25,7 +25,7 @@ def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
     with storage.Source(path) as src:
         magic = src.pread(8, 0)
     if magic == MCAP_MAGIC:
-        from .vehicle_logs.inspect import inspect_log
+        from ..vehicle_logs.inspect import inspect_log
 
         return inspect_log(path, limits=limits)
     if len(magic) < 8:

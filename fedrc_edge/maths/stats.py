@@ -15,7 +15,7 @@ from fractions import Fraction
 import cv2
 import numpy as np
 
-from .errors import FedrcError
+from ..errors import FedrcError
 
 # float64 holds every integer below 2**53 exactly; OpenCV's uint8 norms accumulate in integer
 # blocks and sum the blocks in float64, so the sums below are exact while L * 255**2 < 2**53.

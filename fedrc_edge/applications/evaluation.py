@@ -10,17 +10,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .edge.frames import preprocess, to_tensors
-from .errors import FedrcError
-from .formats.signing import Roster
-from .labels import SPACES, check_compatible, label_space
-from .metrics import SegmentationMetrics
-from .models.device import pick_device
-from .models.from_checkpoint import load_checkpoint_model
-from .vehicle_logs.fleet import find_logs
-from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
-from .vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
-from .vehicle_logs.records import peek_metadata
+from ..edge.frames import preprocess, to_tensors
+from ..errors import FedrcError
+from ..formats.signing import Roster
+from ..maths.labels import SPACES, check_compatible, label_space
+from ..maths.metrics import SegmentationMetrics
+from ..models.device import pick_device
+from ..models.from_checkpoint import load_checkpoint_model
+from ..vehicle_logs.fleet import find_logs
+from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
+from ..vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
+from ..vehicle_logs.records import peek_metadata
 
 BATCH = 8
 

@@ -10,14 +10,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .cloud.cloud_round import merge
-from .cloud.first_global import init_global
-from .edge.edge_round import IngestOptions
-from .edge.edge_round import ingest as run_ingest
-from .edge.training import TrainConfig
-from .evaluation import evaluate
-from .strategies import make_strategy
-from .vehicle_logs.fleet import ReadOptions
+from ..applications.evaluation import evaluate
+from ..cloud.cloud_round import merge
+from ..cloud.first_global import init_global
+from ..edge.edge_round import IngestOptions
+from ..edge.edge_round import ingest as run_ingest
+from ..edge.training import TrainConfig
+from ..strategies import make_strategy
+from ..vehicle_logs.fleet import ReadOptions
 
 CITIES = ("city-a", "city-b")
 

@@ -9,7 +9,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .errors import FedrcError
+from ..errors import FedrcError
 from .stats import Gaussian, pool, validate
 
 ZERO_DISTANCE = 1e-12

@@ -22,23 +22,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .atomic import write_bytes
+from ..applications.evaluation import evaluate
+from ..cloud.cloud_round import MergeOptions, merge
+from ..cloud.first_global import init_global
+from ..edge.edge_round import IngestOptions, ingest
+from ..edge.executors import Executor, make_executor
+from ..edge.frames import FrameCache
+from ..edge.training import TrainConfig
+from ..errors import FedrcError, UsageError
+from ..files.atomic import write_bytes
+from ..files.config_files import packaged_schema, read_toml, validate
+from ..formats.header import Header
+from ..maths.weights import child_weights
+from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
+from ..strategies import Strategy, make_strategy
+from ..strategies.robust import RobustRule, robust_from_json
+from ..vehicle_logs.fleet import ReadOptions, fleet_stats
 from .attacks import Attack
-from .cloud.cloud_round import MergeOptions, merge
-from .cloud.first_global import init_global
-from .config_files import packaged_schema, read_toml, validate
-from .edge.edge_round import IngestOptions, ingest
-from .edge.executors import Executor, make_executor
-from .edge.frames import FrameCache
-from .edge.training import TrainConfig
-from .errors import FedrcError, UsageError
-from .evaluation import evaluate
-from .formats.header import Header
-from .strategies import Strategy, make_strategy
-from .strategies.robust import RobustRule, robust_from_json
-from .tracking import EventLog, log_merge, require_tensorboard, run_folder
-from .vehicle_logs.fleet import ReadOptions, fleet_stats
-from .weights import child_weights
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
@@ -153,7 +153,7 @@ def experiment_schema() -> dict[str, Any]:
     """experiment.schema.json with every registered algorithm's parameters allowed in a
     ``[[strategy]]`` entry (so a typo is still an unknown key, and a new algorithm needs no
     edit here)."""
-    from .strategies import ALGORITHMS
+    from ..strategies import ALGORITHMS
 
     schema = packaged_schema("experiment")
     props = schema["properties"]["strategy"]["items"]["properties"]
@@ -228,7 +228,7 @@ def data_view(exp: Experiment) -> dict[str, Any]:
     for d in exp.edges:
         fs = fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
         edges.append({"id": d.name, **fs.to_json()})
-    from .stats import Gaussian
+    from ..maths.stats import Gaussian
 
     gs = [Gaussian.from_json(e["edge"]) for e in edges]
     cw = child_weights(gs)

@@ -15,8 +15,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from ..errors import FedrcError
 from . import bounded_json
-from .errors import FedrcError
 from .small_files import read_small
 from .storage import PathOrURL, is_url
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .vehicle_logs.writer import LabelledFrame, write_vehicle_log
+from ..vehicle_logs.writer import LabelledFrame, write_vehicle_log
 
 SKY, BUILDING, POLE, ROAD, PAVEMENT, TREE, CAR = 0, 1, 2, 3, 4, 5, 8
 COLOURS = {SKY: (135, 170, 220), BUILDING: (120, 90, 80), POLE: (90, 90, 90),

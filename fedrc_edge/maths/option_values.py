@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from .errors import UsageError
+from ..errors import UsageError
 
 
 def number(option: str, value: object, low: float | None = None, high: float | None = None,

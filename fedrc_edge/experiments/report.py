@@ -12,9 +12,9 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from .atomic import write_bytes
-from .convergence import Reached, mean_curve, plateau_round, reached, reduction
-from .errors import FedrcError
+from ..errors import FedrcError
+from ..files.atomic import write_bytes
+from ..maths.convergence import Reached, mean_curve, plateau_round, reached, reduction
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out

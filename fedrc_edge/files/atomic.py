@@ -12,7 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO
 
-from .errors import FedrcError
+from ..errors import FedrcError
 
 HASH_CHUNK = 1 << 20
 

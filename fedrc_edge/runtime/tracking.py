@@ -10,8 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .errors import UsageError
-from .formats.header import Header
+from ..errors import UsageError
+from ..formats.header import Header
 
 
 def require_tensorboard() -> None:

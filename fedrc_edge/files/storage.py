@@ -29,8 +29,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
+from ..errors import FedrcError, UsageError
 from .atomic import HASH_CHUNK, AtomicFile, write_all
-from .errors import FedrcError, UsageError
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
 OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"

@@ -21,21 +21,21 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from . import storage
-from .atomic import AtomicFile
-from .edge.frames import Sample, to_tensors
-from .errors import FedrcError
-from .formats.signing import Roster
-from .guards import check_output
-from .labels import IGNORE, SPACES, label_space, palette
-from .models.device import pick_device
-from .models.from_checkpoint import load_checkpoint_model
-from .resizing import resize_image
-from .vehicle_logs.fleet import find_logs
-from .vehicle_logs.images import ImageMessage, decode_image
-from .vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
-from .vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
-from .vehicle_logs.records import peek_metadata
+from ..edge.frames import Sample, to_tensors
+from ..errors import FedrcError
+from ..files import storage
+from ..files.atomic import AtomicFile
+from ..files.guards import check_output
+from ..formats.signing import Roster
+from ..maths.labels import IGNORE, SPACES, label_space, palette
+from ..maths.resizing import resize_image
+from ..models.device import pick_device
+from ..models.from_checkpoint import load_checkpoint_model
+from ..vehicle_logs.fleet import find_logs
+from ..vehicle_logs.images import ImageMessage, decode_image
+from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
+from ..vehicle_logs.reader import DEFAULT_TOPICS, Topics, VehicleLog
+from ..vehicle_logs.records import peek_metadata
 
 TOPICS = {"image": "/camera/image", "prediction": "/fedrc/prediction",
           "overlay": "/fedrc/overlay", "ground_truth": "/fedrc/ground_truth",
@@ -164,7 +164,7 @@ def _frames(log: VehicleLog) -> Iterator[tuple[int, np.ndarray, np.ndarray | Non
 
 def _decoded(msg: ImageMessage, limits: DecodeLimits
              ) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
-    from .vehicle_logs.images import FrameError
+    from ..vehicle_logs.images import FrameError
 
     try:
         img = decode_image(msg, True, limits.max_pixels)

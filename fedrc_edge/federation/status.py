@@ -8,10 +8,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import storage
-from .cloud.runner import round_outcomes
-from .formats.checkpoint import read_header
-from .formats.federation import (
+from ..cloud.runner import round_outcomes
+from ..files import storage
+from ..files.storage import location
+from ..formats.checkpoint import read_header
+from ..formats.federation import (
     MAX_IGNORED,
     Current,
     Ignored,
@@ -22,8 +23,7 @@ from .formats.federation import (
     read_record,
     read_round,
 )
-from .formats.signing import Roster
-from .storage import location
+from ..formats.signing import Roster
 
 TRUST_SIGNED = ("signed: every object is checked against the roster's keys; what no key "
                 "attributes is ignored")

@@ -16,16 +16,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import storage
-from .cloud.runner import CloudAction
-from .edge.runner import EdgeAction
-from .formats.federation import (
-    Layout,
-    Manifest,
-    current_round,
-    read_record,
-    read_round,
-)
+from ..cloud.runner import CloudAction
+from ..edge.runner import EdgeAction
+from ..files import storage
+from ..formats.federation import Layout, Manifest, current_round, read_record, read_round
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from ..errors import FedrcError, UsageError
 from . import storage
-from .errors import FedrcError, UsageError
 from .storage import Location, location
 
 SPLIT_NAMES = ("test", "val", "valid", "validation", "holdout", "eval")

@@ -1,0 +1,1 @@
+"""Using a checkpoint: evaluate it, predict with it, export its model, inspect a file."""
