@@ -1,0 +1,5 @@
+"""`python -m fedrc_edge.cli ...` is `fedrc ...`."""
+
+from . import run
+
+run()
