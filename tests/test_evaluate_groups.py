@@ -43,16 +43,17 @@ def test_groups_are_the_folders_scored_alone(tmp_path: Path, example_logs: Path)
 
 def test_the_worst_group_curve_is_the_lowest_group_at_every_round() -> None:
     """Two cities, two rounds: the worst row takes each metric's minimum (by hand)."""
+    from fedrc_edge.experiments.records import MetricsRow, Scores
     from fedrc_edge.experiments.report import worst_group_rows
 
-    def row(group: str, rnd: int, miou: float, mf1: float) -> dict:  # type: ignore[type-arg]
-        return {"strategy": "fedrc", "seed": 0, "round": rnd, "definition": "paper",
-                "group": group, "covers": "", "mIoU": miou, "mF1": mf1, "mPrecision": 1.0,
-                "mRecall": 2.0, "mPrecision_literal": 1.0, "mF1_literal": mf1}
+    def row(group: str, rnd: int, miou: float, mf1: float) -> MetricsRow:
+        return MetricsRow("fedrc-seed0", "fedrc", 0, rnd, "paper", Scores(
+            mIoU=miou, mF1=mf1, mPrecision=1.0, mRecall=2.0, mPrecision_literal=1.0,
+            mF1_literal=mf1), group=group)
 
     rows = [row("", 1, 50.0, 60.0), row("a", 1, 40.0, 70.0), row("b", 1, 45.0, 65.0),
             row("a", 2, 55.0, 72.0), row("b", 2, 48.0, 75.0)]
-    worst = {r["round"]: r for r in worst_group_rows(rows)}
-    assert (worst[1]["mIoU"], worst[1]["mF1"]) == (40.0, 65.0)
-    assert (worst[2]["mIoU"], worst[2]["mF1"]) == (48.0, 72.0)
-    assert {r["group"] for r in worst.values()} == {"worst"}
+    worst = {r.round: r for r in worst_group_rows(rows)}
+    assert (worst[1].value("mIoU"), worst[1].value("mF1")) == (40.0, 65.0)
+    assert (worst[2].value("mIoU"), worst[2].value("mF1")) == (48.0, 72.0)
+    assert {r.group for r in worst.values()} == {"worst"}

@@ -9,6 +9,7 @@ import math
 
 import matplotlib.pyplot as plt
 
+from fedrc_edge.experiments.records import MetricsRow, Scores
 from fedrc_edge.experiments.report import (
     METRICS,
     confusion_figure,
@@ -21,9 +22,10 @@ NAMES = ["fedavg", "fedrc", "fedprox", "feddyn", "fedavgm", "fedadam", "scaffold
          "fedir", "feddyn-fedrc", "fedavgm-fedrc"]  # 11 runs: one more than ten colours
 
 
-def _curves() -> dict[str, dict[int, dict[int, dict[str, float]]]]:
-    return {n: {s: {r: {m: 40 * (1 - math.exp(-r / (5 + k))) + s for m in METRICS}
-                    for r in range(1, 11)} for s in range(2)} for k, n in enumerate(NAMES)}
+def _curves() -> dict[str, dict[int, dict[int, MetricsRow]]]:
+    return {n: {s: {r: MetricsRow(f"{n}-seed{s}", n, s, r, "paper", Scores.of(
+        {m: 40 * (1 - math.exp(-r / (5 + k))) + s for m in METRICS}))
+        for r in range(1, 11)} for s in range(2)} for k, n in enumerate(NAMES)}
 
 
 def test_convergence_is_a_2x2_grid_with_one_legend_and_the_target() -> None:

@@ -7,8 +7,8 @@ import csv
 import json
 from pathlib import Path
 
+from fedrc_edge.experiments.records import COLUMNS, LITERAL, METRICS
 from fedrc_edge.experiments.report import write_report
-from fedrc_edge.experiments.simulation import COLUMNS, LITERAL, METRICS
 
 # FedAvg never gains under 1 point a round over 5 rounds, so the horizon is the cap, 8;
 # the best of its mean is 51: targets 45.9 (90%), 48.45 (95%), 49.98 (98%).
@@ -38,7 +38,7 @@ def _table(out: Path) -> None:
 
 def test_sensitivity_rounds_by_hand(tmp_path: Path) -> None:
     _table(tmp_path / "x")
-    doc = write_report(tmp_path / "x")
+    doc = write_report(tmp_path / "x").to_json()
     rows = {(r["target"], r["hold"]): r for r in doc["definitions"]["paper"]["sensitivity"]}
     assert len(rows) == 9
     # 90%: FedAvg first >= 45.9 at round 6 (6, 7, 8 hold 3; 5 rounds run past the cap),
@@ -61,7 +61,7 @@ def test_sensitivity_rounds_by_hand(tmp_path: Path) -> None:
 
 def test_short_runs_compared_at_their_last_round(tmp_path: Path) -> None:
     _table(tmp_path / "x")
-    doc = write_report(tmp_path / "x")
+    doc = write_report(tmp_path / "x").to_json()
     paper = doc["definitions"]["paper"]
     # the final table at the horizon (8) gives the 4-round entries at their own last round
     assert paper["final"]["fedavg"]["round"] == 8 and paper["final"]["feddyn"]["round"] == 4

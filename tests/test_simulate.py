@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from fedrc_edge.cli import main
+from fedrc_edge.experiments.records import MetricsRow, Scores
 from fedrc_edge.experiments.report import rounds_to_target
 
 
@@ -69,20 +70,20 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path,
 
 def test_rounds_to_target_hand_computed() -> None:
     """Target 95% of FedAvg's best mean (100 -> 95), held 3 rounds, horizon the cap (5)."""
-    def run(*seeds: list[float]) -> dict[int, dict[int, dict[str, float]]]:
-        return {s: {i + 1: {m: v for m in ("mIoU", "mPrecision", "mRecall", "mF1")}
-                    for i, v in enumerate(values)} for s, values in enumerate(seeds)}
+    def run(name: str, *seeds: list[float]) -> dict[int, dict[int, MetricsRow]]:
+        return {s: {i + 1: MetricsRow(f"{name}-seed{s}", name, s, i + 1, "paper", Scores(
+            v, v, v, v)) for i, v in enumerate(values)} for s, values in enumerate(seeds)}
 
-    c = {"fedavg": run([10, 40, 96, 97, 100], [10, 40, 60, 80, 100]),
-         "fedrc": run([96, 97, 98, 97, 99], [30, 96, 94, 99, 99])}
+    c = {"fedavg": run("fedavg", [10, 40, 96, 97, 100], [10, 40, 60, 80, 100]),
+         "fedrc": run("fedrc", [96, 97, 98, 97, 99], [30, 96, 94, 99, 99])}
     r = rounds_to_target(c)
-    assert r["horizon"] == 5 and r["plateau"] is None
-    m = r["mIoU"]
-    assert m["target"] == 95.0
-    assert m["rounds"]["fedavg"].by_seed == {0: 3, 1: None}  # seed 1: only round 5 >= 95
-    assert m["rounds"]["fedrc"].by_seed == {0: 1, 1: None}  # seed 1: 94 breaks the hold
-    assert m["rounds"]["fedavg"].median() == 3 and m["rounds"]["fedrc"].median() == 1
-    assert m["fedrc_reduction"] == (3 - 1) / 3
+    assert r is not None and r.horizon == 5 and r.plateau is None
+    m = r.metrics["mIoU"]
+    assert m.target == 95.0
+    assert m.rounds["fedavg"].by_seed == {0: 3, 1: None}  # seed 1: only round 5 >= 95
+    assert m.rounds["fedrc"].by_seed == {0: 1, 1: None}  # seed 1: 94 breaks the hold
+    assert m.rounds["fedavg"].median() == 3 and m.rounds["fedrc"].median() == 1
+    assert m.fedrc_reduction == (3 - 1) / 3
 
 
 def test_the_example_experiment_works_wherever_it_is_copied(tmp_path: Path,

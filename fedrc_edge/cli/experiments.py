@@ -69,9 +69,9 @@ def simulate(
     def say(line: str) -> None:
         sys.stderr.write(line + "\n")
 
-    doc = run_sim(experiment, say, device, (k, n), tensorboard)
-    emit(doc, as_json, f"metrics: {doc['metrics']}\nreport: {doc['report']['markdown']}\n"
-         f"{doc['seconds']:.0f} s")
+    res = run_sim(experiment, say, device, (k, n), tensorboard)
+    emit(res.to_json(), as_json, f"metrics: {res.metrics}\nreport: {res.report.markdown}\n"
+         f"{res.seconds:.0f} s")
 
 def report(
     out: Annotated[Path, typer.Argument(**LOCALS, help="A simulate output folder.")],
@@ -81,5 +81,5 @@ def report(
     metrics.csv."""
     from ..experiments.report import write_report
 
-    doc = write_report(out)
-    emit(doc, as_json, f"report: {doc['markdown']}")
+    res = write_report(out)
+    emit(res.to_json(), as_json, f"report: {res.markdown}")

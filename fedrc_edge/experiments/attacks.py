@@ -38,6 +38,10 @@ class Attack:
         return Attack(tuple(str(e) for e in obj["edges"]), str(obj.get("kind", "scale")),
                       float(obj.get("factor", 1000.0)), int(obj.get("from_round", 1)))
 
+    def to_json(self) -> dict[str, object]:
+        return {"edges": list(self.edges), "kind": self.kind, "factor": self.factor,
+                "from_round": self.from_round}
+
     def applies(self, edge_id: str, rnd: int) -> bool:
         return edge_id in self.edges and rnd >= self.from_round
 

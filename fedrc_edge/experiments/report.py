@@ -4,102 +4,237 @@ paper's Table 2, and the paper's Fig. 6 view of the data's Gaussians."""
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
 import statistics
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ..errors import FedrcError
 from ..files.atomic import write_bytes
 from ..maths.convergence import Reached, mean_curve, plateau_round, reached, reduction
+from .records import DEFINITIONS, METRICS, SCORES, Confusion, MetricsRow, Scores
+from .tables import read_confusions, read_metrics
 
-METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
-LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
 TARGET = 0.95  # rounds-to-target: this fraction of FedAvg's best mean ...
 HOLD = 3  # ... held this many consecutive rounds
 SENSITIVITY = ((0.90, 0.95, 0.98), (1, 3, 5))  # the targets and holds of the sensitivity table
 
+Curves = dict[str, dict[int, dict[int, MetricsRow]]]  # strategy -> seed -> round -> row
+
+
+@dataclass(frozen=True)
+class MeanStd:
+    mean: float
+    std: float
+
+    def to_json(self) -> dict[str, float]:
+        return {"mean": self.mean, "std": self.std}
+
+
+@dataclass(frozen=True)
+class FinalRow:
+    """One algorithm's scores at one round, over its seeds."""
+
+    scores: dict[str, MeanStd]  # every metric of SCORES
+    seeds: int
+    round: int
+    covers: tuple[str, ...]
+
+    def to_json(self) -> dict[str, object]:
+        return {**{m: s.to_json() for m, s in self.scores.items()}, "seeds": self.seeds,
+                "round": self.round, "covers": list(self.covers)}
+
+
+FinalTable = dict[str, FinalRow]  # algorithm -> its row
+
+
+@dataclass(frozen=True)
+class TargetResult:
+    """One metric's target and every algorithm's rounds to it."""
+
+    target: float
+    rounds: dict[str, Reached]
+    fedrc_reduction: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return {"target": self.target, "fedrc_reduction": self.fedrc_reduction,
+                "rounds": {k: v.to_json() for k, v in self.rounds.items()}}
+
+
+@dataclass(frozen=True)
+class RoundsToTarget:
+    horizon: int
+    plateau: int | None
+    metrics: dict[str, TargetResult]
+
+    def to_json(self) -> dict[str, object]:
+        return {"horizon": self.horizon, "plateau": self.plateau,
+                **{m: r.to_json() for m, r in self.metrics.items()}}
+
+
+def _rtt_json(rtt: RoundsToTarget | None) -> dict[str, object]:
+    return {} if rtt is None else rtt.to_json()
+
+
+@dataclass(frozen=True)
+class SensitivityRow:
+    """FedRC's reduction at one target fraction and hold."""
+
+    target: float
+    hold: int
+    value: float
+    fedavg: Reached
+    fedrc: Reached
+    reduction: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return {"target": self.target, "hold": self.hold, "value": self.value,
+                "fedavg": self.fedavg.to_json(), "fedrc": self.fedrc.to_json(),
+                "reduction": self.reduction}
+
+
+@dataclass(frozen=True)
+class Composition:
+    """A server rule's final row with its own weighting and with FedRC's."""
+
+    rule: str
+    default: FinalRow
+    composed: FinalRow
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.rule, "round": self.composed.round,
+                "default": self.default.to_json(), "composed": self.composed.to_json()}
+
+
+@dataclass(frozen=True)
+class GroupTables:
+    """Each test group's final table, and the worst group's final table and curve."""
+
+    groups: dict[str, FinalTable]
+    worst_final: FinalTable
+    worst_rtt: RoundsToTarget | None
+
+
+@dataclass(frozen=True)
+class DefinitionReport:
+    """The report's tables by one metric definition (paper or dataset)."""
+
+    rounds_to_target: RoundsToTarget | None
+    final: FinalTable
+    curves_png: str
+    compositions: tuple[Composition, ...]
+    final_at_shortest: FinalTable | None  # where some algorithms ran fewer rounds
+    sensitivity: tuple[SensitivityRow, ...]
+    groups: GroupTables | None
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "rounds_to_target": _rtt_json(self.rounds_to_target),
+            "final": _table_json(self.final), "curves_png": self.curves_png,
+            "compositions": [c.to_json() for c in self.compositions]}
+        if self.final_at_shortest is not None:
+            out["final_at_shortest"] = _table_json(self.final_at_shortest)
+        out["sensitivity"] = [r.to_json() for r in self.sensitivity]
+        if self.groups is not None:
+            out["groups"] = {g: _table_json(t) for g, t in self.groups.groups.items()}
+            out["worst_group"] = {"final": _table_json(self.groups.worst_final),
+                                  "rounds_to_target": _rtt_json(self.groups.worst_rtt)}
+        return out
+
+
+def _table_json(table: FinalTable) -> dict[str, object]:
+    return {strat: row.to_json() for strat, row in table.items()}
+
+
+@dataclass(frozen=True)
+class Report:
+    """What `write_report` wrote: the tables of each definition (``report.json`` is their
+    ``to_json``), the pictures' file names and ``report.md``."""
+
+    definitions: dict[str, DefinitionReport]
+    gaussians_png: str | None
+    confusion_png: dict[str, str] | None
+    markdown: Path
+
+    def to_json(self, with_markdown: bool = True) -> dict[str, object]:
+        out: dict[str, object] = {
+            "definitions": {d: r.to_json() for d, r in self.definitions.items()}}
+        if self.gaussians_png is not None:
+            out["gaussians_png"] = self.gaussians_png
+        if self.confusion_png is not None:
+            out["confusion_png"] = self.confusion_png
+        if with_markdown:
+            out["markdown"] = str(self.markdown)
+        return out
+
 
 def _horizon(out: Path) -> int | None:
     """The experiment's rounds (from its copy in the folder): later rows, left by an earlier
-    longer run, are not part of the comparison."""
+    longer run, are not part of the comparison. Only the rounds are read."""
     exp = out / "experiment.toml"
     if not exp.is_file():
         return None
     import tomllib
 
-    raw = tomllib.loads(exp.read_text())
-    values = [raw.get("rounds")] + [s.get("rounds") for s in raw.get("strategy", [])]
+    doc = tomllib.loads(exp.read_text())
+    values = [doc.get("rounds")] + [s.get("rounds") for s in doc.get("strategy", [])]
     given = [int(v) for v in values if v is not None]
     return max(given) if given else None
 
 
-def load_rows(out: Path) -> list[dict[str, Any]]:
+def load_rows(out: Path) -> list[MetricsRow]:
     path = out / "metrics.csv"
     if not path.is_file():
         raise FedrcError(f"{path}: no metrics table (run `fedrc simulate` first)")
-    rows = []
     horizon = _horizon(out)
-    with open(path, newline="") as fh:
-        for r in csv.DictReader(fh):
-            row: dict[str, Any] = dict(r)
-            row["seed"], row["round"] = int(r["seed"]), int(r["round"])
-            row["group"] = r.get("group") or ""  # tables written before groups: the whole set
-            if horizon is not None and row["round"] > horizon:
-                continue
-            for m in (*METRICS, *LITERAL):
-                value = r.get(m)
-                row[m] = float(value) if value not in (None, "", "None") else math.nan
-            rows.append(row)
-    return rows
+    return [r for r in read_metrics(path) if horizon is None or r.round <= horizon]
 
 
-def curves(rows: list[dict[str, Any]], definition: str, group: str = ""
-           ) -> dict[str, dict[int, dict[int, Any]]]:
+def curves(rows: list[MetricsRow], definition: str, group: str = "") -> Curves:
     """strategy -> seed -> round -> row, of one test group ("": the whole test set)."""
-    out: dict[str, dict[int, dict[int, Any]]] = {}
+    out: Curves = {}
     for r in rows:
-        if r["definition"] == definition and r.get("group", "") == group:
-            out.setdefault(r["strategy"], {}).setdefault(r["seed"], {})[r["round"]] = r
+        if r.definition == definition and r.group == group:
+            out.setdefault(r.strategy, {}).setdefault(r.seed, {})[r.round] = r
     return out
 
 
-def groups_of(rows: list[dict[str, Any]]) -> list[str]:
+def groups_of(rows: list[MetricsRow]) -> list[str]:
     """The test groups (cities, sequences) the table scores, sorted."""
-    return sorted({r.get("group", "") for r in rows} - {""})
+    return sorted({r.group for r in rows} - {""})
 
 
-def worst_group_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def worst_group_rows(rows: list[MetricsRow]) -> list[MetricsRow]:
     """Per run, round and definition, a row of the worst group: each metric the lowest
     over the groups (a federation across cities is judged by its worst city), its group
     ``worst``."""
-    by_key: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    by_key: dict[tuple[str, int, int, str], list[MetricsRow]] = {}
     for r in rows:
-        if r.get("group", ""):
-            by_key.setdefault((r["strategy"], r["seed"], r["round"], r["definition"]),
-                              []).append(r)
+        if r.group:
+            by_key.setdefault((r.strategy, r.seed, r.round, r.definition), []).append(r)
     out = []
-    for (strat, seed, rnd, definition), group in sorted(by_key.items()):
-        row: dict[str, Any] = {"strategy": strat, "seed": seed, "round": rnd,
-                               "definition": definition, "group": "worst",
-                               "covers": group[0].get("covers", "")}
-        for m in (*METRICS, *LITERAL):
-            values = [g[m] for g in group if not math.isnan(g[m])]
-            row[m] = min(values) if values else math.nan
-        out.append(row)
+    for _, group in sorted(by_key.items(), key=lambda kv: kv[0]):
+        lowest: dict[str, float | None] = {}
+        for m in SCORES:
+            values = [g.value(m) for g in group if not math.isnan(g.value(m))]
+            lowest[m] = min(values) if values else None
+        out.append(replace(group[0], group="worst", seconds=None, scores=Scores.of(lowest)))
     return out
 
 
-def last_round(seeds: dict[int, dict[int, Any]]) -> int:
+def last_round(seeds: dict[int, dict[int, MetricsRow]]) -> int:
     """The last round every seed of one algorithm has."""
     return min(max(series) for series in seeds.values())
 
 
-def horizon(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
-            ) -> tuple[int, int | None]:
+def _series(seeds: dict[int, dict[int, MetricsRow]], m: str) -> list[dict[int, float]]:
+    return [{r: row.value(m) for r, row in series.items()} for series in seeds.values()]
+
+
+def horizon(c: Curves, baseline: str = "fedavg") -> tuple[int, int | None]:
     """The comparison's last round: where the baseline's mean mIoU plateaus (under 0.2
     points a round over 5 rounds), or the last round every run of the baseline has (the
     cap); and the plateau round itself (None if the cap came first). Algorithms run for
@@ -107,50 +242,46 @@ def horizon(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg"
     if baseline not in c:
         return min(last_round(seeds) for seeds in c.values()), None
     cap = last_round(c[baseline])
-    mean = mean_curve([{r: row["mIoU"] for r, row in series.items()}
-                       for series in c[baseline].values()])
+    mean = mean_curve(_series(c[baseline], "mIoU"))
     flat = plateau_round({r: v for r, v in mean.items() if r <= cap})
     return (flat if flat is not None else cap), flat
 
 
-def rounds_to_target(c: dict[str, dict[int, dict[int, Any]]], baseline: str = "fedavg",
-                     fraction: float = TARGET, hold: int = HOLD,
-                     metrics: tuple[str, ...] = METRICS) -> dict[str, Any]:
+def rounds_to_target(c: Curves, baseline: str = "fedavg", fraction: float = TARGET,
+                     hold: int = HOLD, metrics: tuple[str, ...] = METRICS
+                     ) -> RoundsToTarget | None:
     """Per metric: the target (``fraction`` of the best of the baseline's mean curve within
     the horizon) and every algorithm's rounds-to-target over its seeds (held ``hold``
     rounds, censored at the horizon or at the algorithm's own last round if earlier), with
-    FedRC's reduction of the Kaplan-Meier median against FedAvg's."""
+    FedRC's reduction of the Kaplan-Meier median against FedAvg's; None without the
+    baseline."""
     if baseline not in c:
-        return {}
+        return None
     h, flat = horizon(c, baseline)
-    result: dict[str, Any] = {"horizon": h, "plateau": flat}
+    result = {}
     for m in metrics:
-        mean = mean_curve([{r: row[m] for r, row in series.items()}
-                           for series in c[baseline].values()])
+        mean = mean_curve(_series(c[baseline], m))
         target = fraction * max(v for r, v in mean.items() if r <= h)
-        per = {strat: reached({seed: {r: row[m] for r, row in series.items()}
+        per = {strat: reached({seed: {r: row.value(m) for r, row in series.items()}
                                for seed, series in seeds.items()}, target,
                               min(h, last_round(seeds)), hold)
                for strat, seeds in c.items()}
-        result[m] = {"target": target, "rounds": per,
-                     "fedrc_reduction": reduction(per[baseline], per["fedrc"])
-                     if "fedrc" in per else None}
-    return result
+        result[m] = TargetResult(target, per, reduction(per[baseline], per["fedrc"])
+                                 if "fedrc" in per else None)
+    return RoundsToTarget(h, flat, result)
 
 
-def final_table(c: dict[str, dict[int, dict[int, Any]]], at: int | None = None
-                ) -> dict[str, dict[str, Any]]:
+def final_table(c: Curves, at: int | None = None) -> FinalTable:
     """Per algorithm, mean and std over seeds at round ``at`` (default: each run's last)."""
-    table: dict[str, dict[str, Any]] = {}
+    table = {}
     for strat, seeds in c.items():
         used = min(at, last_round(seeds)) if at is not None else last_round(seeds)
         last = [series[used] for series in seeds.values()]
-        table[strat] = {m: {"mean": statistics.fmean(r[m] for r in last),
-                            "std": statistics.stdev(r[m] for r in last) if len(last) > 1
-                            else 0.0} for m in (*METRICS, *LITERAL)}
-        table[strat]["seeds"] = len(last)
-        table[strat]["round"] = used
-        table[strat]["covers"] = sorted({r.get("covers", "") for r in last})
+        scores = {m: MeanStd(statistics.fmean(r.value(m) for r in last),
+                             statistics.stdev(r.value(m) for r in last) if len(last) > 1
+                             else 0.0) for m in SCORES}
+        table[strat] = FinalRow(scores, len(last), used,
+                                tuple(sorted({r.covers for r in last})))
     return table
 
 
@@ -170,7 +301,7 @@ def line_styles(names: list[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def convergence_figure(c: dict[str, dict[int, dict[int, Any]]], title: str,
+def convergence_figure(c: Curves, title: str,
                        targets: dict[str, float | None]) -> Any:
     """A 2x2 grid, one panel per metric: each algorithm's mean over seeds (band: min-max),
     the rounds-to-target threshold drawn, and one legend for the figure."""
@@ -186,7 +317,7 @@ def convergence_figure(c: dict[str, dict[int, dict[int, Any]]], title: str,
         for strat in sorted(c):
             seeds = c[strat]
             rounds = sorted(set.intersection(*(set(s) for s in seeds.values())))
-            vals = [[seeds[s][r][m] for s in seeds] for r in rounds]
+            vals = [[seeds[s][r].value(m) for s in seeds] for r in rounds]
             ax.plot(rounds, [statistics.fmean(v) for v in vals], label=strat, **styles[strat])
             ax.fill_between(rounds, [min(v) for v in vals], [max(v) for v in vals],
                             alpha=0.12, color=styles[strat]["color"])
@@ -208,7 +339,7 @@ def convergence_figure(c: dict[str, dict[int, dict[int, Any]]], title: str,
     return fig
 
 
-def _plot_curves(c: dict[str, dict[int, dict[int, Any]]], path: Path, title: str,
+def _plot_curves(c: Curves, path: Path, title: str,
                  targets: dict[str, float | None]) -> None:
     import matplotlib.pyplot as plt
 
@@ -271,25 +402,26 @@ def gaussians_figure(stats: dict[str, Any]) -> Any:
     return fig
 
 
-def _confusions(runs: dict[str, Any], out: Path, doc: dict[str, Any]) -> list[str]:
+def _confusions(runs: dict[str, Confusion], out: Path) -> tuple[dict[str, str], list[str]]:
     """One confusion matrix per algorithm: its runs' final-round matrices summed over
-    seeds."""
+    seeds; the PNGs' names and the report's lines."""
     import numpy as np
 
-    by_strategy: dict[str, Any] = {}
+    by_strategy: dict[str, tuple[Any, tuple[str, ...]]] = {}
     for r in runs.values():
-        m = np.asarray(r["matrix"], dtype=np.int64)
-        prev = by_strategy.get(r["strategy"])
-        by_strategy[r["strategy"]] = (m if prev is None else prev[0] + m, r["classes"])
+        m = np.asarray(r.matrix, dtype=np.int64)
+        prev = by_strategy.get(r.strategy)
+        by_strategy[r.strategy] = (m if prev is None else prev[0] + m, r.classes)
     md = ["## Confusion matrices (final round, seeds summed; rows: ground truth)", ""]
-    doc["confusion_png"] = {}
+    pngs = {}
     for strategy, (matrix, classes) in sorted(by_strategy.items()):
         safe = "".join(c if c.isalnum() or c in "-_.+" else "_" for c in strategy)
         png = out / f"confusion-{safe}.png"  # a label may hold "/" (e.g. "one-flip/median")
-        plot_confusion(matrix.tolist(), classes, png, f"{strategy}: confusion, final round")
-        doc["confusion_png"][strategy] = png.name
+        plot_confusion(matrix.tolist(), list(classes), png,
+                       f"{strategy}: confusion, final round")
+        pngs[strategy] = png.name
         md += [f"![{strategy}]({png.name})", ""]
-    return md
+    return pngs, md
 
 
 def plot_confusion(matrix: list[list[int]], classes: list[str], path: Path, title: str
@@ -347,24 +479,23 @@ def _fmt(v: float | None, pct: bool = False) -> str:
     return f"{v * 100:.1f}%" if pct else f"{v:.2f}"
 
 
-def _final_md(table: dict[str, dict[str, Any]]) -> list[str]:
+def _final_md(table: FinalTable) -> list[str]:
     md = ["### Final round (mean ± std over seeds), %", "",
           "| algorithm | seeds | round | mIoU | mF1 | mPrecision | mRecall | mF1 literal | "
           "mPrecision literal | classes covered (mIoU/mP/mR/mF1/mP lit./mF1 lit.) |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for strat, t in sorted(table.items()):
-        cells = " | ".join(f"{t[m]['mean']:.2f} ± {t[m]['std']:.2f}"
+        cells = " | ".join(f"{t.scores[m].mean:.2f} ± {t.scores[m].std:.2f}"
                            for m in ("mIoU", "mF1", "mPrecision", "mRecall", "mF1_literal",
                                      "mPrecision_literal"))
-        md.append(f"| {strat} | {t['seeds']} | {t['round']} | {cells} | "
-                  f"{', '.join(t['covers'])} |")
+        md.append(f"| {strat} | {t.seeds} | {t.round} | {cells} | {', '.join(t.covers)} |")
     return md
 
 
-def _rtt_md(rtt: dict[str, Any]) -> list[str]:
-    if not rtt:
+def _rtt_md(rtt: RoundsToTarget | None) -> list[str]:
+    if rtt is None:
         return []
-    h, flat = rtt["horizon"], rtt["plateau"]
+    h, flat = rtt.horizon, rtt.plateau
     md = [f"### Rounds to {TARGET:.0%} of FedAvg's best, held {HOLD} rounds", "",
           f"Horizon: round {h} ("
           + ("FedAvg's mean mIoU plateaued there: under 0.2 points a round over 5 rounds"
@@ -372,10 +503,10 @@ def _rtt_md(rtt: dict[str, Any]) -> list[str]:
           + "). Each cell: Kaplan-Meier median over seeds (observed range; censored seeds, "
           "\"> H\" = never held the target within the horizon).", "",
           "| algorithm | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
-    for strat in sorted(rtt[METRICS[0]]["rounds"]):
+    for strat in sorted(rtt.metrics[METRICS[0]].rounds):
         cells = []
         for m in METRICS:
-            r: Reached = rtt[m]["rounds"][strat]
+            r = rtt.metrics[m].rounds[strat]
             obs = r.observed
             rng = f"{obs[0]}-{obs[-1]}" if obs else "none"
             cells.append(f"{r.text(r.median())} ({rng}; {r.censored}/{len(r.by_seed)} "
@@ -383,24 +514,13 @@ def _rtt_md(rtt: dict[str, Any]) -> list[str]:
         md.append(f"| {strat} | " + " | ".join(cells) + " |")
     md += ["", "| metric | target | FedRC's reduction of the median vs FedAvg |", "|---|---|---|"]
     for m in METRICS:
-        red = rtt[m]["fedrc_reduction"]
-        md.append(f"| {m} | {rtt[m]['target']:.2f} | "
+        red = rtt.metrics[m].fedrc_reduction
+        md.append(f"| {m} | {rtt.metrics[m].target:.2f} | "
                   f"{_fmt(red, True) if red is not None else 'n/a (a median is censored)'} |")
     return md
 
 
-def _rtt_json(rtt: dict[str, Any]) -> dict[str, Any]:
-    if not rtt:
-        return {}
-    out: dict[str, Any] = {"horizon": rtt["horizon"], "plateau": rtt["plateau"]}
-    for m in METRICS:
-        out[m] = {"target": rtt[m]["target"], "fedrc_reduction": rtt[m]["fedrc_reduction"],
-                  "rounds": {k: v.to_json() for k, v in rtt[m]["rounds"].items()}}
-    return out
-
-
-def sensitivity(c: dict[str, dict[int, dict[int, Any]]], metric: str = "mIoU"
-                ) -> list[dict[str, Any]]:
+def sensitivity(c: Curves, metric: str = "mIoU") -> list[SensitivityRow]:
     """FedRC's reduction of the median rounds-to-target against FedAvg's for every target
     fraction and hold of ``SENSITIVITY``: how much the headline figure owes to the choice
     of 95% held 3 rounds."""
@@ -409,12 +529,11 @@ def sensitivity(c: dict[str, dict[int, dict[int, Any]]], metric: str = "mIoU"
     for fraction in fractions:
         for hold in holds:
             rtt = rounds_to_target(c, fraction=fraction, hold=hold, metrics=(metric,))
-            if not rtt or "fedrc" not in rtt[metric]["rounds"]:
+            if rtt is None or "fedrc" not in rtt.metrics[metric].rounds:
                 continue
-            per = rtt[metric]["rounds"]
-            out.append({"target": fraction, "hold": hold, "value": rtt[metric]["target"],
-                        "fedavg": per["fedavg"], "fedrc": per["fedrc"],
-                        "reduction": rtt[metric]["fedrc_reduction"]})
+            res = rtt.metrics[metric]
+            out.append(SensitivityRow(fraction, hold, res.target, res.rounds["fedavg"],
+                                      res.rounds["fedrc"], res.fedrc_reduction))
     return out
 
 
@@ -422,127 +541,132 @@ def _reached_text(r: Reached) -> str:
     return f"{r.text(r.median())} ({r.censored}/{len(r.by_seed)} censored)"
 
 
-def _sensitivity_md(rows: list[dict[str, Any]], metric: str = "mIoU") -> list[str]:
+def _sensitivity_md(rows: list[SensitivityRow], metric: str = "mIoU") -> list[str]:
     if not rows:
         return []
     md = [f"### Sensitivity of FedRC's reduction ({metric}) to the target and the hold", "",
           "| target | hold | value | FedAvg median R | FedRC median R | reduction |",
           "|---|---|---|---|---|---|"]
     for r in rows:
-        red = r["reduction"]
-        md.append(f"| {r['target']:.0%} | {r['hold']} | {r['value']:.2f} | "
-                  f"{_reached_text(r['fedavg'])} | {_reached_text(r['fedrc'])} | "
+        red = r.reduction
+        md.append(f"| {r.target:.0%} | {r.hold} | {r.value:.2f} | "
+                  f"{_reached_text(r.fedavg)} | {_reached_text(r.fedrc)} | "
                   f"{_fmt(red, True) if red is not None else 'n/a (a median is censored)'} |")
     return md + [""]
 
 
-def compositions(table: dict[str, dict[str, Any]], weighting: str = "fedrc"
-                 ) -> list[dict[str, Any]]:
+def compositions(table: FinalTable, weighting: str = "fedrc") -> list[Composition]:
     """Each server rule run both with its own weighting and with ``weighting`` (labels
     ``X`` and ``X+fedrc``): both final rows, side by side."""
     suffix = f"+{weighting}"
-    return [{"rule": name[:-len(suffix)], "default": table[name[:-len(suffix)]],
-             "composed": row} for name, row in sorted(table.items())
+    return [Composition(name[:-len(suffix)], table[name[:-len(suffix)]], row)
+            for name, row in sorted(table.items())
             if name.endswith(suffix) and name[:-len(suffix)] in table]
 
 
-def _compositions_md(pairs: list[dict[str, Any]]) -> list[str]:
+def _compositions_md(pairs: list[Composition]) -> list[str]:
     if not pairs:
         return []
     md = ["### Server rules with their own weighting and with FedRC's (mIoU / mF1, mean "
           "± std over seeds), %", "",
           "| rule | round | own weighting | FedRC weighting | Δ mIoU |", "|---|---|---|---|---|"]
     for p in pairs:
-        d, f = p["default"], p["composed"]
-        md.append(f"| {p['rule']} | {f['round']} | {d['mIoU']['mean']:.2f} ± "
-                  f"{d['mIoU']['std']:.2f} / {d['mF1']['mean']:.2f} | {f['mIoU']['mean']:.2f} "
-                  f"± {f['mIoU']['std']:.2f} / {f['mF1']['mean']:.2f} | "
-                  f"{f['mIoU']['mean'] - d['mIoU']['mean']:+.2f} |")
+        d, f = p.default.scores, p.composed.scores
+        md.append(f"| {p.rule} | {p.composed.round} | {d['mIoU'].mean:.2f} ± "
+                  f"{d['mIoU'].std:.2f} / {d['mF1'].mean:.2f} | {f['mIoU'].mean:.2f} "
+                  f"± {f['mIoU'].std:.2f} / {f['mF1'].mean:.2f} | "
+                  f"{f['mIoU'].mean - d['mIoU'].mean:+.2f} |")
     return md + [""]
 
 
-def _short_final(c: dict[str, dict[int, dict[int, Any]]], h: int | None,
-                 doc: dict[str, Any]) -> list[str]:
+def _short_final(c: Curves, h: int | None
+                 ) -> tuple[list[Composition], FinalTable | None, list[str]]:
     """Where some algorithms ran fewer rounds: every algorithm's final table at the
     shortest runs' last round (a fair comparison of all), and the compositions there."""
     short = min(last_round(seeds) for seeds in c.values())
     table = final_table(c, short)
     pairs = compositions(table)
-    doc["compositions"] = [{"rule": p["rule"], "round": p["composed"]["round"],
-                            "default": p["default"], "composed": p["composed"]}
-                           for p in pairs]
     if h is None or short >= h:
-        return _compositions_md(pairs)
-    doc["final_at_shortest"] = table
+        return pairs, None, _compositions_md(pairs)
     md = _final_md(table)
     md[0] = f"### Every algorithm at round {short} (the shortest runs' last round)"
-    return md + [""] + _compositions_md(pairs)
+    return pairs, table, md + [""] + _compositions_md(pairs)
 
 
-def _by_group(rows: list[dict[str, Any]], definition: str, at: int | None,
-              doc: dict[str, Any]) -> list[str]:
+def _by_group(rows: list[MetricsRow], definition: str, at: int | None
+              ) -> tuple[GroupTables | None, list[str]]:
     """Each test group's final mIoU and mF1 per algorithm, the worst group marked, and the
     rounds-to-target of the worst group's curve (the lowest group at every round)."""
     names = groups_of(rows)
     if not names:
-        return []
+        return None, []
     tables = {g: final_table(curves(rows, definition, g), at) for g in names}
-    worst_rows = [r for r in worst_group_rows(rows) if r["definition"] == definition]
+    worst_rows = [r for r in worst_group_rows(rows) if r.definition == definition]
     worst = curves(worst_rows, definition, "worst")
     rtt = rounds_to_target(worst)
-    doc["groups"] = {g: t for g, t in tables.items()}
-    doc["worst_group"] = {"final": final_table(worst, at), "rounds_to_target": _rtt_json(rtt)}
     md = ["### Per test group (city or sequence): final mIoU / mF1, mean over seeds, %", "",
           "| algorithm | " + " | ".join(names) + " | worst |",
           "|---|" + "---|" * (len(names) + 1)]
     for strat in sorted(tables[names[0]]):
-        cells = {g: tables[g][strat]["mIoU"]["mean"] for g in names if strat in tables[g]}
+        cells = {g: tables[g][strat].scores["mIoU"].mean for g in names if strat in tables[g]}
         low = min(cells, key=lambda g: cells[g]) if cells else None
         md.append(f"| {strat} | " + " | ".join(
-            (f"**{tables[g][strat]['mIoU']['mean']:.2f}** / " if g == low else
-             f"{tables[g][strat]['mIoU']['mean']:.2f} / ")
-            + f"{tables[g][strat]['mF1']['mean']:.2f}" if strat in tables[g] else "n/a"
+            (f"**{tables[g][strat].scores['mIoU'].mean:.2f}** / " if g == low else
+             f"{tables[g][strat].scores['mIoU'].mean:.2f} / ")
+            + f"{tables[g][strat].scores['mF1'].mean:.2f}" if strat in tables[g] else "n/a"
             for g in names) + f" | {low} |")
     md += ["", "Bold: the algorithm's worst group. Rounds to target of the worst group's "
            "curve (at each round, the lowest group's value):", ""]
-    return md + _rtt_md(rtt)[2:] + [""]
+    return GroupTables(tables, final_table(worst, at), rtt), md + _rtt_md(rtt)[2:] + [""]
 
 
-def write_report(out: str | Path) -> dict[str, Any]:
+def _definition(out: Path, rows: list[MetricsRow], definition: str, c: Curves
+                ) -> tuple[DefinitionReport, list[str]]:
+    """The report's section for one definition: curves, final table, rounds-to-target,
+    sensitivity, and the table per test group."""
+    png = out / f"convergence-{definition}.png"
+    rtt = rounds_to_target(c)
+    h = rtt.horizon if rtt is not None else None
+    _plot_curves(c, png, f"Convergence ({definition} definition)",
+                 {m: rtt.metrics[m].target if rtt is not None else None for m in METRICS})
+    table = final_table(c, h)
+    md = [f"## {definition} definition", "", f"![convergence]({png.name})", ""]
+    pairs, at_shortest, short_md = _short_final(c, h)
+    md += _final_md(table) + [""] + short_md
+    md += _rtt_md(rtt) + [""]
+    sens = sensitivity(c)
+    md += _sensitivity_md(sens)
+    groups, group_md = _by_group(rows, definition, h)
+    md += group_md
+    return DefinitionReport(rtt, table, png.name, tuple(pairs), at_shortest, tuple(sens),
+                            groups), md
+
+
+def write_report(out: str | Path) -> Report:
+    """``report.md`` and ``report.json`` (and the pictures) rebuilt from the folder's
+    tables alone."""
     out = Path(out)
     rows = load_rows(out)
-    doc: dict[str, Any] = {"definitions": {}}
+    definitions = {}
     md = [f"# Experiment report: {out.name}", ""]
-    for definition in ("paper", "dataset"):
+    for definition in DEFINITIONS:
         c = curves(rows, definition)
-        if not c:
-            continue
-        png = out / f"convergence-{definition}.png"
-        rtt = rounds_to_target(c)
-        _plot_curves(c, png, f"Convergence ({definition} definition)",
-                     {m: (rtt.get(m) or {}).get("target") for m in METRICS})
-        table = final_table(c, rtt.get("horizon"))
-        doc["definitions"][definition] = {
-            "rounds_to_target": _rtt_json(rtt), "final": table, "curves_png": png.name}
-        md += [f"## {definition} definition", "", f"![convergence]({png.name})", ""]
-        md += _final_md(table) + [""] + _short_final(c, rtt.get("horizon"),
-                                                       doc["definitions"][definition])
-        md += _rtt_md(rtt) + [""]
-        sens = sensitivity(c)
-        doc["definitions"][definition]["sensitivity"] = [
-            {**r, "fedavg": r["fedavg"].to_json(), "fedrc": r["fedrc"].to_json()} for r in sens]
-        md += _sensitivity_md(sens)
-        md += _by_group(rows, definition, rtt.get("horizon"), doc["definitions"][definition])
+        if c:
+            definitions[definition], lines = _definition(out, rows, definition, c)
+            md += lines
+    gaussians = None
     stats_file = out / "stats.json"
     if stats_file.is_file():
         png = out / "gaussians.png"
         _plot_gaussians(json.loads(stats_file.read_text()), png)
-        doc["gaussians_png"] = png.name
+        gaussians = png.name
         md += ["## The data as Gaussians (paper Fig. 6)", "", f"![gaussians]({png.name})", ""]
-    confusion_file = out / "confusion.json"
-    if confusion_file.is_file():
-        md += _confusions(json.loads(confusion_file.read_text()), out, doc)
+    confusion_png = None
+    if (out / "confusion.json").is_file():
+        confusion_png, lines = _confusions(read_confusions(out / "confusion.json"), out)
+        md += lines
+    report = Report(definitions, gaussians, confusion_png, out / "report.md")
     write_bytes(out / "report.md", "\n".join(md).encode(), force=True)
-    write_bytes(out / "report.json", json.dumps(doc, indent=1).encode(), force=True)
-    doc["markdown"] = str(out / "report.md")
-    return doc
+    write_bytes(out / "report.json",
+                json.dumps(report.to_json(with_markdown=False), indent=1).encode(), force=True)
+    return report

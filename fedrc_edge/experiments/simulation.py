@@ -10,15 +10,11 @@ default, a round's edge checkpoints are deleted once the next round is done),
 
 from __future__ import annotations
 
-import contextlib
-import csv
-import fcntl
-import io
 import json
 import shutil
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,105 +31,56 @@ from ..files.config_files import packaged_schema, read_toml, validate
 from ..formats.header import Header
 from ..maths.weights import child_weights
 from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
-from ..strategies import Strategy, make_strategy
-from ..strategies.robust import RobustRule, robust_from_json
 from ..vehicle_logs.fleet import ReadOptions, fleet_stats
-from .attacks import Attack
-
-METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
-LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
-COLUMNS = ("run", "strategy", "seed", "round", "definition", *METRICS, *LITERAL, "covers",
-           "seconds", "group")  # group: a test subfolder (a city, a sequence); "" the whole set
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    label: str  # e.g. "fedprox(0.005)"
-    strategy: dict[str, Any]
-    seed: int
-    rounds: int  # this entry's ``rounds``, else the file's
-
-    @property
-    def dirname(self) -> str:
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.label)
-        return f"{safe}-seed{self.seed}"
+from .records import (
+    DEFINITIONS,
+    SCORES,
+    Confusion,
+    ExperimentFile,
+    MetricsRow,
+    RoundKey,
+    Run,
+    RunRules,
+    Scores,
+)
+from .report import Report, write_report
+from .tables import read_confusions, read_metrics, table_lock, write_confusions, write_metrics
 
 
 @dataclass(frozen=True)
 class Experiment:
+    """An experiment file read and checked, its paths resolved (relative to the file)."""
+
     path: Path
-    raw: dict[str, Any]
+    file: ExperimentFile
     logs: Path
     test: Path
     out: Path
     edges: list[Path]
 
-    @property
-    def rounds(self) -> int:
-        return int(self.raw.get("rounds", 10))
-
-    def runs(self) -> list[RunSpec]:
-        """One run per strategy entry and seed; an entry's seeds and rounds may override the
-        file's (a longer horizon for the algorithms the comparison turns on)."""
-        out = []
-        for s in self.raw["strategy"]:
-            label = s.get("label") or strategy_of(s).label()
-            for seed in s.get("seeds", self.raw.get("seeds", [0])):
-                out.append(RunSpec(str(label), dict(s), int(seed),
-                                   int(s.get("rounds", self.rounds))))
-        return out
+    def runs(self) -> list[Run]:
+        return self.file.runs()
 
     def train_config(self) -> TrainConfig:
-        r = self.raw
-        size = r.get("input_size", [64, 96])
-        return TrainConfig((int(size[0]), int(size[1])),
-                           batch_size=int(r.get("batch_size", 8)), lr=float(r.get("lr", 3e-4)),
-                           weight_decay=float(r.get("weight_decay", 1e-4)),
-                           local_epochs=r.get("local_epochs"), local_steps=r.get("local_steps"),
-                           flip=bool(r.get("flip", False)), crop=bool(r.get("crop", False)),
-                           optimizer=str(r.get("optimizer", "adam")))
-
-
-# the keys of a [[strategy]] entry that are not the algorithm's parameters
-ENTRY_KEYS = ("name", "weighting", "label", "tiers", "seeds", "rounds", "robust", "attack",
-              "max_update_ratio")
+        f = self.file
+        return TrainConfig(f.input_size, batch_size=f.batch_size, lr=float(f.lr),
+                           weight_decay=float(f.weight_decay), local_epochs=f.local_epochs,
+                           local_steps=f.local_steps, flip=f.flip, crop=f.crop,
+                           optimizer=f.optimizer)
 
 
 @dataclass(frozen=True)
-class RunRules:
-    """How one run's rounds aggregate beyond its strategy: its robust rule and at which
-    tiers, its update screen, and the edges that lie (robustness experiments)."""
+class SimulationResult:
+    """What `simulate` did: where its table and report are, and how long it took."""
 
-    robust: RobustRule | None = None
-    robust_tiers: str = "cloud"
-    max_update_ratio: float = 10.0
-    attack: Attack | None = None
+    out: Path
+    metrics: Path
+    report: Report
+    seconds: float
 
-    def at(self, tier: str) -> RobustRule | None:
-        return self.robust if self.robust_tiers in (tier, "both") else None
-
-
-def run_rules(entry: dict[str, Any], raw: dict[str, Any]) -> RunRules:
-    """The entry's ``robust``, ``attack`` and ``max_update_ratio`` (else the file's)."""
-    spec = dict(entry.get("robust") or raw.get("robust") or {})
-    try:
-        robust = robust_from_json(spec) if spec else None
-    except UsageError as exc:
-        raise FedrcError(f"[[strategy]] {entry['name']!r}: robust: {exc}") from exc
-    attack = entry.get("attack")
-    return RunRules(robust, str(spec.get("tiers", "cloud")),
-                    float(entry.get("max_update_ratio", raw.get("max_update_ratio", 10.0))),
-                    Attack.from_json(attack) if attack else None)
-
-
-def strategy_of(entry: dict[str, Any]) -> Strategy:
-    """The strategy of an experiment's ``[[strategy]]`` entry (its own keys aside)."""
-    params = {k: v for k, v in entry.items()
-              if k not in ENTRY_KEYS}
-    try:
-        return make_strategy(entry["name"], entry.get("weighting"), params, entry.get("tiers"))
-    except UsageError as exc:  # a bad value in a file is bad input, not wrong use
-        raise FedrcError(f"[[strategy]] {entry['name']!r}: {exc}") from exc
+    def to_json(self) -> dict[str, object]:
+        return {"out": str(self.out), "metrics": str(self.metrics),
+                "report": self.report.to_json(), "seconds": self.seconds}
 
 
 BUNDLED = "bundled:"  # `bundled:example_logs`: the logs shipped inside the package
@@ -165,65 +112,37 @@ def experiment_schema() -> dict[str, Any]:
 
 
 def load_experiment(path: str | Path) -> Experiment:
+    """The experiment file read (bounded), checked against its schema, its folders found,
+    then parsed once into its record."""
     p = Path(path)
-    raw = read_toml(p, "experiment")
-    validate(raw, experiment_schema(), str(p))
+    doc = read_toml(p, "experiment")
+    validate(doc, experiment_schema(), str(p))
     base = p.parent
-    logs = _path(base, raw["logs"])
-    test = _path(base, raw["test"]) if "test" in raw else logs / "test"
-    out = (base / raw["out"]).resolve()
+    logs = _path(base, doc["logs"])
+    test = _path(base, doc["test"]) if "test" in doc else logs / "test"
+    out = (base / doc["out"]).resolve()
     if not logs.is_dir():
         raise FedrcError(f"{logs}: no such folder (run `fedrc import` first?)")
     edges = sorted(d for d in logs.iterdir() if d.is_dir() and d.resolve() != test)
     if not edges:
         raise FedrcError(f"{logs}: no edge folders")
-    return Experiment(p, raw, logs, test, out, edges)
+    return Experiment(p, ExperimentFile.from_json(doc), logs, test, out, edges)
 
 
-def _read_metrics(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-@contextlib.contextmanager
-def _table_lock(out: Path) -> Iterator[None]:
-    """Shards of one experiment (`--shard`) share metrics.csv and confusion.json: each
-    update re-reads and rewrites them under this lock."""
-    with open(out / ".tables.lock", "a+b") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _record_round(out: Path, run: str, label: str, rnd: int, rows: list[dict[str, Any]],
-                  ev: dict[str, Any]) -> None:
+def _record_round(out: Path, run: Run, rnd: int, rows: list[MetricsRow],
+                  confusion: Confusion) -> None:
     """A round's metrics rows, and the newest round's confusion matrix of the run."""
-    with _table_lock(out):
-        table = [x for x in _read_metrics(out / "metrics.csv")
-                 if not (x["run"] == run and int(x["round"]) == rnd)]
-        _write_metrics(out / "metrics.csv", table + rows)
-        path = out / "confusion.json"
-        doc = json.loads(path.read_text()) if path.is_file() else {}
-        doc[run] = {"strategy": label, "round": rnd, "classes": ev["classes"],
-                    "matrix": ev["confusion"]}
-        write_bytes(path, json.dumps(doc).encode(), force=True)
-
-
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: r.get(k, "") for k in COLUMNS})
-    write_bytes(path, buf.getvalue().encode(), force=True)
+    with table_lock(out):
+        table = [x for x in read_metrics(out / "metrics.csv") if x.key != run.key(rnd)]
+        write_metrics(out / "metrics.csv", table + rows)
+        runs = read_confusions(out / "confusion.json")
+        runs[run.dirname] = confusion
+        write_confusions(out / "confusion.json", runs)
 
 
 def data_view(exp: Experiment) -> dict[str, Any]:
-    """Vehicles, edges and cloud as Gaussians with proportion and FedRC weights (Fig. 6)."""
+    """Vehicles, edges and cloud as Gaussians with proportion and FedRC weights (Fig. 6):
+    the document ``stats.json`` holds."""
     edges = []
     for d in exp.edges:
         fs = fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
@@ -240,7 +159,7 @@ def data_view(exp: Experiment) -> dict[str, Any]:
 
 def simulate(path: str | Path, say: Callable[[str], None] = print,
              device: str | None = None, shard: tuple[int, int] = (1, 1),
-             tensorboard: Path | None = None) -> dict[str, Any]:
+             tensorboard: Path | None = None) -> SimulationResult:
     """Run the experiment (or, with ``shard = (k, n)``, its k-th of every n runs, so that n
     processes can share the machine and the output folder); resumes where it stopped. With
     ``tensorboard``, every round's metrics and edge weights go to one TensorBoard run per
@@ -253,18 +172,28 @@ def simulate(path: str | Path, say: Callable[[str], None] = print,
     exp = load_experiment(path)
     exp.out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(exp.path, exp.out / "experiment.toml")
-    r = exp.raw
-    dev = device or str(r.get("device", "auto"))
     stats_file = exp.out / "stats.json"
     if not stats_file.is_file():
         write_bytes(stats_file, json.dumps(data_view(exp), indent=1).encode(), force=True)
-    cfg = exp.train_config()
-    frames = FrameCache()
-    ex = make_executor(str(r.get("executor", "local")), r.get("ray_address"))
+    ex = make_executor(exp.file.executor, exp.file.ray_address)
     try:
-        return _run(exp, shard, dev, cfg, frames, ex, say, tensorboard)
+        return _run(exp, _Session(shard, device or exp.file.device, exp.train_config(),
+                                  FrameCache(), ex, say, tensorboard))
     finally:
         ex.close()
+
+
+@dataclass(frozen=True)
+class _Session:
+    """What every round of one `simulate` call shares."""
+
+    shard: tuple[int, int]
+    device: str
+    train: TrainConfig
+    frames: FrameCache
+    executor: Executor
+    say: Callable[[str], None]
+    tensorboard: Path | None
 
 
 def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
@@ -273,34 +202,27 @@ def _ingest_edge(job: tuple[Path, Path, Path, IngestOptions]) -> str:
     return ingest([edir], base, out, opts).path
 
 
-def _first_global(rdir: Path, run: RunSpec, r: dict[str, Any]) -> Path:
+def _first_global(rdir: Path, run: Run, f: ExperimentFile) -> Path:
     """The run's round-0 global (written on its first start)."""
     g = rdir / "global-r000.fedrc"
     if not g.is_file():
-        size = r.get("input_size", [64, 96])
-        init_global(g, str(r.get("model", "deeplabv3plus-tiny")),
-                    str(r.get("label_space", "camvid11")), strategy_of(run.strategy),
-                    (int(size[0]), int(size[1])), seed=run.seed,
-                    backbone_weights=r.get("backbone_weights"))
+        init_global(g, f.model, f.label_space, run.entry.strategy(), f.input_size,
+                    seed=run.seed, backbone_weights=f.backbone_weights)
     return g
 
 
-def _honest_twin(exp: Experiment, run: RunSpec) -> RunSpec | None:
+def _honest_twin(exp: Experiment, run: Run) -> Run | None:
     """The run this one is, round for round, until its attack starts: the same entry but
     for its attack and its label, the same seed."""
-    def same(entry: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in entry.items() if k not in ("attack", "label", "seeds")}
-
     for other in exp.runs():
-        if other.seed == run.seed and "attack" not in other.strategy \
-                and same(other.strategy) == same(run.strategy):
+        if other.seed == run.seed and other.entry.attack is None \
+                and other.entry.without_attack() == run.entry.without_attack():
             return other
     return None
 
 
-def _share_honest_rounds(exp: Experiment, run: RunSpec, rules: RunRules,
-                         done: set[tuple[str, int]], say: Callable[[str], None]
-                         ) -> set[tuple[str, int]]:
+def _share_honest_rounds(exp: Experiment, run: Run, rules: RunRules, done: set[RoundKey],
+                         say: Callable[[str], None]) -> set[RoundKey]:
     """An attacked run's rounds before its attack are its honest twin's (the same seeds,
     code and files): copied when the twin has them, for a strategy that keeps no state
     between rounds (its state folders could not be copied as of that round). Returns the
@@ -308,30 +230,29 @@ def _share_honest_rounds(exp: Experiment, run: RunSpec, rules: RunRules,
     if rules.attack is None or rules.attack.from_round <= 1:
         return set()
     twin = _honest_twin(exp, run)
-    strategy = strategy_of(run.strategy)
+    strategy = run.entry.strategy()
     if twin is None or strategy.vehicle_state or strategy.node_state("edge") \
             or strategy.node_state("cloud"):
         return set()
     rounds = range(1, rules.attack.from_round)
     src, dst = exp.out / twin.dirname, exp.out / run.dirname
-    if all((run.dirname, j) in done for j in rounds):
+    if all(run.key(j) in done for j in rounds):
         return set()
-    with _table_lock(exp.out):  # the twin may have run in this process or another shard
-        table = _read_metrics(exp.out / "metrics.csv")
-        have = {(x["run"], int(x["round"])) for x in table}
-        if not all((twin.dirname, j) in have and (src / f"global-r{j:03d}.fedrc").is_file()
+    with table_lock(exp.out):  # the twin may have run in this process or another shard
+        table = read_metrics(exp.out / "metrics.csv")
+        have = {x.key for x in table}
+        if not all(twin.key(j) in have and (src / f"global-r{j:03d}.fedrc").is_file()
                    for j in rounds):
             return set()
         for j in (0, *rounds):
             shutil.copyfile(src / f"global-r{j:03d}.fedrc", dst / f"global-r{j:03d}.fedrc")
-        table = [x for x in table
-                 if not (x["run"] == run.dirname and int(x["round"]) in rounds)]
-        copied = [{**x, "run": run.dirname, "strategy": run.label} for x in table
-                  if x["run"] == twin.dirname and int(x["round"]) in rounds]
-        _write_metrics(exp.out / "metrics.csv", table + copied)
+        table = [x for x in table if not (x.run == run.dirname and x.round in rounds)]
+        copied = [replace(x, run=run.dirname, strategy=run.label) for x in table
+                  if x.run == twin.dirname and x.round in rounds]
+        write_metrics(exp.out / "metrics.csv", table + copied)
     say(f"{run.label} seed {run.seed}: rounds 1-{rounds[-1]} are {twin.label}'s (no attack "
         "before its round " f"{rules.attack.from_round}), copied")
-    return {(run.dirname, j) for j in rounds}
+    return {run.key(j) for j in rounds}
 
 
 def _attack(rules: RunRules, written: list[Path], base: Path, rnd: int) -> None:
@@ -344,37 +265,35 @@ def _attack(rules: RunRules, written: list[Path], base: Path, rnd: int) -> None:
             rules.attack.apply(e, base)
 
 
-def _metric_rows(run: Any, rnd: int, secs: float, ev: dict[str, Any]) -> list[dict[str, Any]]:
+def _metric_rows(run: Run, rnd: int, secs: float, ev: Mapping[str, Any]) -> list[MetricsRow]:
     """A round's rows of metrics.csv, one per definition for the whole test set (group "")
-    and for each of its subfolders (``evaluate --by-folder``'s groups)."""
+    and for each of its subfolders (``evaluate --by-folder``'s groups), from `evaluate`'s
+    document."""
     scored = [("", ev), *sorted((ev.get("groups") or {}).items())]
-    return [{"run": run.dirname, "strategy": run.label, "seed": run.seed, "round": rnd,
-             "definition": definition, "seconds": f"{secs:.2f}", "group": group,
-             **{m: doc[definition][m] for m in (*METRICS, *LITERAL)},
-             "covers": "/".join(str(doc[definition]["covers"][m])
-                                for m in (*METRICS, *LITERAL))}
-            for group, doc in scored for definition in ("paper", "dataset")]
+    return [MetricsRow(run.dirname, run.label, run.seed, rnd, definition,
+                       Scores.of(doc[definition]),
+                       "/".join(str(doc[definition]["covers"][m]) for m in SCORES), secs, group)
+            for group, doc in scored for definition in DEFINITIONS]
 
 
-def _track_round(root: Path, run: str, rnd: int, ev: dict[str, Any],
+def _track_round(root: Path, run: str, rnd: int, ev: Mapping[str, Any],
                  header: Header) -> None:
     """One round of one run in its TensorBoard run: every metric by both definitions, and
     the cloud's weight (and distance) of each edge."""
     with EventLog(run_folder(root, run)) as events:
-        for definition in ("paper", "dataset"):
-            for m in (*METRICS, *LITERAL):
+        for definition in DEFINITIONS:
+            for m in SCORES:
                 value = ev[definition][m]
                 if value is not None:
                     events.scalar(f"{definition}/{m}", value, rnd)
         log_merge(events, header)
 
 
-def _say_resume(say: Callable[[str], None], runs: list[RunSpec],
-                done: set[tuple[str, int]]) -> None:
+def _say_resume(say: Callable[[str], None], runs: list[Run], done: set[RoundKey]) -> None:
     """One line on a rerun: what the output folder already holds, so that a resumed or an
     already finished experiment reads as such in the log."""
     total = sum(run.rounds for run in runs)
-    have = sum((run.dirname, rnd) in done for run in runs for rnd in range(1, run.rounds + 1))
+    have = sum(run.key(rnd) in done for run in runs for rnd in range(1, run.rounds + 1))
     if have == total and total:
         say(f"everything done already: {total} rounds of {len(runs)} runs are in the output "
             "folder; rebuilding the report only")
@@ -382,63 +301,63 @@ def _say_resume(say: Callable[[str], None], runs: list[RunSpec],
         say(f"resuming: {have} of {total} rounds are done already, {total - have} to run")
 
 
-def _run(exp: Experiment, shard: tuple[int, int], dev: str, cfg: TrainConfig,
-         frames: FrameCache, ex: Executor, say: Callable[[str], None],
-         tensorboard: Path | None = None) -> dict[str, Any]:
+def _run(exp: Experiment, s: _Session) -> SimulationResult:
     """Every run of this shard, round by round, resuming where the files say."""
-    k, n = shard
-    r = exp.raw
+    k, n = s.shard
     metrics_path = exp.out / "metrics.csv"
-    done = {(x["run"], int(x["round"])) for x in _read_metrics(metrics_path)}
+    done = {x.key for x in read_metrics(metrics_path)}
     t_start = time.perf_counter()
     mine = [run for i, run in enumerate(exp.runs()) if i % n == k - 1]
-    _say_resume(say, mine, done)
+    _say_resume(s.say, mine, done)
     for run in mine:
-        rules = run_rules(run.strategy, r)
+        rules = exp.file.rules(run.entry)
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
-        done |= _share_honest_rounds(exp, run, rules, done, say)
-        g = _first_global(rdir, run, r)
+        done |= _share_honest_rounds(exp, run, rules, done, s.say)
+        g = _first_global(rdir, run, exp.file)
         for rnd in range(1, run.rounds + 1):
             nxt = rdir / f"global-r{rnd:03d}.fedrc"
-            if nxt.is_file() and (run.dirname, rnd) in done:
-                g = nxt
-                continue
-            t0 = time.perf_counter()
-            edges, todo = [], []
-            for edir in exp.edges:
-                e = rdir / f"r{rnd:03d}" / f"{edir.name}.fedrc"
-                e.parent.mkdir(exist_ok=True)
-                opts = IngestOptions(edir.name, cfg, edge_rounds=int(r.get("edge_rounds", 1)),
-                                     seed=run.seed * 1000 + rnd, device=dev,
-                                     state_dir=rdir / "state" / edir.name,
-                                     read=ReadOptions(cache_dir=exp.out / "stats-cache"),
-                                     force=True,
-                                     frame_cache=frames if ex.name == "local" else None,
-                                     robust=rules.at("edge"))
-                if not e.is_file():
-                    todo.append((edir, g, e, opts))
-                edges.append(e)
-            for _ in ex.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
-                pass
-            _attack(rules, [job[2] for job in todo], g, rnd)
-            merged = merge(edges, nxt, MergeOptions(base_path=g, force=True,
-                                                    max_update_ratio=rules.max_update_ratio,
-                                                    robust=rules.at("cloud")))
-            ev = evaluate(nxt, [exp.test], device=dev, by_folder=True)
-            if tensorboard is not None:
-                _track_round(tensorboard, run.dirname, rnd, ev, merged.header)
-            secs = time.perf_counter() - t0
-            _record_round(exp.out, run.dirname, run.label, rnd, _metric_rows(run, rnd, secs, ev),
-                          ev)
-            say(f"{run.label} seed {run.seed} round {rnd}/{run.rounds}: mIoU "
-                f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
-                f"{secs:.1f} s")
-            if str(r.get("keep", "globals")) == "globals" and rnd > 1:
-                shutil.rmtree(rdir / f"r{rnd - 1:03d}", ignore_errors=True)
+            if not (nxt.is_file() and run.key(rnd) in done):
+                _round(exp, s, run, rules, rnd, g, nxt)
             g = nxt
-    from .report import write_report
+    return SimulationResult(exp.out, metrics_path, write_report(exp.out),
+                            time.perf_counter() - t_start)
 
-    report = write_report(exp.out)
-    return {"out": str(exp.out), "metrics": str(metrics_path), "report": report,
-            "seconds": time.perf_counter() - t_start}
+
+def _round(exp: Experiment, s: _Session, run: Run, rules: RunRules, rnd: int, g: Path,
+           nxt: Path) -> None:
+    """One round of one run: its edges trained (those not on disk yet), attacked if the
+    run says so, merged into ``nxt``, scored on the test set and recorded."""
+    t0 = time.perf_counter()
+    rdir = exp.out / run.dirname
+    edges, todo = [], []
+    for edir in exp.edges:
+        e = rdir / f"r{rnd:03d}" / f"{edir.name}.fedrc"
+        e.parent.mkdir(exist_ok=True)
+        opts = IngestOptions(edir.name, s.train, edge_rounds=exp.file.edge_rounds,
+                             seed=run.seed * 1000 + rnd, device=s.device,
+                             state_dir=rdir / "state" / edir.name,
+                             read=ReadOptions(cache_dir=exp.out / "stats-cache"), force=True,
+                             frame_cache=s.frames if s.executor.name == "local" else None,
+                             robust=rules.at("edge"))
+        if not e.is_file():
+            todo.append((edir, g, e, opts))
+        edges.append(e)
+    for _ in s.executor.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
+        pass
+    _attack(rules, [job[2] for job in todo], g, rnd)
+    merged = merge(edges, nxt, MergeOptions(base_path=g, force=True,
+                                            max_update_ratio=rules.max_update_ratio,
+                                            robust=rules.at("cloud")))
+    ev = evaluate(nxt, [exp.test], device=s.device, by_folder=True)
+    if s.tensorboard is not None:
+        _track_round(s.tensorboard, run.dirname, rnd, ev, merged.header)
+    secs = time.perf_counter() - t0
+    _record_round(exp.out, run, rnd, _metric_rows(run, rnd, secs, ev),
+                  Confusion.from_json({"strategy": run.label, "round": rnd,
+                                       "classes": ev["classes"], "matrix": ev["confusion"]}))
+    s.say(f"{run.label} seed {run.seed} round {rnd}/{run.rounds}: mIoU "
+          f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
+          f"{secs:.1f} s")
+    if exp.file.keep == "globals" and rnd > 1:
+        shutil.rmtree(rdir / f"r{rnd - 1:03d}", ignore_errors=True)

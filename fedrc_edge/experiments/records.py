@@ -1,0 +1,326 @@
+"""The experiment layer's typed records: the experiment file and its ``[[strategy]]``
+entries, a run and its rounds' keys, a row of ``metrics.csv`` and a run's newest confusion
+matrix (formats/experiment.md). Each is a frozen dataclass parsed once, after the schema
+(`simulation.load_experiment` validates first), and written back through one ``to_json``
+(or ``to_csv``), as the checkpoint header is: optional fields are ``None`` when absent and
+left out when written; defaults live here, in the fields, and nowhere else. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
+
+from ..errors import FedrcError, UsageError
+from ..strategies import Strategy, make_strategy
+from ..strategies.robust import RobustRule, robust_from_json
+from .attacks import Attack
+
+METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
+LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
+SCORES = (*METRICS, *LITERAL)
+COLUMNS = ("run", "strategy", "seed", "round", "definition", *SCORES, "covers",
+           "seconds", "group")  # group: a test subfolder (a city, a sequence); "" the whole set
+DEFINITIONS = ("paper", "dataset")
+
+# the keys of a [[strategy]] entry that are not the algorithm's parameters
+ENTRY_KEYS = ("name", "weighting", "label", "tiers", "seeds", "rounds", "robust", "attack",
+              "max_update_ratio")
+
+
+@dataclass(frozen=True)
+class RobustSpec:
+    """A ``robust`` table: the rule, the parameters given (in the file's order) and the
+    tiers it acts at. Compared by value (an attacked run finds its honest twin by it)."""
+
+    rule: str
+    params: tuple[tuple[str, float], ...] = ()
+    tiers: str = "cloud"
+
+    @staticmethod
+    def from_json(obj: Mapping[str, Any], where: str) -> RobustSpec:
+        spec = RobustSpec(str(obj["rule"]), tuple((k, v) for k, v in obj.items()
+                                                  if k not in ("rule", "tiers")),
+                          str(obj.get("tiers", "cloud")))
+        spec.make(where)  # a bad parameter is refused when the file is read
+        return spec
+
+    def make(self, where: str) -> RobustRule | None:
+        try:
+            return robust_from_json({"rule": self.rule, **dict(self.params)})
+        except UsageError as exc:
+            raise FedrcError(f"{where}: robust: {exc}") from exc
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.rule, **dict(self.params), "tiers": self.tiers}
+
+
+@dataclass(frozen=True)
+class StrategyEntry:
+    """One ``[[strategy]]`` entry: an algorithm and its parameters, and what the entry may
+    override of the file (seeds, rounds, robust rule, update screen) or add (a label, an
+    attack)."""
+
+    name: str
+    params: tuple[tuple[str, float | str], ...] = ()  # the algorithm's own, file order
+    weighting: str | None = None
+    label: str | None = None
+    tiers: str | None = None
+    seeds: tuple[int, ...] | None = None
+    rounds: int | None = None
+    robust: RobustSpec | None = None
+    attack: Attack | None = None
+    max_update_ratio: float | None = None
+
+    @staticmethod
+    def from_json(obj: Mapping[str, Any]) -> StrategyEntry:
+        name = str(obj["name"])
+        where = f"[[strategy]] {name!r}"
+        attack = obj.get("attack")
+        entry = StrategyEntry(
+            name, tuple((k, v) for k, v in obj.items() if k not in ENTRY_KEYS),
+            _opt(str, obj.get("weighting")), _opt(str, obj.get("label")),
+            _opt(str, obj.get("tiers")),
+            None if "seeds" not in obj else tuple(int(s) for s in obj["seeds"]),
+            _opt(int, obj.get("rounds")),
+            RobustSpec.from_json(obj["robust"], where) if obj.get("robust") else None,
+            Attack.from_json(attack) if attack else None,
+            _opt(float, obj.get("max_update_ratio")))
+        entry.strategy()  # an unknown algorithm or a bad parameter: refused at once
+        return entry
+
+    def strategy(self) -> Strategy:
+        """The entry's algorithm (a bad value in a file is bad input, not wrong use)."""
+        try:
+            return make_strategy(self.name, self.weighting, dict(self.params), self.tiers)
+        except UsageError as exc:
+            raise FedrcError(f"[[strategy]] {self.name!r}: {exc}") from exc
+
+    def without_attack(self) -> StrategyEntry:
+        """The entry but for its attack, its label and its seeds: an attacked run's honest
+        twin has this same entry."""
+        return replace(self, attack=None, label=None, seeds=None)
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {"name": self.name, **dict(self.params)}
+        for key in ("weighting", "label", "tiers", "rounds", "max_update_ratio"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        if self.seeds is not None:
+            out["seeds"] = list(self.seeds)
+        if self.robust is not None:
+            out["robust"] = self.robust.to_json()
+        if self.attack is not None:
+            out["attack"] = self.attack.to_json()
+        return out
+
+
+@dataclass(frozen=True)
+class ExperimentFile:
+    """An experiment file (formats/experiment.md), its defaults filled in."""
+
+    logs: str
+    out: str
+    strategy: tuple[StrategyEntry, ...]
+    test: str | None = None  # None: LOGS/test
+    model: str = "deeplabv3plus-tiny"
+    label_space: str = "camvid11"
+    input_size: tuple[int, int] = (64, 96)
+    backbone_weights: str | None = None
+    rounds: int = 10
+    seeds: tuple[int, ...] = (0,)
+    local_epochs: int | None = None
+    local_steps: int | None = None
+    edge_rounds: int = 1
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    optimizer: str = "adam"
+    flip: bool = False
+    crop: bool = False
+    device: str = "auto"
+    keep: str = "globals"
+    executor: str = "local"
+    ray_address: str | None = None
+    robust: RobustSpec | None = None
+    max_update_ratio: float = 10.0
+
+    @staticmethod
+    def from_json(obj: Mapping[str, Any]) -> ExperimentFile:
+        """The record of a document the schema accepted."""
+        plain = {k: v for k, v in obj.items()
+                 if k not in ("strategy", "input_size", "seeds", "robust")}
+        size = obj.get("input_size", ExperimentFile.input_size)
+        return ExperimentFile(
+            **plain, strategy=tuple(StrategyEntry.from_json(s) for s in obj["strategy"]),
+            input_size=(int(size[0]), int(size[1])),
+            seeds=tuple(int(s) for s in obj.get("seeds", ExperimentFile.seeds)),
+            robust=RobustSpec.from_json(obj["robust"], "robust") if obj.get("robust")
+            else None)
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {}
+        for f in self.__dataclass_fields__:
+            value = getattr(self, f)
+            if value is None:
+                continue
+            if f == "strategy":
+                value = [s.to_json() for s in self.strategy]
+            elif f == "robust":
+                value = value.to_json()
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f] = value
+        return out
+
+    def runs(self) -> list[Run]:
+        """One run per strategy entry and seed; an entry's seeds and rounds may override the
+        file's (a longer horizon for the algorithms the comparison turns on)."""
+        return [Run(entry.label or entry.strategy().label(), entry, seed,
+                    entry.rounds if entry.rounds is not None else self.rounds)
+                for entry in self.strategy for seed in (entry.seeds or self.seeds)]
+
+    def rules(self, entry: StrategyEntry) -> RunRules:
+        """The entry's robust rule, update screen and attack (else the file's)."""
+        spec = entry.robust or self.robust
+        where = f"[[strategy]] {entry.name!r}"
+        return RunRules(spec.make(where) if spec else None,
+                        spec.tiers if spec else "cloud",
+                        entry.max_update_ratio if entry.max_update_ratio is not None
+                        else self.max_update_ratio, entry.attack)
+
+
+def _opt(kind: type, value: Any) -> Any:
+    return None if value is None else kind(value)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of an experiment: an entry at one seed, for its rounds."""
+
+    label: str  # e.g. "fedprox(0.005)"
+    entry: StrategyEntry
+    seed: int
+    rounds: int  # this entry's ``rounds``, else the file's
+
+    @property
+    def dirname(self) -> str:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.label)
+        return f"{safe}-seed{self.seed}"
+
+    def key(self, rnd: int) -> RoundKey:
+        return RoundKey(self.dirname, rnd)
+
+
+class RoundKey(NamedTuple):
+    """A run's round, as ``metrics.csv`` keys it: the run's folder name and the round."""
+
+    run: str
+    round: int
+
+
+@dataclass(frozen=True)
+class RunRules:
+    """How one run's rounds aggregate beyond its strategy: its robust rule and at which
+    tiers, its update screen, and the edges that lie (robustness experiments)."""
+
+    robust: RobustRule | None = None
+    robust_tiers: str = "cloud"
+    max_update_ratio: float = 10.0
+    attack: Attack | None = None
+
+    def at(self, tier: str) -> RobustRule | None:
+        return self.robust if self.robust_tiers in (tier, "both") else None
+
+
+@dataclass(frozen=True)
+class Scores:
+    """The six scores of one evaluation by one definition, in percent; a score the
+    evaluation could not give is ``None`` (an empty cell of ``metrics.csv``)."""
+
+    mIoU: float | None = None
+    mPrecision: float | None = None
+    mRecall: float | None = None
+    mF1: float | None = None
+    mPrecision_literal: float | None = None
+    mF1_literal: float | None = None
+
+    @staticmethod
+    def of(values: Mapping[str, float | None]) -> Scores:
+        def number(m: str) -> float | None:
+            v = values.get(m)
+            return None if v is None else float(v)
+
+        return Scores(*(number(m) for m in SCORES))
+
+    def value(self, metric: str) -> float:
+        """A score as a number: NaN where there is none (for the report's means)."""
+        v: float | None = getattr(self, metric)
+        return math.nan if v is None else v
+
+
+@dataclass(frozen=True)
+class MetricsRow:
+    """One row of ``metrics.csv``: a run's round scored by one definition on the whole
+    test set (``group`` "") or one of its subfolders."""
+
+    run: str
+    strategy: str
+    seed: int
+    round: int
+    definition: str
+    scores: Scores = Scores()
+    covers: str = ""
+    seconds: float | None = None
+    group: str = ""
+
+    @property
+    def key(self) -> RoundKey:
+        return RoundKey(self.run, self.round)
+
+    def value(self, metric: str) -> float:
+        return self.scores.value(metric)
+
+    @staticmethod
+    def from_csv(cells: Mapping[str, str | None]) -> MetricsRow:
+        """A row as ``csv.DictReader`` gives it; tables written before ``group`` and
+        ``seconds`` existed read as the whole set and no time."""
+        scores = {m: None if cells.get(m) in (None, "", "None") else float(str(cells[m]))
+                  for m in SCORES}
+        seconds = cells.get("seconds")
+        return MetricsRow(str(cells["run"]), str(cells["strategy"]), int(str(cells["seed"])),
+                          int(str(cells["round"])), str(cells["definition"]),
+                          Scores.of(scores), cells.get("covers") or "",
+                          float(seconds) if seconds else None, cells.get("group") or "")
+
+    def to_csv(self) -> dict[str, str]:
+        """The row's cells as written (scores as Python writes a float, seconds to 0.01)."""
+        out = {c: str(getattr(self, c)) for c in ("run", "strategy", "seed", "round",
+                                                   "definition", "covers", "group")}
+        for m in SCORES:
+            v = getattr(self.scores, m)
+            out[m] = "" if v is None else str(v)
+        out["seconds"] = "" if self.seconds is None else f"{self.seconds:.2f}"
+        return out
+
+
+@dataclass(frozen=True)
+class Confusion:
+    """A run's newest confusion matrix (``confusion.json``: run -> this)."""
+
+    strategy: str
+    round: int
+    classes: tuple[str, ...]
+    matrix: tuple[tuple[int, ...], ...] = field(repr=False)
+
+    @staticmethod
+    def from_json(obj: Mapping[str, Any]) -> Confusion:
+        return Confusion(str(obj["strategy"]), int(obj["round"]),
+                         tuple(str(c) for c in obj["classes"]),
+                         tuple(tuple(int(v) for v in row) for row in obj["matrix"]))
+
+    def to_json(self) -> dict[str, object]:
+        return {"strategy": self.strategy, "round": self.round,
+                "classes": list(self.classes), "matrix": [list(r) for r in self.matrix]}
