@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 import torch
@@ -14,7 +14,7 @@ from ..edge.frames import preprocess, to_tensors
 from ..errors import FedrcError
 from ..formats.signing import Roster
 from ..maths.labels import SPACES, check_compatible, label_space
-from ..maths.metrics import SegmentationMetrics
+from ..maths.metrics import HEADLINE, Mean, SegmentationMetrics, Summary, Worst, WorstGroup
 from ..models.device import pick_device
 from ..models.from_checkpoint import load_checkpoint_model
 from ..vehicle_logs.fleet import find_logs
@@ -23,6 +23,30 @@ from ..vehicle_logs.reader import DEFAULT_TOPICS, Frame, Topics, VehicleLog
 from ..vehicle_logs.records import peek_metadata
 
 BATCH = 8
+
+
+class GroupScores(TypedDict):
+    """One test group's (a subfolder's) figures."""
+
+    frames: int
+    paper: Summary
+    dataset: Summary
+
+
+class Evaluation(TypedDict):
+    """What `evaluate` gives (`fedrc evaluate --json` prints it)."""
+
+    checkpoint: str
+    round: int
+    frames: int
+    skipped: int
+    classes: list[str]
+    paper: Summary
+    dataset: Summary
+    confusion: list[list[int]]  # [ground truth][prediction] pixel counts
+    groups: NotRequired[dict[str, GroupScores]]  # with by_folder
+    worst: NotRequired[Worst]
+    confusion_png: NotRequired[str]  # `fedrc evaluate --confusion`
 
 
 def evaluate(
@@ -35,7 +59,7 @@ def evaluate(
     limits: DecodeLimits = DEFAULT_LIMITS,
     roster: Roster | None = None,
     by_folder: bool = False,
-) -> dict[str, Any]:
+) -> Evaluation:
     """Score a checkpoint on labelled logs: mIoU, mPrecision, mRecall and mF1 in percent,
     per class and overall, by the paper's per-image mean (Eq. 17) and the dataset-level
     confusion matrix (returned too, [truth][prediction]). The checkpoint's signature is
@@ -80,33 +104,34 @@ def evaluate(
     if metrics.images == 0:
         raise FedrcError("no labelled frames to evaluate")
     classes = list(SPACES[m.label_space].classes)
-    doc = {"checkpoint": str(checkpoint), "round": header.round, "frames": metrics.images,
-           "skipped": skipped, "classes": classes, "paper": metrics.paper(),
-           "dataset": metrics.dataset(),
-           "confusion": metrics.total.tolist()}  # [ground truth][prediction] pixel counts
+    doc = Evaluation(checkpoint=str(checkpoint), round=header.round, frames=metrics.images,
+                     skipped=skipped, classes=classes, paper=metrics.paper(),
+                     dataset=metrics.dataset(), confusion=metrics.total.tolist())
     if by_folder:
-        doc["groups"] = {name: {"frames": g.images, "paper": g.paper(), "dataset": g.dataset()}
+        doc["groups"] = {name: GroupScores(frames=g.images, paper=g.paper(),
+                                           dataset=g.dataset())
                          for name, g in sorted(groups.items()) if g.images}
         doc["worst"] = worst_groups(doc["groups"])
     return doc
 
 
-SUMMARY_METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
-
-
-def worst_groups(groups: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def worst_groups(groups: dict[str, GroupScores]) -> Worst:
     """Per definition and metric, the group with the lowest value (ties: the first by
     name) and that value; a metric no group defines is left out."""
-    out: dict[str, dict[str, Any]] = {}
+    out: Worst = {}
     for definition in ("paper", "dataset"):
         out[definition] = {}
-        for metric in SUMMARY_METRICS:
-            scored = [(g[definition][metric], name) for name, g in groups.items()
-                      if g[definition][metric] is not None]
+        for metric in HEADLINE:
+            scored = [(v, name) for name, g in groups.items()
+                      if (v := _figure(g, definition, metric)) is not None]
             if scored:
                 value, name = min(scored)
-                out[definition][metric] = {"group": name, "value": value}
+                out[definition][metric] = WorstGroup(group=name, value=value)
     return out
+
+
+def _figure(g: GroupScores, definition: str, metric: Mean) -> float | None:
+    return (g["paper"] if definition == "paper" else g["dataset"])[metric]
 
 
 @torch.no_grad()

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, TypedDict
 
 import typer
 
@@ -31,6 +31,9 @@ from .common import (
     warn,
 )
 
+if TYPE_CHECKING:
+    from ..applications.evaluation import Evaluation
+
 
 def inspect(
     file: Annotated[PathOrURL, typer.Argument(**LOCS,
@@ -47,37 +50,37 @@ def inspect(
     emit(doc, as_json, human)
 
 
-def metrics_lines(doc: dict[str, Any]) -> list[str]:
+def metrics_lines(doc: Evaluation) -> list[str]:
     def f(v: float | None) -> str:
         return "   n/a" if v is None else f"{v:6.2f}"
 
     lines = [f"{doc['frames']} frames ({doc['skipped']} skipped)",
              f"{'':<12} {'mIoU':>6} {'mPre':>6} {'mRec':>6} {'mF1':>6}"]
-    for key, label in (("paper", "paper Eq.17"), ("dataset", "dataset")):
-        d = doc[key]
+    for d, label in ((doc["paper"], "paper Eq.17"), (doc["dataset"], "dataset")):
         lines.append(f"{label:<12} {f(d['mIoU'])} {f(d['mPrecision'])} {f(d['mRecall'])} "
                      f"{f(d['mF1'])}  over {d['covers']['mIoU']} classes; mPre/mF1 with "
                      f"never-predicted classes left out: {f(d['mPrecision_literal']).strip()}"
                      f"/{f(d['mF1_literal']).strip()}")
     lines.append(f"{'class':<16} {'IoU(paper)':>10} {'IoU(data)':>10} {'F1(data)':>9}")
+    p, q = doc["paper"]["per_class"], doc["dataset"]["per_class"]
     for i, c in enumerate(doc["classes"]):
-        p, d = doc["paper"]["per_class"], doc["dataset"]["per_class"]
-        lines.append(f"{c:<16} {f(p['IoU'][i]):>10} {f(d['IoU'][i]):>10} {f(d['F1'][i]):>9}")
+        lines.append(f"{c:<16} {f(p['IoU'][i]):>10} {f(q['IoU'][i]):>10} {f(q['F1'][i]):>9}")
     return lines
 
-def group_lines(doc: dict[str, Any]) -> list[str]:
+
+def group_lines(doc: Evaluation) -> list[str]:
     """The per-folder table of `evaluate --by-folder`, and the worst folder per metric."""
     def f(v: float | None) -> str:
         return "     -" if v is None else f"{v:6.2f}"
 
     lines = [f"{'folder':<20} {'frames':>6} {'mIoU':>6} {'mF1':>6} {'mIoU':>6} {'mF1':>6}"
              "   (paper | dataset)"]
-    for name, g in doc["groups"].items():
+    for name, g in doc.get("groups", {}).items():
         lines.append(f"{name:<20} {g['frames']:>6} {f(g['paper']['mIoU'])} "
                      f"{f(g['paper']['mF1'])} {f(g['dataset']['mIoU'])} "
                      f"{f(g['dataset']['mF1'])}")
     for definition in ("paper", "dataset"):
-        worst = doc["worst"][definition]
+        worst = doc.get("worst", {}).get(definition, {})
         lines.append(f"worst ({definition}): " + ", ".join(
             f"{metric} {w['value']:.2f} in {w['group']}" for metric, w in worst.items()))
     return lines
@@ -137,6 +140,7 @@ def evaluate(
         lines.append(f"confusion matrix: {confusion}")
     emit(doc, as_json, "\n".join(lines))
 
+
 def predict(
     checkpoint: Annotated[PathOrURL, typer.Argument(**LOCS, help="A .fedrc checkpoint.")],
     logdirs: Annotated[list[PathOrURL], typer.Argument(**LOCS,
@@ -176,6 +180,7 @@ def predict(
          "with ground truth); open it in Foxglove\n" + "\n".join(
              f"  {k:<13} {t}" for k, t in res.topics.items()))
 
+
 def export(
     checkpoint: Annotated[PathOrURL, typer.Argument(**LOCS,
                                                     help="A global (or edge) .fedrc checkpoint.")],
@@ -205,6 +210,7 @@ def export(
                  f"{m['fedrc.mean']}, std {m['fedrc.std']}, label space {m['fedrc.label_space']}")
     emit(res.to_json(), as_json, "\n".join(lines))
 
+
 def models(as_json: JsonOpt = False) -> None:
     """List the models with their parameter counts."""
     from ..models import MODELS
@@ -215,22 +221,43 @@ def models(as_json: JsonOpt = False) -> None:
                       for r in rows) + "\n(parameter counts with 19 classes)"
     emit({"models": rows}, as_json, human)
 
+
+class ParamRow(TypedDict):
+    name: str
+    default: float | str
+    range: str
+    help: str
+
+
+class StrategyRow(TypedDict):
+    """One algorithm in `fedrc strategies --json`."""
+
+    name: str
+    summary: str
+    reference: str
+    weighting: str
+    tiers: str | None
+    tier_choices: list[str]
+    params: list[ParamRow]
+    state: dict[str, list[str]]  # vehicle, edge, cloud, upward: the tensors kept
+
+
 def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms: parameters (default and range), default weighting,
     the tiers their server rule can act at, and the state they keep."""
     from ..strategies import ALGORITHMS
 
-    rows: list[dict[str, Any]] = []
+    rows: list[StrategyRow] = []
     for cls in ALGORITHMS.values():
         s = cls()
-        rows.append({
-            "name": cls.name, "summary": cls.summary, "reference": cls.reference,
-            "weighting": cls.default_weighting, "tiers": cls.default_tiers,
-            "tier_choices": list(cls.tier_choices),
-            "params": [{"name": p.name, "default": p.default, "range": p.range_text(),
-                        "help": p.help} for p in cls.params],
-            "state": {"vehicle": list(cls.vehicle_state), "edge": list(s.node_state("edge")),
-                      "cloud": list(s.node_state("cloud")), "upward": list(s.upward())}})
+        rows.append(StrategyRow(
+            name=cls.name, summary=cls.summary, reference=cls.reference,
+            weighting=cls.default_weighting, tiers=cls.default_tiers,
+            tier_choices=list(cls.tier_choices),
+            params=[ParamRow(name=p.name, default=p.default, range=p.range_text(),
+                             help=p.help) for p in cls.params],
+            state={"vehicle": list(cls.vehicle_state), "edge": list(s.node_state("edge")),
+                   "cloud": list(s.node_state("cloud")), "upward": list(s.upward())}))
     lines = []
     for r in rows:
         tiers = f", server rule at {r['tiers']} ({' | '.join(r['tier_choices'])})" \

@@ -121,6 +121,7 @@ def init(
         f"sha256 {res.sha256}",
     )
 
+
 def merge(
     edges: Annotated[list[PathOrURL], typer.Argument(**LOCS,
                                                      help="Edge checkpoints of one round.")],
@@ -261,6 +262,7 @@ def cloud_start(
          f"{rules.quorum}" + (f", deadline {deadline}" if deadline else "")
          + (f", {rules.rounds} rounds" if rules.rounds else ""))
 
+
 STATUS_PAGE_EVERY_S = 600.0  # the page rebuilt from every round at most this often (idle)
 
 
@@ -319,6 +321,7 @@ def cloud_run(
     if as_json:
         emit(last.to_json(), True, "")
 
+
 @cloud_app.command("policy")
 def cloud_policy(
     fed: FedArg,
@@ -350,6 +353,7 @@ def cloud_policy(
         return
     emit(doc, False, "\n".join(f"{r['path']:<60} owner {r['owner']:<16} mode {r['mode']}  "
                                f"# {r['why']}" for r in doc["folders"]))
+
 
 def write_status_page(fed: PathOrURL, when: float) -> None:
     """The status page into FED/status/ (the cloud's to write)."""

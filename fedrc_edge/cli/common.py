@@ -7,8 +7,9 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypedDict
 
 import typer
 
@@ -29,15 +30,22 @@ def local_path(text: str) -> Path:
                                  "checkpoints only)")
     return Path(text)
 
-LOCAL: dict[str, Any] = {"parser": local_path, "metavar": "<path>"}
 
-LOCALS: dict[str, Any] = {"parser": local_path}  # arguments: named by their parameter
+class PathKind(TypedDict, total=False):
+    """How typer parses a path argument or option, and what --help calls it."""
 
-LOC: dict[str, Any] = {"parser": PathOrURL, "metavar": "<path|url>"}  # a path or a URL
+    parser: Callable[[str], Any]
+    metavar: str
 
-LOCS: dict[str, Any] = {"parser": PathOrURL}  # arguments: named by their parameter
+
+LOCAL = PathKind(parser=local_path, metavar="<path>")
+LOCALS = PathKind(parser=local_path)  # arguments: named by their parameter
+LOC = PathKind(parser=PathOrURL, metavar="<path|url>")  # a path or a URL
+LOCS = PathKind(parser=PathOrURL)  # arguments: named by their parameter
+
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
+
 
 TensorboardOpt = Annotated[
     Path | None,
@@ -45,6 +53,7 @@ TensorboardOpt = Annotated[
                                                  "this folder (one run per edge round, the "
                                                  "cloud, or a simulated run; needs the "
                                                  "tensorboard extra).")]
+
 
 ConfigOpt = Annotated[
     Path | None,
@@ -54,7 +63,9 @@ ConfigOpt = Annotated[
                                   "unknown keys are refused."),
 ]
 
+
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")]
+
 
 RobustOpt = Annotated[
     str | None,
@@ -64,28 +75,35 @@ RobustOpt = Annotated[
                       "(--trim-beta of the values cut by count at each end, the rest "
                       "weighted) or multi-krum (--krum-f, --krum-m).")]
 
+
 ClipFactorOpt = Annotated[float | None, typer.Option(
     help="--robust clip: the bound, in lower-median update norms (default 2).")]
+
 
 TrimBetaOpt = Annotated[float | None, typer.Option(
     help="--robust trimmed-mean: the fraction cut at each end, in [0, 0.5) (default 0.25).")]
 
+
 KrumFOpt = Annotated[int | None, typer.Option(
     help="--robust multi-krum: the liars tolerated, f (default 1).")]
 
+
 KrumMOpt = Annotated[int | None, typer.Option(
     help="--robust multi-krum: the children kept, m (default n - f).")]
+
 
 MinUpdateScaleOpt = Annotated[float, typer.Option(
     help="The smallest yardstick of the update screen and of the clip bound, as a fraction "
          "of the norm of the model started from: edges sending (nearly) nothing cannot "
          "make an honest edge look large.")]
 
+
 SignKeyOpt = Annotated[
     Path | None,
     typer.Option("--sign-key", **LOCAL, help="Sign the checkpoint with this Ed25519 private key "
                                     "(from `fedrc keys new`)."),
 ]
+
 
 TrustedKeysOpt = Annotated[
     Path | None,
@@ -94,41 +112,51 @@ TrustedKeysOpt = Annotated[
                                         "files. Unsigned or misattributed inputs are refused."),
 ]
 
+
 ImageTopicOpt = Annotated[str, typer.Option(help="Image topic in the logs.")]
 
+
 MaskTopicOpt = Annotated[str, typer.Option(help="Label-mask topic in the logs.")]
+
 
 LabelSpaceOpt = Annotated[
     str | None,
     typer.Option(help="Label space of the masks (overrides the logs' fedrc metadata)."),
 ]
 
+
 MaxPixelsOpt = Annotated[
     int, typer.Option(help="Largest image or mask (width x height) decoded; larger frames "
                            "are skipped and counted.")
 ]
+
 
 AllowSplitsOpt = Annotated[
     bool, typer.Option("--allow-splits", help="Read folders named test/, val/, holdout/ ... "
                                               "as vehicle logs (refused by default).")
 ]
 
+
 MaxChunkOpt = Annotated[
     int, typer.Option(help="Largest MCAP chunk (bytes, compressed or not); a larger one is "
                            "damage and is skipped.")
 ]
 
+
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:N.")]
+
 
 ExecutorOpt = Annotated[
     str, typer.Option(help="local (this process) or ray: vehicles (ingest) and log files "
                            "(stats) as Ray tasks; needs `pip install 'fedrc-edge[ray]'`.")]
+
 
 RayAddressOpt = Annotated[
     str | None, typer.Option(help="With --executor ray: join this cluster (auto or "
                                   "HOST:PORT, as ray.init takes it); default: a fresh local "
                                   "Ray runtime of this command's own (never a cluster that "
                                   "RAY_ADDRESS or Ray's recorded-cluster file names).")]
+
 
 OnceOpt = Annotated[bool, typer.Option("--once", help="Do at most one step, then exit (for "
                                                        "cron or a Kubernetes CronJob).")]
@@ -146,10 +174,12 @@ def load_key(path: Path | None) -> Any:
 
     return load_signing_key(path) if path is not None else None
 
+
 def roster_from(path: Path | None) -> Any:
     from ..formats.signing import load_roster
 
     return load_roster(path) if path is not None else None
+
 
 def warn(lines: list[str]) -> None:
     """Warnings go to stderr (and a log file), one line each, whatever the output format."""
@@ -157,12 +187,14 @@ def warn(lines: list[str]) -> None:
     for line in lines:
         logging.getLogger("fedrc").warning(f"warning: {line}")
 
+
 def emit(doc: Any, as_json: bool, human: str) -> None:
     """A command's report on stdout: JSON for scripts, else the human text."""
     if as_json:
         sys.stdout.write(json_text(doc) + "\n")
     else:
         sys.stdout.write(human.rstrip("\n") + "\n")
+
 
 def json_text(doc: Any, depth: int = 3, indent: str = "") -> str:
     """JSON indented for the first ``depth`` levels and compact below, one element a line:
@@ -178,6 +210,7 @@ def json_text(doc: Any, depth: int = 3, indent: str = "") -> str:
     return "[\n" + ",\n".join(inner + json_text(v, depth - 1, inner) for v in doc) \
         + "\n" + indent + "]"
 
+
 def emit_written(res: Written, node: str, lines: list[str], as_json: bool) -> None:
     """Report a checkpoint just written: its node's Gaussian below a table of children."""
     h = res.header
@@ -186,6 +219,7 @@ def emit_written(res: Written, node: str, lines: list[str], as_json: bool) -> No
     lines.append(f"{node}: n={st.n} mean={st.mean:.4f} var={st.var:.4f}")
     emit({"path": res.path, "sha256": res.sha256, "round": h.round, "stats": st.to_json(),
           "children": [c.to_json() for c in h.children]}, as_json, "\n".join(lines))
+
 
 def robust_rule(rule: str | None, clip_factor: float | None, trim_beta: float | None,
             krum_f: int | None, krum_m: int | None) -> RobustRule | None:
@@ -201,8 +235,10 @@ def robust_rule(rule: str | None, clip_factor: float | None, trim_beta: float | 
         return None
     return make_robust(rule, params)
 
+
 def robust_json(rule: RobustRule | None) -> dict[str, object] | None:
     return None if rule is None else rule.to_json()
+
 
 def storage_options(items: list[str]) -> dict[str, Any]:
     """KEY=VALUE pairs; values that read as JSON (true, 3, {...}) are taken as such, for
@@ -218,6 +254,7 @@ def storage_options(items: list[str]) -> dict[str, Any]:
             out[key] = value
     return out
 
+
 def known_name(kind: str, name: str | None, choices: Any) -> None:
     """A name typed on the command line that the tool does not know is wrong use (exit 2),
     as an unknown option is; the same name read from a file is bad input (exit 3)."""
@@ -228,9 +265,11 @@ def known_name(kind: str, name: str | None, choices: Any) -> None:
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise UsageError(f"unknown {kind} {name!r}{hint}; choose one of {', '.join(choices)}")
 
+
 def given_params(**params: float | None) -> dict[str, float | None]:
     """Only the parameters the user set, so a strategy can refuse those it does not take."""
     return {k: v for k, v in params.items() if v is not None}
+
 
 def key_values(items: list[str]) -> dict[str, float | str]:
     """``--param KEY=VALUE`` pairs; a VALUE that reads as a number is one."""
@@ -245,6 +284,7 @@ def key_values(items: list[str]) -> dict[str, float | str]:
             out[key] = value
     return out
 
+
 def parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -254,10 +294,12 @@ def parse_size(text: str) -> tuple[int, int]:
         raise UsageError("--input-size sides must be between 16 and 8192")
     return h, w
 
+
 def topics(image_topic: str, mask_topic: str) -> Any:
     from ..vehicle_logs.reader import Topics
 
     return Topics(image_topic, mask_topic)
+
 
 def decode_limits(max_pixels: int, max_chunk_bytes: int) -> Any:
     from ..vehicle_logs.limits import DecodeLimits
@@ -266,13 +308,16 @@ def decode_limits(max_pixels: int, max_chunk_bytes: int) -> Any:
         raise UsageError("--max-pixels and --max-chunk-bytes must be positive")
     return DecodeLimits(max_chunk_bytes=max_chunk_bytes, max_pixels=max_pixels)
 
+
 def utc_now() -> str:
     """The time a runner's log line starts with (UTC, seconds)."""
     import time
 
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
+
 MAX_ERROR_CHARS = 2000
+
 
 def one_line(message: str, limit: int = MAX_ERROR_CHARS) -> str:
     """An error message as one line of at most about ``limit`` characters: a message that
@@ -282,6 +327,7 @@ def one_line(message: str, limit: int = MAX_ERROR_CHARS) -> str:
         return text
     keep = limit // 2
     return f"{text[:keep]} ... ({len(text) - 2 * keep} characters left out) ... {text[-keep:]}"
+
 
 def interrupted(exc: BaseException) -> bool:
     """The exception was caused, at any depth, by a KeyboardInterrupt."""

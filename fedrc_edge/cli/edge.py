@@ -160,6 +160,7 @@ def ingest(
 edge_app = typer.Typer(no_args_is_help=True, help="An edge of a federation that runs itself "
                        "through a shared folder or bucket (formats/federation.md).")
 
+
 @edge_app.command("run")
 def edge_run(
     fed: FedArg,

@@ -45,6 +45,7 @@ def demo(
     if as_json:
         emit(doc, True, "")
 
+
 def simulate(
     experiment: Annotated[Path, typer.Argument(**LOCALS, help="EXPERIMENT.toml (see examples/).")],
     device: Annotated[str | None, typer.Option(help="Override the experiment's device.")] = None,
@@ -72,6 +73,7 @@ def simulate(
     res = run_sim(experiment, say, device, (k, n), tensorboard)
     emit(res.to_json(), as_json, f"metrics: {res.metrics}\nreport: {res.report.markdown}\n"
          f"{res.seconds:.0f} s")
+
 
 def report(
     out: Annotated[Path, typer.Argument(**LOCALS, help="A simulate output folder.")],

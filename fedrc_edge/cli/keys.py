@@ -18,6 +18,7 @@ from .common import (
 keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 keys for signing checkpoints.",
                        context_settings={"help_option_names": ["-h", "--help"]})
 
+
 @keys_app.command("new")
 def keys_new(
     out: Annotated[Path, typer.Option("--out", **LOCAL, help="DIR/NAME: writes NAME.key (private, "
@@ -32,6 +33,7 @@ def keys_new(
     key, pub, fp = new_key_pair(out, force)
     emit({"private": str(key), "public": str(pub), "fingerprint": f"sha256:{fp}"}, as_json,
          f"wrote {key} (private, keep it secret) and {pub}\nfingerprint sha256:{fp}")
+
 
 @keys_app.command("show")
 def keys_show(

@@ -101,6 +101,7 @@ def stats(
                              "the label space (ignored)")
     emit(doc, as_json, "\n".join(lines))
 
+
 def import_(
     dataset: Annotated[str, typer.Argument(help="camvid | cityscapes | carla")],
     src: Annotated[Path, typer.Argument(**LOCALS, help="The dataset's folder, in its released "

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 from ..errors import ClaimError, FedrcError, UsageError
 from ..files import storage
@@ -48,6 +48,7 @@ from ..formats.federation import (
 from ..formats.header import Header
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
+from ..maths.metrics import HEADLINE, Worst
 from ..strategies.robust import robust_from_json
 from .cloud_round import Merged, MergeOptions, check_edge_alone, merge
 
@@ -379,8 +380,23 @@ def round_outcomes(manifest: Manifest, objs: RoundObjects, head: Header | None, 
     return out, [*objs.ignored, *ignored]
 
 
+class RoundScores(TypedDict):
+    """A scored set's headline means by both definitions, as a round record keeps them."""
+
+    frames: int
+    paper: dict[str, float | None]
+    dataset: dict[str, float | None]
+
+
+class RoundMetrics(RoundScores):
+    """The new global's scores on the cloud's logs (a round record's ``metrics``)."""
+
+    groups: NotRequired[dict[str, RoundScores]]
+    worst: NotRequired[Worst]
+
+
 def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder: bool
-              ) -> dict[str, Any] | None:
+              ) -> RoundMetrics | None:
     """The new global's metrics on the cloud's own logs (both definitions); with
     ``by_folder``, each immediate subfolder's too (``groups``) and the lowest (``worst``),
     as `fedrc evaluate --by-folder` gives them."""
@@ -389,14 +405,12 @@ def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder:
     from ..applications.evaluation import evaluate
 
     doc = evaluate(checkpoint, list(logs), device=device, by_folder=by_folder)
-    keys = ("mIoU", "mPrecision", "mRecall", "mF1")
-    out: dict[str, Any] = {"frames": doc["frames"],
-                           "paper": {k: doc["paper"][k] for k in keys},
-                           "dataset": {k: doc["dataset"][k] for k in keys}}
+    out = RoundMetrics(frames=doc["frames"], paper={k: doc["paper"][k] for k in HEADLINE},
+                       dataset={k: doc["dataset"][k] for k in HEADLINE})
     if by_folder:
-        out["groups"] = {name: {"frames": g["frames"],
-                                "paper": {k: g["paper"][k] for k in keys},
-                                "dataset": {k: g["dataset"][k] for k in keys}}
-                         for name, g in doc["groups"].items()}
-        out["worst"] = doc["worst"]
+        out["groups"] = {name: RoundScores(frames=g["frames"],
+                                           paper={k: g["paper"][k] for k in HEADLINE},
+                                           dataset={k: g["dataset"][k] for k in HEADLINE})
+                         for name, g in doc.get("groups", {}).items()}
+        out["worst"] = doc.get("worst", {})
     return out

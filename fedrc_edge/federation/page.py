@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..files import storage
+from ..formats.federation import IgnoredDoc, OutcomeDoc
+from .status import FederationStatus, RoundStatus
 
 STYLE = """
 body { font: 14px/1.4 system-ui, sans-serif; margin: 1.5em; color: #1d2733; }
@@ -43,7 +45,7 @@ class Page:
     pictures: Mapping[str, bytes]
 
 
-def render(doc: Mapping[str, Any], generated_at: float, by: str) -> Page:
+def render(doc: FederationStatus, generated_at: float, by: str) -> Page:
     """The page of a `fedrc status` document; ``by`` says what wrote it (``fedrc status``
     or the cloud's step) and ``generated_at`` when."""
     rounds = list(doc["rounds"])
@@ -93,14 +95,14 @@ def _utc(t: float) -> str:
     return time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime(t))
 
 
-def _edges(doc: Mapping[str, Any]) -> list[str]:
+def _edges(doc: FederationStatus) -> list[str]:
     """The roster's edges, and any other id a round lists (an unsigned federation)."""
     ids = {i for i in (doc.get("roster") or []) if i != "cloud"}
     ids |= {e["id"] for rd in doc["rounds"] for e in rd["edges"]}
     return sorted(ids)
 
 
-def _rules(doc: Mapping[str, Any]) -> str:
+def _rules(doc: FederationStatus) -> str:
     r = doc["rules"]
     deadline = "none" if r["deadline_s"] is None else f"{r['deadline_s']:g} s"
     robust = dict(r.get("robust") or {"rule": "the weighted mean (none)"})
@@ -118,11 +120,11 @@ def _rules(doc: Mapping[str, Any]) -> str:
             "</table>")
 
 
-def _status_of(rd: Mapping[str, Any], edge: str) -> Mapping[str, Any] | None:
+def _status_of(rd: RoundStatus, edge: str) -> OutcomeDoc | None:
     return next((e for e in rd["edges"] if e["id"] == edge), None)
 
 
-def _grid(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> str:
+def _grid(rounds: Sequence[RoundStatus], edges: list[str]) -> str:
     head = "".join(f"<th>round {rd['round']}</th>" for rd in rounds[1:])
     rows = []
     for edge in edges:
@@ -142,7 +144,7 @@ def _grid(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> str:
     return f"<table id=\"grid\"><tr><th>edge</th>{head}</tr>{''.join(rows)}</table>"
 
 
-def _last_seen(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> str:
+def _last_seen(rounds: Sequence[RoundStatus], edges: list[str]) -> str:
     newest = max(rd["round"] for rd in rounds)
     items = []
     for edge in edges:
@@ -158,7 +160,7 @@ def _last_seen(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> str:
     return f"<ul id=\"last\">{''.join(items)}</ul>"
 
 
-def _rounds_table(rounds: Sequence[Mapping[str, Any]], started_at: str | None) -> str:
+def _rounds_table(rounds: Sequence[RoundStatus], started_at: str | None) -> str:
     rows = []
     previous = _parse(started_at)
     for rd in rounds[1:]:
@@ -195,11 +197,11 @@ def _score_text(metrics: Mapping[str, Any] | None) -> str:
     return text
 
 
-def _ignored(doc: Mapping[str, Any], rounds: Sequence[Mapping[str, Any]]) -> str:
-    found = [(None, i) for i in doc.get("ignored", [])]
+def _ignored(doc: FederationStatus, rounds: Sequence[RoundStatus]) -> str:
+    found: list[tuple[int | None, IgnoredDoc]] = [(None, i) for i in doc["ignored"]]
     found += [(rd["round"], i) for rd in rounds for i in rd.get("ignored", [])]
     total = sum(rd.get("ignored_count", len(rd.get("ignored", []))) for rd in rounds) \
-        + len(doc.get("ignored", []))
+        + len(doc["ignored"])
     if not found:
         return "<p id=\"ignored\">None: every object the readers found was attributable.</p>"
     rows = "".join(f"<tr><td>{'' if r is None else r}</td><td><code>{_e(i['path'])}</code>"
@@ -232,12 +234,16 @@ def _png(plt: Any, fig: Any) -> bytes:
     return buf.getvalue()
 
 
-def _weights_png(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> bytes:
+def _weight(outcome: OutcomeDoc | None) -> float:
+    return 0.0 if outcome is None or outcome["weight"] is None else float(outcome["weight"])
+
+
+def _weights_png(rounds: Sequence[RoundStatus], edges: list[str]) -> bytes:
     plt, fig, ax = _figure()
     closed = [rd for rd in rounds[1:] if rd.get("global_sha256")]
     bottom = [0.0] * len(closed)
     for edge in edges:
-        w = [float((_status_of(rd, edge) or {}).get("weight") or 0.0) for rd in closed]
+        w = [_weight(_status_of(rd, edge)) for rd in closed]
         ax.bar([rd["round"] for rd in closed], w, bottom=bottom, label=edge)
         bottom = [b + x for b, x in zip(bottom, w, strict=True)]
     ax.set_xticks([rd["round"] for rd in closed])
@@ -249,16 +255,16 @@ def _weights_png(rounds: Sequence[Mapping[str, Any]], edges: list[str]) -> bytes
     return _png(plt, fig)
 
 
-def _scores_png(rounds: Sequence[Mapping[str, Any]]) -> bytes:
+def _scores_png(rounds: Sequence[RoundStatus]) -> bytes:
     plt, fig, ax = _figure()
-    scored = [rd for rd in rounds[1:] if rd.get("metrics")]
-    xs = [rd["round"] for rd in scored]
+    scored = [(rd["round"], m) for rd in rounds[1:] if (m := rd.get("metrics"))]
+    xs = [r for r, _ in scored]
     if scored:
-        ax.plot(xs, [rd["metrics"]["paper"]["mIoU"] for rd in scored], "k-o", label="all")
-        names = sorted({g for rd in scored for g in (rd["metrics"].get("groups") or {})})
+        ax.plot(xs, [m["paper"]["mIoU"] for _, m in scored], "k-o", label="all")
+        names = sorted({g for _, m in scored for g in m.get("groups", {})})
         for name in names:
-            ys = [rd["metrics"]["groups"].get(name, {}).get("paper", {}).get("mIoU")
-                  for rd in scored]
+            ys = [g["paper"].get("mIoU") if (g := m.get("groups", {}).get(name)) else None
+                  for _, m in scored]
             ax.plot(xs, [float("nan") if y is None else y for y in ys], "--o", label=name)
         ax.legend(loc="upper left", bbox_to_anchor=(1, 1), fontsize=8)
     else:

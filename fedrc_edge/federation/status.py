@@ -6,9 +6,9 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import NotRequired, TypedDict, cast
 
-from ..cloud.runner import round_outcomes
+from ..cloud.runner import RoundMetrics, round_outcomes
 from ..files import storage
 from ..files.storage import location
 from ..formats.checkpoint import read_header
@@ -16,8 +16,11 @@ from ..formats.federation import (
     MAX_IGNORED,
     Current,
     Ignored,
+    IgnoredDoc,
     Layout,
     Manifest,
+    OutcomeDoc,
+    RulesDoc,
     current_round,
     read_manifest,
     read_record,
@@ -30,7 +33,37 @@ TRUST_SIGNED = ("signed: every object is checked against the roster's keys; what
 TRUST_UNSIGNED = "unsigned: trusts every writer of the folder or bucket"
 
 
-def federation_status(fed: str | Path, roster: Roster | None = None) -> dict[str, Any]:
+class RoundStatus(TypedDict):
+    """One round in `fedrc status` (formats/federation.md, "Status")."""
+
+    round: int
+    global_sha256: str | None  # None: the open round
+    edges: list[OutcomeDoc]
+    ignored: NotRequired[list[IgnoredDoc]]  # every round has it, listed after the rest
+    ignored_count: NotRequired[int]  # when more were found than are listed
+    closed_at: NotRequired[str]  # a closed round with a record
+    closed_by: NotRequired[str]
+    metrics: NotRequired[RoundMetrics | None]  # the record's, as the cloud wrote them
+    quorum: NotRequired[int]  # the open round
+    deadline: NotRequired[str | None]
+
+
+class FederationStatus(TypedDict):
+    """`fedrc status --json`: what the status page and the lines are made from."""
+
+    federation: str
+    round: int
+    ended: bool
+    started_at: str | None
+    rules: RulesDoc
+    signed: bool
+    trust: str
+    roster: list[str] | None
+    ignored: list[IgnoredDoc]
+    rounds: list[RoundStatus]
+
+
+def federation_status(fed: str | Path, roster: Roster | None = None) -> FederationStatus:
     """Rules, the newest published global's round, and per round its global's sha256,
     every contribution with its status (merged, refused, late, pending) and weight, and
     the objects its readers ignored. With ``roster``, the manifest must be the cloud's
@@ -45,59 +78,61 @@ def federation_status(fed: str | Path, roster: Roster | None = None) -> dict[str
         newest += 1  # CURRENT is a hint: the globals are the truth
     rules = manifest.rules
     ended = rules.rounds is not None and newest >= rules.rounds
-    rounds = [{"round": 0, "global_sha256": manifest.base_sha256, "edges": [],
-               "ignored": [i.to_json() for i in read_round(layout, manifest, 0).ignored]}]
+    rounds = [RoundStatus(round=0, global_sha256=manifest.base_sha256, edges=[],
+                          ignored=[i.to_json() for i in read_round(layout, manifest, 0).ignored])]
     rounds += [_closed_round(layout, manifest, r) for r in range(1, newest + 1)]
     if not ended:
         rounds.append(_open_round(layout, manifest, cur, newest + 1))
-    return {"federation": str(fed), "round": newest, "ended": ended,
-            "started_at": manifest.created_at,
-            "rules": rules.to_json(), "signed": manifest.is_signed,
-            "trust": TRUST_SIGNED if manifest.is_signed else TRUST_UNSIGNED,
-            "roster": None if manifest.roster is None else sorted(manifest.roster),
-            "ignored": [i.to_json() for i in cur.ignored],
-            "rounds": rounds}
+    return FederationStatus(
+        federation=str(fed), round=newest, ended=ended, started_at=manifest.created_at,
+        rules=rules.to_json(), signed=manifest.is_signed,
+        trust=TRUST_SIGNED if manifest.is_signed else TRUST_UNSIGNED,
+        roster=None if manifest.roster is None else sorted(manifest.roster),
+        ignored=[i.to_json() for i in cur.ignored], rounds=rounds)
 
 
-def _closed_round(layout: Layout, manifest: Manifest, r: int) -> dict[str, Any]:
+def _closed_round(layout: Layout, manifest: Manifest, r: int) -> RoundStatus:
     objs = read_round(layout, manifest, r)
     assert objs.global_ is not None
     record, foreign = read_record(manifest, objs)
     head = read_header(objs.global_.loc)
     edges, ignored = round_outcomes(manifest, objs, head, closed=True)
     sha = record.global_sha256 if record is not None else storage.sha256(objs.global_.loc)
-    doc: dict[str, Any] = {"round": r, "global_sha256": sha,
-                           "edges": [e.to_json() for e in edges]}
+    doc = RoundStatus(round=r, global_sha256=sha, edges=[e.to_json() for e in edges])
     if record is not None:
-        doc.update(closed_at=_utc(record.closed_at), closed_by=record.closed_by,
-                   metrics=None if record.metrics is None else dict(record.metrics))
-    doc.update(_ignored([*ignored, *([foreign] if foreign else [])]))
+        doc["closed_at"] = _utc(record.closed_at)
+        doc["closed_by"] = record.closed_by
+        # the record's metrics as the cloud wrote them (`cloud.runner.RoundMetrics`)
+        doc["metrics"] = None if record.metrics is None else cast(RoundMetrics,
+                                                                  dict(record.metrics))
+    _list_ignored(doc, [*ignored, *([foreign] if foreign else [])])
     return doc
 
 
-def _open_round(layout: Layout, manifest: Manifest, cur: Current, r: int) -> dict[str, Any]:
+def _open_round(layout: Layout, manifest: Manifest, cur: Current, r: int) -> RoundStatus:
     objs = read_round(layout, manifest, r)
     edges, ignored = round_outcomes(manifest, objs, None, closed=False)
     rules = manifest.rules
-    return {"round": r, "global_sha256": None, "edges": [e.to_json() for e in edges],
-            "quorum": rules.quorum,
-            "deadline": None if rules.deadline_s is None or r != cur.round + 1
-            else _utc(cur.closed_at + rules.deadline_s), **_ignored(ignored)}
+    doc = RoundStatus(round=r, global_sha256=None, edges=[e.to_json() for e in edges],
+                      quorum=rules.quorum,
+                      deadline=None if rules.deadline_s is None or r != cur.round + 1
+                      else _utc(cur.closed_at + rules.deadline_s))
+    _list_ignored(doc, ignored)
+    return doc
 
 
-def _ignored(ignored: list[Ignored]) -> dict[str, Any]:
+def _list_ignored(doc: RoundStatus, ignored: list[Ignored]) -> None:
     """The first ``MAX_IGNORED`` foreign objects by name, and how many there were."""
-    out: dict[str, Any] = {"ignored": [i.to_json() for i in ignored[:MAX_IGNORED]]}
+    doc["ignored"] = [i.to_json() for i in ignored[:MAX_IGNORED]]
     if len(ignored) > MAX_IGNORED:
-        out["ignored_count"] = len(ignored)
-    return out
+        doc["ignored_count"] = len(ignored)
 
 
 def _utc(t: float) -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
 
 
-def status_lines(doc: dict[str, Any]) -> list[str]:
+def status_lines(doc: FederationStatus) -> list[str]:
     """The status for a person: the rules, then one line a round and one an edge."""
     rules = doc["rules"]
     lines = [f"federation {doc['federation']}: round {doc['round']}"
@@ -126,5 +161,5 @@ def status_lines(doc: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _ignored_line(i: dict[str, Any]) -> str:
+def _ignored_line(i: IgnoredDoc) -> str:
     return f"ignored ({i['why']}, {i['kind']}): {i['path']} claims {i['claims']}"

@@ -19,7 +19,7 @@ import time
 import urllib.parse
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 from ..errors import FedrcError, UsageError
 from ..files import bounded_json, storage
@@ -84,6 +84,20 @@ def _sealed(stem: str, seal_hex: str | None, ext: str) -> str:
     return f"{stem}.{seal_hex}{ext}" if seal_hex else f"{stem}{ext}"
 
 
+class RulesDoc(TypedDict):
+    """The manifest's ``rules`` (formats/federation.md)."""
+
+    quorum: int
+    min_edges: int
+    deadline_s: float | None
+    rounds: int | None
+    max_update_ratio: float
+    drop_outliers: bool
+    max_weight: float | None
+    max_contributions: int
+    robust: NotRequired[dict[str, object]]
+
+
 @dataclass(frozen=True)
 class Rules:
     """How rounds close and what the cloud's merge checks (``fedrc cloud start``)."""
@@ -98,12 +112,12 @@ class Rules:
     robust: Mapping[str, Any] | None = None  # the merge's robust rule: {"rule": ..., params}
     max_contributions: int = 64  # contributions a round looks at (default: the roster's edges)
 
-    def to_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "quorum": self.quorum, "min_edges": self.min_edges, "deadline_s": self.deadline_s,
-            "rounds": self.rounds, "max_update_ratio": self.max_update_ratio,
-            "drop_outliers": self.drop_outliers, "max_weight": self.max_weight,
-            "max_contributions": self.max_contributions}
+    def to_json(self) -> RulesDoc:
+        out = RulesDoc(
+            quorum=self.quorum, min_edges=self.min_edges, deadline_s=self.deadline_s,
+            rounds=self.rounds, max_update_ratio=self.max_update_ratio,
+            drop_outliers=self.drop_outliers, max_weight=self.max_weight,
+            max_contributions=self.max_contributions)
         if self.robust is not None:
             out["robust"] = dict(self.robust)
         return out
@@ -297,6 +311,26 @@ def write_pointer(layout: Layout, manifest: Manifest, ptr: Pointer,
     storage.write_bytes(layout.pointer, json.dumps(doc).encode(), force=True)
 
 
+class IgnoredDoc(TypedDict):
+    """An ignored object as `fedrc status` and the round records list it."""
+
+    path: str
+    claims: str
+    why: str  # always "foreign-object"
+    kind: str
+
+
+class OutcomeDoc(TypedDict):
+    """A contribution's outcome as `fedrc status` and the round records list it."""
+
+    id: str
+    sha256: str
+    status: str
+    weight: float | None
+    reason: NotRequired[str]
+    kind: NotRequired[str | None]
+
+
 @dataclass(frozen=True)
 class Ignored:
     """An object a reader found and did not act on: where, what it claims to be, and the
@@ -307,9 +341,9 @@ class Ignored:
     claims: str
     kind: str
 
-    def to_json(self) -> dict[str, Any]:
-        return {"path": self.path, "claims": self.claims, "why": "foreign-object",
-                "kind": self.kind}
+    def to_json(self) -> IgnoredDoc:
+        return IgnoredDoc(path=self.path, claims=self.claims, why="foreign-object",
+                          kind=self.kind)
 
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> Ignored:
@@ -327,9 +361,9 @@ class EdgeOutcome:
     reason: str | None = None  # why it was refused (one line)
     kind: str | None = None  # bad-signature, failed-claim, screened, ...
 
-    def to_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"id": self.id, "sha256": self.sha256, "status": self.status,
-                               "weight": self.weight}
+    def to_json(self) -> OutcomeDoc:
+        out = OutcomeDoc(id=self.id, sha256=self.sha256, status=self.status,
+                         weight=self.weight)
         if self.reason is not None:
             out["reason"] = self.reason
             out["kind"] = self.kind

@@ -16,11 +16,48 @@ kept as ``mPrecision_literal`` and ``mF1_literal``. Values are in percent.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Literal, TypedDict
 
 import numpy as np
 
 from .labels import IGNORE
+
+Mean = Literal["mIoU", "mPrecision", "mRecall", "mF1", "mPrecision_literal", "mF1_literal"]
+HEADLINE: tuple[Mean, ...] = ("mIoU", "mPrecision", "mRecall", "mF1")
+MEANS: tuple[Mean, ...] = (*HEADLINE, "mPrecision_literal", "mF1_literal")
+
+
+class PerClass(TypedDict):
+    """Each class's figure, in percent; None where it is not defined."""
+
+    IoU: list[float | None]
+    Precision: list[float | None]
+    Recall: list[float | None]
+    F1: list[float | None]
+
+
+class Summary(TypedDict):
+    """One definition's means (None where no class defines them), how many classes each
+    mean covers, and the figures per class."""
+
+    mIoU: float | None
+    mPrecision: float | None
+    mRecall: float | None
+    mF1: float | None
+    mPrecision_literal: float | None
+    mF1_literal: float | None
+    covers: dict[str, int]
+    per_class: PerClass
+
+
+class WorstGroup(TypedDict):
+    """The test group with the lowest value of one metric, and the value."""
+
+    group: str
+    value: float
+
+
+Worst = dict[str, dict[str, WorstGroup]]  # definition -> metric -> the lowest group
 
 
 def confusion(pred: np.ndarray, gt: np.ndarray, num_classes: int) -> np.ndarray:
@@ -84,14 +121,14 @@ class SegmentationMetrics:
         """Classes in the ground truth that were never predicted (precision 0/0)."""
         return (self.total.sum(axis=1) > 0) & (self.total.sum(axis=0) == 0)
 
-    def paper(self) -> dict[str, Any]:
+    def paper(self) -> Summary:
         per = {k: _ratio(self.sums[k], self.counts[k].astype(np.float64)) for k in self.sums}
         literal = per["precision"]
         pre = np.where(self.missed(), 0.0, literal)
         return _summary(per["iou"], pre, per["recall"], _f1(pre, per["recall"]), literal,
                         _f1(literal, per["recall"]))
 
-    def dataset(self) -> dict[str, Any]:
+    def dataset(self) -> Summary:
         cm = self.total
         tp = np.diag(cm).astype(np.float64)
         fp = cm.sum(axis=0) - tp
@@ -114,12 +151,12 @@ def _f1(pre: np.ndarray, rec: np.ndarray) -> np.ndarray:
 
 
 def _summary(iou: np.ndarray, pre: np.ndarray, rec: np.ndarray, f1: np.ndarray,
-             pre_literal: np.ndarray, f1_literal: np.ndarray) -> dict[str, Any]:
+             pre_literal: np.ndarray, f1_literal: np.ndarray) -> Summary:
     means = {"mIoU": iou, "mPrecision": pre, "mRecall": rec, "mF1": f1,
              "mPrecision_literal": pre_literal, "mF1_literal": f1_literal}
-    return {
-        **{k: _mean(v) for k, v in means.items()},
-        "covers": {k: int((~np.isnan(v)).sum()) for k, v in means.items()},
-        "per_class": {"IoU": _pct(iou), "Precision": _pct(pre), "Recall": _pct(rec),
-                      "F1": _pct(f1)},
-    }
+    return Summary(
+        mIoU=_mean(iou), mPrecision=_mean(pre), mRecall=_mean(rec), mF1=_mean(f1),
+        mPrecision_literal=_mean(pre_literal), mF1_literal=_mean(f1_literal),
+        covers={k: int((~np.isnan(v)).sum()) for k, v in means.items()},
+        per_class=PerClass(IoU=_pct(iou), Precision=_pct(pre), Recall=_pct(rec),
+                           F1=_pct(f1)))
