@@ -21,7 +21,17 @@ from fedrc_edge.formats.checkpoint import read_header
 from fedrc_edge.formats.federation import Layout, read_manifest, read_round
 
 from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
-from .test_federation import EDGES, ROOT, TRAIN, Fed, _logs, _ok
+from .test_federation import (  # noqa: F401 (keys, store: fixtures)
+    EDGES,
+    ROOT,
+    SIZE,
+    TRAIN,
+    Fed,
+    _logs,
+    _ok,
+    keys,
+    store,
+)
 
 SEAL = "ab" * 64  # a name of a sealed shape whose seal does not verify
 FLOOD = 5000

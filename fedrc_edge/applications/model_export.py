@@ -18,7 +18,6 @@ import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -43,7 +42,7 @@ class Exported:
     torchscript: str | None
     metadata: dict[str, str]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return {"onnx": self.onnx, "torchscript": self.torchscript, "metadata": self.metadata}
 
 

@@ -72,7 +72,7 @@ class PredictSummary:
     unscored: int = 0  # labelled frames whose masks' space the model does not predict
     topics: dict[str, str] = field(default_factory=lambda: dict(TOPICS))
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return dict(self.__dict__)
 
 

@@ -347,12 +347,13 @@ def cloud_policy(
         principals[ident] = arn
     roster = roster_from(trusted_keys)
     assert roster is not None
-    doc = store_policy(str(fed), sorted(roster.fingerprints), principals).to_json()
-    if as_json or doc["bucket_policy"] is not None:
-        emit(doc, True, "")
+    policy = store_policy(str(fed), sorted(roster.fingerprints), principals)
+    if as_json or policy.bucket_policy is not None:
+        emit(policy.to_json(), True, "")
         return
-    emit(doc, False, "\n".join(f"{r['path']:<60} owner {r['owner']:<16} mode {r['mode']}  "
-                               f"# {r['why']}" for r in doc["folders"]))
+    emit(policy.to_json(), False, "\n".join(
+        f"{r['path']:<60} owner {r['owner']:<16} mode {r['mode']}  # {r['why']}"
+        for r in policy.folders))
 
 
 def write_status_page(fed: PathOrURL, when: float) -> None:

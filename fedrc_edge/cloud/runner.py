@@ -138,7 +138,7 @@ class CloudAction:
     message: str
     record: RoundRecord | None = None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         out: dict[str, Any] = {"action": self.action, "round": self.round,
                                "message": self.message}
         if self.record is not None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 from ..errors import ClaimError, FedrcError
 from ..formats.header import GaussianRecord, Header
@@ -146,7 +145,7 @@ class GroupScreen:
     yardstick: float
     ratios: dict[str, float] = field(default_factory=dict)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return {"norms": self.norms, "yardstick": self.yardstick, "ratios": self.ratios}
 
 

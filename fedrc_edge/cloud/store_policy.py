@@ -32,7 +32,7 @@ class StorePolicy:
     iam: Mapping[str, Mapping[str, Any]]
     folders: Sequence[Mapping[str, str]]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return {"federation": self.federation, "bucket_policy": self.bucket_policy,
                 "iam": {k: dict(v) for k, v in self.iam.items()},
                 "folders": [dict(f) for f in self.folders]}

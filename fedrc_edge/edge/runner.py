@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 from ..errors import FedrcError
 from ..files import storage
@@ -37,7 +36,7 @@ class EdgeAction:
     path: str | None = None
     sha256: str | None = None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return {"action": self.action, "round": self.round, "message": self.message,
                 "path": self.path, "sha256": self.sha256}
 

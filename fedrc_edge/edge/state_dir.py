@@ -76,7 +76,7 @@ class Pointer:
     checkpoint_bytes: int | None  # None: written before the size was recorded
     previous: str | None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return dict(self.__dict__)
 
     @classmethod

@@ -143,18 +143,17 @@ def _record_round(out: Path, run: Run, rnd: int, rows: list[MetricsRow],
 def data_view(exp: Experiment) -> dict[str, Any]:
     """Vehicles, edges and cloud as Gaussians with proportion and FedRC weights (Fig. 6):
     the document ``stats.json`` holds."""
-    edges = []
-    for d in exp.edges:
-        fs = fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
-        edges.append({"id": d.name, **fs.to_json()})
+    fleets = [(d.name, fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
+               .to_json()) for d in exp.edges]
     from ..maths.stats import Gaussian
 
-    gs = [Gaussian.from_json(e["edge"]) for e in edges]
+    gs = [Gaussian.from_json(doc["edge"]) for _, doc in fleets]
     cw = child_weights(gs)
-    return {"edges": edges, "cloud": {**cw.parent.to_json(), "edges": [
-        {"id": e["id"], **g.to_json(), "distance": d, "weight": w, "proportion": p}
-        for e, g, d, w, p in zip(edges, gs, cw.distances, cw.fedrc, cw.proportion,
-                                 strict=True)]}}
+    return {"edges": [{"id": name, **doc} for name, doc in fleets], "cloud": {
+        **cw.parent.to_json(), "edges": [
+            {"id": name, **g.to_json(), "distance": d, "weight": w, "proportion": p}
+            for (name, _), g, d, w, p in zip(fleets, gs, cw.distances, cw.fedrc,
+                                              cw.proportion, strict=True)]}}
 
 
 def simulate(path: str | Path, say: Callable[[str], None] = print,

@@ -153,7 +153,7 @@ class Manifest:
     keys: Mapping[str, str] | None = None  # {id: raw public key (hex)}: who seals what
     eval_by_folder: bool = False  # score each new global on each subfolder of eval_logs too
 
-    def body(self) -> dict[str, Any]:
+    def body(self) -> dict[str, object]:
         """The signed part: everything but the signature."""
         return {"format": FORMAT, "version": VERSION, "created_at": self.created_at,
                 "base_sha256": self.base_sha256, "rules": self.rules.to_json(),
@@ -280,7 +280,7 @@ class Pointer:
     global_sha256: str
     closed_at: float
 
-    def body(self) -> dict[str, Any]:
+    def body(self) -> dict[str, object]:
         return {"round": self.round, "global": self.global_name,
                 "global_sha256": self.global_sha256, "closed_at": self.closed_at}
 
@@ -391,7 +391,7 @@ class RoundRecord:
     ignored: tuple[Ignored, ...] = field(default=())
     ignored_count: int = 0
 
-    def body(self) -> dict[str, Any]:
+    def body(self) -> dict[str, object]:
         return {"round": self.round, "global_sha256": self.global_sha256,
                 "closed_at": self.closed_at, "closed_by": self.closed_by,
                 "edges": [e.to_json() for e in self.edges],

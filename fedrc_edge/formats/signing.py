@@ -212,7 +212,7 @@ class SignatureCheck:
     valid: bool = False
     reason: str = ""
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return {"signed": self.signed, "fingerprint": self.fingerprint, "valid": self.valid,
                 "reason": self.reason}
 

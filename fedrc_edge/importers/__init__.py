@@ -6,13 +6,38 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import NotRequired, TypedDict, cast
 
 from ..errors import FedrcError
 from ..vehicle_logs.writer import LabelledFrame, write_vehicle_log
 
 FRAME_PERIOD_NS = 33_333_333  # stamps as if recorded at 30 Hz
 T0 = 1_700_000_000_000_000_000
+
+
+class VehicleSpec(TypedDict):
+    edge: str
+    frames: list[str]
+
+
+class PartitionSpec(TypedDict, total=False):
+    """A partition file (formats/partition.md), as its schema accepted it."""
+
+    vehicles: dict[str, VehicleSpec]  # an explicit partition
+    test: list[str]
+    vehicles_per_edge: int
+    test_frames: int
+    test_every: int
+    regions: dict[str, str]
+
+
+class ImportSummary(TypedDict):
+    """What `fedrc import` wrote: frames per vehicle of each edge and per test group."""
+
+    out: str
+    edges: dict[str, dict[str, int]]
+    test: dict[str, int]
+    frames: NotRequired[int]
 
 
 @dataclass(frozen=True)
@@ -41,14 +66,14 @@ class Partition:
                              f"{' (e.g. ' + sorted(dup)[0] + ' twice)' if dup else ''}")
 
 
-def read_partition_file(path: Path) -> dict[str, Any]:
+def read_partition_file(path: Path) -> PartitionSpec:
     """A partition file, validated against its schema (unknown keys refused)."""
     from ..files.config_files import read_checked
 
-    return read_checked(path, "partition", "partition")
+    return cast(PartitionSpec, read_checked(path, "partition", "partition"))
 
 
-def explicit_partition(spec: dict[str, Any], samples: Sequence[Sample]) -> Partition | None:
+def explicit_partition(spec: PartitionSpec, samples: Sequence[Sample]) -> Partition | None:
     """``[vehicles.ID] edge = "...", frames = [...]`` and ``test = [...]`` in a partition file:
     every frame named once."""
     if "vehicles" not in spec:
@@ -103,10 +128,11 @@ def stratified_test(groups: dict[str, list[Sample]], total: int) -> dict[str, li
     return out
 
 
-def write_partition(part: Partition, out: Path, label_space: str, force: bool) -> dict[str, Any]:
+def write_partition(part: Partition, out: Path, label_space: str, force: bool
+                    ) -> ImportSummary:
     """Write one log per vehicle and per test group; returns a summary."""
     out.mkdir(parents=True, exist_ok=True)
-    summary: dict[str, Any] = {"out": str(out), "edges": {}, "test": {}}
+    summary = ImportSummary(out=str(out), edges={}, test={})
     for (edge, vid), samples in sorted(part.vehicles.items()):
         path = out / edge / vid / "drive-01.mcap"
         _write(path, samples, vid, label_space, force)

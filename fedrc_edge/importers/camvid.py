@@ -8,11 +8,12 @@ sequences (the paper holds out 101 of 701 frames).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from ..errors import FedrcError
 from . import (
+    ImportSummary,
     Partition,
+    PartitionSpec,
     Sample,
     chunks,
     explicit_partition,
@@ -58,9 +59,9 @@ def default_partition(all_samples: list[Sample], vehicles_per_edge: int = 3,
 
 
 def import_camvid(src: Path, out: Path, partition: Path | None = None,
-                  force: bool = False) -> dict[str, Any]:
+                  force: bool = False) -> ImportSummary:
     all_samples = samples(src)
-    spec = read_partition_file(partition) if partition else {}
+    spec = read_partition_file(partition) if partition else PartitionSpec()
     part = explicit_partition(spec, all_samples) or default_partition(
         all_samples, int(spec.get("vehicles_per_edge", 3)), int(spec.get("test_frames", 101)))
     summary = write_partition(part, out, "camvid11", force)

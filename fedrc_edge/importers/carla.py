@@ -8,10 +8,17 @@ Default partition: edges are towns, vehicles are episodes (one ego vehicle each)
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from ..errors import FedrcError
-from . import Partition, Sample, explicit_partition, read_partition_file, write_partition
+from . import (
+    ImportSummary,
+    Partition,
+    PartitionSpec,
+    Sample,
+    explicit_partition,
+    read_partition_file,
+    write_partition,
+)
 
 TEST_EVERY = 10
 
@@ -30,9 +37,9 @@ def samples(src: Path) -> list[Sample]:
 
 
 def import_carla(src: Path, out: Path, partition: Path | None = None,
-                 force: bool = False) -> dict[str, Any]:
+                 force: bool = False) -> ImportSummary:
     all_samples = samples(src)
-    spec = read_partition_file(partition) if partition else {}
+    spec = read_partition_file(partition) if partition else PartitionSpec()
     part = explicit_partition(spec, all_samples)
     if part is None:
         every = int(spec.get("test_every", TEST_EVERY))

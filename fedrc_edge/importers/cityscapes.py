@@ -8,10 +8,17 @@ vehicles are cities, the val split is the test set (one test folder per val city
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from ..errors import FedrcError
-from . import Partition, Sample, explicit_partition, read_partition_file, write_partition
+from . import (
+    ImportSummary,
+    Partition,
+    PartitionSpec,
+    Sample,
+    explicit_partition,
+    read_partition_file,
+    write_partition,
+)
 
 REGIONS = {
     "west": ("aachen", "bochum", "cologne", "dusseldorf", "krefeld", "monchengladbach"),
@@ -35,11 +42,11 @@ def samples(src: Path, split: str) -> list[Sample]:
 
 
 def import_cityscapes(src: Path, out: Path, partition: Path | None = None,
-                      force: bool = False) -> dict[str, Any]:
+                      force: bool = False) -> ImportSummary:
     train, val = samples(src, "train"), samples(src, "val")
     if not train:
         raise FedrcError(f"{src}: not a Cityscapes folder (no leftImg8bit/train/*/*.png)")
-    spec = read_partition_file(partition) if partition else {}
+    spec = read_partition_file(partition) if partition else PartitionSpec()
     part = explicit_partition(spec, train + val)
     if part is None:
         regions = {**REGION_OF, **{str(k): str(v) for k, v in spec.get("regions", {}).items()}}

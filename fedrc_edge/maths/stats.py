@@ -8,7 +8,7 @@ float64. Datasets are pooled with one rule for vehicles, edges and the cloud.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -44,7 +44,7 @@ class Gaussian:
         return {"n": self.n, "mean": self.mean, "var": self.var}
 
     @staticmethod
-    def from_json(obj: dict[str, object], what: str = "stats") -> Gaussian:
+    def from_json(obj: Mapping[str, object], what: str = "stats") -> Gaussian:
         try:
             n, mean, var = obj["n"], obj["mean"], obj["var"]
         except (KeyError, TypeError) as exc:

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -132,30 +132,70 @@ class FleetStats:
     def edge(self) -> Gaussian:
         return self.weights.parent
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> FleetDoc:
         w = self.weights
-        return {
-            "edge": self.edge.to_json(),
-            "vehicles": [
-                {
-                    **v.gaussian.to_json(), "id": v.id, "distance": d, "weight": fw,
-                    "proportion": pw, "label_space": v.label_space,
-                    "frames": v.gaussian.n, "skipped": v.skipped, "unlabeled": v.unlabeled,
-                    "files": [file_record(f) for f in v.files],
-                }
+        g = self.edge
+        return FleetDoc(
+            edge=GaussianDoc(n=g.n, mean=g.mean, var=g.var),
+            vehicles=[
+                VehicleDoc(
+                    n=v.gaussian.n, mean=v.gaussian.mean, var=v.gaussian.var, id=v.id,
+                    distance=d, weight=fw, proportion=pw, label_space=v.label_space,
+                    frames=v.gaussian.n, skipped=v.skipped, unlabeled=v.unlabeled,
+                    files=[file_record(f) for f in v.files])
                 for v, d, fw, pw in zip(self.vehicles, w.distances, w.fedrc, w.proportion,
-                                        strict=True)
-            ],
-        }
+                                        strict=True)])
 
 
-def file_record(f: FileStats) -> dict[str, Any]:
+class GaussianDoc(TypedDict):
+    n: int
+    mean: float
+    var: float
+
+
+class FileDoc(TypedDict):
+    """One log of a vehicle in `fedrc stats --json`: what was read and what was damaged."""
+
+    path: str
+    sha256: str
+    bytes: int
+    frames: int
+    skipped: int
+    skip_reasons: dict[str, int]
+    unlabeled: int
+    outside_labels: int
+    complete: bool
+    chunks_lost: int
+    damage: list[dict[str, object]]
+
+
+class VehicleDoc(GaussianDoc):
+    """One vehicle in `fedrc stats --json`: its Gaussian, weights and logs."""
+
+    id: str
+    distance: float
+    weight: float
+    proportion: float
+    label_space: str | None
+    frames: int
+    skipped: int
+    unlabeled: int
+    files: list[FileDoc]
+
+
+class FleetDoc(TypedDict):
+    """`fedrc stats --json`: the edge's Gaussian and its vehicles'."""
+
+    edge: GaussianDoc
+    vehicles: list[VehicleDoc]
+
+
+def file_record(f: FileStats) -> FileDoc:
     r = f.report
-    return {"path": f.path, "sha256": f.sha256, "bytes": f.bytes, "frames": r["pairs"],
-            "skipped": r["skipped"], "skip_reasons": r.get("skip_reasons", {}),
-            "unlabeled": r["unlabeled"],
-            "outside_labels": r["outside_labels"], "complete": r["complete"],
-            "chunks_lost": r["chunks_lost"], "damage": r["damage"]}
+    return FileDoc(path=f.path, sha256=f.sha256, bytes=f.bytes, frames=r["pairs"],
+                   skipped=r["skipped"], skip_reasons=r.get("skip_reasons", {}),
+                   unlabeled=r["unlabeled"], outside_labels=r["outside_labels"],
+                   complete=r["complete"], chunks_lost=r["chunks_lost"], damage=r["damage"])
 
 
 def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:

@@ -78,7 +78,7 @@ class FileReport:
     damage: list[dict[str, object]] = field(default_factory=list)
     topics: dict[str, dict[str, Any]] = field(default_factory=dict)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         return dict(self.__dict__)
 
 
