@@ -11,12 +11,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict
 
 from ..errors import FedrcError, UsageError
+from ..maths.stats import GaussianDoc
 from ..strategies import Strategy, make_strategy
 from ..strategies.robust import RobustRule, robust_from_json
 from .attacks import Attack
+
+if TYPE_CHECKING:
+    from ..vehicle_logs.fleet import VehicleDoc
 
 METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
 LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
@@ -324,3 +328,31 @@ class Confusion:
     def to_json(self) -> dict[str, object]:
         return {"strategy": self.strategy, "round": self.round,
                 "classes": list(self.classes), "matrix": [list(r) for r in self.matrix]}
+
+
+class EdgeView(TypedDict):
+    """An edge in ``stats.json``: its Gaussian and its vehicles' (`fedrc stats`'s)."""
+
+    id: str
+    edge: GaussianDoc
+    vehicles: list[VehicleDoc]
+
+
+class CloudChild(GaussianDoc):
+    """An edge as the cloud weighs it, in ``stats.json``."""
+
+    id: str
+    distance: float
+    weight: float
+    proportion: float
+
+
+class CloudView(GaussianDoc):
+    edges: list[CloudChild]
+
+
+class StatsView(TypedDict):
+    """``stats.json``: the data as the paper's Fig. 6 shows it, vehicles to cloud."""
+
+    edges: list[EdgeView]
+    cloud: CloudView

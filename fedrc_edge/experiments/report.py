@@ -10,13 +10,26 @@ import math
 import statistics
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypedDict, cast
 
 from ..errors import FedrcError
 from ..files.atomic import write_bytes
 from ..maths.convergence import Reached, mean_curve, plateau_round, reached, reduction
-from .records import DEFINITIONS, METRICS, SCORES, Confusion, MetricsRow, Scores
+from .records import (
+    DEFINITIONS,
+    METRICS,
+    SCORES,
+    CloudChild,
+    Confusion,
+    MetricsRow,
+    Scores,
+    StatsView,
+)
 from .tables import read_confusions, read_metrics
+
+if TYPE_CHECKING:
+    from ..maths.stats import GaussianDoc
+    from ..vehicle_logs.fleet import VehicleDoc
 
 TARGET = 0.95  # rounds-to-target: this fraction of FedAvg's best mean ...
 HOLD = 3  # ... held this many consecutive rounds
@@ -290,14 +303,20 @@ COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:
 DASHES = ("-", "--", "-.", ":")
 
 
-def line_styles(names: list[str]) -> dict[str, dict[str, Any]]:
+class LineStyle(TypedDict):
+    color: str
+    linestyle: str
+    linewidth: float
+
+
+def line_styles(names: list[str]) -> dict[str, LineStyle]:
     """A distinct (colour, dash) pair per curve, in the names' order: 40 before any repeats
     (ten colours alone repeated once 11 runs were plotted). FedRC, the method, drawn bold."""
     out = {}
     for i, name in enumerate(names):
-        out[name] = {"color": COLOURS[i % len(COLOURS)],
-                     "linestyle": DASHES[(i // len(COLOURS)) % len(DASHES)],
-                     "linewidth": 2.6 if name == "fedrc" else 1.4}
+        out[name] = LineStyle(color=COLOURS[i % len(COLOURS)],
+                              linestyle=DASHES[(i // len(COLOURS)) % len(DASHES)],
+                              linewidth=2.6 if name == "fedrc" else 1.4)
     return out
 
 
@@ -348,7 +367,7 @@ def _plot_curves(c: Curves, path: Path, title: str,
     plt.close(fig)
 
 
-def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
+def _plot_gaussians(stats: StatsView, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig = gaussians_figure(stats)
@@ -356,7 +375,7 @@ def _plot_gaussians(stats: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def gaussians_figure(stats: dict[str, Any]) -> Any:
+def gaussians_figure(stats: StatsView) -> Any:
     """Each edge's vehicles and the cloud's edges as Gaussians, with their weights; the
     legends sit below the panels, never over the curves."""
     import matplotlib
@@ -370,14 +389,14 @@ def gaussians_figure(stats: dict[str, Any]) -> Any:
     fig, axes = plt.subplots(1, len(edges) + 1, figsize=(4.6 * (len(edges) + 1),
                                                           3.6 + 0.18 * rows))
 
-    def pdf(ax: Any, g: dict[str, Any], label: str, bold: bool = False) -> None:
+    def pdf(ax: Any, g: GaussianDoc, label: str, bold: bool = False) -> None:
         sd = math.sqrt(g["var"])
         x = np.linspace(g["mean"] - 4 * sd, g["mean"] + 4 * sd, 300)
         y = np.exp(-((x - g["mean"]) ** 2) / (2 * g["var"])) / (sd * math.sqrt(2 * math.pi))
         ax.plot(x, y, label=label, linewidth=2.5 if bold else 1.2,
                 linestyle="--" if bold else "-")
 
-    def label(c: dict[str, Any]) -> str:
+    def label(c: VehicleDoc | CloudChild) -> str:
         return (f"{c['id']}: n={c['n']}, FedRC w={c['weight']:.2f} (by size "
                 f"{c['proportion']:.2f})")
 
@@ -387,8 +406,8 @@ def gaussians_figure(stats: dict[str, Any]) -> Any:
         pdf(ax, e["edge"], f"edge {e['id']}: n={e['edge']['n']} (pooled)", bold=True)
         ax.set_title(f"edge {e['id']}: its vehicles")
     ax = axes[-1]
-    for e in stats["cloud"]["edges"]:
-        pdf(ax, e, label(e))
+    for child in stats["cloud"]["edges"]:
+        pdf(ax, child, label(child))
     pdf(ax, stats["cloud"], f"cloud: n={stats['cloud']['n']} (pooled)", bold=True)
     ax.set_title("cloud: its edges")
     for ax in axes:
@@ -658,7 +677,7 @@ def write_report(out: str | Path) -> Report:
     stats_file = out / "stats.json"
     if stats_file.is_file():
         png = out / "gaussians.png"
-        _plot_gaussians(json.loads(stats_file.read_text()), png)
+        _plot_gaussians(cast(StatsView, json.loads(stats_file.read_text())), png)
         gaussians = png.name
         md += ["## The data as Gaussians (paper Fig. 6)", "", f"![gaussians]({png.name})", ""]
     confusion_png = None

@@ -35,13 +35,17 @@ from ..vehicle_logs.fleet import ReadOptions, fleet_stats
 from .records import (
     DEFINITIONS,
     SCORES,
+    CloudChild,
+    CloudView,
     Confusion,
+    EdgeView,
     ExperimentFile,
     MetricsRow,
     RoundKey,
     Run,
     RunRules,
     Scores,
+    StatsView,
 )
 from .report import Report, write_report
 from .tables import read_confusions, read_metrics, table_lock, write_confusions, write_metrics
@@ -140,7 +144,7 @@ def _record_round(out: Path, run: Run, rnd: int, rows: list[MetricsRow],
         write_confusions(out / "confusion.json", runs)
 
 
-def data_view(exp: Experiment) -> dict[str, Any]:
+def data_view(exp: Experiment) -> StatsView:
     """Vehicles, edges and cloud as Gaussians with proportion and FedRC weights (Fig. 6):
     the document ``stats.json`` holds."""
     fleets = [(d.name, fleet_stats([d], ReadOptions(cache_dir=exp.out / "stats-cache"))
@@ -149,11 +153,15 @@ def data_view(exp: Experiment) -> dict[str, Any]:
 
     gs = [Gaussian.from_json(doc["edge"]) for _, doc in fleets]
     cw = child_weights(gs)
-    return {"edges": [{"id": name, **doc} for name, doc in fleets], "cloud": {
-        **cw.parent.to_json(), "edges": [
-            {"id": name, **g.to_json(), "distance": d, "weight": w, "proportion": p}
+    parent = cw.parent
+    return StatsView(
+        edges=[EdgeView(id=name, edge=doc["edge"], vehicles=doc["vehicles"])
+               for name, doc in fleets],
+        cloud=CloudView(n=parent.n, mean=parent.mean, var=parent.var, edges=[
+            CloudChild(id=name, n=g.n, mean=g.mean, var=g.var, distance=d, weight=w,
+                       proportion=p)
             for (name, _), g, d, w, p in zip(fleets, gs, cw.distances, cw.fedrc,
-                                              cw.proportion, strict=True)]}}
+                                              cw.proportion, strict=True)]))
 
 
 def simulate(path: str | Path, say: Callable[[str], None] = print,

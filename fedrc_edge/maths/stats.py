@@ -11,6 +11,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -31,6 +32,14 @@ class ImageSums:
     s2: int
 
 
+class GaussianDoc(TypedDict):
+    """A Gaussian as files record it."""
+
+    n: int
+    mean: float
+    var: float
+
+
 @dataclass(frozen=True)
 class Gaussian:
     """A dataset's Gaussian tuple (n, mean, var): n images, mean and variance (paper notation
@@ -40,8 +49,8 @@ class Gaussian:
     mean: float
     var: float
 
-    def to_json(self) -> dict[str, float | int]:
-        return {"n": self.n, "mean": self.mean, "var": self.var}
+    def to_json(self) -> GaussianDoc:
+        return GaussianDoc(n=self.n, mean=self.mean, var=self.var)
 
     @staticmethod
     def from_json(obj: Mapping[str, object], what: str = "stats") -> Gaussian:

@@ -21,7 +21,7 @@ from ..files.storage import Location, location
 from ..maths.labels import SPACES, LabelSpace, raw_histogram
 from ..maths.labels import label_space as get_space
 from ..maths.resizing import resize_image, resize_mask
-from ..maths.stats import Gaussian, image_moments, image_sums, vehicle_gaussian
+from ..maths.stats import Gaussian, GaussianDoc, image_moments, image_sums, vehicle_gaussian
 from ..maths.weights import ChildWeights, child_weights
 from ..runtime.work import Mapper, Processes, Serial
 from .limits import DEFAULT_LIMITS, DecodeLimits
@@ -136,7 +136,7 @@ class FleetStats:
         w = self.weights
         g = self.edge
         return FleetDoc(
-            edge=GaussianDoc(n=g.n, mean=g.mean, var=g.var),
+            edge=g.to_json(),
             vehicles=[
                 VehicleDoc(
                     n=v.gaussian.n, mean=v.gaussian.mean, var=v.gaussian.var, id=v.id,
@@ -145,12 +145,6 @@ class FleetStats:
                     files=[file_record(f) for f in v.files])
                 for v, d, fw, pw in zip(self.vehicles, w.distances, w.fedrc, w.proportion,
                                         strict=True)])
-
-
-class GaussianDoc(TypedDict):
-    n: int
-    mean: float
-    var: float
 
 
 class FileDoc(TypedDict):
