@@ -72,3 +72,27 @@ def test_no_import_cycles() -> None:
         if m not in seen:
             visit(m)
     assert "fedrc_edge.runtime.work" in deps["fedrc_edge.vehicle_logs.fleet"]  # the parser sees it
+
+
+def test_no_function_body_over_60_lines() -> None:
+    """docs/architecture.md: long orchestrations become named steps. A body is measured
+    from its first statement (its docstring) to its end, so that a typer command's option
+    declarations do not count."""
+    import ast
+
+    long = []
+    for p in sorted((ROOT / "fedrc_edge").rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = (node.end_lineno or node.lineno) - node.body[0].lineno + 1
+                if lines > 60:
+                    long.append(f"{p.relative_to(ROOT)}:{node.lineno} {node.name} ({lines})")
+    assert not long, long
+
+
+def test_no_module_over_700_lines_and_no_cli_module_over_400() -> None:
+    """The map's second half (issue 29): small modules, one concept each."""
+    sizes = {p.relative_to(ROOT): len(p.read_text().splitlines())
+             for p in (ROOT / "fedrc_edge").rglob("*.py")}
+    assert not {p: n for p, n in sizes.items() if n > 700}
+    assert not {p: n for p, n in sizes.items() if p.parts[1] == "cli" and n > 400}

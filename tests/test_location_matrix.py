@@ -25,7 +25,7 @@ import torch
 from mcap.reader import make_reader
 
 from fedrc_edge.cli import main
-from fedrc_edge.files import storage
+from fedrc_edge.files import backends
 
 from .s3_server import CREDENTIALS, S3Server, s3_server
 
@@ -50,10 +50,10 @@ def store(tmp_path_factory: pytest.TempPathFactory, example_logs_dir: Path
           ) -> Iterator[S3Server]:
     with s3_server() as srv:
         saved = {k: os.environ.get(k) for k in [*CREDENTIALS, "AWS_ENDPOINT_URL",
-                                                storage.OPTIONS_ENV]}
+                                                backends.OPTIONS_ENV]}
         os.environ.update(CREDENTIALS)
         os.environ["AWS_ENDPOINT_URL"] = srv.endpoint
-        os.environ.pop(storage.OPTIONS_ENV, None)
+        os.environ.pop(backends.OPTIONS_ENV, None)
         srv.client().create_bucket(Bucket=BUCKET)
         srv.upload_tree(example_logs_dir, BUCKET, "logs")
         try:

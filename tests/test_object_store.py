@@ -17,7 +17,7 @@ import torch
 
 from fedrc_edge.cli import main
 from fedrc_edge.errors import FedrcError
-from fedrc_edge.files import storage
+from fedrc_edge.files import backends, storage
 from fedrc_edge.formats.checkpoint import load_all
 
 from .s3_server import CREDENTIALS, S3Server, s3_server
@@ -41,7 +41,7 @@ def s3(server: S3Server, monkeypatch: pytest.MonkeyPatch, example_logs: Path
     for k, v in CREDENTIALS.items():
         monkeypatch.setenv(k, v)
     monkeypatch.setenv("AWS_ENDPOINT_URL", server.endpoint)
-    monkeypatch.delenv(storage.OPTIONS_ENV, raising=False)
+    monkeypatch.delenv(backends.OPTIONS_ENV, raising=False)
     c = server.client()
     c.create_bucket(Bucket=BUCKET)
     server.upload_tree(example_logs, BUCKET, "logs")

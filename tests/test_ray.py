@@ -71,7 +71,7 @@ def test_ray_tasks_read_logs_from_s3_with_the_storage_options(
     """Workers of a runtime that was already up get `--storage-option`s with each task (the
     endpoint and keys here are nowhere else: not in the workers' environment)."""
     pytest.importorskip("s3fs", reason="s3fs is in the test extras")
-    from fedrc_edge.files import storage
+    from fedrc_edge.files import backends
 
     from .s3_server import CREDENTIALS, s3_server
 
@@ -80,8 +80,8 @@ def test_ray_tasks_read_logs_from_s3_with_the_storage_options(
         c.create_bucket(Bucket="fleet")
         srv.upload_tree(example_logs / "city-a", "fleet", "city-a")
         monkeypatch.delenv("AWS_ENDPOINT_URL", raising=False)
-        monkeypatch.setenv(storage.OPTIONS_ENV, "")
-        storage.configure({"endpoint_url": srv.endpoint,
+        monkeypatch.setenv(backends.OPTIONS_ENV, "")
+        backends.configure({"endpoint_url": srv.endpoint,
                            "key": CREDENTIALS["AWS_ACCESS_KEY_ID"],
                            "secret": CREDENTIALS["AWS_SECRET_ACCESS_KEY"]})
         there = fleet_stats(["s3://fleet/city-a"], ReadOptions(), executor=RayExecutor())

@@ -17,7 +17,7 @@ import pytest
 import safetensors.torch
 
 from fedrc_edge.cli import main, one_line
-from fedrc_edge.files import storage
+from fedrc_edge.files import backends
 
 from .helpers import header, model_tensors
 
@@ -146,7 +146,7 @@ def test_a_storage_option_the_backend_refuses_is_wrong_use(
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "x")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "y")
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing is sent anyway
-    monkeypatch.setenv(storage.OPTIONS_ENV, "")  # --storage-option sets it: restored after
+    monkeypatch.setenv(backends.OPTIONS_ENV, "")  # --storage-option sets it: restored after
     for option in ("endpoint_url=123", 'client_kwargs={"x": 1}'):
         _refused(["--storage-option", option, "inspect", "s3://bucket/g.fedrc"], 2,
                  "the s3:// backend refuses the storage options")

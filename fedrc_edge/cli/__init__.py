@@ -18,7 +18,7 @@ import typer
 
 from .. import __version__
 from ..errors import FedrcError, UsageError
-from ..files import storage
+from ..files import backends
 from . import checkpoints, cloud, edge, experiments, keys, logs
 from .common import (
     LOCAL,
@@ -96,7 +96,7 @@ def _root(
         raise UsageError("--quiet and --verbose contradict each other")
     configure_logging(quiet, verbose, str(log_file) if log_file else None)
     if storage_option:
-        storage.configure(storage_options(storage_option))
+        backends.configure(storage_options(storage_option))
 
 
 ROOT_OPTIONS_WITH_VALUE = ("--log-file", "--storage-option")
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # anything unexpected: one line, traceback on request
         if os.environ.get("FEDRC_DEBUG"):
             raise
-        store = storage.backend_error(exc)
+        store = backends.backend_error(exc)
         if store is not None:  # credentials, endpoint, permissions: the user's to fix
             sys.stderr.write(f"error: {store}\n")
             return 3

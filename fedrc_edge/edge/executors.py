@@ -122,7 +122,7 @@ def _env_options() -> dict[str, Any]:
     """Ray options that hand a task or actor what it needs of this process's environment:
     the storage options of `fedrc --storage-option` (credentials otherwise come from each
     node's own standard places). Given per task, they reach a cluster's workers too."""
-    from ..files.storage import OPTIONS_ENV
+    from ..files.backends import OPTIONS_ENV
 
     value = os.environ.get(OPTIONS_ENV)
     return {"runtime_env": {"env_vars": {OPTIONS_ENV: value}}} if value else {}

@@ -3,7 +3,8 @@ entries, a run and its rounds' keys, a row of ``metrics.csv`` and a run's newest
 matrix (formats/experiment.md). Each is a frozen dataclass parsed once, after the schema
 (`simulation.load_experiment` validates first), and written back through one ``to_json``
 (or ``to_csv``), as the checkpoint header is: optional fields are ``None`` when absent and
-left out when written; defaults live here, in the fields, and nowhere else. Pure: no I/O.
+left out when written; defaults live here, in the fields, and nowhere else. The report's
+tables are records too (`Report` and what it holds). Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -11,9 +12,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict
 
 from ..errors import FedrcError, UsageError
+from ..maths.convergence import Reached
 from ..maths.stats import GaussianDoc
 from ..strategies import Strategy, make_strategy
 from ..strategies.robust import RobustRule, robust_from_json
@@ -356,3 +359,151 @@ class StatsView(TypedDict):
 
     edges: list[EdgeView]
     cloud: CloudView
+
+
+# -- the report's tables (`report.write_report`; report.json is `Report.to_json`) --------
+
+@dataclass(frozen=True)
+class MeanStd:
+    mean: float
+    std: float
+
+    def to_json(self) -> dict[str, float]:
+        return {"mean": self.mean, "std": self.std}
+
+
+@dataclass(frozen=True)
+class FinalRow:
+    """One algorithm's scores at one round, over its seeds."""
+
+    scores: dict[str, MeanStd]  # every metric of SCORES
+    seeds: int
+    round: int
+    covers: tuple[str, ...]
+
+    def to_json(self) -> dict[str, object]:
+        return {**{m: s.to_json() for m, s in self.scores.items()}, "seeds": self.seeds,
+                "round": self.round, "covers": list(self.covers)}
+
+
+FinalTable = dict[str, FinalRow]  # algorithm -> its row
+
+
+@dataclass(frozen=True)
+class TargetResult:
+    """One metric's target and every algorithm's rounds to it."""
+
+    target: float
+    rounds: dict[str, Reached]
+    fedrc_reduction: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return {"target": self.target, "fedrc_reduction": self.fedrc_reduction,
+                "rounds": {k: v.to_json() for k, v in self.rounds.items()}}
+
+
+@dataclass(frozen=True)
+class RoundsToTarget:
+    horizon: int
+    plateau: int | None
+    metrics: dict[str, TargetResult]
+
+    def to_json(self) -> dict[str, object]:
+        return {"horizon": self.horizon, "plateau": self.plateau,
+                **{m: r.to_json() for m, r in self.metrics.items()}}
+
+
+def _rtt_json(rtt: RoundsToTarget | None) -> dict[str, object]:
+    return {} if rtt is None else rtt.to_json()
+
+
+@dataclass(frozen=True)
+class SensitivityRow:
+    """FedRC's reduction at one target fraction and hold."""
+
+    target: float
+    hold: int
+    value: float
+    fedavg: Reached
+    fedrc: Reached
+    reduction: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return {"target": self.target, "hold": self.hold, "value": self.value,
+                "fedavg": self.fedavg.to_json(), "fedrc": self.fedrc.to_json(),
+                "reduction": self.reduction}
+
+
+@dataclass(frozen=True)
+class Composition:
+    """A server rule's final row with its own weighting and with FedRC's."""
+
+    rule: str
+    default: FinalRow
+    composed: FinalRow
+
+    def to_json(self) -> dict[str, object]:
+        return {"rule": self.rule, "round": self.composed.round,
+                "default": self.default.to_json(), "composed": self.composed.to_json()}
+
+
+@dataclass(frozen=True)
+class GroupTables:
+    """Each test group's final table, and the worst group's final table and curve."""
+
+    groups: dict[str, FinalTable]
+    worst_final: FinalTable
+    worst_rtt: RoundsToTarget | None
+
+
+@dataclass(frozen=True)
+class DefinitionReport:
+    """The report's tables by one metric definition (paper or dataset)."""
+
+    rounds_to_target: RoundsToTarget | None
+    final: FinalTable
+    curves_png: str
+    compositions: tuple[Composition, ...]
+    final_at_shortest: FinalTable | None  # where some algorithms ran fewer rounds
+    sensitivity: tuple[SensitivityRow, ...]
+    groups: GroupTables | None
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "rounds_to_target": _rtt_json(self.rounds_to_target),
+            "final": _table_json(self.final), "curves_png": self.curves_png,
+            "compositions": [c.to_json() for c in self.compositions]}
+        if self.final_at_shortest is not None:
+            out["final_at_shortest"] = _table_json(self.final_at_shortest)
+        out["sensitivity"] = [r.to_json() for r in self.sensitivity]
+        if self.groups is not None:
+            out["groups"] = {g: _table_json(t) for g, t in self.groups.groups.items()}
+            out["worst_group"] = {"final": _table_json(self.groups.worst_final),
+                                  "rounds_to_target": _rtt_json(self.groups.worst_rtt)}
+        return out
+
+
+def _table_json(table: FinalTable) -> dict[str, object]:
+    return {strat: row.to_json() for strat, row in table.items()}
+
+
+@dataclass(frozen=True)
+class Report:
+    """What `write_report` wrote: the tables of each definition (``report.json`` is their
+    ``to_json``), the pictures' file names and ``report.md``."""
+
+    definitions: dict[str, DefinitionReport]
+    gaussians_png: str | None
+    confusion_png: dict[str, str] | None
+    markdown: Path
+
+    def to_json(self, with_markdown: bool = True) -> dict[str, object]:
+        out: dict[str, object] = {
+            "definitions": {d: r.to_json() for d, r in self.definitions.items()}}
+        if self.gaussians_png is not None:
+            out["gaussians_png"] = self.gaussians_png
+        if self.confusion_png is not None:
+            out["confusion_png"] = self.confusion_png
+        if with_markdown:
+            out["markdown"] = str(self.markdown)
+        return out

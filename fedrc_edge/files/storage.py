@@ -8,32 +8,30 @@ first and is uploaded only when complete (:class:`RemoteOutput`): a multipart up
 is completed at the end, with ``If-None-Match: *`` unless ``--force``, and aborted on any
 failure. Storage options (endpoint, profile, anything the fsspec backend takes) come from
 the backend's own standard places (``AWS_*`` variables, profiles) and from
-:func:`configure` (``fedrc --storage-option KEY=VALUE``), which also hands them to worker
-processes through ``FEDRC_STORAGE_OPTIONS``.
+``backends.configure`` (``fedrc --storage-option KEY=VALUE``), which also hands them to
+worker processes through ``FEDRC_STORAGE_OPTIONS``.
 """
 
 from __future__ import annotations
 
 import fcntl
 import hashlib
-import json
 import os
 import posixpath
 import tempfile
 import threading
 import urllib.parse
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
 from ..errors import FedrcError, UsageError
 from .atomic import HASH_CHUNK, AtomicFile, write_all
+from .backends import filesystem
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
-OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
 READ_BLOCK = 16 << 20  # bytes fetched per range request when streaming
 READ_BLOCKS = 2  # blocks held per streamed object: the one being read and the next
 PEEK_BLOCK = 256 << 10  # bytes per range request for a reader that only peeks
@@ -129,101 +127,6 @@ def canonical(loc: Location) -> str:
     if isinstance(loc, Path):
         return str(loc.resolve())
     return loc.rstrip("/")
-
-
-# -- options ------------------------------------------------------------------------------
-
-def configure(options: Mapping[str, Any]) -> None:
-    """Storage options for every store this process (and the workers it starts) opens."""
-    os.environ[OPTIONS_ENV] = json.dumps(dict(options), sort_keys=True)
-
-
-def options() -> dict[str, Any]:
-    """The configured storage options (empty unless :func:`configure` or the environment
-    set them)."""
-    text = os.environ.get(OPTIONS_ENV)
-    if not text:
-        return {}
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise FedrcError(f"{OPTIONS_ENV} is not a JSON object ({exc})") from exc
-    if not isinstance(doc, dict):
-        raise FedrcError(f"{OPTIONS_ENV} is not a JSON object")
-    return doc
-
-
-def _strip(url: str) -> str:
-    import fsspec
-
-    scheme = url.partition("://")[0]
-    cls = fsspec.get_filesystem_class(scheme)
-    return str(cls._strip_protocol(url))
-
-
-# the standard variables a store's client reads when it is made: a filesystem made before
-# one of them changed (a long-lived process, a test with another server) is not reused
-CLIENT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID",
-              "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_DEFAULT_REGION")
-
-
-@lru_cache(maxsize=16)
-def _filesystem(scheme: str, options_text: str, env: tuple[str | None, ...], pid: int
-                ) -> Any:
-    try:
-        import fsspec
-    except ImportError as exc:  # pragma: no cover - fsspec is a core dependency
-        raise FedrcError("object stores need fsspec (pip install fsspec)") from exc
-    try:
-        cls = fsspec.get_filesystem_class(scheme)
-    except (ImportError, ValueError) as exc:
-        extra = " (pip install 'fedrc-edge[s3]')" if scheme in ("s3", "s3a") else ""
-        raise FedrcError(f"{scheme}:// URLs need a storage backend that is not installed"
-                         f"{extra}: {exc}") from exc
-    opts = options()
-    if scheme in ("s3", "s3a") and "session" not in opts:
-        opts["session"] = _aws_session()
-    try:
-        fs = cls(**opts, skip_instance_cache=True)
-        if scheme in ("s3", "s3a"):
-            fs.connect()  # makes the client from the options now (no request is sent)
-    except (TypeError, ValueError) as exc:  # an option of the wrong kind or name
-        given = ", ".join(sorted(k for k in opts if k != "session")) or "none"
-        raise UsageError(f"the {scheme}:// backend refuses the storage options ({given}): "
-                         f"{type(exc).__name__}: {str(exc)[:200]}") from exc
-    return fs
-
-
-@lru_cache(maxsize=1)
-def _aws_session() -> Any:
-    """One botocore session for every S3 filesystem of this process and of the workers it
-    forks: a session holds only configuration and the parsed service models (no sockets,
-    no event loop), and parsing those again cost each worker a tenth of a second."""
-    from aiobotocore.session import AioSession
-
-    return AioSession()
-
-
-def filesystem(url: str) -> tuple[Any, str]:
-    """The fsspec filesystem for ``url`` (with the configured options) and the path inside
-    it. One per process and options: a forked worker must not reuse its parent's event
-    loop."""
-    return _filesystem(url.partition("://")[0].lower(), os.environ.get(OPTIONS_ENV, ""),
-                       tuple(os.environ.get(k) for k in CLIENT_ENV), os.getpid()), _strip(url)
-
-
-BACKEND_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "google",
-                   "adlfs", "azure", "urllib3", "requests")
-
-
-def backend_error(exc: BaseException) -> str | None:
-    """A one-line description when ``exc`` came from an object store's client library (no
-    credentials, endpoint unreachable, access denied, ...); None for anything else."""
-    module = type(exc).__module__ or ""
-    if module.split(".")[0] not in BACKEND_MODULES:
-        return None
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return f"object store: {type(exc).__name__}: {text}"
 
 
 # -- facts --------------------------------------------------------------------------------
