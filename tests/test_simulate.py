@@ -161,3 +161,47 @@ def test_an_attacked_run_and_a_robust_rule(tmp_path: Path, example_logs: Path) -
     rec = read_header(out / "attacked_clip-seed0" / "global-r002.fedrc").screening
     assert rec is not None and rec.robust is not None and rec.robust["rule"] == "clip"
     assert rec.robust["scales"]["parameters"]["city-b"] == 1.0  # type: ignore[index]
+
+
+def test_the_experiment_record_fills_defaults_and_round_trips() -> None:
+    """formats/experiment.md's defaults, by hand; the record written back and read again is
+    the same record; an entry's own seeds and rounds override the file's."""
+    from fedrc_edge.experiments.records import ExperimentFile, RobustSpec
+
+    doc = {"logs": "logs", "out": "out", "seeds": [3, 4], "robust": {"rule": "median"},
+           "strategy": [
+               {"name": "fedprox", "mu": 0.01, "label": "prox"},
+               {"name": "feddyn", "weighting": "fedrc", "rounds": 2, "seeds": [9],
+                "attack": {"edges": ["city-a"], "kind": "flip", "from_round": 2},
+                "robust": {"rule": "trimmed-mean", "trim_beta": 0.2, "tiers": "both"},
+                "max_update_ratio": 5.0}]}
+    f = ExperimentFile.from_json(doc)
+    assert (f.rounds, f.input_size, f.lr, f.keep, f.model) == (10, (64, 96), 3e-4, "globals",
+                                                               "deeplabv3plus-tiny")
+    assert f.strategy[0].params == (("mu", 0.01),)
+    assert f.robust == RobustSpec("median", (), "cloud")
+    assert ExperimentFile.from_json(f.to_json()) == f
+    assert f.to_json()["seeds"] == [3, 4] and "test" not in f.to_json()
+    runs = [(r.label, r.seed, r.rounds, r.dirname) for r in f.runs()]
+    assert runs == [("prox", 3, 10, "prox-seed3"), ("prox", 4, 10, "prox-seed4"),
+                    ("feddyn+fedrc", 9, 2, "feddyn_fedrc-seed9")]
+    rules = f.rules(f.strategy[1])
+    assert (rules.robust_tiers, rules.max_update_ratio) == ("both", 5.0)
+    assert rules.at("edge") is not None and rules.attack is not None
+    assert f.rules(f.strategy[0]).at("edge") is None  # the file's median, at the cloud
+    assert f.strategy[1].without_attack() == ExperimentFile.from_json(
+        {**doc, "strategy": [{k: v for k, v in doc["strategy"][1].items()
+                              if k not in ("attack", "seeds")}]}).strategy[0]
+
+
+def test_a_metrics_row_is_written_as_it_was_read() -> None:
+    """metrics.csv's cells survive a read and a write byte for byte (a resumed run
+    rewrites the table): scores as Python prints a float, empty cells empty."""
+    from fedrc_edge.experiments.records import COLUMNS, MetricsRow
+
+    cells = dict(zip(COLUMNS, ["fedrc-seed0", "fedrc", "0", "3", "paper", "1.5488529623827154",
+                               "20.295306184863644", "", "3.8", "36.5", "", "9/9/7/7/5/3",
+                               "1.97", "city-a"], strict=True))
+    row = MetricsRow.from_csv(cells)
+    assert row.to_csv() == cells
+    assert (row.round, row.value("mIoU"), row.scores.mRecall) == (3, 1.5488529623827154, None)

@@ -75,8 +75,10 @@ class Experiment:
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """What `simulate` did: where its table and report are, and how long it took."""
+    """What `simulate` did: the experiment as run (its defaults filled in), where its
+    table and report are, and how long it took."""
 
+    experiment: ExperimentFile
     out: Path
     metrics: Path
     report: Report
@@ -84,7 +86,8 @@ class SimulationResult:
 
     def to_json(self) -> dict[str, object]:
         return {"out": str(self.out), "metrics": str(self.metrics),
-                "report": self.report.to_json(), "seconds": self.seconds}
+                "report": self.report.to_json(), "seconds": self.seconds,
+                "experiment": self.experiment.to_json()}
 
 
 BUNDLED = "bundled:"  # `bundled:example_logs`: the logs shipped inside the package
@@ -327,7 +330,7 @@ def _run(exp: Experiment, s: _Session) -> SimulationResult:
             if not (nxt.is_file() and run.key(rnd) in done):
                 _round(exp, s, run, rules, rnd, g, nxt)
             g = nxt
-    return SimulationResult(exp.out, metrics_path, write_report(exp.out),
+    return SimulationResult(exp.file, exp.out, metrics_path, write_report(exp.out),
                             time.perf_counter() - t_start)
 
 
