@@ -113,7 +113,7 @@ def _edge_expect(name: str, kids: list[np.ndarray], up: list[np.ndarray], start:
 def test_each_rule_with_fedrc_weights_at_the_edge(name: str) -> None:
     strategy = make_strategy(name, "fedrc", {"alpha": ALPHA} if name == "feddyn" else None)
     wv, _, _ = _fedrc_from_the_paper(VEHICLES)
-    chosen = child_weights([Gaussian(*v) for v in VEHICLES]).chosen(strategy.weighting)
+    chosen = strategy.weights(child_weights([Gaussian(*v) for v in VEHICLES]), 1)
     np.testing.assert_allclose(chosen, wv, rtol=1e-12)  # the edge weighs its vehicles by FedRC
     assert max(abs(x - y) for x, y in zip(wv, (40 / 75, 25 / 75, 10 / 75), strict=True)) > 0.05
     rng = np.random.default_rng(3)

@@ -136,3 +136,39 @@ def test_real_camvid_every_frame_exactly_once(tmp_path: Path, camvid: Path) -> N
     originals = sorted(p.read_bytes() for split in ("train", "val", "test")
                        for p in (camvid / split).glob("*.png"))
     assert sorted(_all_image_bytes(tmp_path / "out")) == originals
+
+
+def test_a_validation_split_is_held_out_of_the_training_frames(tmp_path: Path) -> None:
+    """Fake CamVid, 30 frames over four sequences (12, 6, 5, 7): 5 test frames as without
+    a split, then --val-frames 6 from the 25 left, stratified by largest remainder over the
+    sequences' remaining 10, 5, 4 and 6 frames (quotas 2.4, 1.2, 0.96, 1.44: 2, 1, 1, 2),
+    one folder a sequence under val/; every frame stored once."""
+    originals = _fake_camvid(tmp_path / "camvid")
+    part = tmp_path / "p.toml"
+    part.write_text("vehicles_per_edge = 2\ntest_frames = 5\n")
+    plain = import_camvid(tmp_path / "camvid", tmp_path / "plain", part)
+    assert main(["import", "camvid", str(tmp_path / "camvid"), "--out", str(tmp_path / "v"),
+                 "--partition", str(part), "--val-frames", "6"]) == 0
+    tests = {p.parent.name: p.read_bytes() for p in (tmp_path / "v" / "test").rglob("*.mcap")}
+    assert tests == {p.parent.name: p.read_bytes()
+                     for p in (tmp_path / "plain" / "test").rglob("*.mcap")}
+    assert plain["test"] == {"0001TP": 2, "0006R0": 1, "0016E5": 1, "Seq05VD": 1}
+    val = {d.name: sum(1 for _ in VehicleLog(d / "drive-01.mcap").frames())
+           for d in sorted((tmp_path / "v" / "val").iterdir())}
+    assert val == {"0001TP": 2, "0006R0": 1, "0016E5": 1, "Seq05VD": 2}
+    assert sorted(_all_image_bytes(tmp_path / "v")) == sorted(originals.values())
+    assert main(["import", "cityscapes", str(tmp_path / "camvid"), "--out",
+                 str(tmp_path / "c"), "--val-frames", "3"]) == 2
+
+
+def test_real_camvid_with_a_validation_split(tmp_path: Path, camvid: Path) -> None:
+    """--val-frames 100 on real CamVid: the same 101 test frames, 100 validation frames
+    from the 600 training frames, each sequence's share within one frame of its
+    proportion, and 500 frames left to train on."""
+    plain = import_camvid(camvid, tmp_path / "plain")
+    doc = import_camvid(camvid, tmp_path / "out", val_frames=100)
+    assert doc["test"] == plain["test"] and sum(doc["val"].values()) == 100
+    train = {e[len("camvid-"):]: sum(v.values()) for e, v in plain["edges"].items()}
+    for seq, n in doc["val"].items():
+        assert abs(n - 100 * train[seq] / 600) < 1
+    assert sum(n for e in doc["edges"].values() for n in e.values()) == 500

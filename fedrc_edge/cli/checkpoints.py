@@ -242,10 +242,21 @@ class StrategyRow(TypedDict):
     state: dict[str, list[str]]  # vehicle, edge, cloud, upward: the tensors kept
 
 
+class WeightingRow(TypedDict):
+    """One weighting in `fedrc strategies --json`."""
+
+    name: str
+    summary: str
+    reference: str
+    params: list[ParamRow]
+
+
 def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms: parameters (default and range), default weighting,
-    the tiers their server rule can act at, and the state they keep."""
+    the tiers their server rule can act at, and the state they keep; then the weightings
+    any of them can use (--weighting), with their parameters."""
     from ..strategies import ALGORITHMS
+    from ..strategies.weightings import WEIGHTINGS
 
     rows: list[StrategyRow] = []
     for cls in ALGORITHMS.values():
@@ -265,5 +276,13 @@ def strategies(as_json: JsonOpt = False) -> None:
         lines.append(f"{r['name']:<9} {r['summary']}  [weighting {r['weighting']}{tiers}]")
         lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
                   for p in r["params"]]
-    human = "\n".join(lines)
-    emit({"strategies": rows}, as_json, human)
+    weightings = [WeightingRow(name=w.name, summary=w.summary, reference=w.reference,
+                               params=[ParamRow(name=p.name, default=p.default,
+                                                range=p.range_text(), help=p.help)
+                                       for p in w.params]) for w in WEIGHTINGS.values()]
+    lines.append("weightings (--weighting; their parameters with --param):")
+    for w in weightings:
+        lines.append(f"  {w['name']:<10} {w['summary']}  [{w['reference']}]")
+        lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
+                  for p in w["params"]]
+    emit({"strategies": rows, "weightings": weightings}, as_json, "\n".join(lines))

@@ -60,7 +60,9 @@ def init(
     strategy: Annotated[str, typer.Option(help="Algorithm; see `fedrc strategies`.")] = "fedrc",
     weighting: Annotated[
         str | None,
-        typer.Option(help="proportion | fedrc | uniform (default: the strategy's own)."),
+        typer.Option(help="proportion | fedrc | uniform | tempered | schedule | floor "
+                          "(default: the strategy's own; see `fedrc strategies`; a "
+                          "weighting's parameters go in --param, e.g. gamma=0.5)."),
     ] = None,
     mu: Annotated[float | None, typer.Option(help="FedProx mu (default 0.005).")] = None,
     alpha: Annotated[float | None, typer.Option(help="FedDyn alpha (default 0.01).")] = None,

@@ -110,11 +110,16 @@ def import_(
     partition: Annotated[
         Path | None, typer.Option(**LOCAL, help="TOML partition overriding the default one.")
     ] = None,
+    val_frames: Annotated[int | None, typer.Option(
+        help="camvid: also hold this many training frames out as a validation split, "
+             "stratified over the sequences like the test frames, into val/ (one subfolder "
+             "a sequence); the test frames stay the same.")] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Turn a public dataset into vehicle logs: one folder per edge (city), one subfolder per
-    vehicle, plus a held-out test folder; image bytes are carried over unchanged."""
+    vehicle, plus a held-out test folder (and, with --val-frames, a validation folder);
+    image bytes are carried over unchanged."""
     from ..importers.camvid import import_camvid
     from ..importers.carla import import_carla
     from ..importers.cityscapes import import_cityscapes
@@ -127,11 +132,16 @@ def import_(
         from ..importers import read_partition_file
 
         read_partition_file(partition)
+    if val_frames is not None and (dataset != "camvid" or val_frames < 0):
+        raise UsageError("--val-frames takes a count of 0 or more, for camvid")
     if not src.is_dir():
         raise FedrcError(f"{src}: no such folder")
-    doc = importers[dataset](src, out, partition, force)
+    doc = import_camvid(src, out, partition, force, val_frames) if dataset == "camvid" \
+        else importers[dataset](src, out, partition, force)
     lines = [f"imported {doc['frames']} frames into {out}"]
     for edge, vs in doc["edges"].items():
         lines.append(f"  edge {edge}: " + ", ".join(f"{v} ({n})" for v, n in vs.items()))
     lines.append("  test: " + ", ".join(f"{g} ({n})" for g, n in doc["test"].items()))
+    if "val" in doc:
+        lines.append("  val: " + ", ".join(f"{g} ({n})" for g, n in doc["val"].items()))
     emit(doc, as_json, "\n".join(lines))

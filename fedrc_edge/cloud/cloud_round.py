@@ -367,7 +367,8 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     header written last. ``measures``: the set's, for a rule that needs them first."""
     stats = [_edge_gaussian(e) for e in edges]
     cw = child_weights(stats)
-    plan = _plan(edges, strategy, opts, cw.chosen(strategy.weighting))
+    assert edges[0].header.base is not None  # _check_edges
+    plan = _plan(edges, strategy, opts, strategy.weights(cw, edges[0].header.base.round + 1))
     robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
     hashing = Hashing(edges, plan.order)

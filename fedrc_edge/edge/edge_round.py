@@ -282,7 +282,7 @@ def _run_edge_rounds(edge: _Edge, fleet: FleetStats, frames: dict[str, VehicleFr
     if opts.tensorboard is not None:
         edge.events = EventLog(run_folder(opts.tensorboard, f"edge-{opts.edge_id}",
                                           f"round-{new_round:03d}"))
-    weights = fleet.weights.chosen(edge.strategy.weighting)
+    weights = edge.strategy.weights(fleet.weights, new_round)
     try:
         return _edge_rounds(edge, fleet.vehicles, weights, frames, start, edge_state,
                             veh_state, opts.edge_rounds)
@@ -297,7 +297,7 @@ def _edge_header(base: Base, fleet: FleetStats, edge: _Edge, done: _Rounds,
     """The edge checkpoint's header: its vehicles with their Gaussians and weights, the
     pooled label histogram, the base it trained from, and its provenance."""
     cw, strategy = fleet.weights, edge.strategy
-    weights = cw.chosen(strategy.weighting)
+    weights = strategy.weights(cw, base.header.round + 1)
     children = tuple(_vehicle_record(v, d, w, pr, f, done.records[v.id])
                      for v, d, w, pr, f in zip(fleet.vehicles, cw.distances, weights,
                                                cw.proportion, cw.fedrc, strict=True))

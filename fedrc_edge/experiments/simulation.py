@@ -28,6 +28,7 @@ from ..edge.training import TrainConfig
 from ..errors import FedrcError, UsageError
 from ..files.atomic import write_bytes
 from ..files.config_files import packaged_schema, read_toml, validate
+from ..files.guards import SPLIT_NAMES
 from ..formats.header import Header
 from ..maths.weights import child_weights
 from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
@@ -104,17 +105,19 @@ def _path(base: Path, value: str) -> Path:
 
 
 def experiment_schema() -> dict[str, Any]:
-    """experiment.schema.json with every registered algorithm's parameters allowed in a
-    ``[[strategy]]`` entry (so a typo is still an unknown key, and a new algorithm needs no
-    edit here)."""
+    """experiment.schema.json with every registered algorithm's and weighting's parameters
+    allowed in a ``[[strategy]]`` entry (so a typo is still an unknown key, and a new
+    algorithm or weighting needs no edit here)."""
     from ..strategies import ALGORITHMS
+    from ..strategies.weightings import WEIGHTINGS
 
     schema = packaged_schema("experiment")
     props = schema["properties"]["strategy"]["items"]["properties"]
-    for cls in ALGORITHMS.values():
-        for param in cls.params:
-            props[param.name] = {"enum": list(param.choices)} if param.choices else {
-                "type": "number"}
+    params = [p for cls in ALGORITHMS.values() for p in cls.params]
+    params += [p for w in WEIGHTINGS.values() for p in w.params]
+    for param in params:
+        props[param.name] = {"enum": list(param.choices)} if param.choices else {
+            "type": "number"}
     return schema
 
 
@@ -130,7 +133,8 @@ def load_experiment(path: str | Path) -> Experiment:
     out = (base / doc["out"]).resolve()
     if not logs.is_dir():
         raise FedrcError(f"{logs}: no such folder (run `fedrc import` first?)")
-    edges = sorted(d for d in logs.iterdir() if d.is_dir() and d.resolve() != test)
+    edges = sorted(d for d in logs.iterdir()
+                   if d.is_dir() and d.resolve() != test and d.name not in SPLIT_NAMES)
     if not edges:
         raise FedrcError(f"{logs}: no edge folders")
     return Experiment(p, ExperimentFile.from_json(doc), logs, test, out, edges)

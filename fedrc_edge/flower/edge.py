@@ -44,7 +44,7 @@ def write_edge_checkpoint(out: str | Path, arrays: Any, children: Mapping[str, M
     stats = [(int(children[i]["num-examples"]), float(children[i][MEAN_KEY]),
               float(children[i][VAR_KEY])) for i in ids]
     cw = fedrc_weighting(stats)
-    chosen = cw.chosen(strategy.weighting)
+    chosen = strategy.weights(cw, b.header.round + 1)
     kids = tuple(ChildRecord(i, "vehicle", n, m, v, d, w, p, fedrc_weight=f, frames=n)
                  for i, (n, m, v), d, w, p, f in zip(ids, stats, cw.distances, chosen,
                                                       cw.proportion, cw.fedrc, strict=True))

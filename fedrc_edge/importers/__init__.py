@@ -4,7 +4,7 @@ vehicle, plus a held-out ``test`` folder). Image bytes are carried over unchange
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NotRequired, TypedDict, cast
 
@@ -27,6 +27,7 @@ class PartitionSpec(TypedDict, total=False):
     test: list[str]
     vehicles_per_edge: int
     test_frames: int
+    val_frames: int
     test_every: int
     regions: dict[str, str]
 
@@ -37,6 +38,7 @@ class ImportSummary(TypedDict):
     out: str
     edges: dict[str, dict[str, int]]
     test: dict[str, int]
+    val: NotRequired[dict[str, int]]  # with a validation split
     frames: NotRequired[int]
 
 
@@ -56,10 +58,11 @@ class Partition:
 
     vehicles: dict[tuple[str, str], list[Sample]]
     test: dict[str, list[Sample]]  # test folder name -> samples
+    val: dict[str, list[Sample]] = field(default_factory=dict)  # validation, held out too
 
     def check(self, samples: Sequence[Sample]) -> None:
         placed = [s.name for v in self.vehicles.values() for s in v]
-        placed += [s.name for t in self.test.values() for s in t]
+        placed += [s.name for t in (*self.test.values(), *self.val.values()) for s in t]
         if sorted(placed) != sorted(s.name for s in samples):
             dup = {n for n in placed if placed.count(n) > 1}
             raise FedrcError(f"partition does not place every frame exactly once"
@@ -109,12 +112,13 @@ def chunks(items: list[Sample], count: int) -> list[list[Sample]]:
     return out
 
 
-def stratified_test(groups: dict[str, list[Sample]], total: int) -> dict[str, list[Sample]]:
-    """``total`` test frames spread over groups in proportion to their sizes (largest
+def stratified_test(groups: dict[str, list[Sample]], total: int, what: str = "test"
+                    ) -> dict[str, list[Sample]]:
+    """``total`` held-out frames spread over groups in proportion to their sizes (largest
     remainder), each group's picks evenly spaced in time."""
     n = sum(len(v) for v in groups.values())
     if not 0 <= total < n:
-        raise FedrcError(f"test set of {total} frames does not fit {n} frames")
+        raise FedrcError(f"{what} set of {total} frames does not fit {n} frames")
     quotas = {g: total * len(v) / n for g, v in groups.items()}
     counts = {g: int(q) for g, q in quotas.items()}
     for g in sorted(quotas, key=lambda g: quotas[g] - counts[g], reverse=True)[
@@ -142,6 +146,13 @@ def write_partition(part: Partition, out: Path, label_space: str, force: bool
             _write(out / "test" / group / "drive-01.mcap", samples, f"test-{group}",
                    label_space, force)
             summary["test"][group] = len(samples)
+    if part.val:
+        summary["val"] = {}
+        for group, samples in sorted(part.val.items()):
+            if samples:
+                _write(out / "val" / group / "drive-01.mcap", samples, f"val-{group}",
+                       label_space, force)
+                summary["val"][group] = len(samples)
     return summary
 
 

@@ -42,28 +42,37 @@ def samples(src: Path) -> list[Sample]:
 
 
 def default_partition(all_samples: list[Sample], vehicles_per_edge: int = 3,
-                      test_frames: int = 101) -> Partition:
+                      test_frames: int = 101, val_frames: int = 0) -> Partition:
+    """Test frames stratified over the sequences from all frames (the same with or without
+    a validation split); then, with ``val_frames``, validation frames stratified the same
+    way from the rest; the rest in contiguous chunks, one a vehicle."""
     groups: dict[str, list[Sample]] = {}
     for s in all_samples:
         groups.setdefault(s.group, []).append(s)
     test = stratified_test(groups, test_frames)
+    train = {seq: [s for s in items if s not in test[seq]] for seq, items in groups.items()}
+    val = stratified_test(train, val_frames, "validation") if val_frames else {}
     vehicles = {}
-    for seq, items in groups.items():
-        held = {s.name for s in test[seq]}
+    for seq, items in train.items():
+        held = {s.name for s in val.get(seq, [])}
         rest = [s for s in items if s.name not in held]
         for i, chunk in enumerate(chunks(rest, vehicles_per_edge), start=1):
             vehicles[(f"camvid-{seq}", f"{seq}-v{i}")] = chunk
-    part = Partition(vehicles, test)
+    part = Partition(vehicles, test, val)
     part.check(all_samples)
     return part
 
 
 def import_camvid(src: Path, out: Path, partition: Path | None = None,
-                  force: bool = False) -> ImportSummary:
+                  force: bool = False, val_frames: int | None = None) -> ImportSummary:
+    """``val_frames`` (else the partition file's, else none): a validation split held out
+    of the training frames, one subfolder a sequence under ``val/``."""
     all_samples = samples(src)
     spec = read_partition_file(partition) if partition else PartitionSpec()
+    val = val_frames if val_frames is not None else int(spec.get("val_frames", 0))
     part = explicit_partition(spec, all_samples) or default_partition(
-        all_samples, int(spec.get("vehicles_per_edge", 3)), int(spec.get("test_frames", 101)))
+        all_samples, int(spec.get("vehicles_per_edge", 3)), int(spec.get("test_frames", 101)),
+        val)
     summary = write_partition(part, out, "camvid11", force)
     summary["frames"] = len(all_samples)
     return summary

@@ -13,7 +13,6 @@ from ..errors import FedrcError
 from .stats import Gaussian, pool, validate
 
 ZERO_DISTANCE = 1e-12
-WEIGHTINGS = ("fedrc", "proportion", "uniform")
 
 
 def bhattacharyya(a: Gaussian, b: Gaussian) -> float:
@@ -69,14 +68,6 @@ class ChildWeights:
     proportion: list[float]
     uniform: list[float]
 
-    def chosen(self, weighting: str) -> list[float]:
-        if weighting == "fedrc":
-            return self.fedrc
-        if weighting == "proportion":
-            return self.proportion
-        if weighting == "uniform":
-            return self.uniform
-        raise FedrcError(f"unknown weighting {weighting!r}; choose one of {', '.join(WEIGHTINGS)}")
 
 
 def child_weights(children: Sequence[Gaussian]) -> ChildWeights:

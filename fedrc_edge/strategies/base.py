@@ -13,14 +13,15 @@ checkpoint (read by every edge), and `upward` ones ride in the edge checkpoint t
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal
 
 from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import STATE_PREFIX
-from ..maths.weights import WEIGHTINGS
+from ..maths.weights import ChildWeights
+from .params import Param
+from .weightings import WEIGHTING_PARAMS, Weighting, weighting
 
 if TYPE_CHECKING:
     import torch
@@ -46,48 +47,6 @@ def is_parameter(name: str, floating: bool) -> bool:
 def state_name(key: str, param: str) -> str:
     """The file name of state ``key`` of parameter ``param`` (in checkpoints)."""
     return f"{STATE_PREFIX}{key}.{param}"
-
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter of an algorithm: default, range (or choices) and what it means."""
-
-    name: str
-    default: float | str
-    help: str
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    high_open: bool = False
-    choices: tuple[str, ...] = ()
-
-    def check(self, value: object, owner: str) -> float | str:
-        """The value, checked against the range or the choices; a clear error otherwise."""
-        if self.choices:
-            if value not in self.choices:
-                raise UsageError(f"{owner} parameter {self.name} must be one of "
-                                 f"{', '.join(self.choices)}, not {value!r}")
-            return str(value)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise UsageError(f"{owner} parameter {self.name} must be a number, not {value!r}")
-        v = float(value)
-        ok = math.isfinite(v)
-        if self.low is not None:
-            ok = ok and (v > self.low if self.low_open else v >= self.low)
-        if self.high is not None:
-            ok = ok and (v < self.high if self.high_open else v <= self.high)
-        if not ok:
-            raise UsageError(f"{owner} parameter {self.name} = {value!r} is outside "
-                             f"{self.range_text()}")
-        return v
-
-    def range_text(self) -> str:
-        if self.choices:
-            return " | ".join(self.choices)
-        lo = "-inf" if self.low is None else f"{self.low:g}"
-        hi = "inf" if self.high is None else f"{self.high:g}"
-        return (f"{'(' if self.low_open or self.low is None else '['}{lo}, {hi}"
-                f"{')' if self.high_open or self.high is None else ']'}")
 
 
 @dataclass
@@ -208,6 +167,13 @@ def wide(t: torch.Tensor) -> torch.Tensor:
     return t.double()
 
 
+def _weighter(name: str, values: Mapping[str, object]) -> Weighting:
+    """The weighting ``name`` with the parameters of ``values`` that are a weighting's (a
+    parameter of another weighting is refused)."""
+    return weighting(name, {k: v for k, v in values.items()
+                            if k in WEIGHTING_PARAMS and v is not None})
+
+
 def need(start: torch.Tensor | None, who: str) -> torch.Tensor:
     if start is None:
         raise FedrcError(f"{who} needs the model the children started from")
@@ -234,7 +200,8 @@ class Strategy:
 
     def __init__(self, weighting: str | None = None,
                  values: Mapping[str, object] | None = None, tiers: str | None = None) -> None:
-        given = {k: v for k, v in (values or {}).items() if v is not None}
+        given = {k: v for k, v in (values or {}).items()
+                 if v is not None and k not in WEIGHTING_PARAMS}
         known = {p.name for p in self.params}
         extra = sorted(set(given) - known)
         if extra:
@@ -243,9 +210,7 @@ class Strategy:
         self.values: dict[str, float | str] = {
             p.name: p.check(given.get(p.name, p.default), self.name) for p in self.params}
         self.weighting = weighting or self.default_weighting
-        if self.weighting not in WEIGHTINGS:
-            raise UsageError(f"unknown weighting {self.weighting!r}; choose one of "
-                             f"{', '.join(WEIGHTINGS)}")
+        self.weighter: Weighting = _weighter(self.weighting, values or {})
         if tiers is not None and tiers not in self.tier_choices:
             raise UsageError(f"strategy {self.name} acts at tiers "
                              f"{' | '.join(self.tier_choices) or '(none: plain averages)'}, "
@@ -266,7 +231,13 @@ class Strategy:
         if self.tiers is not None:
             out["tiers"] = self.tiers
         out.update(self.values)
+        out.update(self.weighter.values)
         return out
+
+    def weights(self, cw: ChildWeights, rnd: int) -> list[float]:
+        """The children's weights by this strategy's weighting, for the node that produces
+        round ``rnd``."""
+        return self.weighter.weights(cw, rnd)
 
     def label(self) -> str:
         """A short name with the values that differ from the defaults, for reports; a
@@ -277,7 +248,8 @@ class Strategy:
                 if self.values[p.name] != p.default]
         if self.tiers != self.default_tiers:
             diff.append(f"tiers={self.tiers}")
-        weighted = f"+{self.weighting}" if self.weighting != self.default_weighting else ""
+        own = self.weighting == self.default_weighting and not self.weighter.values
+        weighted = "" if own else f"+{self.weighter.label()}"
         return self.name + (f"({', '.join(diff)})" if diff else "") + weighted
 
     # -- the client side ---------------------------------------------------------------
