@@ -33,6 +33,7 @@ from .common import (
 
 if TYPE_CHECKING:
     from ..applications.evaluation import Evaluation
+    from ..strategies.params import Param
 
 
 def inspect(
@@ -229,6 +230,11 @@ class ParamRow(TypedDict):
     help: str
 
 
+def _param_rows(params: tuple[Param, ...]) -> list[ParamRow]:
+    return [ParamRow(name=p.name, default=p.default, range=p.range_text(), help=p.help)
+            for p in params]
+
+
 class StrategyRow(TypedDict):
     """One algorithm in `fedrc strategies --json`."""
 
@@ -265,8 +271,7 @@ def strategies(as_json: JsonOpt = False) -> None:
             name=cls.name, summary=cls.summary, reference=cls.reference,
             weighting=cls.default_weighting, tiers=cls.default_tiers,
             tier_choices=list(cls.tier_choices),
-            params=[ParamRow(name=p.name, default=p.default, range=p.range_text(),
-                             help=p.help) for p in cls.params],
+            params=_param_rows(cls.params),
             state={"vehicle": list(cls.vehicle_state), "edge": list(s.node_state("edge")),
                    "cloud": list(s.node_state("cloud")), "upward": list(s.upward())}))
     lines = []
@@ -277,9 +282,7 @@ def strategies(as_json: JsonOpt = False) -> None:
         lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
                   for p in r["params"]]
     weightings = [WeightingRow(name=w.name, summary=w.summary, reference=w.reference,
-                               params=[ParamRow(name=p.name, default=p.default,
-                                                range=p.range_text(), help=p.help)
-                                       for p in w.params]) for w in WEIGHTINGS.values()]
+                               params=_param_rows(w.params)) for w in WEIGHTINGS.values()]
     lines.append("weightings (--weighting; their parameters with --param):")
     for w in weightings:
         lines.append(f"  {w['name']:<10} {w['summary']}  [{w['reference']}]")
