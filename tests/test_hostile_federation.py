@@ -301,3 +301,24 @@ def test_moto_enforces_the_printed_iam_policies(tmp_path: Path, keys: Path) -> N
         listed = c.list_objects_v2(Bucket="fed", Prefix="run/")["Contents"]
         assert sorted(o["Key"] for o in listed) == ["run/rounds/000001/edges/C/x.fedrc",
                                                     "run/rounds/000001/global.x.fedrc"]
+
+
+def test_a_record_whose_metrics_have_another_shape_is_malformed() -> None:
+    """In an unsigned federation anyone may write a round's record: `metrics` that are not
+    the cloud's shape (frames, paper and dataset scores, groups, worst) make the record
+    malformed, to be ignored, instead of crashing status, the page or the metrics file."""
+    from fedrc_edge.formats.federation import RoundRecord
+
+    scores = {"frames": 3, "paper": {"mIoU": 40.0, "mF1": None},
+              "dataset": {"mIoU": 41.5}}
+    good = {**scores, "groups": {"city-a": scores},
+            "worst": {"paper": {"mIoU": {"group": "city-a", "value": 40.0}}}}
+    base = {"round": 1, "global_sha256": "f" * 64, "closed_at": 0, "closed_by": "quorum",
+            "edges": []}
+    assert RoundRecord.from_json({**base, "metrics": good}).metrics == good
+    assert RoundRecord.from_json({**base, "metrics": None}).metrics is None
+    for bad in ("x", {"paper": "x"}, {**scores, "paper": {"mF1": 1.0}},
+                {**scores, "dataset": {"mIoU": "high"}}, {**scores, "groups": {"a": 1}},
+                {**scores, "worst": {"paper": {"mIoU": {"group": 1, "value": 2.0}}}}):
+        with pytest.raises(ValueError, match="metrics"):
+            RoundRecord.from_json({**base, "metrics": bad})

@@ -105,6 +105,11 @@ def test_a_weighting_is_part_of_the_strategy_record() -> None:
         make_strategy("fedavg", "fair")
     assert list(WEIGHTINGS) == ["fedrc", "proportion", "uniform", "tempered", "schedule",
                                 "floor"]
+    from fedrc_edge.strategies import ALGORITHMS
+    from fedrc_edge.strategies.weightings import WEIGHTING_PARAMS
+
+    # one record holds both kinds of parameter: no name may be an algorithm's and a weighting's
+    assert not WEIGHTING_PARAMS & {p.name for cls in ALGORITHMS.values() for p in cls.params}
 
 
 def test_both_tiers_weigh_by_the_floor(tmp_path: Path, example_logs: Path) -> None:

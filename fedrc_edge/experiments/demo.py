@@ -16,6 +16,7 @@ from ..cloud.first_global import init_global
 from ..edge.edge_round import IngestOptions
 from ..edge.edge_round import ingest as run_ingest
 from ..edge.training import TrainConfig
+from ..maths.metrics import HEADLINE
 from ..strategies import make_strategy
 from ..vehicle_logs.fleet import ReadOptions
 
@@ -61,9 +62,8 @@ def run_demo(out: Path | None, rounds: int = 2, say: Callable[[str], None] = pri
         p, d = ev["paper"], ev["dataset"]
         say(f"round {r}: evaluate on {ev['frames']} test frames: mIoU {p['mIoU']:.2f} "
             f"(dataset-level {d['mIoU']:.2f}), mF1 {p['mF1']:.2f}")
-        history.append({"round": r, "global": str(g), "paper": {k: p[k] for k in (
-            "mIoU", "mPrecision", "mRecall", "mF1")}, "dataset": {k: d[k] for k in (
-                "mIoU", "mPrecision", "mRecall", "mF1")}})
+        history.append({"round": r, "global": str(g), "paper": {k: p[k] for k in HEADLINE},
+                        "dataset": {k: d[k] for k in HEADLINE}})
     secs = time.perf_counter() - t0
     say(f"done in {secs:.1f} s; inspect a checkpoint with: fedrc inspect {g}")
     return {"folder": str(root), "rounds": history, "seconds": secs}

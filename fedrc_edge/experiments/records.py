@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict
 
 from ..errors import FedrcError, UsageError
 from ..maths.convergence import Reached
+from ..maths.metrics import HEADLINE, MEANS
 from ..maths.stats import GaussianDoc
 from ..strategies import Strategy, make_strategy
 from ..strategies.robust import RobustRule, robust_from_json
@@ -25,9 +26,9 @@ from .attacks import Attack
 if TYPE_CHECKING:
     from ..vehicle_logs.fleet import VehicleDoc
 
-METRICS = ("mIoU", "mPrecision", "mRecall", "mF1")
-LITERAL = ("mPrecision_literal", "mF1_literal")  # never-predicted classes left out
-SCORES = (*METRICS, *LITERAL)
+METRICS = HEADLINE
+LITERAL = MEANS[len(HEADLINE):]  # never-predicted classes left out
+SCORES = MEANS
 COLUMNS = ("run", "strategy", "seed", "round", "definition", *SCORES, "covers",
            "seconds", "group")  # group: a test subfolder (a city, a sequence); "" the whole set
 DEFINITIONS = ("paper", "dataset")
@@ -39,8 +40,9 @@ ENTRY_KEYS = ("name", "weighting", "label", "tiers", "seeds", "rounds", "robust"
 
 @dataclass(frozen=True)
 class RobustSpec:
-    """A ``robust`` table: the rule, the parameters given (in the file's order) and the
-    tiers it acts at. Compared by value (an attacked run finds its honest twin by it)."""
+    """A ``robust`` table: the rule, the parameters given (sorted by name, so that two
+    tables compare equal whatever their keys' order) and the tiers it acts at. Compared by
+    value (an attacked run finds its honest twin by it)."""
 
     rule: str
     params: tuple[tuple[str, float], ...] = ()
@@ -48,8 +50,8 @@ class RobustSpec:
 
     @staticmethod
     def from_json(obj: Mapping[str, Any], where: str) -> RobustSpec:
-        spec = RobustSpec(str(obj["rule"]), tuple((k, v) for k, v in obj.items()
-                                                  if k not in ("rule", "tiers")),
+        spec = RobustSpec(str(obj["rule"]), tuple(sorted((k, v) for k, v in obj.items()
+                                                         if k not in ("rule", "tiers"))),
                           str(obj.get("tiers", "cloud")))
         spec.make(where)  # a bad parameter is refused when the file is read
         return spec
@@ -71,7 +73,7 @@ class StrategyEntry:
     attack)."""
 
     name: str
-    params: tuple[tuple[str, float | str], ...] = ()  # the algorithm's own, file order
+    params: tuple[tuple[str, float | str], ...] = ()  # the algorithm's and weighting's, sorted
     weighting: str | None = None
     label: str | None = None
     tiers: str | None = None
@@ -87,7 +89,7 @@ class StrategyEntry:
         where = f"[[strategy]] {name!r}"
         attack = obj.get("attack")
         entry = StrategyEntry(
-            name, tuple((k, v) for k, v in obj.items() if k not in ENTRY_KEYS),
+            name, tuple(sorted((k, v) for k, v in obj.items() if k not in ENTRY_KEYS)),
             _opt(str, obj.get("weighting")), _opt(str, obj.get("label")),
             _opt(str, obj.get("tiers")),
             None if "seeds" not in obj else tuple(int(s) for s in obj["seeds"]),
@@ -294,8 +296,9 @@ class MetricsRow:
     def from_csv(cells: Mapping[str, str | None]) -> MetricsRow:
         """A row as ``csv.DictReader`` gives it; tables written before ``group`` and
         ``seconds`` existed read as the whole set and no time."""
-        scores = {m: None if cells.get(m) in (None, "", "None") else float(str(cells[m]))
-                  for m in SCORES}
+        scores: dict[str, float | None] = {
+            m: None if cells.get(m) in (None, "", "None") else float(str(cells[m]))
+            for m in SCORES}
         seconds = cells.get("seconds")
         return MetricsRow(str(cells["run"]), str(cells["strategy"]), int(str(cells["seed"])),
                           int(str(cells["round"])), str(cells["definition"]),

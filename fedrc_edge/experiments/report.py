@@ -154,9 +154,10 @@ def final_table(c: Curves, at: int | None = None) -> FinalTable:
     for strat, seeds in c.items():
         used = min(at, last_round(seeds)) if at is not None else last_round(seeds)
         last = [series[used] for series in seeds.values()]
-        scores = {m: MeanStd(statistics.fmean(r.value(m) for r in last),
-                             statistics.stdev(r.value(m) for r in last) if len(last) > 1
-                             else 0.0) for m in SCORES}
+        scores: dict[str, MeanStd] = {
+            m: MeanStd(statistics.fmean(r.value(m) for r in last),
+                       statistics.stdev(r.value(m) for r in last) if len(last) > 1 else 0.0)
+            for m in SCORES}
         table[strat] = FinalRow(scores, len(last), used,
                                 tuple(sorted({r.covers for r in last})))
     return table

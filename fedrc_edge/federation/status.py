@@ -102,7 +102,7 @@ def _closed_round(layout: Layout, manifest: Manifest, r: int) -> RoundStatus:
     if record is not None:
         doc["closed_at"] = _utc(record.closed_at)
         doc["closed_by"] = record.closed_by
-        # the record's metrics as the cloud wrote them (`cloud.runner.RoundMetrics`)
+        # a record's metrics have RoundMetrics' shape: `formats.federation` checks it
         doc["metrics"] = None if record.metrics is None else cast(RoundMetrics,
                                                                   dict(record.metrics))
     _list_ignored(doc, [*ignored, *([foreign] if foreign else [])])

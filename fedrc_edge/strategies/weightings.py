@@ -16,6 +16,7 @@ all in float64 from the same distances and sizes (`maths.weights.ChildWeights`).
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import ClassVar
 
@@ -24,7 +25,7 @@ from ..maths.weights import ChildWeights
 from .params import Param
 
 
-class Weighting:
+class Weighting(ABC):
     """One weighting with its parameter values. ``weights`` is given the children's
     distances and sizes (one parent's ``ChildWeights``) and the round the node produces."""
 
@@ -47,8 +48,9 @@ class Weighting:
         assert isinstance(value, float)
         return value
 
+    @abstractmethod
     def weights(self, cw: ChildWeights, rnd: int) -> list[float]:
-        raise NotImplementedError
+        """The children's weights, summing to 1, in the children's order."""
 
     def label(self) -> str:
         """The name, with the parameters that differ from their defaults."""
