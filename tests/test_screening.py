@@ -14,10 +14,11 @@ import torch
 
 from fedrc_edge.cli import main
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
-from fedrc_edge.cloud.screening import ClaimError, cap_weights, check_edge_claims, screen_updates
+from fedrc_edge.cloud.screening import ClaimError, check_edge_claims, screen_updates
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
 from fedrc_edge.formats.header import Header
+from fedrc_edge.maths.weights import cap_weights
 
 from .helpers import SHA0, header, model_tensors
 

@@ -12,6 +12,8 @@ import typer
 from ..errors import UsageError
 from ..files import storage
 from ..files.storage import PathOrURL
+from ..maths.option_values import number
+from ..maths.weights import DEFAULT_BOUND
 from .common import (
     LOC,
     LOCAL,
@@ -80,6 +82,13 @@ def init(
                                        help="Any other strategy parameter (repeatable); see "
                                             "`fedrc strategies`.")
     ] = None,
+    max_weight: Annotated[
+        float, typer.Option(help="The most weight any one child may take, at both tiers (a "
+                                 "vehicle at its edge, an edge at the cloud; raised to 1/K "
+                                 "for K children): FedRC's weights and the proportions both "
+                                 "come from what each child reports of itself. 1: no bound, "
+                                 "the weighting's weights as they are.")
+    ] = DEFAULT_BOUND,
     input_size: Annotated[
         str | None, typer.Option(help="Training input size HxW (images resized bilinearly; "
                                       "masks nearest). Default: the label space's, camvid11 "
@@ -107,6 +116,7 @@ def init(
     known_name("label space", label_space, SPACES)
     known_name("strategy", strategy, ALGORITHMS)
     strat = make_strategy(strategy, weighting, {
+        "max_weight": number("--max-weight", max_weight, 0.0, 1.0, low_open=True),
         **key_values(param or []), **given_params(mu=mu, alpha=alpha, beta=beta,
                                              server_lr=server_lr)}, tiers)
     key = load_key(sign_key)
@@ -239,7 +249,7 @@ def cloud_start(
     starting again is a new FED."""
     from ..cloud.runner import start_federation
     from ..formats.federation import Rules
-    from ..maths.option_values import duration, integer, number
+    from ..maths.option_values import duration, integer
 
     roster = roster_from(trusted_keys)
     edges = None if roster is None else len(set(roster.fingerprints) - {"cloud"})
@@ -290,7 +300,6 @@ def cloud_run(
 
     from ..cloud.runner import CloudAction, CloudOptions, cloud_step
     from ..formats.federation import Layout, read_manifest
-    from ..maths.option_values import number
     from ..runtime.polling import poll
 
     number("--interval", interval, 0.0)

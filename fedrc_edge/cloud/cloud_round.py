@@ -34,7 +34,7 @@ from ..formats.signing import (
 )
 from ..maths.option_values import integer, number
 from ..maths.stats import Gaussian
-from ..maths.weights import ChildWeights, child_weights
+from ..maths.weights import ChildWeights, cap_weights, child_weights
 from ..models import check_model_header, check_model_tensors, tensor_specs
 from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
 from ..strategies import Strategy, is_parameter, state_name, strategy_from_json
@@ -42,7 +42,6 @@ from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
 from .screening import (
     ClaimError,
     Screening,
-    cap_weights,
     check_disjoint_logs,
     check_edge_claims,
     screen_updates,
@@ -347,7 +346,9 @@ class _Pass:
 
 def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
           chosen: list[float]) -> Plan:
-    weights = chosen if opts.max_weight is None else cap_weights(chosen, opts.max_weight)
+    weights = strategy.bound(chosen)
+    if opts.max_weight is not None:
+        weights = cap_weights(weights, opts.max_weight)
     steps = [float(e.header.steps or 0) for e in edges]
     order = [t for t in edges[0].file.tensors if not t.name.startswith(STATE_PREFIX)]
     cloud_keys = strategy.node_state("cloud")
@@ -368,7 +369,8 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     stats = [_edge_gaussian(e) for e in edges]
     cw = child_weights(stats)
     assert edges[0].header.base is not None  # _check_edges
-    plan = _plan(edges, strategy, opts, strategy.weights(cw, edges[0].header.base.round + 1))
+    plan = _plan(edges, strategy, opts,
+                 strategy.chosen_weights(cw, edges[0].header.base.round + 1))
     robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
     hashing = Hashing(edges, plan.order)
@@ -420,7 +422,7 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
     assert head.base is not None  # _check_edges
     children = tuple(
         ChildRecord(e.header.id, "edge", g.n, g.mean, g.var, d, w, pr, sha256=_PLACEHOLDER,
-                    uncapped_weight=u if opts.max_weight is not None else None)
+                    uncapped_weight=u if _bounded(strategy, opts) else None)
         for e, g, d, w, pr, u in zip(edges, stats, cw.distances, plan.weights,
                                      cw.proportion, plan.chosen, strict=True))
     inputs = [file_input("edge", e.path, _PLACEHOLDER) for e in edges]
@@ -436,6 +438,11 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
         label_pixels=_pooled_labels(edges), base=head.base,
         provenance=provenance(config, inputs, seed=None),
         signer=None if opts.sign_key is None else opts.sign_key.signer_record())
+
+
+def _bounded(strategy: Strategy, opts: MergeOptions) -> bool:
+    """Whether a bound applies to the edges' weights (the strategy's or ``--max-weight``)."""
+    return strategy.max_weight is not None or opts.max_weight is not None
 
 
 def _with_digests(header: Header, digests: list[str]) -> Header:

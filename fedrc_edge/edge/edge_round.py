@@ -297,10 +297,13 @@ def _edge_header(base: Base, fleet: FleetStats, edge: _Edge, done: _Rounds,
     """The edge checkpoint's header: its vehicles with their Gaussians and weights, the
     pooled label histogram, the base it trained from, and its provenance."""
     cw, strategy = fleet.weights, edge.strategy
-    weights = strategy.weights(cw, base.header.round + 1)
-    children = tuple(_vehicle_record(v, d, w, pr, f, done.records[v.id])
-                     for v, d, w, pr, f in zip(fleet.vehicles, cw.distances, weights,
-                                               cw.proportion, cw.fedrc, strict=True))
+    chosen = strategy.chosen_weights(cw, base.header.round + 1)
+    weights = strategy.bound(chosen)
+    children = tuple(
+        replace(_vehicle_record(v, d, w, pr, f, done.records[v.id]),
+                uncapped_weight=u if strategy.max_weight is not None else None)
+        for v, d, w, pr, f, u in zip(fleet.vehicles, cw.distances, weights, cw.proportion,
+                                     cw.fedrc, chosen, strict=True))
     config = {"edge_id": opts.edge_id, "edge_rounds": opts.edge_rounds,
               "training": train.to_json(), "strategy": strategy.to_json(),
               "image_topic": opts.read.topics.image, "mask_topic": opts.read.topics.mask,

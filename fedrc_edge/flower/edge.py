@@ -44,10 +44,14 @@ def write_edge_checkpoint(out: str | Path, arrays: Any, children: Mapping[str, M
     stats = [(int(children[i]["num-examples"]), float(children[i][MEAN_KEY]),
               float(children[i][VAR_KEY])) for i in ids]
     cw = fedrc_weighting(stats)
-    chosen = strategy.weights(cw, b.header.round + 1)
-    kids = tuple(ChildRecord(i, "vehicle", n, m, v, d, w, p, fedrc_weight=f, frames=n)
-                 for i, (n, m, v), d, w, p, f in zip(ids, stats, cw.distances, chosen,
-                                                      cw.proportion, cw.fedrc, strict=True))
+    chosen = strategy.chosen_weights(cw, b.header.round + 1)
+    held = strategy.bound(chosen)
+    bounded = strategy.max_weight is not None
+    kids = tuple(ChildRecord(i, "vehicle", n, m, v, d, w, p, fedrc_weight=f, frames=n,
+                             uncapped_weight=u if bounded else None)
+                 for i, (n, m, v), d, w, p, f, u in zip(ids, stats, cw.distances, held,
+                                                         cw.proportion, cw.fedrc, chosen,
+                                                         strict=True))
     config = {"edge_id": edge_id, "trained_by": "flower", "children": len(ids),
               "weighting": strategy.weighting}
     header = Header(kind="edge", id=edge_id, round=b.header.round + 1, model=b.header.model,

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import STATE_PREFIX
-from ..maths.weights import ChildWeights
-from .params import Param
+from ..maths.weights import ChildWeights, cap_weights
+from .params import MAX_WEIGHT, Param
 from .weightings import WEIGHTING_PARAMS, Weighting, weighting
 
 if TYPE_CHECKING:
@@ -201,7 +201,7 @@ class Strategy:
     def __init__(self, weighting: str | None = None,
                  values: Mapping[str, object] | None = None, tiers: str | None = None) -> None:
         given = {k: v for k, v in (values or {}).items()
-                 if v is not None and k not in WEIGHTING_PARAMS}
+                 if v is not None and k not in WEIGHTING_PARAMS and k != MAX_WEIGHT.name}
         known = {p.name for p in self.params}
         extra = sorted(set(given) - known)
         if extra:
@@ -209,6 +209,9 @@ class Strategy:
                              + (f" (it takes {', '.join(sorted(known))})" if known else ""))
         self.values: dict[str, float | str] = {
             p.name: p.check(given.get(p.name, p.default), self.name) for p in self.params}
+        bound = (values or {}).get(MAX_WEIGHT.name)
+        self.max_weight: float | None = (
+            None if bound is None else float(MAX_WEIGHT.check(bound, self.name)))
         self.weighting = weighting or self.default_weighting
         self.weighter: Weighting = _weighter(self.weighting, values or {})
         if tiers is not None and tiers not in self.tier_choices:
@@ -232,12 +235,27 @@ class Strategy:
             out["tiers"] = self.tiers
         out.update(self.values)
         out.update(self.weighter.values)
+        if self.max_weight is not None:
+            out[MAX_WEIGHT.name] = self.max_weight
         return out
 
-    def weights(self, cw: ChildWeights, rnd: int) -> list[float]:
-        """The children's weights by this strategy's weighting, for the node that produces
-        round ``rnd``."""
+    def chosen_weights(self, cw: ChildWeights, rnd: int) -> list[float]:
+        """The children's weights by this strategy's weighting, before the bound, for the
+        node that produces round ``rnd``."""
         return self.weighter.weights(cw, rnd)
+
+    def bound(self, weights: list[float]) -> list[float]:
+        """``weights`` with no child above ``max_weight`` (the excess shared by the others
+        in their ratios, `cap_weights`); a bound under 1/K is raised to 1/K, the uniform
+        weights, since K weights summing to 1 cannot all sit below it."""
+        if self.max_weight is None:
+            return list(weights)
+        return cap_weights(weights, max(self.max_weight, 1.0 / len(weights)))
+
+    def weights(self, cw: ChildWeights, rnd: int) -> list[float]:
+        """The children's weights for the node that produces round ``rnd``: the weighting's,
+        held to the strategy's bound on one child's weight."""
+        return self.bound(self.chosen_weights(cw, rnd))
 
     def label(self) -> str:
         """A short name with the values that differ from the defaults, for reports; a
@@ -248,6 +266,8 @@ class Strategy:
                 if self.values[p.name] != p.default]
         if self.tiers != self.default_tiers:
             diff.append(f"tiers={self.tiers}")
+        if self.max_weight is not None:
+            diff.append(f"max_weight={self.max_weight:g}")
         own = self.weighting == self.default_weighting and not self.weighter.values
         weighted = "" if own else f"+{self.weighter.label()}"
         return self.name + (f"({', '.join(diff)})" if diff else "") + weighted
