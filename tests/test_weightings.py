@@ -104,7 +104,7 @@ def test_a_weighting_is_part_of_the_strategy_record() -> None:
     with pytest.raises(UsageError, match="unknown weighting 'fair'"):
         make_strategy("fedavg", "fair")
     assert list(WEIGHTINGS) == ["fedrc", "proportion", "uniform", "tempered", "schedule",
-                                "floor"]
+                                "floor", "qffl"]
     from fedrc_edge.strategies import ALGORITHMS
     from fedrc_edge.strategies.weightings import WEIGHTING_PARAMS
 
@@ -120,7 +120,7 @@ def test_both_tiers_weigh_by_the_floor(tmp_path: Path, example_logs: Path) -> No
     g0, out = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
     assert main(["init", "--out", str(g0), "--model", "deeplabv3plus-tiny", "--label-space",
                  "camvid11", "--input-size", "32x48", "--strategy", "fedavg", "--weighting",
-                 "floor", "--param", "floor=0.9"]) == 0
+                 "floor", "--param", "floor=0.9", "--max-weight", "1"]) == 0
     edges = []
     for city in ("city-a", "city-b"):
         e = tmp_path / f"{city}.fedrc"
@@ -165,3 +165,99 @@ def test_users_find_the_weightings(capsys: pytest.CaptureFixture[str]) -> None:
     validate(exp, experiment_schema(), "exp.toml")
     labels = [r.label for r in ExperimentFile.from_json(exp).runs()]
     assert labels == ["fedavg+tempered(gamma=0.3)", "feddyn+schedule(schedule_rounds=5)"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(gaussians, st.floats(0.0, 6.0), st.data())
+def test_qffl_tilts_the_proportions_by_the_start_losses(
+        children: list[tuple[int, float, float]], q: float, data: st.DataObject) -> None:
+    """q-FFL (Li et al. 2020): the gradient of sum_k p_k F_k^(q+1) / (q+1) is
+    sum_k p_k F_k^q grad F_k, so the children's updates are averaged with p_k F_k^q."""
+    import dataclasses
+
+    losses = data.draw(st.lists(st.floats(0.01, 10.0), min_size=len(children),
+                                max_size=len(children)))
+    cw = dataclasses.replace(_cw(children), losses=losses)
+    got = weighting("qffl", {"q": q}).weights(cw, 1)
+    n = np.array([c[0] for c in children], dtype=np.float64)
+    want = n / n.sum() * np.array(losses) ** q
+    np.testing.assert_allclose(got, want / want.sum(), rtol=1e-12)
+    assert weighting("qffl", {"q": 0.0}).weights(cw, 1) == cw.proportion
+    with pytest.raises(Exception, match="start_loss"):
+        weighting("qffl").weights(_cw(children), 1)
+
+
+def test_the_start_loss_is_the_pixel_mean_cross_entropy() -> None:
+    """The loss a vehicle reports for q-FFL: cross-entropy of the model it received, in eval
+    mode, over every labelled pixel of its frames, computed here in one batch by torch."""
+    import torch
+    import torch.nn.functional as F
+
+    from fedrc_edge.edge.frames import Sample, to_tensors
+    from fedrc_edge.edge.training import start_loss
+    from fedrc_edge.models import build_model
+
+    rng = np.random.default_rng(3)
+    samples = [Sample(rng.integers(0, 256, (16, 24, 3), dtype=np.uint8),
+                      rng.choice([0, 1, 2, 255], (16, 24)).astype(np.uint8)) for _ in range(11)]
+
+    class Frames:
+        def epoch(self, rng: np.random.Generator) -> list[Sample]:
+            return [samples[i] for i in rng.permutation(len(samples))]
+
+    torch.manual_seed(0)
+    model = build_model("deeplabv3plus-tiny", 11)
+    got = start_loss(model, Frames(), None, torch.device("cpu"), batch_size=4)  # type: ignore[arg-type]
+    model.eval()
+    x, y = to_tensors(samples)
+    with torch.no_grad():
+        per_pixel = F.cross_entropy(model(x), y, ignore_index=255, reduction="sum")
+    assert got == pytest.approx(float(per_pixel) / int((y != 255).sum()), rel=1e-5)
+
+
+def test_both_tiers_weigh_by_qffl(tmp_path: Path, example_logs: Path,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """``--weighting qffl --param q=2``: each vehicle reports its start loss, its edge
+    weighs by p_k F_k^2 and reports the frame-weighted loss, the cloud weighs the edges by
+    theirs; an edge without one is refused at merge."""
+    import json
+
+    from fedrc_edge.cli import main
+    from fedrc_edge.formats.checkpoint import write_checkpoint
+
+    g0, out = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
+    assert main(["init", "--out", str(g0), "--model", "deeplabv3plus-tiny", "--label-space",
+                 "camvid11", "--input-size", "32x48", "--strategy", "fedavg", "--weighting",
+                 "qffl", "--param", "q=2", "--max-weight", "1"]) == 0
+    edges = []
+    for city in ("city-a", "city-b"):
+        e = tmp_path / f"{city}.fedrc"
+        assert main(["ingest", str(example_logs / city), "--base", str(g0), "--edge-id", city,
+                     "--out", str(e), "--local-steps", "1", "--batch-size", "2",
+                     "--seed", "0"]) == 0
+        edges.append(e)
+        h = read_header(e)
+        p = np.array([c.proportion for c in h.children])
+        f = np.array([c.start_loss for c in h.children], dtype=np.float64)
+        assert (f > 0).all()
+        np.testing.assert_allclose([c.weight for c in h.children], p * f**2 / (p * f**2).sum(),
+                                   rtol=1e-12)
+        assert h.start_loss == pytest.approx(float((p * f).sum()), rel=1e-12)
+    assert main(["merge", *map(str, edges), "--base", str(g0), "--out", str(out)]) == 0
+    h = read_header(out)
+    p = np.array([c.proportion for c in h.children])
+    f = np.array([read_header(e).start_loss for e in edges], dtype=np.float64)
+    np.testing.assert_allclose([c.weight for c in h.children], p * f**2 / (p * f**2).sum(),
+                               rtol=1e-12)
+    assert [c.start_loss for c in h.children] == list(f)
+    # an edge that leaves its start loss out cannot be weighed: refused, one line
+    doc = read_header(edges[1]).to_json()
+    del doc["start_loss"]
+    import safetensors.torch
+
+    write_checkpoint(edges[1], doc, safetensors.torch.load_file(str(edges[1])), force=True)
+    capsys.readouterr()
+    assert main(["merge", *map(str, edges), "--base", str(g0), "--out",
+                 str(tmp_path / "g1b.fedrc")]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "start_loss" in err[0], json.dumps(err)

@@ -80,10 +80,16 @@ def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
                      "as it pools more images)")
     lines.append("  base      " + (f"round {h.base.round} sha256 {h.base.sha256}"
                                    if h.base else "none"))
+    bound = h.strategy.to_json().get("max_weight")
+    if bound is not None:
+        lines.append(f"  bound     no child above weight {bound} (raised to 1/K for K "
+                     "children); before: the weighting's weight")
     for c in h.children:
+        before = "" if c.uncapped_weight is None else f" (before {c.uncapped_weight:.4f})"
+        loss = "" if c.start_loss is None else f" start_loss={c.start_loss:.4f}"
         lines.append(f"  {c.kind:<8}  {c.id:<16} n={c.n:<6} mean={c.mean:.4f} "
-                     f"var={c.var:.4f} D_B={c.distance:.3e} weight={c.weight:.4f} "
-                     f"proportion={c.proportion:.4f}")
+                     f"var={c.var:.4f} D_B={c.distance:.3e} weight={c.weight:.4f}{before} "
+                     f"proportion={c.proportion:.4f}{loss}")
     p = h.provenance
     lines.append(f"  written   {p.created_at} by {p.tool} {p.version} "
                  f"(torch {p.torch}, {p.device})")

@@ -368,6 +368,8 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     header written last. ``measures``: the set's, for a rule that needs them first."""
     stats = [_edge_gaussian(e) for e in edges]
     cw = child_weights(stats)
+    if strategy.needs_start_loss:  # every edge has one (_check_upward)
+        cw = replace(cw, losses=[float(e.header.start_loss or 0.0) for e in edges])
     assert edges[0].header.base is not None  # _check_edges
     plan = _plan(edges, strategy, opts,
                  strategy.chosen_weights(cw, edges[0].header.base.round + 1))
@@ -422,7 +424,8 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
     assert head.base is not None  # _check_edges
     children = tuple(
         ChildRecord(e.header.id, "edge", g.n, g.mean, g.var, d, w, pr, sha256=_PLACEHOLDER,
-                    uncapped_weight=u if _bounded(strategy, opts) else None)
+                    uncapped_weight=u if _bounded(strategy, opts) else None,
+                    start_loss=e.header.start_loss)
         for e, g, d, w, pr, u in zip(edges, stats, cw.distances, plan.weights,
                                      cw.proportion, plan.chosen, strict=True))
     inputs = [file_input("edge", e.path, _PLACEHOLDER) for e in edges]
@@ -486,7 +489,7 @@ def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:
     """Each edge carries exactly the state its strategy hands up (float32, one per
     parameter, of the parameter's shape) and the header fields its cloud rule needs."""
     for e in edges:
-        for name in strategy.edge_fields:
+        for name in strategy.required_edge_fields():
             value = getattr(e.header, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
                 raise ClaimError(str(e.path), name, f"{value!r}: strategy {strategy.name} "

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -26,6 +27,7 @@ from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, require_valid
 from ..maths.labels import check_compatible, label_space
 from ..maths.option_values import check_ident, integer, number
+from ..maths.weights import ChildWeights
 from ..models import build_model
 from ..models.device import pick_device
 from ..models.from_checkpoint import check_input_size, check_model_values
@@ -282,10 +284,9 @@ def _run_edge_rounds(edge: _Edge, fleet: FleetStats, frames: dict[str, VehicleFr
     if opts.tensorboard is not None:
         edge.events = EventLog(run_folder(opts.tensorboard, f"edge-{opts.edge_id}",
                                           f"round-{new_round:03d}"))
-    weights = edge.strategy.weights(fleet.weights, new_round)
     try:
-        return _edge_rounds(edge, fleet.vehicles, weights, frames, start, edge_state,
-                            veh_state, opts.edge_rounds)
+        return _edge_rounds(edge, fleet.vehicles, (fleet.weights, new_round), frames, start,
+                            edge_state, veh_state, opts.edge_rounds)
     finally:
         if edge.events is not None:
             edge.events.close()
@@ -296,14 +297,15 @@ def _edge_header(base: Base, fleet: FleetStats, edge: _Edge, done: _Rounds,
                  device: str) -> Header:
     """The edge checkpoint's header: its vehicles with their Gaussians and weights, the
     pooled label histogram, the base it trained from, and its provenance."""
-    cw, strategy = fleet.weights, edge.strategy
+    cw, strategy = done.weighed, edge.strategy
     chosen = strategy.chosen_weights(cw, base.header.round + 1)
     weights = strategy.bound(chosen)
+    losses: list[float | None] = list(cw.losses) if cw.losses else [None] * len(weights)
     children = tuple(
         replace(_vehicle_record(v, d, w, pr, f, done.records[v.id]),
-                uncapped_weight=u if strategy.max_weight is not None else None)
-        for v, d, w, pr, f, u in zip(fleet.vehicles, cw.distances, weights, cw.proportion,
-                                     cw.fedrc, chosen, strict=True))
+                uncapped_weight=u if strategy.max_weight is not None else None, start_loss=s)
+        for v, d, w, pr, f, u, s in zip(fleet.vehicles, cw.distances, weights, cw.proportion,
+                                        cw.fedrc, chosen, losses, strict=True))
     config = {"edge_id": opts.edge_id, "edge_rounds": opts.edge_rounds,
               "training": train.to_json(), "strategy": strategy.to_json(),
               "image_topic": opts.read.topics.image, "mask_topic": opts.read.topics.mask,
@@ -320,6 +322,8 @@ def _edge_header(base: Base, fleet: FleetStats, edge: _Edge, done: _Rounds,
         stats=GaussianRecord(cw.parent.n, cw.parent.mean, cw.parent.var),
         children=children, label_pixels=tuple(edge.edge_hist),
         base=BaseRef(base.sha256, base.header.round), steps=done.effective_steps,
+        start_loss=None if cw.losses is None else math.fsum(
+            p * s for p, s in zip(cw.proportion, cw.losses, strict=True)),
         provenance=provenance(config, inputs, seed=opts.seed, device=device))
 
 
@@ -387,7 +391,7 @@ class _Edge:
             global_label_pixels=self.global_hist, lr=self.train.lr)
         return VehicleJob(v.id, self.model_id, start, ctx, self.strategy.to_json(), self.train,
                           frames, _seed(*self.seed, r2, v.id), str(self.device),
-                          torch.get_num_threads())
+                          torch.get_num_threads(), r2 == 0 and self.strategy.needs_start_loss)
 
 
 @dataclass
@@ -408,21 +412,31 @@ class _Rounds:
     up: KeyedTensors
     records: dict[str, _Trained]
     effective_steps: float
+    weighed: ChildWeights  # what the vehicles were weighed by (start losses included)
 
 
-def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weights: Sequence[float],
+def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weighing: tuple[ChildWeights, int],
                  frames: dict[str, VehicleFrames], start: dict[str, torch.Tensor],
                  edge_state: KeyedTensors, veh_state: dict[str, KeyedTensors], rounds: int
                  ) -> _Rounds:
     """Train every vehicle and aggregate, ``rounds`` times, each round starting from the
-    model the last one hands its children."""
+    model the last one hands its children; ``weighing``: the vehicles' distances and sizes
+    and the round the edge produces (a weighting on start losses has them after the first
+    edge round's training, every vehicle's, before any is aggregated)."""
     records = {v.id: _Trained() for v in vehicles}
     carried: KeyedTensors = {}
     out, effective = start, 0.0
+    cw, rnd = weighing
+    weights = edge.strategy.weights(cw, rnd) if not edge.strategy.needs_start_loss else []
     for r2 in range(rounds):
         jobs = [edge.job(v, frames[v.id], start, veh_state.get(v.id, {}), r2) for v in vehicles]
         results: Iterable[TrainResult] = edge.executor.train(jobs, edge.model,
                                                              edge.step_reporter(r2))
+        if r2 == 0 and edge.strategy.needs_start_loss:
+            results = list(results)
+            cw = replace(cw, losses=[_start_loss(res, v.id) for v, res in zip(vehicles, results,
+                                                                             strict=True)])
+            weights = edge.strategy.weights(cw, rnd)
         nodes = {k: NodeAggregation(edge.strategy, "edge", k, t.is_floating_point(),
                                     {key: ts[k] for key, ts in edge.down.items() if k in ts})
                  for k, t in start.items()}
@@ -445,7 +459,13 @@ def _edge_rounds(edge: _Edge, vehicles: Sequence[VehicleStats], weights: Sequenc
         centers = _robust_centers(robust, values, wts, start)
         out, start, edge_state, carried = _finish_edge_round(nodes, start, edge_state, carried,
                                                              centers)
-    return _Rounds(out, edge_state, veh_state, carried, records, effective)
+    return _Rounds(out, edge_state, veh_state, carried, records, effective, cw)
+
+
+def _start_loss(res: TrainResult, vehicle: str) -> float:
+    if res.start_loss is None:  # the job asked for it: a bug if it is missing
+        raise AssertionError(f"vehicle {vehicle}: no start loss measured")
+    return res.start_loss
 
 
 def _vehicles_robust_plan(edge: _Edge, vehicles: Sequence[VehicleStats],

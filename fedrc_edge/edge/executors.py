@@ -44,6 +44,7 @@ class VehicleJob:
     seed: int
     device: str
     threads: int  # torch's intra-op threads, as in the process that made the job
+    measure_start: bool = False  # the first edge round of a weighting on start losses
 
 
 def run_vehicle_job(job: VehicleJob, model: torch.nn.Module | None = None,
@@ -58,9 +59,10 @@ def run_vehicle_job(job: VehicleJob, model: torch.nn.Module | None = None,
         torch.set_num_threads(job.threads)
     net = model if model is not None else _worker_model(job.model)
     net.load_state_dict(job.start)
-    hooks = strategy_from_json(job.strategy).client(job.ctx)
-    return train_vehicle(net, job.frames, job.train, hooks, job.seed, torch.device(job.device),
-                         on_step)
+    strategy = strategy_from_json(job.strategy)
+    return train_vehicle(net, job.frames, job.train, strategy.client(job.ctx), job.seed,
+                         torch.device(job.device), on_step,
+                         measure_start=job.measure_start)
 
 
 _BUILT: dict[tuple[str, int], torch.nn.Module] = {}

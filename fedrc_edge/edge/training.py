@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -75,6 +75,7 @@ class TrainResult:
     client: ClientOutput = field(default_factory=ClientOutput)
     step_losses: list[float] = field(default_factory=list)  # the task loss of every step
     seconds: float = 0.0  # wall time of the steps
+    start_loss: float | None = None  # the task loss on every frame before the first step
 
 
 def planned_steps(frames: int, cfg: TrainConfig) -> int:
@@ -179,13 +180,16 @@ def train_vehicle(
     seed: int,
     device: torch.device,
     on_step: Callable[[], None] | None = None,
+    measure_start: bool = False,
 ) -> TrainResult:
-    """Train a segmentation ``model`` (holding w_start) on one vehicle's frames."""
+    """Train a segmentation ``model`` (holding w_start) on one vehicle's frames; with
+    ``measure_start``, first measure its task loss on all of them (q-FFL's F_k)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model.to(device).train()
     weight = None if hooks.class_weights is None else hooks.class_weights.to(device)
     use_amp = device.type == "cuda"
+    start = start_loss(model.to(device), frames, weight, device) if measure_start else None
+    model.train()
 
     def closures() -> Iterator[Callable[[], torch.Tensor]]:
         for batch in batches(frames, cfg, rng):
@@ -199,7 +203,32 @@ def train_vehicle(
 
             yield task
 
-    return local_update(model, closures(), cfg, hooks, on_step)
+    result = local_update(model, closures(), cfg, hooks, on_step)
+    return replace(result, start_loss=start) if measure_start else result
+
+
+def start_loss(model: nn.Module, frames: VehicleFrames, weight: torch.Tensor | None,
+               device: torch.device, batch_size: int = 8) -> float:
+    """The task loss of ``model`` in eval mode on every frame, unaugmented, as the mean over
+    all valid pixels (a frame with more labelled pixels counts more, as in training)."""
+    model.eval()
+    total, pixels = 0.0, 0
+    batch: list[Sample] = []
+    with torch.no_grad():
+        for s in [*frames.epoch(np.random.default_rng(0)), None]:
+            if s is not None:
+                batch.append(s)
+            if batch and (s is None or len(batch) == batch_size):
+                x, y = to_tensors(batch)
+                x, y = x.to(device), y.to(device)
+                valid = int((y != IGNORE).sum())
+                if valid:
+                    total += float(task_loss(model(x).float(), y, weight)) * valid
+                    pixels += valid
+                batch = []
+    if pixels == 0:
+        raise FedrcError("a vehicle has no labelled pixel to measure its start loss on")
+    return total / pixels
 
 
 def task_loss(logits: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None

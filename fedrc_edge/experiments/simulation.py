@@ -109,12 +109,13 @@ def experiment_schema() -> dict[str, Any]:
     allowed in a ``[[strategy]]`` entry (so a typo is still an unknown key, and a new
     algorithm or weighting needs no edit here)."""
     from ..strategies import ALGORITHMS
+    from ..strategies.params import MAX_WEIGHT
     from ..strategies.weightings import WEIGHTINGS
 
     schema = packaged_schema("experiment")
     props = schema["properties"]["strategy"]["items"]["properties"]
     params = [p for cls in ALGORITHMS.values() for p in cls.params]
-    params += [p for w in WEIGHTINGS.values() for p in w.params]
+    params += [p for w in WEIGHTINGS.values() for p in w.params] + [MAX_WEIGHT]
     for param in params:
         props[param.name] = {"enum": list(param.choices)} if param.choices else {
             "type": "number"}

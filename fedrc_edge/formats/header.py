@@ -158,6 +158,7 @@ class ChildRecord:
     unlabeled: int | None = None
     steps: float | None = None
     final_loss: float | None = None
+    start_loss: float | None = None  # at the start of its round, on its own frames (qffl)
     label_space: str | None = None
     label_pixels: tuple[int, ...] | None = None
     files: tuple[FileRecord, ...] | None = None
@@ -325,6 +326,7 @@ class Header:
     provenance: Provenance
     label_pixels: tuple[int, ...] | None = None
     steps: float | None = None
+    start_loss: float | None = None  # an edge's: its vehicles' start losses, frame-weighted
     signer: Signer | None = None
     screening: ScreeningRecord | None = None
     format: str = "fedrc-checkpoint"
@@ -344,7 +346,7 @@ class Header:
             base=None if obj["base"] is None else BaseRef.from_json(obj["base"]),
             provenance=Provenance.from_json(obj["provenance"]),
             label_pixels=None if hist is None else tuple(hist),
-            steps=obj.get("steps"),
+            steps=obj.get("steps"), start_loss=obj.get("start_loss"),
             signer=None if obj.get("signer") is None else Signer.from_json(obj["signer"]),
             screening=None if obj.get("screening") is None
             else ScreeningRecord.from_json(obj["screening"]),
@@ -365,6 +367,8 @@ class Header:
         out["base"] = None if self.base is None else self.base.to_json()
         if self.steps is not None:
             out["steps"] = self.steps
+        if self.start_loss is not None:
+            out["start_loss"] = self.start_loss
         out["provenance"] = self.provenance.to_json()
         if self.signer is not None:
             out["signer"] = self.signer.to_json()

@@ -67,6 +67,9 @@ class ChildWeights:
     fedrc: list[float]
     proportion: list[float]
     uniform: list[float]
+    # each child's loss at the start of its round on its own data (q-FFL's F_k), where
+    # the weighting needs it and the children report it
+    losses: list[float] | None = None
 
 
 

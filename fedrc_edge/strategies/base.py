@@ -239,6 +239,15 @@ class Strategy:
             out[MAX_WEIGHT.name] = self.max_weight
         return out
 
+    @property
+    def needs_start_loss(self) -> bool:
+        """Whether the weighting weighs by each child's loss at the start of its round."""
+        return "start_loss" in self.weighter.edge_fields
+
+    def required_edge_fields(self) -> tuple[str, ...]:
+        """The edge-header fields the cloud needs: the rule's and the weighting's."""
+        return (*self.edge_fields, *self.weighter.edge_fields)
+
     def chosen_weights(self, cw: ChildWeights, rnd: int) -> list[float]:
         """The children's weights by this strategy's weighting, before the bound, for the
         node that produces round ``rnd``."""

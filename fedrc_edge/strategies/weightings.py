@@ -11,6 +11,8 @@ all in float64 from the same distances and sizes (`maths.weights.ChildWeights`).
   round K + 1: p_k = (1 - λ) fedrc_k + λ proportion_k, λ = min(1, (r - 1) / K).
 - ``floor``: FedRC's weights with no child below φ times its proportion weight (the floored
   children hold exactly that; the rest share what is left in FedRC's ratios).
+- ``qffl``: q-FFL's loss-tilted weights, p_k ∝ (n_k / n) F_k^q, F_k the loss child k
+  reports on its own frames at the start of its round; q = 0 is the proportions.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import ClassVar
 
-from ..errors import UsageError
+from ..errors import FedrcError, UsageError
 from ..maths.weights import ChildWeights
 from .params import Param
 
@@ -33,6 +35,9 @@ class Weighting(ABC):
     summary: ClassVar[str]
     reference: ClassVar[str]
     params: ClassVar[tuple[Param, ...]] = ()
+    # the header fields a child must report for these weights (formats/checkpoint.md §3):
+    # the edges' at the cloud; the vehicles' are measured in their training
+    edge_fields: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, values: Mapping[str, object] | None = None) -> None:
         given = {k: v for k, v in (values or {}).items() if v is not None}
@@ -148,8 +153,30 @@ class Floor(Weighting):
         return out
 
 
+class QFFL(Weighting):
+    name = "qffl"
+    summary = ("q-FFL's loss-tilted weights: p_k ∝ (n_k / n) F_k^q, F_k the child's loss "
+               "on its own frames at the start of its round")
+    reference = "Li et al., Fair Resource Allocation in Federated Learning, ICLR 2020"
+    params = (Param("q", 1.0, "the tilt: 0 the proportions; larger weighs the worse-off "
+                    "children up", 0.0, None),)
+    edge_fields = ("start_loss",)
+
+    def weights(self, cw: ChildWeights, rnd: int) -> list[float]:
+        # the gradient of q-FFL's objective sum_k p_k F_k^(q+1) / (q+1) is
+        # sum_k p_k F_k^q grad F_k: the children's updates averaged with p_k F_k^q
+        if cw.losses is None:
+            raise FedrcError("weighting qffl needs each child's loss at the start of its "
+                             "round (start_loss)")
+        q = self.num("q")
+        if q == 0.0:
+            return list(cw.proportion)
+        tilted = [p * f ** q for p, f in zip(cw.proportion, cw.losses, strict=True)]
+        return _normalised(tilted) if math.fsum(tilted) > 0 else list(cw.proportion)
+
+
 WEIGHTINGS: dict[str, type[Weighting]] = {
-    cls.name: cls for cls in (FedRC, Proportion, Uniform, Tempered, Schedule, Floor)}
+    cls.name: cls for cls in (FedRC, Proportion, Uniform, Tempered, Schedule, Floor, QFFL)}
 WEIGHTING_PARAMS = frozenset(p.name for cls in WEIGHTINGS.values() for p in cls.params)
 
 
