@@ -76,3 +76,32 @@ def test_short_runs_compared_at_their_last_round(tmp_path: Path) -> None:
     rtt = paper["rounds_to_target"]["mIoU"]["rounds"]["feddyn"]
     assert rtt["horizon"] == 4 and rtt["censored"] == 2
     json.dumps(doc)
+
+
+def test_the_pareto_front_by_hand(tmp_path: Path) -> None:
+    """Three algorithms: A fast and unfair, B slow and fair, C slower than B and less fair
+    (beaten by B on both); a censored seed counts at the horizon."""
+    from fedrc_edge.experiments.pareto import pareto_markdown, pareto_points, plot_pareto
+    from fedrc_edge.maths.convergence import Reached
+
+    class Row:
+        def __init__(self, v: float) -> None:
+            self.v = v
+
+        def value(self, m: str) -> float:
+            return self.v
+
+    rounds = {"A": Reached({0: 5, 1: 7}, 20), "B": Reached({0: 10, 1: None}, 20),
+              "C": Reached({0: 16, 1: 18}, 20)}
+    worst = {"A": {0: {20: Row(10.0)}, 1: {20: Row(12.0)}},
+             "B": {0: {19: Row(15.0), 20: Row(20.0)}, 1: {20: Row(18.0)}},
+             "C": {0: {20: Row(14.0)}, 1: {20: Row(16.0)}}}
+    points = {p.strategy: p for p in pareto_points(rounds, worst, 20)}  # type: ignore[arg-type]
+    assert points["A"].front and points["B"].front and not points["C"].front
+    assert points["B"].x() == [10, 20] and points["B"].censored == 1
+    assert points["B"].worst == {0: 20.0, 1: 18.0}  # at the horizon, not the last row seen
+    md = "\n".join(pareto_markdown(list(points.values()), "p.png"))
+    assert "| B | >15.0 [10, >20] (1 of 2 not reached) | 19.00 [18.00, 20.00] | yes |" in md
+    assert "| C | 17.0 [16, 18] | 15.00 [14.00, 16.00] |  |" in md
+    plot_pareto(list(points.values()), tmp_path / "p.png", "t")
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

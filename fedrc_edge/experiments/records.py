@@ -25,6 +25,7 @@ from .attacks import Attack
 
 if TYPE_CHECKING:
     from ..vehicle_logs.fleet import VehicleDoc
+    from .pareto import ParetoPoint
 
 METRICS = HEADLINE
 LITERAL = MEANS[len(HEADLINE):]  # never-predicted classes left out
@@ -457,6 +458,8 @@ class GroupTables:
     groups: dict[str, FinalTable]
     worst_final: FinalTable
     worst_rtt: RoundsToTarget | None
+    pareto: tuple[ParetoPoint, ...] = ()  # rounds to target against the worst group
+    pareto_png: str | None = None
 
 
 @dataclass(frozen=True)
@@ -482,7 +485,9 @@ class DefinitionReport:
         if self.groups is not None:
             out["groups"] = {g: _table_json(t) for g, t in self.groups.groups.items()}
             out["worst_group"] = {"final": _table_json(self.groups.worst_final),
-                                  "rounds_to_target": _rtt_json(self.groups.worst_rtt)}
+                                  "rounds_to_target": _rtt_json(self.groups.worst_rtt),
+                                  "pareto": [p.to_json() for p in self.groups.pareto],
+                                  "pareto_png": self.groups.pareto_png}
         return out
 
 

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, TypedDict, cast
 from ..errors import FedrcError
 from ..files.atomic import write_bytes
 from ..maths.convergence import Reached, mean_curve, plateau_round, reached, reduction
+from .pareto import ParetoPoint, pareto_markdown, pareto_points, plot_pareto
 from .records import (
     DEFINITIONS,
     METRICS,
@@ -477,10 +478,12 @@ def _short_final(c: Curves, h: int | None
     return pairs, table, md + [""] + _compositions_md(pairs)
 
 
-def _by_group(rows: list[MetricsRow], definition: str, at: int | None
+def _by_group(rows: list[MetricsRow], definition: str, at: int | None,
+              overall: RoundsToTarget | None, out: Path
               ) -> tuple[GroupTables | None, list[str]]:
-    """Each test group's final mIoU and mF1 per algorithm, the worst group marked, and the
-    rounds-to-target of the worst group's curve (the lowest group at every round)."""
+    """Each test group's final mIoU and mF1 per algorithm, the worst group marked, the
+    rounds-to-target of the worst group's curve (the lowest group at every round), and the
+    rounds to target against the worst group at the horizon (the Pareto picture)."""
     names = groups_of(rows)
     if not names:
         return None, []
@@ -501,7 +504,16 @@ def _by_group(rows: list[MetricsRow], definition: str, at: int | None
             for g in names) + f" | {low} |")
     md += ["", "Bold: the algorithm's worst group. Rounds to target of the worst group's "
            "curve (at each round, the lowest group's value):", ""]
-    return GroupTables(tables, final_table(worst, at), rtt), md + _rtt_md(rtt)[2:] + [""]
+    md += _rtt_md(rtt)[2:] + [""]
+    points: list[ParetoPoint] = []
+    png = None
+    if overall is not None:
+        points = pareto_points(overall.metrics["mIoU"].rounds, worst, overall.horizon)
+        png = f"pareto-{definition}.png"
+        plot_pareto(points, out / png, f"Speed against the worst city ({definition} mIoU, "
+                                       f"horizon {overall.horizon})")
+        md += pareto_markdown(points, png)
+    return GroupTables(tables, final_table(worst, at), rtt, tuple(points), png), md
 
 
 def _definition(out: Path, rows: list[MetricsRow], definition: str, c: Curves
@@ -520,7 +532,7 @@ def _definition(out: Path, rows: list[MetricsRow], definition: str, c: Curves
     md += _rtt_md(rtt) + [""]
     sens = sensitivity(c)
     md += _sensitivity_md(sens)
-    groups, group_md = _by_group(rows, definition, h)
+    groups, group_md = _by_group(rows, definition, h, rtt, out)
     md += group_md
     return DefinitionReport(rtt, table, png.name, tuple(pairs), at_shortest, tuple(sens),
                             groups), md
