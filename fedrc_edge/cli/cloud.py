@@ -62,7 +62,7 @@ def init(
     strategy: Annotated[str, typer.Option(help="Algorithm; see `fedrc strategies`.")] = "fedrc",
     weighting: Annotated[
         str | None,
-        typer.Option(help="proportion | fedrc | uniform | tempered | schedule | floor "
+        typer.Option(help="proportion | fedrc | uniform | tempered | schedule | floor | qffl "
                           "(default: the strategy's own; see `fedrc strategies`; a "
                           "weighting's parameters go in --param, e.g. gamma=0.5)."),
     ] = None,
