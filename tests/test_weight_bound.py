@@ -6,6 +6,7 @@ edges' constant tensors."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -54,7 +55,8 @@ def test_the_bound_by_value(children: list[tuple[int, float, float]], cap: float
     assert make_strategy("fedrc").weights(cw, 1) == cw.fedrc  # no bound: the paper's
 
 
-def test_init_bounds_by_default_and_one_flag_lifts_it(tmp_path: Path) -> None:
+def test_init_bounds_by_default_and_one_flag_lifts_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     a, b = tmp_path / "a.fedrc", tmp_path / "b.fedrc"
     base = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
             "--input-size", "24x32"]
@@ -64,6 +66,10 @@ def test_init_bounds_by_default_and_one_flag_lifts_it(tmp_path: Path) -> None:
                                                  "max_weight": 0.5}
     assert read_header(b).strategy.to_json()["max_weight"] == 1.0
     assert main([*base, "--out", str(tmp_path / "c.fedrc"), "--max-weight", "0"]) == 2
+    capsys.readouterr()
+    assert main(["strategies", "--json"]) == 0  # where a user finds it
+    bound = json.loads(capsys.readouterr().out)["bound"]
+    assert bound["name"] == "max_weight" and bound["init_default"] == 0.5
 
 
 def test_a_heavy_vehicle_is_held_to_the_bound_at_its_edge(

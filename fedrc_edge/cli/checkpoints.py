@@ -261,7 +261,9 @@ def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms: parameters (default and range), default weighting,
     the tiers their server rule can act at, and the state they keep; then the weightings
     any of them can use (--weighting), with their parameters."""
+    from ..maths.weights import DEFAULT_BOUND
     from ..strategies import ALGORITHMS
+    from ..strategies.params import MAX_WEIGHT
     from ..strategies.weightings import WEIGHTINGS
 
     rows: list[StrategyRow] = []
@@ -288,4 +290,8 @@ def strategies(as_json: JsonOpt = False) -> None:
         lines.append(f"  {w['name']:<10} {w['summary']}  [{w['reference']}]")
         lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
                   for p in w["params"]]
-    emit({"strategies": rows, "weightings": weightings}, as_json, "\n".join(lines))
+    bound = _param_rows((MAX_WEIGHT,))[0]
+    lines.append(f"every strategy, any weighting: {bound['name']} in {bound['range']}: "
+                 f"{bound['help']} (fedrc init: {DEFAULT_BOUND:g}; absent: no bound)")
+    emit({"strategies": rows, "weightings": weightings,
+          "bound": {**bound, "init_default": DEFAULT_BOUND}}, as_json, "\n".join(lines))
