@@ -5,39 +5,16 @@ with the range as bars, and which points no other beats on both (the Pareto fron
 from __future__ import annotations
 
 import statistics
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from .records import ParetoPoint
 
 if TYPE_CHECKING:
     from ..maths.convergence import Reached
     from .records import MetricsRow
 
     Curves = dict[str, dict[int, dict[int, MetricsRow]]]
-
-
-@dataclass(frozen=True)
-class ParetoPoint:
-    """One algorithm: rounds to target per seed (None: not reached by the horizon, counted
-    at the horizon in the mean and the range, so those are lower bounds), and its worst
-    group's mIoU at the horizon per seed."""
-
-    strategy: str
-    rounds: dict[int, int | None]
-    worst: dict[int, float]
-    horizon: int
-    front: bool = False
-
-    def x(self) -> list[int]:
-        return [self.horizon if r is None else r for r in self.rounds.values()]
-
-    @property
-    def censored(self) -> int:
-        return sum(r is None for r in self.rounds.values())
-
-    def to_json(self) -> dict[str, object]:
-        return {"strategy": self.strategy, "rounds_to_target": self.rounds,
-                "worst_group_miou": self.worst, "horizon": self.horizon, "front": self.front}
 
 
 def pareto_points(rounds: dict[str, Reached], worst: Curves, horizon: int
@@ -67,9 +44,9 @@ def pareto_markdown(points: list[ParetoPoint], png: str) -> list[str]:
     """The picture and its table."""
     md = ["### Speed against the worst city (Pareto)", "", f"![pareto]({png})", "",
           "Rounds to target (all test frames; a seed that never held the target counts at "
-          "the horizon, marked >) against the worst test group's mIoU at the horizon; mean "
-          "over seeds, [min, max]. On the front: no other algorithm is at least as good on "
-          "both and better on one.", "",
+          "the horizon, marked >) against the worst test group's mIoU at the horizon (each "
+          "seed's lowest group); mean over seeds, [min, max]. On the front: no other "
+          "algorithm is at least as good on both and better on one.", "",
           "| algorithm | rounds to target | worst group mIoU | on the front |",
           "|---|---|---|---|"]
     for p in points:

@@ -25,7 +25,6 @@ from .attacks import Attack
 
 if TYPE_CHECKING:
     from ..vehicle_logs.fleet import VehicleDoc
-    from .pareto import ParetoPoint
 
 METRICS = HEADLINE
 LITERAL = MEANS[len(HEADLINE):]  # never-predicted classes left out
@@ -449,6 +448,30 @@ class Composition:
     def to_json(self) -> dict[str, object]:
         return {"rule": self.rule, "round": self.composed.round,
                 "default": self.default.to_json(), "composed": self.composed.to_json()}
+
+
+@dataclass(frozen=True)
+class ParetoPoint:
+    """One algorithm: rounds to target per seed (None: not reached by the horizon, counted
+    at the horizon in the mean and the range, so those are lower bounds), and its worst
+    group's mIoU at the horizon per seed."""
+
+    strategy: str
+    rounds: dict[int, int | None]
+    worst: dict[int, float]
+    horizon: int
+    front: bool = False
+
+    def x(self) -> list[int]:
+        return [self.horizon if r is None else r for r in self.rounds.values()]
+
+    @property
+    def censored(self) -> int:
+        return sum(r is None for r in self.rounds.values())
+
+    def to_json(self) -> dict[str, object]:
+        return {"strategy": self.strategy, "rounds_to_target": self.rounds,
+                "worst_group_miou": self.worst, "horizon": self.horizon, "front": self.front}
 
 
 @dataclass(frozen=True)

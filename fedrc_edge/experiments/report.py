@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, TypedDict, cast
 from ..errors import FedrcError
 from ..files.atomic import write_bytes
 from ..maths.convergence import Reached, mean_curve, plateau_round, reached, reduction
-from .pareto import ParetoPoint, pareto_markdown, pareto_points, plot_pareto
+from .pareto import pareto_markdown, pareto_points, plot_pareto
 from .records import (
     DEFINITIONS,
     METRICS,
@@ -29,6 +29,7 @@ from .records import (
     GroupTables,
     MeanStd,
     MetricsRow,
+    ParetoPoint,
     Report,
     RoundsToTarget,
     Scores,
