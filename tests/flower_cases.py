@@ -144,7 +144,7 @@ def test_a_flower_run_edge_merges_beside_ingest_made_edges(tmp_path: Path,
     g0 = tmp_path / "g0.fedrc"
     assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
                  "--input-size", "32x32", "--out", str(g0), "--sign-key",
-                 str(tmp_path / "keys" / "cloud.key")]) == 0
+                 str(tmp_path / "keys" / "cloud.key"), "--max-weight", "1"]) == 0  # the paper's
     edges = []
     for city in ("city-a", "city-b"):
         out = tmp_path / f"{city}.fedrc"
