@@ -43,7 +43,7 @@ def watched(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dic
     _ok(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11", "--input-size",
          "32x32", "--out", str(g0), "--sign-key", str(keys / "cloud.key")])
     fed = d / "fed"
-    _ok(["cloud", "start", str(fed), "--base", str(g0), "--quorum", "4", "--deadline", "2s",
+    _ok(["cloud", "start", str(fed), "--base", str(g0), "--quorum", "4", "--deadline", "8s",
          "--rounds", "4", "--trusted-keys", str(d / "roster.toml"), "--sign-key",
          str(keys / "cloud.key"), "--eval-logs", str(example_logs / "test"), "--by-folder"])
     cloud = ["cloud", "run", str(fed), "--sign-key", str(keys / "cloud.key"), "--once",
@@ -64,7 +64,7 @@ def watched(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dic
     data = bytearray(b2.read_bytes())
     data[len(data) // 2] ^= 0xFF  # changed after it was signed
     b2.write_bytes(bytes(data))
-    time.sleep(2.1)  # past round 2's deadline
+    time.sleep(8.1)  # past round 2's deadline; round 3's stays ahead while C and A train
     _ok(cloud)  # round 2 by deadline: A merged, B refused, C and D not in
     layout = Layout(fed)
     manifest = read_manifest(layout)
