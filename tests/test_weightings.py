@@ -112,15 +112,15 @@ def test_a_weighting_is_part_of_the_strategy_record() -> None:
     assert not WEIGHTING_PARAMS & {p.name for cls in ALGORITHMS.values() for p in cls.params}
 
 
-def test_both_tiers_weigh_by_the_floor(tmp_path: Path, example_logs: Path) -> None:
-    """A round with ``--weighting floor --param floor=0.9``: each edge's vehicles and the
-    cloud's edges carry the floor of their own FedRC weights and proportions."""
+def _two_edges(tmp_path: Path, example_logs: Path, weighting: list[str]) -> list[Path]:
+    """g0.fedrc with FedAvg's rule and ``weighting`` (no bound: the weighting's own
+    weights), and the two example cities ingested from it."""
     from fedrc_edge.cli import main
 
-    g0, out = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
+    g0 = tmp_path / "g0.fedrc"
     assert main(["init", "--out", str(g0), "--model", "deeplabv3plus-tiny", "--label-space",
                  "camvid11", "--input-size", "32x48", "--strategy", "fedavg", "--weighting",
-                 "floor", "--param", "floor=0.9", "--max-weight", "1"]) == 0
+                 *weighting, "--max-weight", "1"]) == 0
     edges = []
     for city in ("city-a", "city-b"):
         e = tmp_path / f"{city}.fedrc"
@@ -128,6 +128,16 @@ def test_both_tiers_weigh_by_the_floor(tmp_path: Path, example_logs: Path) -> No
                      "--out", str(e), "--local-steps", "1", "--batch-size", "2",
                      "--seed", "0"]) == 0
         edges.append(e)
+    return edges
+
+
+def test_both_tiers_weigh_by_the_floor(tmp_path: Path, example_logs: Path) -> None:
+    """A round with ``--weighting floor --param floor=0.9``: each edge's vehicles and the
+    cloud's edges carry the floor of their own FedRC weights and proportions."""
+    from fedrc_edge.cli import main
+
+    g0, out = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
+    edges = _two_edges(tmp_path, example_logs, ["floor", "--param", "floor=0.9"])
     assert main(["merge", *map(str, edges), "--base", str(g0), "--out", str(out)]) == 0
     for path in [*edges, out]:
         h = read_header(path)
@@ -226,16 +236,8 @@ def test_both_tiers_weigh_by_qffl(tmp_path: Path, example_logs: Path,
     from fedrc_edge.formats.checkpoint import write_checkpoint
 
     g0, out = tmp_path / "g0.fedrc", tmp_path / "g1.fedrc"
-    assert main(["init", "--out", str(g0), "--model", "deeplabv3plus-tiny", "--label-space",
-                 "camvid11", "--input-size", "32x48", "--strategy", "fedavg", "--weighting",
-                 "qffl", "--param", "q=2", "--max-weight", "1"]) == 0
-    edges = []
-    for city in ("city-a", "city-b"):
-        e = tmp_path / f"{city}.fedrc"
-        assert main(["ingest", str(example_logs / city), "--base", str(g0), "--edge-id", city,
-                     "--out", str(e), "--local-steps", "1", "--batch-size", "2",
-                     "--seed", "0"]) == 0
-        edges.append(e)
+    edges = _two_edges(tmp_path, example_logs, ["qffl", "--param", "q=2"])
+    for e in edges:
         h = read_header(e)
         p = np.array([c.proportion for c in h.children])
         f = np.array([c.start_loss for c in h.children], dtype=np.float64)
