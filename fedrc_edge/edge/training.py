@@ -213,19 +213,15 @@ def start_loss(model: nn.Module, frames: VehicleFrames, weight: torch.Tensor | N
     all valid pixels (a frame with more labelled pixels counts more, as in training)."""
     model.eval()
     total, pixels = 0.0, 0
-    batch: list[Sample] = []
+    samples = list(frames.epoch(np.random.default_rng(0)))
     with torch.no_grad():
-        for s in [*frames.epoch(np.random.default_rng(0)), None]:
-            if s is not None:
-                batch.append(s)
-            if batch and (s is None or len(batch) == batch_size):
-                x, y = to_tensors(batch)
-                x, y = x.to(device), y.to(device)
-                valid = int((y != IGNORE).sum())
-                if valid:
-                    total += float(task_loss(model(x).float(), y, weight)) * valid
-                    pixels += valid
-                batch = []
+        for i in range(0, len(samples), batch_size):
+            x, y = to_tensors(samples[i:i + batch_size])
+            x, y = x.to(device), y.to(device)
+            valid = int((y != IGNORE).sum())
+            if valid:
+                total += float(task_loss(model(x).float(), y, weight)) * valid
+                pixels += valid
     if pixels == 0:
         raise FedrcError("a vehicle has no labelled pixel to measure its start loss on")
     return total / pixels
