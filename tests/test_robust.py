@@ -13,6 +13,7 @@ expectations.
 
 from __future__ import annotations
 
+import functools
 import types
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -30,6 +31,7 @@ from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, write_checkpoint
 from fedrc_edge.formats.header import Header
 from fedrc_edge.strategies import is_parameter
+from fedrc_edge.strategies.ordering import Ranks
 from fedrc_edge.strategies.robust import (
     Clip,
     MultiKrum,
@@ -127,6 +129,22 @@ def test_weighted_median_and_trimmed_mean_by_their_definitions() -> None:
                                np.median(values[:4], axis=0), rtol=1e-15)
     ours = TrimmedMean(0.2).center(_t(values), _t(w)).numpy()
     np.testing.assert_allclose(ours, _trimmed_numpy(values, w, 0.2), rtol=1e-13)
+
+
+def test_float32_median_and_trimmed_mean_with_ties_and_weightless_children() -> None:
+    """The sorting network's path (float32, 8 children) by the definitions: values with
+    many ties (so that the children's order within a tie decides the cumulative weight),
+    children of weight 0, an exact half; blocks of columns end inside the piece."""
+    from fedrc_edge.strategies.ordering import BLOCK
+
+    values = RNG.integers(-2, 3, size=(8, BLOCK + 300)).astype(np.float32)
+    for w in (np.array([0.0, 0.25, 0.0, 0.25, 0.1, 0.0, 0.3, 0.1]), np.full(8, 0.125),
+              RNG.random(8)):
+        ours = weighted_median(torch.from_numpy(values), _t(w)).numpy()
+        np.testing.assert_array_equal(ours, _weighted_median_numpy(values.astype(float), w))
+        ours = TrimmedMean(0.25).center(torch.from_numpy(values), _t(w)).numpy()
+        np.testing.assert_allclose(ours, _trimmed_numpy(values.astype(float), w, 0.25),
+                                   rtol=1e-13, atol=1e-15)
 
 
 def test_clip_scales_updates_to_k_times_the_lower_median_norm() -> None:
@@ -480,25 +498,43 @@ def test_a_rule_is_checked_on_the_edges_the_screen_kept(tmp_path: Path) -> None:
                for k in mean if mean[k].is_floating_point())
 
 
-def test_rows_are_ordered_as_a_stable_sort_orders_them() -> None:
-    """``ordering.sort_rows`` (int64 keys sorted by NumPy) against ``torch.sort(stable=True)``:
-    the same values and the same children, ties (and -0 against +0) in the children's
-    order, for float32, float16 and bfloat16 pieces; float64 and very many children take
-    torch.sort itself."""
-    from fedrc_edge.strategies.ordering import sort_rows
+def _recorded(r: Ranks, seen: list[tuple[np.ndarray, np.ndarray]], rank: torch.Tensor
+              ) -> np.ndarray:
+    """A rule that keeps each block's ranks and picks each column's value at ``rank``."""
+    a = sum(x.shape[1] for x, _ in seen)
+    seen.append((r.values().copy(), r.children().copy()))
+    return r.pick(rank[a:a + seen[-1][0].shape[1]].numpy())
+
+
+def test_columns_are_ordered_as_a_stable_sort_orders_them() -> None:
+    """``ordering.column_map`` (a sorting network over int64 keys, in blocks of columns)
+    against ``torch.sort(stable=True)``: the same values and the same children, ties (and
+    -0 against +0) in the children's order, for every number of children up to 40 and for
+    float32, float16 and bfloat16 pieces; float64 and very many children take torch.sort
+    itself."""
+    from fedrc_edge.strategies.ordering import column_map
 
     torch.manual_seed(3)
-    for n, dtype in ((1, torch.float32), (6, torch.float32), (7, torch.float16),
-                     (8, torch.bfloat16), (13, torch.float32), (300, torch.float32),
-                     (7, torch.float64)):
+    cases = [(n, torch.float32) for n in range(1, 41)] + [
+        (7, torch.float16), (8, torch.bfloat16), (300, torch.float32), (7, torch.float64)]
+    for n, dtype in cases:
         v = torch.randn(n, 2000).to(dtype)
         v[:, :200] = v[0, :200].clone()  # every child equal
         v[:, 200:300] = torch.tensor([1.0, -1.0] * n, dtype=dtype)[:n, None]
         v[:, 300:400] = 0.0
         v[n // 2, 300:400] = -0.0
         v[0, 400:410] = torch.tensor([3.4e38, -3.4e38] * 5, dtype=torch.float32).to(dtype)
-        got, idx = sort_rows(v)
-        want = torch.sort(v.double().T.contiguous(), dim=1, stable=True)
+        v[:, 410:420] = torch.randint(0, 3, (n, 10)).to(dtype)  # many ties, in any order
+        rank = torch.randint(0, n, (2000,))
+        seen: list[tuple[np.ndarray, np.ndarray]] = []
+
+        picked = column_map(v, functools.partial(_recorded, seen=seen, rank=rank), block=512)
+        assert [x.shape[1] for x, _ in seen] == [512, 512, 512, 464]
+        got = torch.from_numpy(np.concatenate([x for x, _ in seen], axis=1))
+        idx = torch.from_numpy(np.concatenate([c for _, c in seen], axis=1))
+        want = torch.sort(v.double(), dim=0, stable=True)
         assert torch.equal(got, want.values), (n, dtype)
         assert torch.equal(idx, want.indices), (n, dtype)
         assert got.dtype == torch.float64 and idx.dtype == torch.int64
+        assert torch.equal(torch.from_numpy(picked), want.values.gather(0, rank[None])[0])
+        assert not torch.signbit(got[got == 0]).any(), (n, dtype)  # -0 is +0

@@ -1,50 +1,195 @@
 """Per coordinate, a few children's values in order (pure math): what the coordinate-wise
 robust rules (median, trimmed mean) need of every piece of every tensor.
 
-``torch.sort`` of a piece's 262,144 rows of a few values each costs about 50 ms for 8
-children, 8 times the rest of the merge, most of it per-row overhead. NumPy sorts such
-rows with vectorised sorting kernels several times as fast, but gives no stable argsort at
-that speed; so each value becomes one int64 key that sorts as the value does, with the
-child's index in its low bits (ties, -0 and +0 among them, broken by the child's index),
-the keys are sorted in place, and values and children are decoded from them. The keys
-hold float32's order: values of another dtype (float64 tensors), and fewer children than
-``MIN_KEYED``, go to ``torch.sort``.
+A piece holds a few children's values (rows) for 262,144 coordinates (columns). Sorting
+262,144 short rows one by one, as ``torch.sort`` or NumPy's sort of the transposed piece
+do, is mostly per-row overhead: 35–80 ms a piece of 8 children, 10 times the rest of the
+merge. A sorting network orders every column at once instead: a fixed sequence of
+compare-exchanges between two rows (Batcher's odd–even merge sort: 19 for 8 rows), each a
+vectorised minimum and maximum of two whole rows. No library offers a column-wise sorting
+network; ``torch.sort`` along the short dimension is the row-by-row sort above, hence this
+module. The columns go in blocks (``BLOCK``), so that a block's rows stay in cache through
+the network and the rules' sums, and every buffer is reused from block to block.
+
+The rows are compared as int64 keys that sort as the values do, with the child's index in
+their low bits: keys are distinct, so the network's order is the stable one (ties, -0 and
++0 among them, in the children's order) whatever the network. The keys hold float32's
+order; pieces of float64 values, and more children than the index bits can number, go to
+``torch.sort`` (stable) along the children.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import cache
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    import numpy as np
     import torch
 
 _INDEX_BITS = 8
 MAX_KEYED = 1 << _INDEX_BITS  # children the keys can number
-# below this many children torch.sort's rows are short enough to be the faster (measured
-# 2026-12-18 on a piece of 262,144 coordinates: median 20 ms against 32 ms at 2 children,
-# the same at 5, 55 ms against 79 ms at 8)
-MIN_KEYED = 6
+BLOCK = 16384  # columns ordered at once (8 children's keys: 1 MiB)
+_FLIP = 0x7FFFFFFF  # a float32's magnitude bits
 
 
-def sort_rows(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``values`` (children x coordinates) as rows of coordinates (coordinates x
-    children) sorted along each row, in float64, and which child each sorted value came
-    from (int64); equal values in the children's order."""
+class Ranks:
+    """One block of columns, each column's children in order: rank r is the r-th smallest
+    value of every column. Valid until the next block of the same thread (its arrays are
+    reused)."""
+
+    def __init__(self, keys: np.ndarray | None, ordered: np.ndarray | None = None,
+                 children: np.ndarray | None = None, scratch: _Scratch | None = None
+                 ) -> None:
+        self._keys, self._ordered, self._children = keys, ordered, children
+        self._scratch = scratch
+
+    def children(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """Which child holds each of ranks [lo, hi) (ranks x columns, int64)."""
+        import numpy as np
+
+        if self._keys is None:
+            assert self._children is not None
+            return self._children[lo:hi]
+        keys = self._keys[lo:hi]
+        out = None if self._scratch is None else self._scratch.take("child", keys.shape,
+                                                                     np.int64)
+        return np.bitwise_and(keys, MAX_KEYED - 1, out=out)
+
+    def weights(self, w: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """The weights ``w`` (one a child) of ranks [lo, hi), float64 (ranks x columns)."""
+        import numpy as np
+
+        children = self.children(lo, hi)
+        out = None if self._scratch is None else self._scratch.take("weight", children.shape,
+                                                                     np.float64)
+        # every index is a child's (in range): NumPy's checking mode doubles the time
+        return np.take(w, children, mode="clip", out=out)
+
+    def values(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """Ranks [lo, hi) as float64 (ranks x columns)."""
+        if self._keys is not None:
+            return _decoded(self._keys[lo:hi])
+        assert self._ordered is not None
+        return self._ordered[lo:hi]
+
+    def pick(self, rank: np.ndarray) -> np.ndarray:
+        """Each column's value at its own rank (``rank``: one integer a column), float64."""
+        if self._keys is not None:
+            return _decoded(at_rank(self._keys, rank))
+        assert self._ordered is not None
+        return at_rank(self._ordered, rank)
+
+
+def at_rank(rows: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """``rows[rank[c], c]`` for every column c (NumPy's ``take_along_axis`` without its
+    per-call overhead, which a block's few microseconds of work cannot carry)."""
+    import numpy as np
+
+    width = rows.shape[1]
+    flat = rank.astype(np.int64) * width
+    flat += np.arange(width)
+    return np.take(rows.reshape(-1), flat, mode="clip")
+
+
+def column_map(values: torch.Tensor, rule: Callable[[Ranks], np.ndarray],
+               block: int = BLOCK) -> np.ndarray:
+    """``rule`` of every column of ``values`` (children x coordinates), given the column's
+    children in order: one float64 a coordinate, a block of columns at a time."""
     import numpy as np
     import torch
 
-    n = values.shape[0]
-    if values.dtype not in (torch.float32, torch.float16, torch.bfloat16) \
-            or not MIN_KEYED <= n <= MAX_KEYED:
-        ordered, idx = torch.sort(values.double().T.contiguous(), dim=1, stable=True)
-        return ordered, idx
-    rows = np.ascontiguousarray(values.float().numpy().T) + np.float32(0.0)  # -0 is +0
-    bits = rows.view(np.int32)
-    flip = np.int32(0x7FFFFFFF)
-    keys = (bits ^ ((bits >> 31) & flip)).astype(np.int64) << _INDEX_BITS
-    keys |= np.arange(n, dtype=np.int64)
-    keys.sort(axis=1)
-    back = (keys >> _INDEX_BITS).astype(np.int32)
-    back ^= (back >> 31) & flip
-    return (torch.from_numpy(back.view(np.float32).astype(np.float64)),
-            torch.from_numpy(keys & (MAX_KEYED - 1)))
+    n, width = values.shape
+    out = np.empty(width)
+    keyed = values.dtype in (torch.float32, torch.float16, torch.bfloat16) and n <= MAX_KEYED
+    source = values.float().numpy() if keyed else values.double().numpy()
+    scratch = _Scratch()
+    for a in range(0, width, block):
+        b = min(width, a + block)
+        out[a:b] = rule(_keyed(source[:, a:b], scratch) if keyed else _sorted(source[:, a:b]))
+    return out
+
+
+class _Scratch:
+    """One thread's arrays, reused from block to block: fresh arrays of a block's size
+    each cost the kernel's page faults (about as much as the work on them)."""
+
+    def __init__(self) -> None:
+        self._flat: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        import numpy as np
+
+        size = 1
+        for d in shape:
+            size *= d
+        flat = self._flat.get(name)
+        if flat is None or flat.size < size or flat.dtype != dtype:
+            flat = self._flat[name] = np.empty(size, dtype)
+        return flat[:size].reshape(shape)
+
+
+def _keyed(v: np.ndarray, scratch: _Scratch) -> Ranks:
+    """A block of float32 values ordered by the network over their keys: float32's bits
+    mapped so that signed integer order is the values' order (negative values' magnitude
+    bits flipped), shifted, the child's index below."""
+    import numpy as np
+
+    n, w = v.shape
+    f = scratch.take("bits", (n, w), np.float32)
+    sign = scratch.take("sign", (n, w), np.int32)
+    np.add(v, np.float32(0.0), out=f)  # -0 becomes +0
+    bits = f.view(np.int32)
+    np.right_shift(bits, 31, out=sign)
+    np.bitwise_and(sign, _FLIP, out=sign)
+    np.bitwise_xor(bits, sign, out=bits)
+    keys = np.left_shift(bits, _INDEX_BITS, out=scratch.take("keys", (n, w), np.int64),
+                         dtype=np.int64)
+    np.bitwise_or(keys, np.arange(n, dtype=np.int64)[:, None], out=keys)
+    rows = list(keys)
+    spare = scratch.take("spare", (w,), np.int64)
+    for i, j in batcher_network(n):
+        np.minimum(rows[i], rows[j], out=spare)
+        np.maximum(rows[i], rows[j], out=rows[j])
+        rows[i], spare = spare, rows[i]
+    ordered = scratch.take("ordered", (n, w), np.int64)
+    np.concatenate(rows, out=ordered.reshape(-1))
+    return Ranks(ordered, scratch=scratch)
+
+
+def _sorted(block: np.ndarray) -> Ranks:
+    """A block of values the keys cannot order (float64, or too many children), by
+    ``torch.sort`` (stable)."""
+    import torch
+
+    ordered, idx = torch.sort(torch.from_numpy(block) + 0.0, dim=0, stable=True)
+    return Ranks(None, ordered.numpy(), idx.numpy())
+
+
+def _decoded(keys: np.ndarray) -> np.ndarray:
+    """The float64 values that a block's keys encode."""
+    import numpy as np
+
+    bits = np.right_shift(keys, _INDEX_BITS).astype(np.int32)
+    bits ^= (bits >> 31) & _FLIP
+    return bits.view(np.float32).astype(np.float64)
+
+
+@cache
+def batcher_network(n: int) -> tuple[tuple[int, int], ...]:
+    """The compare-exchanges (i < j: the smaller value to row i) of Batcher's odd–even
+    merge sort for ``n`` rows: the network of the next power of two, less the exchanges
+    with a row past ``n`` (rows of +infinity, which never move)."""
+    out = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        out.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return tuple(out)

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, ClassVar
 from ..errors import FedrcError, UsageError
 from ..maths.option_values import integer, number
 from .base import is_buffer, is_parameter
-from .ordering import sort_rows
+from .ordering import Ranks, at_rank, column_map
 
 if TYPE_CHECKING:
     import torch
@@ -218,28 +218,34 @@ class Clip(RobustRule):
         return {"rule": self.name, "clip_factor": self.factor}
 
 
-def _sorted_with_weights(values: torch.Tensor, weights: torch.Tensor
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each coordinate's children sorted (a row per coordinate: elements x children;
-    ``ordering``), with their weights."""
-    ordered, idx = sort_rows(values)
-    return ordered, weights.double()[idx]
-
-
 def weighted_median(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Per column of ``values`` (children x elements), the smallest value whose cumulative
     weight reaches half the total; on an exact tie (the cumulative weight is one half), the
-    mean of it and the next value."""
+    mean of it and the next value. Cumulative weights are summed in rank order."""
+    import numpy as np
     import torch
 
-    ordered, w = _sorted_with_weights(values, weights)
-    cum = torch.cumsum(w, dim=1)
+    n = values.shape[0]
+    w = weights.double().numpy()
     half = float(weights.double().sum()) / 2
-    first = torch.argmax((cum >= half - TIE_TOL * 2 * half).to(torch.int8), dim=1)[:, None]
-    low = torch.gather(ordered, 1, first)[:, 0]
-    tie = (torch.gather(cum, 1, first)[:, 0] - half).abs() <= TIE_TOL * 2 * half
-    nxt = torch.gather(ordered, 1, (first + 1).clamp(max=values.shape[0] - 1))[:, 0]
-    return torch.where(tie, (low + nxt) / 2, low)
+    reach, tol = half - TIE_TOL * 2 * half, TIE_TOL * 2 * half
+
+    def median(ranks: Ranks) -> np.ndarray:
+        cum = ranks.weights(w)  # in place: rank r's weight over ranks 0..r
+        first = np.less(cum[0], reach).astype(np.int16)
+        for r in range(1, n):
+            np.add(cum[r - 1], cum[r], out=cum[r])
+            first += np.less(cum[r], reach)
+        # cum never decreases along the ranks, so the first rank that reaches the
+        # threshold is the number of ranks below it (none reach it: rank 0)
+        first[first == n] = 0
+        low = ranks.pick(first)
+        tie = np.abs(at_rank(cum, first) - half) <= tol
+        if tie.any():
+            low = np.where(tie, (low + ranks.pick(np.minimum(first + 1, n - 1))) / 2, low)
+        return low
+
+    return torch.from_numpy(column_map(values, median))
 
 
 class Median(RobustRule):
@@ -270,15 +276,27 @@ class TrimmedMean(RobustRule):
         return []
 
     def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        ordered, w = _sorted_with_weights(values, weights)
-        k = self.cut(values.shape[0])
+        """The kept ranks summed in rank order."""
+        import numpy as np
         import torch
 
-        kept, kw = ordered[:, k:values.shape[0] - k], w[:, k:values.shape[0] - k]
-        total = kw.sum(dim=1)
-        safe = torch.where(total > 0, total, torch.ones_like(total))
-        # every kept weight 0 (children of weight 0): the kept values' plain mean
-        return torch.where(total > 0, (kept * kw).sum(dim=1) / safe, kept.mean(dim=1))
+        n = values.shape[0]
+        k = self.cut(n)
+        w = weights.double().numpy()
+
+        def trimmed(ranks: Ranks) -> np.ndarray:
+            kept = ranks.values(k, n - k)
+            kw = ranks.weights(w, k, n - k)
+            total, wsum, plain = kw[0].copy(), kept[0] * kw[0], kept[0].copy()
+            for r in range(1, n - 2 * k):
+                total += kw[r]
+                wsum += kept[r] * kw[r]
+                plain += kept[r]
+            # every kept weight 0 (children of weight 0): the kept values' plain mean
+            return np.where(total > 0, wsum / np.where(total > 0, total, 1.0),
+                            plain / (n - 2 * k))
+
+        return torch.from_numpy(column_map(values, trimmed))
 
     def to_json(self) -> dict[str, object]:
         return {"rule": self.name, "trim_beta": self.beta}
