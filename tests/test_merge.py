@@ -207,3 +207,58 @@ def test_the_reader_thread_changes_no_bit(tmp_path: Path, example_logs: Path, mo
         shas.append((res.sha256, sha256_file(out)))
     assert shas[0] == shas[1] == shas[2]
     assert shas[0][0] == shas[0][1]
+
+
+def _reverse_layout(path: Path) -> None:
+    """Rewrite a safetensors file with its tensors' bytes in reverse order (the format
+    allows any order of the data area): the same header entries, other offsets."""
+    import json
+    import struct
+
+    raw = path.read_bytes()
+    (hlen,) = struct.unpack("<Q", raw[:8])
+    head = json.loads(raw[8:8 + hlen])
+    data = raw[8 + hlen:]
+    names = sorted((k for k in head if k != "__metadata__"),
+                   key=lambda k: head[k]["data_offsets"][0], reverse=True)
+    out, pos = [], 0
+    for k in names:
+        a, b = head[k]["data_offsets"]
+        out.append(data[a:b])
+        head[k]["data_offsets"] = [pos, pos + b - a]
+        pos += b - a
+    text = json.dumps(head).encode()
+    text += b" " * (-(8 + len(text)) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + b"".join(out))
+
+
+def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Pieces are read into a few buffers an edge, reused in turn: with pieces of 1,000
+    elements (every buffer reused hundreds of times), every edge's recorded sha256 is the
+    file's, one edge laid out differently (hashed by a read of its own) among them, and
+    every tensor is the weighted mean of the edges' tensors (load_all, float64)."""
+    from fedrc_edge.cloud import streaming
+    from fedrc_edge.formats.checkpoint import open_checkpoint
+
+    monkeypatch.setattr(streaming, "CHUNK", 1000)
+    gen = torch.Generator().manual_seed(5)
+    edges = []
+    for i, (n, m, v) in enumerate([(10, 100.0, 40.0), (30, 60.0, 20.0), (5, 90.0, 80.0),
+                                   (12, 70.0, 30.0)]):
+        tensors = {k: torch.rand(t.shape, generator=gen) if t.is_floating_point() else t
+                   for k, t in _tensors(1.0).items()}
+        edges.append(write_edge(tmp_path / f"{i}.fedrc", tensors, ident=f"e{i}", n=n, mean=m,
+                                var=v))
+    _reverse_layout(edges[2])
+    with open_checkpoint(edges[0]) as a, open_checkpoint(edges[2]) as c:
+        assert [t.name for t in a.file.tensors] != [t.name for t in c.file.tensors]
+    merge(edges, tmp_path / "g.fedrc", MergeOptions(max_weight=1.0))
+    header, merged = load_all(tmp_path / "g.fedrc")
+    assert [c.sha256 for c in header.children] == [sha256_file(p) for p in edges]
+    weights = [c.weight for c in header.children]
+    inputs = [load_all(p)[1] for p in edges]
+    for name, got in merged.items():
+        if got.is_floating_point():
+            want = sum(w * t[name].double() for w, t in zip(weights, inputs, strict=True))
+            assert torch.allclose(got.double(), want, rtol=1e-6, atol=1e-7), name

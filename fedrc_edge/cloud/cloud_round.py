@@ -375,7 +375,7 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                  strategy.chosen_weights(cw, edges[0].header.base.round + 1))
     robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
-    hashing = Hashing(edges, plan.order)
+    hashing = Hashing(edges, plan.order, depth=opts.prefetch + 3)
     writer = None
     try:
         writer = StreamWriter(out, plan.specs, {META_KEY: dumps_header(header)},

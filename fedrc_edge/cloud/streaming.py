@@ -147,9 +147,19 @@ class _Prefetch:
 class Hashing:
     """Each edge's sha256 from the reads the merge makes anyway, on a second thread: an
     edge laid out as the first edge is hashed as its pieces are read (header first, its
-    signature last); any other edge is hashed by a read of its own."""
+    signature last); any other edge is hashed by a read of its own.
 
-    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo]) -> None:
+    Pieces are read into buffers reused in turn, ``depth`` an edge (a fresh buffer a piece
+    cost its zeroing and the kernel's page faults, a tenth of the merge): a piece's buffer
+    is read again ``depth`` pieces later, when it has been hashed (``bound``) and
+    aggregated (the reader thread runs at most ``prefetch`` pieces ahead: ``depth`` =
+    ``prefetch`` + 3)."""
+
+    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo], depth: int = 3
+                 ) -> None:
+        self.depth = depth
+        self.buffers: list[list[bytearray]] = [[] for _ in edges]
+        self.turns = [0] * len(edges)
         self.edges = edges
         self.inline = [_same_layout(e, order) for e in edges]
         self.hashers = [hashlib.sha256() for _ in edges]
@@ -166,14 +176,25 @@ class Hashing:
     def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
              ) -> torch.Tensor:
         """Bytes [lo, hi) of a tensor of edge ``i``, hashed (inline edges) and decoded."""
-        raw = e.file.read_bytes(e.file.by_name[info.name], lo, hi)
+        raw = e.file.read_into(e.file.by_name[info.name], lo, self._buffer(i, hi - lo))
         if self.inline[i]:
             self.pending.append(self.pool.submit(self.hashers[i].update, raw))
         return bytes_to_flat(raw, info.dtype)
 
+    def _buffer(self, i: int, size: int) -> memoryview:
+        """Edge ``i``'s next buffer in turn, ``size`` bytes of it."""
+        ring, turn = self.buffers[i], self.turns[i] % self.depth
+        self.turns[i] += 1
+        if turn == len(ring):
+            ring.append(bytearray(size))
+        elif len(ring[turn]) < size:
+            ring[turn] = bytearray(size)
+        return memoryview(ring[turn])[:size]
+
     def bound(self) -> None:
-        """At most two pieces an edge waiting to be hashed (memory stays bounded)."""
-        keep = 2 * len(self.edges)
+        """At most two pieces an edge waiting to be hashed (memory stays bounded, and a
+        buffer is hashed before it is read into again)."""
+        keep = 2 * sum(self.inline)
         for f in self.pending[:-keep]:
             f.result()
         del self.pending[:-keep]

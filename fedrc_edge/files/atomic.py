@@ -8,21 +8,29 @@ import hashlib
 import os
 import stat
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO
 
 from ..errors import FedrcError
 
 HASH_CHUNK = 1 << 20
+FLUSH_EVERY = 32 << 20  # bytes written between two early write-backs (see AtomicFile)
 
 
 class AtomicFile:
     """One output being written. The temp file is locked (``flock``) while it is written, so
     a later writer of the same output can tell a dead writer's leftover from a live one's and
-    sweeps only the former."""
+    sweeps only the former.
 
-    def __init__(self, path: str | Path, force: bool = False, mode: int | None = None) -> None:
+    Every ``flush_every`` bytes written, a helper thread asks the disk to write back what
+    the file holds so far (``fdatasync``) while the writer goes on, so that the final fsync
+    has only the last bytes left to wait for: on a 154 MiB checkpoint the fsync at the end
+    had cost as much as writing it (docs/benchmarks.md). None: no early write-back."""
+
+    def __init__(self, path: str | Path, force: bool = False, mode: int | None = None,
+                 flush_every: int | None = FLUSH_EVERY) -> None:
+        self._no_write_back_yet(flush_every)
         self.path = Path(path)
         self.where = str(self.path)
         self.force = force
@@ -64,9 +72,43 @@ class AtomicFile:
         try:
             while view:
                 n = os.write(self._fd, view)
+                self._unflushed += n
                 view = view[n:]
         except OSError as exc:  # named by the output, never by its temp file
             raise FedrcError(f"cannot write {self.where}: {exc.strerror}") from exc
+        if self.flush_every is not None and self._unflushed >= self.flush_every:
+            self._write_back()
+
+    def _no_write_back_yet(self, flush_every: int | None) -> None:
+        self.flush_every = flush_every
+        self._unflushed = 0
+        self._flusher: ThreadPoolExecutor | None = None
+        self._flushing: Future[None] | None = None
+
+    def _write_back(self) -> None:
+        """Start writing back what the file holds, unless a write-back is still running."""
+        if self._flushing is not None and not self._flushing.done():
+            return
+        self._end_write_back()
+        if self._flusher is None:
+            self._flusher = ThreadPoolExecutor(max_workers=1,
+                                               thread_name_prefix="fedrc-write-back")
+        self._unflushed = 0
+        self._flushing = self._flusher.submit(os.fdatasync, self._fd)
+
+    def _end_write_back(self, stop: bool = False) -> None:
+        """Wait for the running write-back (its failure is this output's); with ``stop``,
+        end the helper thread too."""
+        running, self._flushing = self._flushing, None
+        try:
+            if running is not None:
+                running.result()
+        except OSError as exc:
+            raise FedrcError(f"cannot write {self.where}: {exc.strerror}") from exc
+        finally:
+            if stop and self._flusher is not None:
+                self._flusher.shutdown(wait=True)
+                self._flusher = None
 
     def pwrite(self, data: bytes, offset: int) -> None:
         os.pwrite(self._fd, data, offset)
@@ -90,6 +132,7 @@ class AtomicFile:
             return pending.result()
 
     def _fsync(self) -> None:
+        self._end_write_back(stop=True)
         try:
             os.fsync(self._fd)
         except OSError as exc:
@@ -117,6 +160,10 @@ class AtomicFile:
 
     def abort(self) -> None:
         """Remove the temp file; the output is left as it was."""
+        try:
+            self._end_write_back(stop=True)
+        except FedrcError:
+            pass  # the output is abandoned: its write-back's failure does not matter
         if not self._done:
             os.close(self._fd)
             self._done = True

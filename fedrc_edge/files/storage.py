@@ -434,6 +434,7 @@ class RemoteOutput(AtomicFile):
     (``If-None-Match: *``, where the store takes it; elsewhere a check just before)."""
 
     def __init__(self, url: str, force: bool = False, mode: int | None = None) -> None:
+        self._no_write_back_yet(None)  # a spill file: uploaded, not kept
         self.url = url
         self.path = Path(name(url))
         self.where = url

@@ -132,18 +132,24 @@ class SafetensorsFile:
                    ) -> bytearray:
         """Bytes [start, end) of a tensor, read straight into a writable buffer."""
         stop = info.nbytes if end is None else end
-        if not 0 <= start <= stop <= info.nbytes:
+        data = bytearray(max(stop - start, 0))
+        self.read_into(info, start, memoryview(data))
+        return data
+
+    def read_into(self, info: TensorInfo, start: int, view: memoryview) -> memoryview:
+        """Bytes [start, start + len(view)) of a tensor into ``view`` (a buffer the caller
+        reuses: no allocation, no zeroing); returns ``view``."""
+        if not 0 <= start <= start + len(view) <= info.nbytes:
             raise FedrcError(f"{self.path}: byte range outside tensor {info.name!r}")
-        data = bytearray(stop - start)
-        view = memoryview(data)
+        rest = view
         pos = self.data_offset + info.start + start
-        while view:
-            got = self.source.pread_into(view, pos)
+        while rest:
+            got = self.source.pread_into(rest, pos)
             if not got:
                 raise FedrcError(f"{self.path}: file changed while reading {info.name!r}")
-            view = view[got:]
+            rest = rest[got:]
             pos += got
-        return data
+        return view
 
     def read(self, name: str) -> torch.Tensor:
         info = self.by_name.get(name)
@@ -207,7 +213,7 @@ def bytes_to_tensor(data: bytearray, info: TensorInfo) -> torch.Tensor:
     return flat.reshape(info.shape)
 
 
-def bytes_to_flat(data: bytearray, dtype: str) -> torch.Tensor:
+def bytes_to_flat(data: bytearray | memoryview, dtype: str) -> torch.Tensor:
     """A flat tensor sharing ``data``'s memory."""
     import torch
 
