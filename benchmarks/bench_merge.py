@@ -4,7 +4,9 @@ plain; with --base (update screening reads the base and computes every edge's up
 norm); signed edges checked against a roster, output signed; and the robust rules (with
 --base), each also as a ratio to the plain merge of the same run: clip with no edge over
 its bound (K = 3: one pass), clip with edges over it (K = 1: the pass is redone with the
-scales), median, trimmed mean and Multi-Krum (a first pass for the distances).
+scales), median, trimmed mean and Multi-Krum (a first pass for the distances); and
+``cli``: the plain merge through ``fedrc merge`` in a fresh process, whose difference from
+the in-process plain merge is the command's fixed cost (imports, arguments, exit).
 
     python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...]    (default: 2 8, all)
 """
@@ -113,7 +115,7 @@ def read_and_hash(paths: list[Path]) -> float:
 
 def main() -> None:
     args = sys.argv[1:]
-    modes = ("plain", "screen", "signed", *ROBUST_MODES)
+    modes = ("plain", "screen", "signed", *ROBUST_MODES, "cli")
     if "--modes" in args:  # --modes plain,clip: a subset (plain first: the ratios' baseline)
         at = args.index("--modes")
         modes = tuple(args[at + 1].split(","))
@@ -128,7 +130,7 @@ def main() -> None:
                  "signed": make_edges(signed, max(counts), True)}
         for mode in ROBUST_MODES:
             edges[mode] = edges["plain"]
-        edges["screen"] = edges["plain"]
+        edges["screen"] = edges["cli"] = edges["plain"]
         size = edges["plain"][0].stat().st_size
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
@@ -143,6 +145,14 @@ def main() -> None:
                 runs = []
                 for _ in range(3):
                     out.unlink(missing_ok=True)
+                    if mode == "cli":
+                        t = time.perf_counter()
+                        subprocess.run([sys.executable, "-m", "fedrc_edge", "merge",
+                                        *map(str, sub), "--out", str(out)],
+                                       check=True, capture_output=True)
+                        runs.append({"wall": time.perf_counter() - t, "rss_before_kb": 0,
+                                     "peak_kb": 0})
+                        continue
                     res = subprocess.run([sys.executable, "-c", CHILD, mode, str(out),
                                           *map(str, sub)],
                                          check=True, capture_output=True, text=True)
@@ -150,6 +160,12 @@ def main() -> None:
                 r = min(runs, key=lambda x: x["wall"])
                 grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
                 plain_wall = plain_wall or r["wall"]
+                if mode == "cli":
+                    print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, `fedrc merge` "
+                          f"{r['wall']:6.2f} s -> {r['wall'] / base:.2f}x; its fixed cost "
+                          f"(imports, arguments, exit) {r['wall'] - plain_wall:.2f} s beyond "
+                          "the in-process plain merge")
+                    continue
                 print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
                       f" -> {r['wall'] / base:.2f}x, {r['wall'] / plain_wall:.2f}x the plain "
                       f"merge; memory beyond the idle process {grown / 2**20:7.1f} MiB = "
