@@ -136,6 +136,9 @@ def main() -> None:
         for n in counts:
             plain_wall = None
             for mode in modes:
+                if mode == "krum" and n < 4:  # Multi-Krum with f = 1 needs f + 3 edges
+                    print(f"{n} edges, krum      : skipped (f = 1 needs at least 4 edges)")
+                    continue
                 sub = edges[mode][:n]
                 read = sub + ([sub[0].parent / "base.fedrc"] if mode not in ("plain", "signed")
                               else [])
