@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from fedrc_edge.edge.frames import VehicleFrames, to_tensors
+from fedrc_edge.edge.training import TrainConfig, batches, task_loss, train_vehicle
 from fedrc_edge.maths.labels import SPACES
 from fedrc_edge.models import build_model
 from fedrc_edge.strategies import ClientContext, make_strategy
-from fedrc_edge.edge.training import TrainConfig, batches, task_loss, train_vehicle
 
 SIZE = (72, 96)
 
