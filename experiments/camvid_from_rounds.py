@@ -43,11 +43,7 @@ def tables(c: R.Curves, definition: str) -> list[str]:
           f"| algorithm | rounds to target | mIoU at round {h} | mIoU at round 40 |",
           "|---|---|---|---|"]
     for a in sorted(c):
-        r = res.rounds[a]
-        med, obs = r.median(), r.observed
-        cell = (f"{med if med is not None else f'> {r.horizon}'} "
-                f"({f'{min(obs)}-{max(obs)}' if obs else 'none'}; "
-                f"{r.censored}/{len(r.by_seed)} censored)")
+        cell = R.rounds_cell(res.rounds[a])
         at = [c[a][s][h].value("mIoU") for s in c[a]]
         end = [c[a][s][40].value("mIoU") for s in c[a]]
         md.append(f"| {a} | {cell} | {statistics.fmean(at):.2f} ± {statistics.stdev(at):.2f} "
@@ -58,8 +54,8 @@ def tables(c: R.Curves, definition: str) -> list[str]:
            "| target | hold | value | FedAvg median | FedRC median | reduction |",
            "|---|---|---|---|---|---|"]
     for s in R.sensitivity(c):
-        md.append(f"| {s.target:.0%} | {s.hold} | {s.value:.2f} | {R._reached_text(s.fedavg)} "
-                  f"| {R._reached_text(s.fedrc)} | "
+        md.append(f"| {s.target:.0%} | {s.hold} | {s.value:.2f} | {R.reached_text(s.fedavg)} "
+                  f"| {R.reached_text(s.fedrc)} | "
                   f"{'n/a' if s.reduction is None else f'{s.reduction:.1%}'} |")
     return md + [""]
 

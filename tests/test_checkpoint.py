@@ -160,3 +160,20 @@ def test_one_call_state_dict(tmp_path: Path) -> None:
     for k, v in model.state_dict().items():
         assert torch.equal(fresh.state_dict()[k], v)
     assert load_state_dict is fedrc_edge.load_state_dict
+
+
+def test_byte_ranges_are_checked_whoever_owns_the_buffer(tmp_path: Path) -> None:
+    """A range read into a fresh buffer or into the caller's: backwards or past the tensor's
+    end is refused, a valid one gives the bytes the official writer wrote there."""
+    p = tmp_path / "t.safetensors"
+    t = torch.arange(6, dtype=torch.float32)
+    safetensors.torch.save_file({"t": t}, str(p))
+    with SafetensorsFile(p) as f:
+        info = f.by_name["t"]
+        assert bytes(f.read_bytes(info, 4, 12)) == t.numpy().tobytes()[4:12]
+        view = memoryview(bytearray(8))
+        assert bytes(f.read_into(info, 16, view)) == t.numpy().tobytes()[16:24]
+        for bad in (lambda: f.read_bytes(info, 12, 4), lambda: f.read_bytes(info, 0, 28),
+                    lambda: f.read_into(info, 20, memoryview(bytearray(8)))):
+            with pytest.raises(FedrcError, match="byte range outside tensor 't'"):
+                bad()

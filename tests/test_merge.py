@@ -237,7 +237,8 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
     """Pieces are read into a few buffers an edge, reused in turn: with pieces of 1,000
     elements (every buffer reused hundreds of times), every edge's recorded sha256 is the
     file's, one edge laid out differently (hashed by a read of its own) among them, and
-    every tensor is the weighted mean of the edges' tensors (load_all, float64)."""
+    every tensor is the mean of the edges' tensors (load_all, float64) with FedRC's weights
+    written out from the paper."""
     from fedrc_edge.cloud import streaming
     from fedrc_edge.formats.checkpoint import open_checkpoint
 
@@ -256,7 +257,8 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
     merge(edges, tmp_path / "g.fedrc", MergeOptions(max_weight=1.0))
     header, merged = load_all(tmp_path / "g.fedrc")
     assert [c.sha256 for c in header.children] == [sha256_file(p) for p in edges]
-    weights = [c.weight for c in header.children]
+    weights, _, _ = _fedrc_from_the_paper([(10, 100.0, 40.0), (30, 60.0, 20.0),
+                                           (5, 90.0, 80.0), (12, 70.0, 30.0)])
     inputs = [load_all(p)[1] for p in edges]
     for name, got in merged.items():
         if got.is_floating_point():

@@ -392,11 +392,7 @@ def _rtt_md(rtt: RoundsToTarget | None) -> list[str]:
     for strat in sorted(rtt.metrics[METRICS[0]].rounds):
         cells = []
         for m in METRICS:
-            r = rtt.metrics[m].rounds[strat]
-            obs = r.observed
-            rng = f"{obs[0]}-{obs[-1]}" if obs else "none"
-            cells.append(f"{r.text(r.median())} ({rng}; {r.censored}/{len(r.by_seed)} "
-                         "censored)")
+            cells.append(rounds_cell(rtt.metrics[m].rounds[strat]))
         md.append(f"| {strat} | " + " | ".join(cells) + " |")
     md += ["", "| metric | target | FedRC's reduction of the median vs FedAvg |", "|---|---|---|"]
     for m in METRICS:
@@ -423,7 +419,15 @@ def sensitivity(c: Curves, metric: str = "mIoU") -> list[SensitivityRow]:
     return out
 
 
-def _reached_text(r: Reached) -> str:
+def rounds_cell(r: Reached) -> str:
+    """A rounds-to-target cell: the Kaplan-Meier median (observed range; censored seeds)."""
+    obs = r.observed
+    rng = f"{obs[0]}-{obs[-1]}" if obs else "none"
+    return f"{r.text(r.median())} ({rng}; {r.censored}/{len(r.by_seed)} censored)"
+
+
+def reached_text(r: Reached) -> str:
+    """A rounds-to-target summary: the Kaplan-Meier median (censored seeds)."""
     return f"{r.text(r.median())} ({r.censored}/{len(r.by_seed)} censored)"
 
 
@@ -436,7 +440,7 @@ def _sensitivity_md(rows: list[SensitivityRow], metric: str = "mIoU") -> list[st
     for r in rows:
         red = r.reduction
         md.append(f"| {r.target:.0%} | {r.hold} | {r.value:.2f} | "
-                  f"{_reached_text(r.fedavg)} | {_reached_text(r.fedrc)} | "
+                  f"{reached_text(r.fedavg)} | {reached_text(r.fedrc)} | "
                   f"{_fmt(red, True) if red is not None else 'n/a (a median is censored)'} |")
     return md + [""]
 

@@ -132,7 +132,9 @@ class SafetensorsFile:
                    ) -> bytearray:
         """Bytes [start, end) of a tensor, read straight into a writable buffer."""
         stop = info.nbytes if end is None else end
-        data = bytearray(max(stop - start, 0))
+        if not 0 <= start <= stop <= info.nbytes:
+            raise FedrcError(f"{self.path}: byte range outside tensor {info.name!r}")
+        data = bytearray(stop - start)
         self.read_into(info, start, memoryview(data))
         return data
 

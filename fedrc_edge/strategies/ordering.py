@@ -53,9 +53,9 @@ class Ranks:
             assert self._children is not None
             return self._children[lo:hi]
         keys = self._keys[lo:hi]
-        out = None if self._scratch is None else self._scratch.take("child", keys.shape,
-                                                                     np.int64)
-        return np.bitwise_and(keys, MAX_KEYED - 1, out=out)
+        assert self._scratch is not None  # keyed ranks always come with their arrays
+        return np.bitwise_and(keys, MAX_KEYED - 1,
+                              out=self._scratch.take("child", keys.shape, np.int64))
 
     def weights(self, w: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray:
         """The weights ``w`` (one a child) of ranks [lo, hi), float64 (ranks x columns)."""
