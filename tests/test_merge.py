@@ -13,9 +13,9 @@ import torch
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.files.atomic import sha256_file
-from fedrc_edge.formats.checkpoint import load_all, read_header
+from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
 
-from .helpers import model_tensors, write_edge
+from .helpers import header, model_tensors, write_edge
 
 CONV = "classifier.weight"
 RUNNING = "decoder.1.1.running_var"
@@ -264,3 +264,37 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
         if got.is_floating_point():
             want = sum(w * t[name].double() for w, t in zip(weights, inputs, strict=True))
             assert torch.allclose(got.double(), want, rtol=1e-6, atol=1e-7), name
+
+
+
+def test_small_pieces_hashed_together_change_no_digest(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Pieces under ``SMALL`` bytes are hashed with the edge's next piece or once they add
+    up to it: with none held (0), pieces of exactly the bound not held (4,000 bytes: 1,000
+    float32 elements), flushed by size every few pieces (12,000) and every piece held until
+    the end (2^40), each signed edge's recorded sha256 is the file's (hashlib), every
+    signature verifies, and the merged bytes are the same."""
+    from fedrc_edge.cloud import streaming
+    from fedrc_edge.formats.signing import load_roster, load_signing_key, new_key_pair
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
+    monkeypatch.setattr(streaming, "CHUNK", 1000)
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    edges = []
+    for i, ident in enumerate(("a", "b", "c")):
+        new_key_pair(keys / ident)
+        p = tmp_path / f"{ident}.fedrc"
+        write_checkpoint(p, header(ident=ident, n=10 + i, mean=90.0 + 5 * i, var=40.0 + i),
+                         _tensors(1.0 + i), force=True,
+                         sign_key=load_signing_key(keys / f"{ident}.key"))
+        edges.append(p)
+    merged = []
+    for small in (0, 4000, 12_000, 1 << 40):
+        monkeypatch.setattr(streaming, "SMALL", small)
+        out = tmp_path / f"g-{small}.fedrc"
+        merge(edges, out, MergeOptions(roster=load_roster(keys)))
+        assert [c.sha256 for c in read_header(out).children] == [sha256_file(p)
+                                                                 for p in edges], small
+        merged.append(out.read_bytes())
+    assert merged[1:] == merged[:1] * 3

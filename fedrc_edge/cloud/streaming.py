@@ -27,6 +27,7 @@ from ..strategies.robust import RobustPlan, SetMeasures, group_of
 
 CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
 FLOATS = ("F64", "F32", "F16", "BF16")
+SMALL = 1 << 16  # bytes: smaller pieces are hashed together (``Hashing``)
 
 
 @dataclass(frozen=True)
@@ -153,11 +154,17 @@ class Hashing:
     cost its zeroing and the kernel's page faults, a tenth of the merge): a piece's buffer
     is read again ``depth`` pieces later, when it has been hashed (``bound``) and
     aggregated (the reader thread runs at most ``prefetch`` pieces ahead: ``depth`` =
-    ``prefetch`` + 3)."""
+    ``prefetch`` + 3). Pieces under ``small`` bytes (a model's biases and BatchNorm
+    tensors, two thirds of its pieces) are read into buffers of their own and handed to
+    the hashing thread with the edge's next piece, or once they add up to ``small``: one
+    task a piece cost the thread's hand-over, 40 µs, more than hashing them, and left the
+    hashing thread idle a tenth of the merge."""
 
-    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo], depth: int = 3
-                 ) -> None:
-        self.depth = depth
+    def __init__(self, edges: list[Checkpoint], order: list[TensorInfo], depth: int = 3,
+                 small: int | None = None) -> None:
+        self.depth, self.small = depth, SMALL if small is None else small
+        self.held: list[list[memoryview]] = [[] for _ in edges]  # small pieces to hash
+        self.held_bytes = [0] * len(edges)
         self.buffers: list[list[bytearray]] = [[] for _ in edges]
         self.turns = [0] * len(edges)
         self.edges = edges
@@ -176,10 +183,25 @@ class Hashing:
     def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
              ) -> torch.Tensor:
         """Bytes [lo, hi) of a tensor of edge ``i``, hashed (inline edges) and decoded."""
-        raw = e.file.read_into(e.file.by_name[info.name], lo, self._buffer(i, hi - lo))
+        size = hi - lo
+        if size < self.small:
+            raw = e.file.read_into(e.file.by_name[info.name], lo, memoryview(bytearray(size)))
+            if self.inline[i]:
+                self.held[i].append(raw)
+                self.held_bytes[i] += size
+                if self.held_bytes[i] >= self.small:
+                    self._hash(i)
+            return bytes_to_flat(raw, info.dtype)
+        raw = e.file.read_into(e.file.by_name[info.name], lo, self._buffer(i, size))
         if self.inline[i]:
-            self.pending.append(self.pool.submit(self.hashers[i].update, raw))
+            self.held[i].append(raw)
+            self._hash(i)
         return bytes_to_flat(raw, info.dtype)
+
+    def _hash(self, i: int) -> None:
+        """Edge ``i``'s pieces held so far, to its hash on the hashing thread, in order."""
+        parts, self.held[i], self.held_bytes[i] = self.held[i], [], 0
+        self.pending.append(self.pool.submit(_update, self.hashers[i], parts))
 
     def _buffer(self, i: int, size: int) -> memoryview:
         """Edge ``i``'s next buffer in turn, ``size`` bytes of it."""
@@ -203,6 +225,8 @@ class Hashing:
         """Every edge's sha256, each signature verified (a failing one refused)."""
         for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
                                             strict=True)):
+            if self.held[i]:
+                self._hash(i)
             sig = e.signature()
             if ok and sig is not None:
                 self.pending.append(self.pool.submit(_snapshot_then_update, self.prefixes, i,
@@ -225,6 +249,11 @@ class Hashing:
 
     def close(self) -> None:
         self.pool.shutdown(wait=True)
+
+
+def _update(hs: Any, parts: list[memoryview]) -> None:
+    for part in parts:
+        hs.update(part)
 
 
 def _snapshot_then_update(prefixes: dict[int, Any], i: int, hs: Any, sig: bytes) -> None:
