@@ -144,6 +144,36 @@ def test_refuses_non_finite_values(tmp_path: Path) -> None:
     _refused(tmp_path, [a, b], "non-finite")
 
 
+@pytest.mark.parametrize("rule", ["median", "trimmed-mean"])
+def test_coordinatewise_rules_refuse_non_finite_values_and_order_huge_ones(
+        tmp_path: Path, rule: str) -> None:
+    """A median or trimmed-mean merge sums no weighted mean to check, so the update norms
+    tell: a NaN (with a base) or an infinity (without) in one edge is refused, naming it;
+    a finite value so large that float32's dot product overflows is not (one edge, whose
+    centre is itself: no screen over other edges' norms to stop it)."""
+    from fedrc_edge.strategies.robust import make_robust
+
+    bh = header(kind="global", ident="cloud")
+    bh.update(round=0, base=None, stats=None, children=[])
+    base = tmp_path / "g0.fedrc"
+    sha = write_checkpoint(base, bh, _tensors(0.5), force=True).sha256
+    edges = [write_edge(tmp_path / f"{i}.fedrc", _tensors(1.0 + i), ident=f"e{i}",
+                        base_sha=sha) for i in range(3)]
+    for value, with_base in ((float("nan"), True), (float("inf"), False)):
+        t = _tensors(1.0)
+        t[CONV][0, 0] = value
+        bad = write_edge(tmp_path / "bad.fedrc", t, ident="e1", base_sha=sha)
+        opts = MergeOptions(robust=make_robust(rule, {}),
+                            base_path=base if with_base else None)
+        with pytest.raises(FedrcError, match=f"bad.fedrc: tensor '{CONV}' has non-finite"):
+            merge([edges[0], bad, edges[2]], tmp_path / "g.fedrc", opts)
+    t = _tensors(1.0)
+    t[CONV][0, 0] = 3e30
+    huge = write_edge(tmp_path / "h.fedrc", t, ident="e0")
+    merge([huge], tmp_path / "g.fedrc", MergeOptions(robust=make_robust(rule, {})))
+    assert float(load_all(tmp_path / "g.fedrc")[1][CONV][0, 0]) == pytest.approx(3e30)
+
+
 def test_refuses_global_and_foreign_files(tmp_path: Path) -> None:
     a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
     g = write_edge(tmp_path / "g.fedrc", _tensors(1.0), ident="cloud", kind="global")

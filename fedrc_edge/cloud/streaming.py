@@ -317,34 +317,31 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     and its new state pieces. Adds each edge's squared update norm to ``seen``; a robust
     rule scales, re-weighs or replaces the weighted mean (``robust``)."""
     info = piece.info
-    node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS)
     group = group_of(info.name, info.dtype in FLOATS)
+    centered = robust is not None and robust.rule is not None \
+        and robust.rule.coordinatewise and group is not None
+    node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS,
+                           centered=centered)
     start = piece.start
     state = piece.base_state if node.param else {}
-    seen.add(group, piece.parts, start)  # without a base: the values' own norm
+    norms_finite = seen.add(group, piece.parts, start)  # without a base: the values' own
     values = piece.parts if robust is None else [
         robust.value(group, i, p, start) for i, p in enumerate(piece.parts)]
     weights = plan.weights if robust is None else robust.weights
     for p, w, tau, up in zip(values, weights, plan.steps, piece.ups, strict=True):
         node.add(p, w, tau, up)
-    if not node.sum_is_finite():
-        _refuse_non_finite(info.name, edges)
     center = None
-    if robust is not None and robust.rule is not None and robust.rule.coordinatewise \
-            and group is not None:
-        center = robust.rule.center(_stacked(values),
-                                    torch.tensor(weights, dtype=torch.float64))
+    if centered:
+        # no weighted sum to check: finite norms mean finite values, else each is looked at
+        if not norms_finite and not all(bool(torch.isfinite(p).all()) for p in values):
+            _refuse_non_finite(info.name, edges)
+        assert robust is not None and robust.rule is not None
+        center = robust.rule.center(values, torch.tensor(weights, dtype=torch.float64))
+    elif not node.sum_is_finite():
+        _refuse_non_finite(info.name, edges)
     fin = node.finish(start, state, {}, center)
     return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
         if node.param else {}
-
-
-def _stacked(values: list[torch.Tensor]) -> torch.Tensor:
-    """The children's pieces as one tensor (children x elements), in their own dtype when
-    they share one (a rule orders float32 fastest), else in float64."""
-    if len({v.dtype for v in values}) == 1:
-        return torch.stack(values)
-    return torch.stack([v.double() for v in values])
 
 
 def _refuse_non_finite(name: str, edges: list[Checkpoint]) -> None:

@@ -507,7 +507,7 @@ def _robust_centers(robust: RobustPlan | None, values: dict[str, list[torch.Tens
     import torch
 
     w = torch.tensor(list(weights), dtype=torch.float64)
-    return {k: robust.rule.center(torch.stack([v.reshape(-1).double() for v in vs]), w
+    return {k: robust.rule.center([v.reshape(-1).double() for v in vs], w
                                   ).reshape(start[k].shape) for k, vs in values.items()}
 
 

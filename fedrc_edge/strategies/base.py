@@ -119,10 +119,13 @@ class WeightedMean:
     def __init__(self) -> None:
         self.avg: torch.Tensor | None = None
         self._wide: torch.Tensor | None = None
+        self.summed = True  # False: a robust rule's centre replaces the mean (use_center)
 
     def add(self, w: torch.Tensor, child: Child) -> None:
         import torch
 
+        if not self.summed:
+            return
         # the child is widened into a reused buffer first, several times faster than a
         # mixed-dtype in-place add
         if self.avg is None:

@@ -24,13 +24,19 @@ class NodeAggregation:
     at a time (``add``), then ``finish`` gives the node's model, state and upward tensors."""
 
     def __init__(self, strategy: Strategy, tier: Tier, name: str, floating: bool,
-                 down: Mapping[str, torch.Tensor] | None = None) -> None:
+                 down: Mapping[str, torch.Tensor] | None = None, centered: bool = False
+                 ) -> None:
         """``down``: the cloud's state for this tensor that the node's children started from
-        (an edge's: the global checkpoint's)."""
+        (an edge's: the global checkpoint's). ``centered``: a robust rule's centre will
+        replace the weighted mean of a floating tensor (``finish``), so the mean is not
+        summed (the strategy's other sums are); ``sum_is_finite`` then has no sum to
+        check."""
         self.name = name
         self.param = is_parameter(name, floating)
+        self.floating = floating
         self._agg: WeightedMean = strategy.aggregator(tier, down) if self.param \
             else BufferAggregate()
+        self._agg.summed = not (centered and floating)
 
     def add(self, value: torch.Tensor, weight: float, steps: float = 0.0,
             up: Mapping[str, torch.Tensor] | None = None) -> None:
@@ -50,8 +56,7 @@ class NodeAggregation:
         """The node's result, from the model its children started from, its own state and
         what earlier edge rounds handed up (state and carried apply to parameters only).
         ``center``: a robust rule's value of the floats in place of their weighted mean."""
-        if center is not None and (self.param or self._agg.avg is not None
-                                   and self._agg.avg.is_floating_point()):
+        if center is not None and self.floating:
             self._agg.use_center(center)
         if not self.param:
             return self._agg.finish(start, {}, {})

@@ -12,26 +12,34 @@ module. The columns go in blocks (``BLOCK``), so that a block's rows stay in cac
 the network and the rules' sums, and every buffer is reused from block to block.
 
 The rows are compared as int64 keys that sort as the values do, with the child's index in
-their low bits: keys are distinct, so the network's order is the stable one (ties, -0 and
-+0 among them, in the children's order) whatever the network. The keys hold float32's
-order; pieces of float64 values, and more children than the index bits can number, go to
-``torch.sort`` (stable) along the children.
+their low half: keys are distinct, so the network's order is the stable one (ties, -0 and
++0 among them, in the children's order) whatever the network. Each half is written and
+read as an int32 view of the keys (no widening casts: a key's value half is the float32's
+bits mapped to signed order, its child half the index), and each row's last exchange
+writes into the ordered block itself. The keys hold float32's order; pieces of float64
+values, and more children than ``MAX_KEYED``, go to ``torch.sort`` (stable) along the
+children.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Sequence
 from functools import cache
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from typing import TypeAlias
+
     import numpy as np
     import torch
 
-_INDEX_BITS = 8
-MAX_KEYED = 1 << _INDEX_BITS  # children the keys can number
+    Rows: TypeAlias = Sequence[torch.Tensor] | torch.Tensor  # a row of values a child
+
+MAX_KEYED = 256  # children the network orders (beyond, its size outgrows torch.sort's)
 BLOCK = 16384  # columns ordered at once (8 children's keys: 1 MiB)
 _FLIP = 0x7FFFFFFF  # a float32's magnitude bits
+_VALUE, _CHILD = (1, 0) if sys.byteorder == "little" else (0, 1)  # int32 halves of a key
 
 
 class Ranks:
@@ -52,20 +60,19 @@ class Ranks:
         if self._keys is None:
             assert self._children is not None
             return self._children[lo:hi]
-        keys = self._keys[lo:hi]
-        assert self._scratch is not None  # keyed ranks always come with their arrays
-        return np.bitwise_and(keys, MAX_KEYED - 1,
-                              out=self._scratch.take("child", keys.shape, np.int64))
+        return _half(self._keys[lo:hi], _CHILD).astype(np.int64)
 
     def weights(self, w: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray:
         """The weights ``w`` (one a child) of ranks [lo, hi), float64 (ranks x columns)."""
         import numpy as np
 
-        children = self.children(lo, hi)
-        out = None if self._scratch is None else self._scratch.take("weight", children.shape,
-                                                                     np.float64)
+        if self._keys is None:
+            return np.take(w, self.children(lo, hi))
+        keys = self._keys[lo:hi]
+        assert self._scratch is not None  # keyed ranks always come with their arrays
         # every index is a child's (in range): NumPy's checking mode doubles the time
-        return np.take(w, children, mode="clip", out=out)
+        return np.take(w, _half(keys, _CHILD), mode="clip",
+                       out=self._scratch.take("weight", keys.shape, np.float64))
 
     def values(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
         """Ranks [lo, hi) as float64 (ranks x columns)."""
@@ -93,21 +100,26 @@ def at_rank(rows: np.ndarray, rank: np.ndarray) -> np.ndarray:
     return np.take(rows.reshape(-1), flat, mode="clip")
 
 
-def column_map(values: torch.Tensor, rule: Callable[[Ranks], np.ndarray],
+def column_map(values: Rows, rule: Callable[[Ranks], np.ndarray],
                block: int = BLOCK) -> np.ndarray:
-    """``rule`` of every column of ``values`` (children x coordinates), given the column's
-    children in order: one float64 a coordinate, a block of columns at a time."""
+    """``rule`` of every column of ``values`` (one row of coordinates a child: a list of
+    equal-length tensors, or a children x coordinates tensor), given the column's children
+    in order: one float64 a coordinate, a block of columns at a time. Rows of one float
+    dtype of at most 32 bits are ordered as they are; others as float64."""
     import numpy as np
     import torch
 
-    n, width = values.shape
+    rows = list(values)
+    n, width = len(rows), rows[0].numel()
     out = np.empty(width)
-    keyed = values.dtype in (torch.float32, torch.float16, torch.bfloat16) and n <= MAX_KEYED
-    source = values.float().numpy() if keyed else values.double().numpy()
+    keyed = len({r.dtype for r in rows}) == 1 and n <= MAX_KEYED and \
+        rows[0].dtype in (torch.float32, torch.float16, torch.bfloat16)
+    source = [r.float().numpy() if keyed else r.double().numpy() for r in rows]
     scratch = _Scratch()
     for a in range(0, width, block):
         b = min(width, a + block)
-        out[a:b] = rule(_keyed(source[:, a:b], scratch) if keyed else _sorted(source[:, a:b]))
+        part = [r[a:b] for r in source]
+        out[a:b] = rule(_keyed(part, scratch) if keyed else _sorted(np.stack(part)))
     return out
 
 
@@ -130,32 +142,54 @@ class _Scratch:
         return flat[:size].reshape(shape)
 
 
-def _keyed(v: np.ndarray, scratch: _Scratch) -> Ranks:
-    """A block of float32 values ordered by the network over their keys: float32's bits
-    mapped so that signed integer order is the values' order (negative values' magnitude
-    bits flipped), shifted, the child's index below."""
+def _keyed(v: list[np.ndarray], scratch: _Scratch) -> Ranks:
+    """A block of float32 values (one row a child) ordered by the network over their keys:
+    float32's bits mapped so that signed integer order is the values' order (negative
+    values' magnitude bits flipped) in the value half, the child's index in the other."""
     import numpy as np
 
-    n, w = v.shape
+    n, w = len(v), len(v[0])
     f = scratch.take("bits", (n, w), np.float32)
     sign = scratch.take("sign", (n, w), np.int32)
-    np.add(v, np.float32(0.0), out=f)  # -0 becomes +0
+    for r, row in enumerate(v):
+        np.add(row, np.float32(0.0), out=f[r])  # -0 becomes +0
     bits = f.view(np.int32)
     np.right_shift(bits, 31, out=sign)
     np.bitwise_and(sign, _FLIP, out=sign)
-    np.bitwise_xor(bits, sign, out=bits)
-    keys = np.left_shift(bits, _INDEX_BITS, out=scratch.take("keys", (n, w), np.int64),
-                         dtype=np.int64)
-    np.bitwise_or(keys, np.arange(n, dtype=np.int64)[:, None], out=keys)
+    keys = scratch.take("keys", (n, w), np.int64)
+    np.bitwise_xor(bits, sign, out=_half(keys, _VALUE))
+    _half(keys, _CHILD)[...] = np.arange(n, dtype=np.int32)[:, None]
+    if n == 1:
+        return Ranks(keys, scratch=scratch)
+    ordered = scratch.take("ordered", (n, w), np.int64)
     rows = list(keys)
     spare = scratch.take("spare", (w,), np.int64)
-    for i, j in batcher_network(n):
-        np.minimum(rows[i], rows[j], out=spare)
-        np.maximum(rows[i], rows[j], out=rows[j])
-        rows[i], spare = spare, rows[i]
-    ordered = scratch.take("ordered", (n, w), np.int64)
-    np.concatenate(rows, out=ordered.reshape(-1))
+    network = batcher_network(n)
+    last = _last_exchanges(n)
+    for k, (i, j) in enumerate(network):
+        low = ordered[i] if last[i] == k else spare
+        np.minimum(rows[i], rows[j], out=low)
+        np.maximum(rows[i], rows[j], out=ordered[j] if last[j] == k else rows[j])
+        if last[i] != k:
+            rows[i], spare = spare, rows[i]
     return Ranks(ordered, scratch=scratch)
+
+
+def _half(keys: np.ndarray, which: int) -> np.ndarray:
+    """The value or the child half of every key (an int32 view: no copy)."""
+    import numpy as np
+
+    return keys.view(np.int32)[..., which::2]
+
+
+@cache
+def _last_exchanges(n: int) -> tuple[int, ...]:
+    """For each row, the index of the network's last exchange that writes it."""
+    last = [0] * n
+    for k, pair in enumerate(batcher_network(n)):
+        for row in pair:
+            last[row] = k
+    return tuple(last)
 
 
 def _sorted(block: np.ndarray) -> Ranks:
@@ -171,7 +205,7 @@ def _decoded(keys: np.ndarray) -> np.ndarray:
     """The float64 values that a block's keys encode."""
     import numpy as np
 
-    bits = np.right_shift(keys, _INDEX_BITS).astype(np.int32)
+    bits = _half(keys, _VALUE).copy()
     bits ^= (bits >> 31) & _FLIP
     return bits.view(np.float32).astype(np.float64)
 

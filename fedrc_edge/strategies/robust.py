@@ -45,6 +45,8 @@ from .ordering import Ranks, at_rank, column_map
 if TYPE_CHECKING:
     import torch
 
+    from .ordering import Rows
+
 TIE_TOL = 1e-12  # cumulative weights this close to one half are a tie (averaged)
 
 
@@ -80,21 +82,26 @@ class SetMeasures:
     _buffer: torch.Tensor | None = field(default=None, repr=False)
 
     def add(self, group: str | None, parts: Sequence[torch.Tensor],
-            start: torch.Tensor | None) -> None:
-        """One piece of one tensor across the children (and the piece they started from)."""
+            start: torch.Tensor | None) -> bool:
+        """One piece of one tensor across the children (and the piece they started from).
+        Returns whether every child's squared norm of the piece is finite (if one is not,
+        its values may hold a NaN or an infinity, or only overflow the dot product)."""
         import torch
 
         if group is None:
-            return
+            return True
         # in the stored dtype: a screen or a clip bound needs no float64 sums, and the
         # widening copy doubled the cost of merging (never in place: the parts are hashed)
         sq = self.norms.setdefault(group, [0.0] * self.children)
         keep = self.distances and group == "parameters"
         diffs = []
+        finite = True
         for i, p in enumerate(parts):
             d = p if start is None else self._diff(p, start, fresh=keep)
             d = d if d.dtype in (torch.float32, torch.float64) else d.float()
-            sq[i] += float(torch.dot(d, d))
+            norm = float(torch.dot(d, d))
+            finite = finite and math.isfinite(norm)
+            sq[i] += norm
             diffs.append(d)
         if start is not None:
             s = start if start.dtype in (torch.float32, torch.float64) else start.float()
@@ -107,6 +114,7 @@ class SetMeasures:
             for i in range(self.children):
                 for j in range(self.children):
                     self.pairwise[i][j] += dist[i][j]
+        return finite
 
     def _diff(self, p: torch.Tensor, start: torch.Tensor, fresh: bool) -> torch.Tensor:
         """p - start, into a buffer reused across pieces (a fresh one when kept)."""
@@ -177,12 +185,15 @@ class RobustRule:
         """The rule's decisions from the whole set's measures."""
         return RobustPlan(list(weights), record=self.to_json(), rule=self)
 
-    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """Per coordinate (column) of ``values`` (children x elements), the rule's value:
-        here the weighted mean (a rule that is not coordinate-wise changes the children's
-        values or weights instead)."""
+    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
+        """Per coordinate (column) of ``values`` (a row of elements a child: equal-length
+        tensors, or one children x elements tensor), the rule's value: here the weighted
+        mean (a rule that is not coordinate-wise changes the children's values or weights
+        instead)."""
+        import torch
+
         w = weights.double()
-        return (values.double() * w[:, None]).sum(dim=0) / w.sum()
+        return (torch.stack([v.double() for v in values]) * w[:, None]).sum(dim=0) / w.sum()
 
     def to_json(self) -> dict[str, object]:
         return {"rule": self.name}
@@ -218,14 +229,14 @@ class Clip(RobustRule):
         return {"rule": self.name, "clip_factor": self.factor}
 
 
-def weighted_median(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Per column of ``values`` (children x elements), the smallest value whose cumulative
+def weighted_median(values: Rows, weights: torch.Tensor) -> torch.Tensor:
+    """Per column of ``values`` (a row a child), the smallest value whose cumulative
     weight reaches half the total; on an exact tie (the cumulative weight is one half), the
     mean of it and the next value. Cumulative weights are summed in rank order."""
     import numpy as np
     import torch
 
-    n = values.shape[0]
+    n = len(values)
     w = weights.double().numpy()
     half = float(weights.double().sum()) / 2
     reach, tol = half - TIE_TOL * 2 * half, TIE_TOL * 2 * half
@@ -252,7 +263,7 @@ class Median(RobustRule):
     name = "median"
     coordinatewise = True
 
-    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
         return weighted_median(values, weights)
 
 
@@ -275,12 +286,12 @@ class TrimmedMean(RobustRule):
                     f"(floor(beta n) = 0): it is the weighted mean"]
         return []
 
-    def center(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
         """The kept ranks summed in rank order."""
         import numpy as np
         import torch
 
-        n = values.shape[0]
+        n = len(values)
         k = self.cut(n)
         w = weights.double().numpy()
 
