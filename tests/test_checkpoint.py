@@ -106,6 +106,74 @@ def test_header_failures_name_the_place(mutate: object, where: str) -> None:
         validate_header(h, "h")
 
 
+def _headers_good_and_bad() -> list[dict[str, object]]:
+    """Headers the schema accepts (the helpers' edge, a global, extra fields) and refuses
+    (a missing field, wrong types, out-of-range numbers, a bad sha256, a control
+    character in an id)."""
+    good = [header(), header(kind="global", ident="cloud"), {**header(), "extra": [1, 2]}]
+    g0 = header(kind="global", ident="cloud")
+    g0.update(round=0, base=None, stats=None, children=[])
+    good.append(g0)
+    bad = []
+    for mutate in (lambda h: h.pop("provenance"), lambda h: h.update(kind="vehicle"),
+                   lambda h: h.update(version=2), lambda h: h.update(round=-1),
+                   lambda h: h.update(id="a\x01b"), lambda h: h["stats"].update(var=0),
+                   lambda h: h["children"][0].update(weight=1.5),
+                   lambda h: h["children"][0].update(n="10"),
+                   lambda h: h.update(base={"sha256": "A" * 64, "round": 0}),
+                   lambda h: h["model"].pop("num_classes")):
+        h = header()
+        mutate(h)
+        bad.append(h)
+    return good + bad
+
+
+def test_the_shipped_validator_is_this_schema_compiled() -> None:
+    """``checkpoint_validator`` (the schema compiled ahead, so no command compiles it at
+    start-up) records this schema's sha256 (else: run scripts/compile_schema.py), and it
+    accepts and refuses as jsonschema, the reference implementation, judges by the schema
+    itself."""
+    import hashlib
+
+    import fastjsonschema
+    import jsonschema
+
+    from fedrc_edge.formats import checkpoint_validator
+
+    text = (ROOT / "fedrc_edge" / "schemas" / "checkpoint.schema.json").read_bytes()
+    assert checkpoint_validator.SCHEMA_SHA256 == hashlib.sha256(text).hexdigest(), \
+        "the schema changed: run scripts/compile_schema.py"
+    reference = jsonschema.Draft202012Validator(json.loads(text))
+    cases = _headers_good_and_bad()
+    verdicts = []
+    for h in cases:
+        try:
+            checkpoint_validator.validate(h)
+            verdicts.append(True)
+        except fastjsonschema.JsonSchemaValueException:
+            verdicts.append(False)
+    assert verdicts == [reference.is_valid(h) for h in cases]
+    assert verdicts.count(True) == 4
+
+
+def test_a_validator_of_another_schema_is_not_used(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Were the shipped validator stale, the schema is compiled at start-up instead."""
+    from fedrc_edge.formats import checkpoint, checkpoint_validator
+
+    monkeypatch.setattr(checkpoint_validator, "SCHEMA_SHA256", "0" * 64)
+    checkpoint._compiled_schema.cache_clear()
+    try:
+        validate = checkpoint._compiled_schema()
+        assert validate is not checkpoint_validator.validate
+        bad = header()
+        bad.update(kind="vehicle")
+        with pytest.raises(FedrcError, match="fails the schema at kind"):
+            validate_header(bad, "h")
+        validate_header(header(), "h")
+    finally:
+        checkpoint._compiled_schema.cache_clear()
+
+
 def _raw_file(path: Path, header_bytes: bytes, data: bytes = b"") -> Path:
     path.write_bytes(struct.pack("<Q", len(header_bytes)) + header_bytes + data)
     return path

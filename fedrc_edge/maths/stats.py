@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import TypedDict
 
-import cv2
 import numpy as np
 
 from ..errors import FedrcError
@@ -91,6 +90,8 @@ def image_sums(image: np.ndarray) -> ImageSums:
     if values == 0:
         raise FedrcError("image has no pixels")
     if values < _EXACT_LIMIT:
+        import cv2  # here, not at the top: merge and the cloud import this module, not cv2
+
         arr = np.ascontiguousarray(img)
         s1 = int(sum(cv2.sumElems(arr)))
         s2 = int(cv2.norm(arr, cv2.NORM_L2SQR))
