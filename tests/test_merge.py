@@ -174,6 +174,40 @@ def test_coordinatewise_rules_refuse_non_finite_values_and_order_huge_ones(
     assert float(load_all(tmp_path / "g.fedrc")[1][CONV][0, 0]) == pytest.approx(3e30)
 
 
+def test_the_base_is_hashed_from_the_reads_it_is_aggregated_from(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With --base, the base's sha256 comes from the very reads the screen's updates are
+    taken from (no read of its own, so no other bytes): the right base merges; another
+    global of the same round and layout is refused once its hash is known, before any
+    output exists; a file without the edges' tensors is refused before a piece is read."""
+    from fedrc_edge.formats.checkpoint import Checkpoint
+
+    def no_second_read(self: Checkpoint) -> None:
+        raise AssertionError(f"{self.path} read twice")
+
+    bh = header(kind="global", ident="cloud")
+    bh.update(round=0, base=None, stats=None, children=[])
+    base, other = tmp_path / "g0.fedrc", tmp_path / "other.fedrc"
+    sha = write_checkpoint(base, bh, _tensors(0.5), force=True).sha256
+    write_checkpoint(other, bh, _tensors(0.25), force=True)
+    edges = [write_edge(tmp_path / f"{i}.fedrc", _tensors(1.0 + i), ident=f"e{i}",
+                        base_sha=sha) for i in range(3)]
+    monkeypatch.setattr(Checkpoint, "hash_and_verify", no_second_read)
+    res = merge(edges, tmp_path / "g1.fedrc", MergeOptions(base_path=base))
+    assert res.header.provenance.inputs[-1].sha256 == sha256_file(base) == sha
+    out = tmp_path / "g1b.fedrc"
+    with pytest.raises(FedrcError, match=f"other.fedrc: is not the base .* sha256 "
+                                         f"{sha256_file(other)}"):
+        merge(edges, out, MergeOptions(base_path=other))
+    assert not out.exists() and not list(tmp_path.glob(".g1b.fedrc.*"))
+    lacking = tmp_path / "lacking.fedrc"
+    t = _tensors(0.5)
+    del t[CONV]
+    write_checkpoint(lacking, bh, t, force=True)
+    with pytest.raises(FedrcError, match=f"its tensor '{CONV}' is not theirs"):
+        merge(edges, out, MergeOptions(base_path=lacking))
+
+
 def test_refuses_global_and_foreign_files(tmp_path: Path) -> None:
     a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
     g = write_edge(tmp_path / "g.fedrc", _tensors(1.0), ident="cloud", kind="global")

@@ -24,13 +24,12 @@ from ..formats.checkpoint import (
 )
 from ..formats.header import ChildRecord, GaussianRecord, Header, ScreeningRecord
 from ..formats.provenance import file_input, provenance
-from ..formats.safetensors_io import StreamWriter, bytes_to_flat
+from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import (
     SIGNATURE_TENSOR,
     Roster,
     SignatureCheck,
     SigningKey,
-    require_valid,
 )
 from ..maths.option_values import integer, number
 from ..maths.stats import Gaussian
@@ -198,18 +197,35 @@ def _open_merge_base(head: Header, strategy: Strategy, opts: MergeOptions
         return None
     assert head.base is not None  # _check_edges
     base = open_checkpoint(opts.base_path)
-    try:
-        base_sha, base_check = base.hash_and_verify()
-        require_valid(str(opts.base_path), base_check)
-        if base_sha != head.base.sha256:
-            raise FedrcError(f"{opts.base_path}: is not the base the edges started from "
-                             f"(they started from round {head.base.round}, sha256 "
-                             f"{head.base.sha256}; this is round {base.header.round}, "
-                             f"sha256 {base_sha})")
-    except BaseException:
+    if base.header.round != head.base.round:
         base.close()
-        raise
+        raise FedrcError(f"{opts.base_path}: is not the base the edges started from (they "
+                         f"started from round {head.base.round}, sha256 {head.base.sha256}; "
+                         f"this is round {base.header.round})")
     return base
+
+
+def _check_base(base: Checkpoint, head: Header, sha: str) -> None:
+    """The base's sha256, hashed from the very reads the merge made of it, is the one the
+    edges started from (its signature was verified with the edges')."""
+    assert head.base is not None  # _check_edges
+    if sha != head.base.sha256:
+        raise FedrcError(f"{base.path}: is not the base the edges started from "
+                         f"(they started from round {head.base.round}, sha256 "
+                         f"{head.base.sha256}; this is round {base.header.round}, "
+                         f"sha256 {sha})")
+
+
+def _check_base_layout(base: Checkpoint, head: Header, order: list[TensorInfo]) -> None:
+    """The base holds every model tensor as the edges do (its bytes are read beside
+    theirs); a file that does not is not their base, said before any piece is read."""
+    assert head.base is not None  # _check_edges
+    for t in order:
+        mine = base.file.by_name.get(t.name)
+        if mine is None or (mine.dtype, mine.shape) != (t.dtype, t.shape):
+            raise FedrcError(f"{base.path}: is not the base the edges started from "
+                             f"(they started from round {head.base.round}, sha256 "
+                             f"{head.base.sha256}; its tensor {t.name!r} is not theirs)")
 
 
 def _merge_one_thread(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
@@ -375,7 +391,10 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                  strategy.chosen_weights(cw, edges[0].header.base.round + 1))
     robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
-    hashing = Hashing(edges, plan.order, depth=opts.prefetch + 3)
+    if base is not None:
+        _check_base_layout(base, edges[0].header, plan.order)
+    hashing = Hashing([*edges, *([base] if base is not None else [])], plan.order,
+                      depth=opts.prefetch + 3)
     writer = None
     try:
         writer = StreamWriter(out, plan.specs, {META_KEY: dumps_header(header)},
@@ -383,6 +402,8 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                               reserve=_SCREEN_ROOM * (len(edges) + 2))
         seen = stream(edges, base, strategy, plan, hashing, writer, robust, opts.prefetch)
         digests = hashing.digests()
+        if base is not None:
+            _check_base(base, edges[0].header, digests.pop())
         seen.set_floors(opts.min_update_scale)
         screen = _screen(seen, edges, base, opts)
         if screen.outliers and screened is None:

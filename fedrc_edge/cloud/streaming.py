@@ -81,14 +81,13 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
         for a in range(0, max(count, 1), CHUNK):
             b = min(count, a + CHUNK)
             parts = [hashing.read(i, e, info, a * item, b * item) for i, e in enumerate(edges)]
-            hashing.bound()
             start, state = None, {}
             if base is not None:
-                start = bytes_to_flat(base.file.read_bytes(base.file.by_name[info.name],
-                                                           a * item, b * item), info.dtype)
+                start = hashing.read(len(edges), base, info, a * item, b * item)
                 if param:
                     state = {key: _f32_piece(base, state_name(key, info.name), a, b)
                              for key in plan.cloud_keys}
+            hashing.bound()
             yield _Piece(info, item, a, b, b >= count, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
                  for key in strategy.upward()} if param else {} for e in edges], start, state)
@@ -146,9 +145,10 @@ class _Prefetch:
 
 
 class Hashing:
-    """Each edge's sha256 from the reads the merge makes anyway, on a second thread: an
-    edge laid out as the first edge is hashed as its pieces are read (header first, its
-    signature last); any other edge is hashed by a read of its own.
+    """Each input's sha256 (the edges', then the base's) from the reads the merge makes
+    anyway, on a second thread: an input laid out as the first edge is hashed as its
+    pieces are read (header first, its signature last), so the bytes aggregated are the
+    bytes hashed; any other input is hashed by a read of its own.
 
     Pieces are read into buffers reused in turn, ``depth`` an edge (a fresh buffer a piece
     cost its zeroing and the kernel's page faults, a tenth of the merge): a piece's buffer
