@@ -1,5 +1,7 @@
 """`merge` of N edge checkpoints of the ResNet-50 model vs reading and hashing the same files
-(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N). Merges:
+(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N), each
+merge in a fresh process as the command runs it, and ("warm") the same merge again in that
+process, as `cloud run`, which runs for days, makes its next one. Merges:
 plain; with --base (update screening reads the base and computes every edge's update
 norm); signed edges checked against a roster, output signed; and the robust rules (with
 --base), each also as a ratio to the plain merge of the same run: clip with no edge over
@@ -59,7 +61,11 @@ t = time.perf_counter()
 merge(edges, out, opts)
 wall = time.perf_counter() - t
 peak = status_kb("VmHWM")
-print(json.dumps({"wall": wall, "rss_before_kb": before, "peak_kb": peak}))
+Path(out).unlink()  # the same merge again: a long-running process's (cloud run's) next one
+t = time.perf_counter()
+merge(edges, out, opts)
+warm = time.perf_counter() - t
+print(json.dumps({"wall": wall, "warm": warm, "rss_before_kb": before, "peak_kb": peak}))
 """
 
 
@@ -134,7 +140,7 @@ def main() -> None:
         size = edges["plain"][0].stat().st_size
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
-            plain_wall = None
+            plain_wall = plain_warm = None
             for mode in modes:
                 if mode == "krum" and n < 4:  # Multi-Krum with f = 1 needs f + 3 edges
                     print(f"{n} edges, krum      : skipped (f = 1 needs at least 4 edges)")
@@ -161,6 +167,7 @@ def main() -> None:
                                          check=True, capture_output=True, text=True)
                     runs.append(json.loads(res.stdout))
                 r = min(runs, key=lambda x: x["wall"])
+                warm = min((x["warm"] for x in runs if "warm" in x), default=None)
                 grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
                 plain_wall = plain_wall or r["wall"]
                 if mode == "cli":
@@ -169,10 +176,13 @@ def main() -> None:
                           f"(imports, arguments, exit) {r['wall'] - plain_wall:.2f} s beyond "
                           "the in-process plain merge")
                     continue
+                plain_warm = plain_warm or warm
+                assert warm is not None and plain_warm is not None
                 print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
                       f" -> {r['wall'] / base:.2f}x, {r['wall'] / plain_wall:.2f}x the plain "
-                      f"merge; memory beyond the idle process {grown / 2**20:7.1f} MiB = "
-                      f"{grown / size:.2f}x one checkpoint")
+                      f"merge; warm {warm:6.2f} s -> {warm / base:.2f}x, "
+                      f"{warm / plain_warm:.2f}x; memory beyond the idle process "
+                      f"{grown / 2**20:7.1f} MiB = {grown / size:.2f}x one checkpoint")
 
 
 if __name__ == "__main__":
