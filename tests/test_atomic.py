@@ -68,3 +68,31 @@ def test_a_failing_write_back_is_the_outputs_failure(tmp_path: Path,
     other.write(b"z" * 4096)
     other.abort()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_interrupt_right_after_publishing_stays_an_interrupt(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C landing just after ``publish`` closed the temp file (seen in CI: ingest's
+    first statistics cache entry had just appeared): the cleanup's ``abort`` does not close
+    the file number again, so the interrupt is not replaced by "Bad file descriptor"; the
+    output is in place, whole."""
+    from fedrc_edge.files import atomic
+
+    out = AtomicFile(tmp_path / "cache.json")
+    out.write(b"{}")
+    out.seal()
+    real_close = os.close
+
+    def close_then_interrupt(fd: int) -> None:
+        real_close(fd)
+        monkeypatch.setattr(atomic.os, "close", real_close)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(atomic.os, "close", close_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        try:
+            out.publish()
+        finally:
+            out.abort()  # what a with-block's cleanup does
+    assert (tmp_path / "cache.json").read_bytes() == b"{}"
+    assert list(tmp_path.iterdir()) == [tmp_path / "cache.json"]

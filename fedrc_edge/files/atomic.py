@@ -150,8 +150,7 @@ class AtomicFile:
                     raise FedrcError(f"{self.path} exists; pass --force to overwrite it") from exc
         finally:
             self._tmp.unlink(missing_ok=True)
-            os.close(self._fd)
-            self._done = True
+            self._close()
         dfd = os.open(self.path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
@@ -164,10 +163,16 @@ class AtomicFile:
             self._end_write_back(stop=True)
         except FedrcError:
             pass  # the output is abandoned: its write-back's failure does not matter
-        if not self._done:
-            os.close(self._fd)
-            self._done = True
+        self._close()
         self._tmp.unlink(missing_ok=True)
+
+    def _close(self) -> None:
+        """Close the temp file once: marked closed first, so that a Ctrl-C landing right
+        after the close (the output just published, say) cannot make ``abort`` close the
+        number again, and its EBADF replace the interrupt."""
+        if not self._done:
+            self._done = True
+            os.close(self._fd)
 
 
 def _umask() -> int:

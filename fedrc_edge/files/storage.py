@@ -453,8 +453,7 @@ class RemoteOutput(AtomicFile):
             upload(self._tmp, self.url, self.force)
         finally:
             self._tmp.unlink(missing_ok=True)
-            os.close(self._fd)
-            self._done = True
+            self._close()
 
 
 def upload(local: Path, url: str, force: bool) -> None:
