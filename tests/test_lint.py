@@ -74,6 +74,10 @@ def test_no_import_cycles() -> None:
     assert "fedrc_edge.runtime.work" in deps["fedrc_edge.vehicle_logs.fleet"]  # the parser sees it
 
 
+# written by a program, not by hand (and checked against their source by their own tests)
+GENERATED = {Path("fedrc_edge/formats/checkpoint_validator.py")}  # scripts/compile_schema.py
+
+
 def test_no_function_body_over_60_lines() -> None:
     """docs/architecture.md: long orchestrations become named steps. A body is measured
     from its first statement (its docstring) to its end, so that a typer command's option
@@ -82,6 +86,8 @@ def test_no_function_body_over_60_lines() -> None:
 
     long = []
     for p in sorted((ROOT / "fedrc_edge").rglob("*.py")):
+        if p.relative_to(ROOT) in GENERATED:
+            continue
         for node in ast.walk(ast.parse(p.read_text())):
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                 lines = (node.end_lineno or node.lineno) - node.body[0].lineno + 1
