@@ -188,8 +188,9 @@ def merge(
 
 def _open_merge_base(head: Header, strategy: Strategy, opts: MergeOptions
                      ) -> Checkpoint | None:
-    """``--base``, opened and checked to be the global the edges trained from (its
-    signature valid); None without one, refused if the strategy needs it."""
+    """``--base``, opened, its round the one the edges trained from (its sha256 and
+    signature are checked from the pass's own reads: ``_check_base``); None without one,
+    refused if the strategy needs it."""
     if opts.base_path is None:
         if strategy.needs_base():
             raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
@@ -199,10 +200,15 @@ def _open_merge_base(head: Header, strategy: Strategy, opts: MergeOptions
     base = open_checkpoint(opts.base_path)
     if base.header.round != head.base.round:
         base.close()
-        raise FedrcError(f"{opts.base_path}: is not the base the edges started from (they "
-                         f"started from round {head.base.round}, sha256 {head.base.sha256}; "
-                         f"this is round {base.header.round})")
+        raise _not_the_base(opts.base_path, head, f"this is round {base.header.round}")
     return base
+
+
+def _not_the_base(path: str | Path, head: Header, why: str) -> FedrcError:
+    """The one refusal of a ``--base`` that is not the global the edges started from."""
+    assert head.base is not None  # _check_edges
+    return FedrcError(f"{path}: is not the base the edges started from (they started from "
+                      f"round {head.base.round}, sha256 {head.base.sha256}; {why})")
 
 
 def _check_base(base: Checkpoint, head: Header, sha: str) -> None:
@@ -210,22 +216,17 @@ def _check_base(base: Checkpoint, head: Header, sha: str) -> None:
     edges started from (its signature was verified with the edges')."""
     assert head.base is not None  # _check_edges
     if sha != head.base.sha256:
-        raise FedrcError(f"{base.path}: is not the base the edges started from "
-                         f"(they started from round {head.base.round}, sha256 "
-                         f"{head.base.sha256}; this is round {base.header.round}, "
-                         f"sha256 {sha})")
+        raise _not_the_base(base.path, head, f"this is round {base.header.round}, "
+                                             f"sha256 {sha}")
 
 
 def _check_base_layout(base: Checkpoint, head: Header, order: list[TensorInfo]) -> None:
     """The base holds every model tensor as the edges do (its bytes are read beside
     theirs); a file that does not is not their base, said before any piece is read."""
-    assert head.base is not None  # _check_edges
     for t in order:
         mine = base.file.by_name.get(t.name)
         if mine is None or (mine.dtype, mine.shape) != (t.dtype, t.shape):
-            raise FedrcError(f"{base.path}: is not the base the edges started from "
-                             f"(they started from round {head.base.round}, sha256 "
-                             f"{head.base.sha256}; its tensor {t.name!r} is not theirs)")
+            raise _not_the_base(base.path, head, f"its tensor {t.name!r} is not theirs")
 
 
 def _merge_one_thread(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,

@@ -162,6 +162,7 @@ class Hashing:
 
     def __init__(self, edges: list[Checkpoint], order: list[TensorInfo], depth: int = 3,
                  small: int | None = None) -> None:
+        """``edges``: every input, in the order their pieces are read (the base last)."""
         self.depth, self.small = depth, SMALL if small is None else small
         self.held: list[list[memoryview]] = [[] for _ in edges]  # small pieces to hash
         self.held_bytes = [0] * len(edges)
@@ -182,7 +183,7 @@ class Hashing:
 
     def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
              ) -> torch.Tensor:
-        """Bytes [lo, hi) of a tensor of edge ``i``, hashed (inline edges) and decoded."""
+        """Bytes [lo, hi) of a tensor of input ``i``, hashed (if inline) and decoded."""
         size = hi - lo
         if size < self.small:
             raw = e.file.read_into(e.file.by_name[info.name], lo, memoryview(bytearray(size)))
@@ -222,7 +223,7 @@ class Hashing:
         del self.pending[:-keep]
 
     def digests(self) -> list[str]:
-        """Every edge's sha256, each signature verified (a failing one refused)."""
+        """Every input's sha256, each signature verified (a failing one refused)."""
         for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
                                             strict=True)):
             if self.held[i]:
@@ -318,10 +319,11 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     rule scales, re-weighs or replaces the weighted mean (``robust``)."""
     info = piece.info
     group = group_of(info.name, info.dtype in FLOATS)
-    centered = robust is not None and robust.rule is not None \
-        and robust.rule.coordinatewise and group is not None
+    rule = robust.rule if robust is not None else None
+    centering = rule if rule is not None and rule.coordinatewise and group is not None \
+        else None  # the rule whose centre replaces the weighted mean
     node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS,
-                           centered=centered)
+                           centered=centering is not None)
     start = piece.start
     state = piece.base_state if node.param else {}
     norms_finite = seen.add(group, piece.parts, start)  # without a base: the values' own
@@ -331,12 +333,11 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     for p, w, tau, up in zip(values, weights, plan.steps, piece.ups, strict=True):
         node.add(p, w, tau, up)
     center = None
-    if centered:
+    if centering is not None:
         # no weighted sum to check: finite norms mean finite values, else each is looked at
         if not norms_finite and not all(bool(torch.isfinite(p).all()) for p in values):
             _refuse_non_finite(info.name, edges)
-        assert robust is not None and robust.rule is not None
-        center = robust.rule.center(values, torch.tensor(weights, dtype=torch.float64))
+        center = centering.center(values, torch.tensor(weights, dtype=torch.float64))
     elif not node.sum_is_finite():
         _refuse_non_finite(info.name, edges)
     fin = node.finish(start, state, {}, center)
