@@ -87,3 +87,47 @@ def test_the_registry_states_each_models_parameter_count() -> None:
     """`fedrc models` lists the registry's counts without building (or importing torch)."""
     for spec in MODELS.values():
         assert spec.parameters == parameter_count(build_model(spec.name, 19)), spec.name
+
+
+@pytest.mark.parametrize("classes", [1, 11, 19, 23, 32, 151])
+def test_the_shipped_tensor_table_is_each_models_own(classes: int) -> None:
+    """The table `merge` checks edges against is, for every model and class count, the
+    state dict of the model built (on the meta device; so is a dtype's kind), and it is
+    the one in use: it records these sources and this torch release."""
+    from fedrc_edge.models import build as built
+    from fedrc_edge.models import tensor_specs, tensor_table
+
+    assert tensor_table._current() is not None, \
+        "tensor_table.json is stale: run scripts/write_tensor_table.py"
+    for name in MODELS:
+        net = build_model(name, classes)
+        want = {k: (t.is_floating_point(), tuple(t.shape)) for k, t in net.state_dict().items()}
+        assert tensor_table.shipped_specs(name, classes) == want, name
+        assert list(tensor_table.shipped_specs(name, classes) or {}) == list(want), name
+        assert tensor_specs(name, classes) == want == built.tensor_specs(name, classes)
+
+
+def test_a_stale_tensor_table_is_not_used(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                          ) -> None:
+    """A table recording other sources, another torch release, or none at all gives way to
+    the build."""
+    from fedrc_edge.models import tensor_specs, tensor_table
+
+    real = tensor_table.TABLE.read_text()
+    cases = {"sources": real.replace(tensor_table.sources_sha256(), "0" * 64),
+             "torch": real.replace(f'"torch": "{tensor_table.torch_release()}"',
+                                   '"torch": "1.0"'),
+             "absent": None}
+    for what, text in cases.items():
+        table = tmp_path / f"{what}.json"
+        if text is not None:
+            assert text != real, what
+            # a table that would answer wrongly if it were read
+            table.write_text(text.replace('"classes"', "7"))
+        monkeypatch.setattr(tensor_table, "TABLE", table)
+        tensor_table._current.cache_clear()
+        tensor_table.shipped_specs.cache_clear()
+        assert tensor_table.shipped_specs("deeplabv3plus-tiny", 19) is None, what
+        assert tensor_specs("deeplabv3plus-tiny", 19)["classifier.bias"] == (True, (19,)), what
+    tensor_table._current.cache_clear()
+    tensor_table.shipped_specs.cache_clear()

@@ -1,4 +1,5 @@
-"""The wheel carries what an installed tool needs: schema and example logs (for `demo`)."""
+"""The wheel carries what an installed tool needs: schema, the models' tensor table and
+example logs (for `demo`)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ def test_wheel_contents(tmp_path: Path) -> None:
     wheel = next(tmp_path.glob("fedrc_edge-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "fedrc_edge/schemas/checkpoint.schema.json" in names
+    assert "fedrc_edge/models/tensor_table.json" in names  # the merge's check, unbuilt
     logs = {n for n in names if n.startswith("fedrc_edge/data/example_logs/")}
     assert len(logs) == 6 and all(n.endswith(".mcap") for n in logs)
     assert not any(n.startswith("tests/") for n in names)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 from pathlib import Path
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -47,3 +49,24 @@ def test_statistics_pass_hashes_the_log_it_decodes(example_logs: Path) -> None:
     fs = compute_file_stats(log, ReadOptions())
     assert fs.sha256 == hashlib.sha256(log.read_bytes()).hexdigest()
     assert fs.bytes == os.path.getsize(log)
+
+
+def test_bounded_json_keeps_int64_numbers_and_the_nesting_limit() -> None:
+    """Every JSON document a file gives us: integers under 10**19 in magnitude pass,
+    wider ones anywhere in the tree (top level, in a list, as a value, deep) are refused,
+    as are infinities, NaN and nesting past the limit; the rest parses as json does."""
+    from fedrc_edge.files.bounded_json import JsonLimitError, loads
+
+    big, top = 10**19, 10**19 - 1
+    good = [str(top), str(-top), f'[0, {{"a": [{top}, -{top}]}}]', "[" * 64 + "]" * 64,
+            '{"a": true, "b": [false, null, 1.5e300, -0.0], "c": "10000000000000000000"}']
+    for text in good:
+        assert loads(text) == json.loads(text), text
+    bad = [str(big), str(-big), f"[1, {big}]", f'{{"a": {{"b": [{-big}]}}}}',
+           "[" * 65 + "]" * 65, "[" * 5000 + "]" * 5000, "1e999", "-Infinity", "NaN",
+           "[" + "9" * 5000 + "]"]
+    for text in bad:
+        with pytest.raises(JsonLimitError):
+            loads(text)
+    with pytest.raises(ValueError):
+        loads('{"a": 1')

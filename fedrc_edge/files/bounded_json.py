@@ -26,36 +26,48 @@ def _float(text: str) -> float:
     return value
 
 
-def _int(text: str) -> int:
-    if len(text.lstrip("-")) > MAX_INT_DIGITS:
-        raise JsonLimitError(f"integer of {len(text)} digits is out of range")
-    return int(text)
-
-
 def _constant(text: str) -> Any:
     raise JsonLimitError(f"non-finite number {text}")
 
 
 def loads(text: str | bytes, max_depth: int = MAX_DEPTH) -> Any:
-    """Parse; raises ``JsonLimitError`` (a ValueError) for anything beyond the limits."""
+    """Parse; raises ``JsonLimitError`` (a ValueError) for anything beyond the limits.
+
+    Integers are range-checked after the parse, in the walk that checks the nesting (a
+    callback for each integer made a safetensors header's parse twice as slow); the
+    parse itself bounds them, as ``int`` refuses strings over ``sys.get_int_max_str_digits``
+    (4,300 by default)."""
     try:
-        doc = json.loads(text, parse_float=_float, parse_int=_int, parse_constant=_constant)
+        doc = json.loads(text, parse_float=_float, parse_constant=_constant)
     except RecursionError as exc:
         raise JsonLimitError("nested too deeply") from exc
-    _check_depth(doc, max_depth)
+    except ValueError as exc:
+        if isinstance(exc, json.JSONDecodeError):
+            raise
+        raise JsonLimitError(f"integer is out of range ({exc})") from exc  # int's own limit
+    _check_tree(doc, max_depth)
     return doc
 
 
-def _check_depth(doc: Any, max_depth: int) -> None:
+def _check_tree(doc: Any, max_depth: int) -> None:
+    """Nesting within ``max_depth`` and every integer within ``MAX_INT_DIGITS`` digits."""
+    limit = 10 ** MAX_INT_DIGITS
     stack: list[tuple[Any, int]] = [(doc, 1)]
     while stack:
         node, depth = stack.pop()
-        if isinstance(node, dict):
-            children = list(node.values())
-        elif isinstance(node, list):
-            children = node
-        else:
+        kind = type(node)
+        if kind is int:
+            if not -limit < node < limit:
+                raise JsonLimitError(f"integer of {len(str(abs(node)))} digits is out of range")
+            continue
+        if kind is not dict and kind is not list:
             continue
         if depth > max_depth:
             raise JsonLimitError(f"nested deeper than {max_depth} levels")
-        stack.extend((c, depth + 1) for c in children if isinstance(c, (dict, list)))
+        for child in (node.values() if kind is dict else node):
+            t = type(child)
+            if t is dict or t is list:
+                stack.append((child, depth + 1))
+            elif t is int and not -limit < child < limit:
+                raise JsonLimitError(f"integer of {len(str(abs(child)))} digits is out of "
+                                     "range")

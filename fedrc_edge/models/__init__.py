@@ -65,7 +65,14 @@ def build_model(name: str, num_classes: int) -> DeepLabV3Plus:
 
 
 def tensor_specs(name: str, num_classes: int) -> dict[str, tuple[bool, tuple[int, ...]]]:
-    """Every state-dict tensor of a model: (floating point?, shape), without allocating."""
+    """Every state-dict tensor of a model: (floating point?, shape), without allocating:
+    from the shipped table (``tensor_table``) while it is this installation's, else from a
+    build of the model on the meta device."""
+    from .tensor_table import shipped_specs
+
+    shipped = shipped_specs(name, num_classes)
+    if shipped is not None:
+        return shipped
     from .build import tensor_specs as specs
 
     return specs(name, num_classes)
