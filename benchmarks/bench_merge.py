@@ -10,7 +10,9 @@ scales), median, trimmed mean and Multi-Krum (a first pass for the distances); a
 ``cli``: the plain merge through ``fedrc merge`` in a fresh process, whose difference from
 the in-process plain merge is the command's fixed cost (imports, arguments, exit).
 
-    python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...]    (default: 2 8, all)
+    python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...] [--runs K]
+    (default: 2 8, all modes, the best of 3 fresh processes each; this machine's runs vary
+    by about 10%, so more runs give a steadier best)
 """
 
 from __future__ import annotations
@@ -126,8 +128,13 @@ def main() -> None:
         at = args.index("--modes")
         modes = tuple(args[at + 1].split(","))
         del args[at:at + 2]
+    runs_each = 3
+    if "--runs" in args:
+        at = args.index("--runs")
+        runs_each = int(args[at + 1])
+        del args[at:at + 2]
     counts = [int(a) for a in args] or [2, 8]
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; best of {runs_each} runs each")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
         plain, signed = Path(tmp) / "plain", Path(tmp) / "signed"
         plain.mkdir()
@@ -149,10 +156,10 @@ def main() -> None:
                 read = sub + ([sub[0].parent / "base.fedrc"] if mode not in ("plain", "signed")
                               else [])
                 read_and_hash(read)  # warm the page cache for both sides alike
-                base = min(read_and_hash(read) for _ in range(3))
+                base = min(read_and_hash(read) for _ in range(runs_each))
                 out = Path(tmp) / f"global-{n}-{mode}.fedrc"
                 runs = []
-                for _ in range(3):
+                for _ in range(runs_each):
                     out.unlink(missing_ok=True)
                     if mode == "cli":
                         t = time.perf_counter()

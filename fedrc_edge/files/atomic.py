@@ -59,13 +59,17 @@ class AtomicFile:
         """Bytes written so far."""
         return os.fstat(self._fd).st_size
 
-    def hash_prefix(self) -> hashlib._Hash:
-        """SHA-256 state over every byte written so far (read back from the page cache)."""
-        h = hashlib.sha256()
-        with open(self._tmp, "rb") as fh:
-            while chunk := fh.read(HASH_CHUNK):
-                h.update(chunk)
-        return h
+    def hash_prefix(self, sync: bool = False) -> hashlib._Hash:
+        """SHA-256 state over every byte written so far (read back from the page cache);
+        with ``sync``, those bytes are made durable (fsync) on this thread while a second
+        one hashes them, as ``seal`` does, so a file signed over its hash (a few bytes more
+        to write, then ``seal``) waits for the disk once, not after the hash."""
+        if not sync:
+            return _sha256_state(open(self._tmp, "rb"))  # noqa: SIM115 - closed by the callee
+        with ThreadPoolExecutor(max_workers=1) as hashing:
+            pending = hashing.submit(_sha256_state, open(self._tmp, "rb"))  # noqa: SIM115
+            self._fsync()
+            return pending.result()
 
     def write(self, data: bytes | memoryview) -> None:
         view = memoryview(data)
@@ -229,12 +233,17 @@ def write_all(out: AtomicFile, data: bytes) -> None:
         raise
 
 
-def _sha256_and_close(fh: BinaryIO) -> str:
+def _sha256_state(fh: BinaryIO) -> hashlib._Hash:
+    """The SHA-256 state over the rest of ``fh``, which it closes."""
     with fh:
         h = hashlib.sha256()
         while chunk := fh.read(HASH_CHUNK):
             h.update(chunk)
-        return h.hexdigest()
+        return h
+
+
+def _sha256_and_close(fh: BinaryIO) -> str:
+    return _sha256_state(fh).hexdigest()
 
 
 def sha256_file(path: str | Path) -> str:

@@ -335,7 +335,7 @@ class StreamWriter:
         if self.signer is None:
             sha = self._out.seal(digest)
         else:
-            prefix = self._out.hash_prefix()
+            prefix = self._out.hash_prefix(sync=True)
             signature = self.signer.sign_digest(prefix.digest())
             self._out.write(signature)
             prefix.update(signature)
