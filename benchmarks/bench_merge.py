@@ -12,13 +12,16 @@ the in-process plain merge is the command's fixed cost (imports, arguments, exit
 
     python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...] [--runs K]
     (default: 2 8, all modes, the best of 3 fresh processes each; this machine's runs vary
-    by about 10%, so more runs give a steadier best)
+    by about 10%, so more runs give a steadier best). "paired": the median over the runs
+    of each merge against the read+hash taken just before it (noise that comes in waves
+    hits both sides of a pair alike)
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -156,11 +159,11 @@ def main() -> None:
                 read = sub + ([sub[0].parent / "base.fedrc"] if mode not in ("plain", "signed")
                               else [])
                 read_and_hash(read)  # warm the page cache for both sides alike
-                base = min(read_and_hash(read) for _ in range(runs_each))
                 out = Path(tmp) / f"global-{n}-{mode}.fedrc"
-                runs = []
-                for _ in range(runs_each):
+                runs, reads = [], []
+                for _ in range(runs_each):  # each merge right after its own read+hash
                     out.unlink(missing_ok=True)
+                    reads.append(read_and_hash(read))
                     if mode == "cli":
                         t = time.perf_counter()
                         subprocess.run([sys.executable, "-m", "fedrc_edge", "merge",
@@ -173,20 +176,25 @@ def main() -> None:
                                           *map(str, sub)],
                                          check=True, capture_output=True, text=True)
                     runs.append(json.loads(res.stdout))
+                base = min(reads)
+                paired = statistics.median(x["wall"] / y for x, y in zip(runs, reads,
+                                                                          strict=True))
                 r = min(runs, key=lambda x: x["wall"])
                 warm = min((x["warm"] for x in runs if "warm" in x), default=None)
                 grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
                 plain_wall = plain_wall or r["wall"]
                 if mode == "cli":
                     print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, `fedrc merge` "
-                          f"{r['wall']:6.2f} s -> {r['wall'] / base:.2f}x; its fixed cost "
+                          f"{r['wall']:6.2f} s -> {r['wall'] / base:.2f}x (paired "
+                          f"{paired:.2f}x); its fixed cost "
                           f"(imports, arguments, exit) {r['wall'] - plain_wall:.2f} s beyond "
                           "the in-process plain merge")
                     continue
                 plain_warm = plain_warm or warm
                 assert warm is not None and plain_warm is not None
                 print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
-                      f" -> {r['wall'] / base:.2f}x, {r['wall'] / plain_wall:.2f}x the plain "
+                      f" -> {r['wall'] / base:.2f}x (paired {paired:.2f}x), "
+                      f"{r['wall'] / plain_wall:.2f}x the plain "
                       f"merge; warm {warm:6.2f} s -> {warm / base:.2f}x, "
                       f"{warm / plain_warm:.2f}x; memory beyond the idle process "
                       f"{grown / 2**20:7.1f} MiB = {grown / size:.2f}x one checkpoint")
