@@ -131,3 +131,19 @@ def test_a_stale_tensor_table_is_not_used(tmp_path: Path, monkeypatch: pytest.Mo
         assert tensor_specs("deeplabv3plus-tiny", 19)["classifier.bias"] == (True, (19,)), what
     tensor_table._current.cache_clear()
     tensor_table.shipped_specs.cache_clear()
+
+
+def test_no_torch_distribution_takes_no_table(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A torch that no installed distribution names (torch not yet imported) matches no
+    table's release: the build answers, nothing fails."""
+    import sys
+    from importlib import metadata
+
+    from fedrc_edge.models import tensor_table
+
+    def unknown(name: str) -> str:
+        raise metadata.PackageNotFoundError(name)
+
+    monkeypatch.delitem(sys.modules, "torch")
+    monkeypatch.setattr(metadata, "version", unknown)
+    assert tensor_table.torch_release() == ""

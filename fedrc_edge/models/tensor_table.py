@@ -39,9 +39,13 @@ def sources_sha256() -> str:
 
 
 def torch_release() -> str:
-    """``major.minor`` of the installed torch (the module's own version once imported)."""
+    """``major.minor`` of the installed torch (the module's own version once imported;
+    empty where no distribution says it, so that no table is taken for it)."""
     module = sys.modules.get("torch")
-    version = str(module.__version__) if module is not None else metadata.version("torch")
+    try:
+        version = str(module.__version__) if module is not None else metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        return ""
     return ".".join(version.split("+")[0].split(".")[:2])
 
 
