@@ -102,8 +102,8 @@ def test_the_shipped_tensor_table_is_each_models_own(classes: int) -> None:
     for name in MODELS:
         net = build_model(name, classes)
         want = {k: (t.is_floating_point(), tuple(t.shape)) for k, t in net.state_dict().items()}
-        assert tensor_table.shipped_specs(name, classes) == want, name
-        assert list(tensor_table.shipped_specs(name, classes) or {}) == list(want), name
+        shipped = tensor_table.shipped_specs(name, classes)
+        assert shipped is not None and list(shipped.items()) == list(want.items()), name
         assert tensor_specs(name, classes) == want == built.tensor_specs(name, classes)
 
 

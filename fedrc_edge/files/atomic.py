@@ -62,8 +62,8 @@ class AtomicFile:
     def hash_prefix(self, sync: bool = False) -> hashlib._Hash:
         """SHA-256 state over every byte written so far (read back from the page cache);
         with ``sync``, those bytes are made durable (fsync) on this thread while a second
-        one hashes them, as ``seal`` does, so a file signed over its hash (a few bytes more
-        to write, then ``seal``) waits for the disk once, not after the hash."""
+        one hashes them (``seal``'s digest; and a file signed over its hash, a few bytes
+        more to write, then waits for the disk once, not after the hash)."""
         if not sync:
             return _sha256_state(open(self._tmp, "rb"))  # noqa: SIM115 - closed by the callee
         with ThreadPoolExecutor(max_workers=1) as hashing:
@@ -130,10 +130,7 @@ class AtomicFile:
         if not digest:
             self._fsync()
             return None
-        with ThreadPoolExecutor(max_workers=1) as hashing:
-            pending = hashing.submit(_sha256_and_close, open(self._tmp, "rb"))  # noqa: SIM115
-            self._fsync()
-            return pending.result()
+        return self.hash_prefix(sync=True).hexdigest()
 
     def _fsync(self) -> None:
         self._end_write_back(stop=True)
@@ -242,9 +239,5 @@ def _sha256_state(fh: BinaryIO) -> hashlib._Hash:
         return h
 
 
-def _sha256_and_close(fh: BinaryIO) -> str:
-    return _sha256_state(fh).hexdigest()
-
-
 def sha256_file(path: str | Path) -> str:
-    return _sha256_and_close(open(path, "rb"))  # noqa: SIM115 - closed by the callee
+    return _sha256_state(open(path, "rb")).hexdigest()  # noqa: SIM115 - closed by the callee

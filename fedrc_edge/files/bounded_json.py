@@ -52,19 +52,12 @@ def loads(text: str | bytes, max_depth: int = MAX_DEPTH) -> Any:
 def _check_tree(doc: Any, max_depth: int) -> None:
     """Nesting within ``max_depth`` and every integer within ``MAX_INT_DIGITS`` digits."""
     limit = 10 ** MAX_INT_DIGITS
-    stack: list[tuple[Any, int]] = [(doc, 1)]
+    stack: list[tuple[Any, int]] = [([doc], 0)]  # the document as the child of a list
     while stack:
         node, depth = stack.pop()
-        kind = type(node)
-        if kind is int:
-            if not -limit < node < limit:
-                raise JsonLimitError(f"integer of {len(str(abs(node)))} digits is out of range")
-            continue
-        if kind is not dict and kind is not list:
-            continue
         if depth > max_depth:
             raise JsonLimitError(f"nested deeper than {max_depth} levels")
-        for child in (node.values() if kind is dict else node):
+        for child in (node.values() if type(node) is dict else node):
             t = type(child)
             if t is dict or t is list:
                 stack.append((child, depth + 1))
