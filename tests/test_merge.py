@@ -136,12 +136,37 @@ def test_refuses_other_models(tmp_path: Path) -> None:
     _refused(tmp_path, [a, b], "model")
 
 
-def test_refuses_non_finite_values(tmp_path: Path) -> None:
-    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a")
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("name", [CONV, "decoder.1.1.running_mean"])
+@pytest.mark.parametrize("with_base", [False, True])
+def test_refuses_non_finite_values(tmp_path: Path, value: float, name: str,
+                                   with_base: bool) -> None:
+    """A NaN or an infinity in one edge, in a parameter or a BatchNorm buffer, with or
+    without a base, is refused naming that edge and tensor, and nothing is written."""
+    bh = header(kind="global", ident="cloud")
+    bh.update(round=0, base=None, stats=None, children=[])
+    base = tmp_path / "g0.fedrc"
+    sha = write_checkpoint(base, bh, _tensors(0.5), force=True).sha256
+    a = write_edge(tmp_path / "a.fedrc", _tensors(1.0), ident="a", base_sha=sha)
     t = _tensors(1.0)
-    t[CONV][0, 0] = float("nan")
-    b = write_edge(tmp_path / "b.fedrc", t, ident="b")
-    _refused(tmp_path, [a, b], "non-finite")
+    t[name].view(-1)[3] = value
+    b = write_edge(tmp_path / "b.fedrc", t, ident="b", base_sha=sha)
+    out = tmp_path / "out.fedrc"
+    with pytest.raises(FedrcError, match=f"b.fedrc: tensor '{name}' has non-finite values"):
+        merge([a, b], out, MergeOptions(base_path=base if with_base else None))
+    assert not out.exists()
+    assert not list(tmp_path.glob(".out.fedrc.*"))
+
+
+def test_a_finite_value_whose_norm_overflows_is_merged(tmp_path: Path) -> None:
+    """3e30 squared overflows float32's dot product (the update norm is infinite), yet the
+    value is finite: the weighted mean (float64) is checked instead, and the merge keeps
+    it."""
+    t = _tensors(1.0)
+    t[CONV][0, 0] = 3e30
+    huge = write_edge(tmp_path / "h.fedrc", t, ident="e0")
+    merge([huge], tmp_path / "g.fedrc")
+    assert float(load_all(tmp_path / "g.fedrc")[1][CONV][0, 0]) == pytest.approx(3e30)
 
 
 @pytest.mark.parametrize("rule", ["median", "trimmed-mean"])

@@ -22,6 +22,7 @@ from ..formats.checkpoint import Checkpoint
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
 from ..strategies import Strategy, is_parameter, state_name
+from ..strategies.base import Workspace
 from ..strategies.node import NodeAggregation
 from ..strategies.robust import RobustPlan, SetMeasures, group_of
 
@@ -52,6 +53,7 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     ``prefetch`` in flight) while this thread aggregates one: file reads, sha256 and torch
     all release the GIL, so on two cores they overlap."""
     norms = SetMeasures(len(edges))
+    workspace = Workspace()
     state_parts: dict[str, list[torch.Tensor]] = {}
     with _Prefetch(_pieces(edges, base, strategy, plan, hashing), prefetch) as pieces:
         for piece in pieces:
@@ -60,7 +62,8 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                 state_parts = {k: [] for k in plan.cloud_keys} \
                     if is_parameter(info.name, info.dtype in FLOATS) else {}
             _check_buffer_piece(info.name, piece.parts, edges)
-            new, new_state = _aggregate_piece(strategy, piece, plan, edges, norms, robust)
+            new, new_state = _aggregate_piece(strategy, piece, plan, edges, norms, robust,
+                                              workspace)
             writer.write_part(new, piece.last)
             for key, part in new_state.items():
                 state_parts[key].append(part)
@@ -312,18 +315,19 @@ def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
 
 
 def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
-                     edges: list[Checkpoint], seen: SetMeasures, robust: RobustPlan | None
-                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype,
-    and its new state pieces. Adds each edge's squared update norm to ``seen``; a robust
-    rule scales, re-weighs or replaces the weighted mean (``robust``)."""
+                     edges: list[Checkpoint], seen: SetMeasures, robust: RobustPlan | None,
+                     workspace: Workspace) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One piece of one tensor across all edges: the cloud's aggregate in the stored dtype
+    (in ``workspace``: valid until the next piece), and its new state pieces. Adds each
+    edge's squared update norm to ``seen``; a robust rule scales, re-weighs or replaces
+    the weighted mean (``robust``)."""
     info = piece.info
     group = group_of(info.name, info.dtype in FLOATS)
     rule = robust.rule if robust is not None else None
     centering = rule if rule is not None and rule.coordinatewise and group is not None \
         else None  # the rule whose centre replaces the weighted mean
     node = NodeAggregation(strategy, "cloud", info.name, info.dtype in FLOATS,
-                           centered=centering is not None)
+                           centered=centering is not None, workspace=workspace)
     start = piece.start
     state = piece.base_state if node.param else {}
     norms_finite = seen.add(group, piece.parts, start)  # without a base: the values' own
@@ -338,11 +342,12 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
         if not norms_finite and not all(bool(torch.isfinite(p).all()) for p in values):
             _refuse_non_finite(info.name, edges)
         center = centering.center(values, torch.tensor(weights, dtype=torch.float64))
-    elif not node.sum_is_finite():
+    elif not norms_finite and not node.sum_is_finite():
+        # finite norms mean finite values, whose mean (the weights sum to one) is finite
         _refuse_non_finite(info.name, edges)
     fin = node.finish(start, state, {}, center)
-    return fin.model.to(piece.parts[0].dtype), {key: fin.state[key] for key in plan.cloud_keys} \
-        if node.param else {}
+    stored = workspace.borrow(2, fin.model.shape, piece.parts[0].dtype).copy_(fin.model)
+    return stored, {key: fin.state[key] for key in plan.cloud_keys} if node.param else {}
 
 
 def _refuse_non_finite(name: str, edges: list[Checkpoint]) -> None:

@@ -111,29 +111,61 @@ class Finished:
     next_start: torch.Tensor | None = None
 
 
+class Workspace:
+    """Buffers lent to one aggregation after another (the merge's pieces, each a node
+    aggregation of its own): a fresh 2 MiB buffer a piece cost the kernel's zeroing of its
+    pages, a third of a 2-edge merge's aggregation time. What a borrowed buffer holds is
+    valid until the next borrower of its slot writes it."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[tuple[int, torch.dtype], torch.Tensor] = {}
+
+    def borrow(self, slot: int, shape: tuple[int, ...] | torch.Size, dtype: torch.dtype
+               ) -> torch.Tensor:
+        """An uninitialised tensor of ``shape`` and ``dtype``, the storage of ``slot``."""
+        import torch
+
+        n = 1
+        for d in shape:
+            n *= d
+        buf = self._buffers.get((slot, dtype))
+        if buf is None or buf.numel() < n:
+            buf = self._buffers[(slot, dtype)] = torch.empty(n, dtype=dtype)
+        part = buf[:n]
+        return part if len(shape) == 1 else part.view(shape)
+
+
 class WeightedMean:
     """Sum p_k w_k in float64, fed one child at a time (the plain server rule).
 
-    Subclasses add their own sums in ``add`` and their rule in ``finish``."""
+    Subclasses add their own sums in ``add`` and their rule in ``finish``. With a
+    ``workspace`` lent (``NodeAggregation``), the sum lives in its buffers: ``mean()`` is
+    then valid until the workspace's next borrower."""
 
     def __init__(self) -> None:
         self.avg: torch.Tensor | None = None
         self._wide: torch.Tensor | None = None
         self.summed = True  # False: a robust rule's centre replaces the mean (use_center)
+        self.workspace: Workspace | None = None
 
     def add(self, w: torch.Tensor, child: Child) -> None:
-        import torch
-
         if not self.summed:
             return
         # the child is widened into a reused buffer first, several times faster than a
         # mixed-dtype in-place add
         if self.avg is None:
-            self.avg = torch.empty(w.shape, dtype=torch.float64).copy_(w).mul_(child.weight)
+            self.avg = self._float64(0, w).copy_(w).mul_(child.weight)
         else:
             if self._wide is None:
-                self._wide = torch.empty_like(self.avg)
+                self._wide = self._float64(1, w)
             self.avg.add_(self._wide.copy_(w), alpha=child.weight)
+
+    def _float64(self, slot: int, like: torch.Tensor) -> torch.Tensor:
+        import torch
+
+        if self.workspace is None:
+            return torch.empty(like.shape, dtype=torch.float64)
+        return self.workspace.borrow(slot, like.shape, torch.float64)
 
     def mean(self) -> torch.Tensor:
         if self.avg is None:

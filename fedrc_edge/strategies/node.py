@@ -13,7 +13,16 @@ import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from .base import BufferAggregate, Child, Finished, Strategy, Tier, WeightedMean, is_parameter
+from .base import (
+    BufferAggregate,
+    Child,
+    Finished,
+    Strategy,
+    Tier,
+    WeightedMean,
+    Workspace,
+    is_parameter,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -24,19 +33,21 @@ class NodeAggregation:
     at a time (``add``), then ``finish`` gives the node's model, state and upward tensors."""
 
     def __init__(self, strategy: Strategy, tier: Tier, name: str, floating: bool,
-                 down: Mapping[str, torch.Tensor] | None = None, centered: bool = False
-                 ) -> None:
+                 down: Mapping[str, torch.Tensor] | None = None, centered: bool = False,
+                 workspace: Workspace | None = None) -> None:
         """``down``: the cloud's state for this tensor that the node's children started from
         (an edge's: the global checkpoint's). ``centered``: a robust rule's centre will
         replace the weighted mean of a floating tensor (``finish``), so the mean is not
         summed (the strategy's other sums are); ``sum_is_finite`` then has no sum to
-        check."""
+        check. ``workspace``: buffers the sums borrow (the merge's, reused from piece to
+        piece), in place of fresh ones."""
         self.name = name
         self.param = is_parameter(name, floating)
         self.floating = floating
         self._agg: WeightedMean = strategy.aggregator(tier, down) if self.param \
             else BufferAggregate()
         self._agg.summed = not (centered and floating)
+        self._agg.workspace = workspace
 
     def add(self, value: torch.Tensor, weight: float, steps: float = 0.0,
             up: Mapping[str, torch.Tensor] | None = None) -> None:

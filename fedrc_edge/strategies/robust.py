@@ -120,12 +120,12 @@ class SetMeasures:
         """p - start, into a buffer reused across pieces (a fresh one when kept)."""
         import torch
 
+        if fresh:
+            return torch.sub(p, start)
         buf = self._buffer
-        if fresh or buf is None or buf.shape != p.shape or buf.dtype != p.dtype:
-            buf = torch.empty_like(p)
-            if not fresh:
-                self._buffer = buf
-        return torch.sub(p, start, out=buf)
+        if buf is None or buf.numel() < p.numel() or buf.dtype != p.dtype:
+            buf = self._buffer = torch.empty(p.numel(), dtype=p.dtype)
+        return torch.sub(p, start, out=buf[:p.numel()].view(p.shape))
 
     def set_floors(self, min_update_scale: float) -> None:
         """Each group's floor: ``min_update_scale`` times the norm of what the children
