@@ -1,5 +1,5 @@
 """`merge` of N edge checkpoints of the ResNet-50 model vs reading and hashing the same files
-(issue: wall at most 1.5x; peak memory at most 2.5x one checkpoint, whatever N), each
+(goal, issue 32: at most 1.2x at 8 edges; peak memory at most 2.5x one checkpoint, whatever N), each
 merge in a fresh process as the command runs it, and ("warm") the same merge again in that
 process, as `cloud run`, which runs for days, makes its next one. Merges:
 plain; with --base (update screening reads the base and computes every edge's update
@@ -14,13 +14,16 @@ the in-process plain merge is the command's fixed cost (imports, arguments, exit
     (default: 2 8, all modes, the best of 3 fresh processes each; this machine's runs vary
     by about 10%, so more runs give a steadier best). "paired": the median over the runs
     of each merge against the read+hash taken just before it (noise that comes in waves
-    hits both sides of a pair alike)
+    hits both sides of a pair alike); and each merge against read+hash plus writing and
+    hashing one output of a checkpoint's size (the least a merge does: its output's hash can
+    start only once every input's is known, for its header holds them)
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -124,6 +127,24 @@ def read_and_hash(paths: list[Path]) -> float:
     return time.perf_counter() - t
 
 
+def write_and_hash(data: bytes, path: Path) -> float:
+    """Writing one checkpoint's bytes (1 MiB writes, no fsync) and sha256-hashing the file:
+    what a merge must do beyond its inputs, since its output's header, which the hash
+    starts with, holds the inputs' digests."""
+    t = time.perf_counter()
+    view = memoryview(data)
+    with open(path, "wb") as fh:
+        for at in range(0, len(view), 1 << 20):
+            fh.write(view[at:at + (1 << 20)])
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    wall = time.perf_counter() - t
+    path.unlink()
+    return wall
+
+
 def main() -> None:
     args = sys.argv[1:]
     modes = ("plain", "screen", "signed", *ROBUST_MODES, "cli")
@@ -147,7 +168,9 @@ def main() -> None:
         for mode in ROBUST_MODES:
             edges[mode] = edges["plain"]
         edges["screen"] = edges["cli"] = edges["plain"]
+        os.sync()  # the edges' writeback would slow the first runs' writes
         size = edges["plain"][0].stat().st_size
+        one = edges["plain"][0].read_bytes()
         print(f"one checkpoint: {size / 2**20:.1f} MiB (deeplabv3plus-resnet50, 19 classes)")
         for n in counts:
             plain_wall = plain_warm = None
@@ -160,10 +183,11 @@ def main() -> None:
                               else [])
                 read_and_hash(read)  # warm the page cache for both sides alike
                 out = Path(tmp) / f"global-{n}-{mode}.fedrc"
-                runs, reads = [], []
+                runs, reads, outputs = [], [], []
                 for _ in range(runs_each):  # each merge right after its own read+hash
                     out.unlink(missing_ok=True)
                     reads.append(read_and_hash(read))
+                    outputs.append(write_and_hash(one, Path(tmp) / "floor.bin"))
                     if mode == "cli":
                         t = time.perf_counter()
                         subprocess.run([sys.executable, "-m", "fedrc_edge", "merge",
@@ -177,6 +201,7 @@ def main() -> None:
                                          check=True, capture_output=True, text=True)
                     runs.append(json.loads(res.stdout))
                 base = min(reads)
+                floor = base + min(outputs)
                 paired = statistics.median(x["wall"] / y for x, y in zip(runs, reads,
                                                                           strict=True))
                 r = min(runs, key=lambda x: x["wall"])
@@ -193,7 +218,8 @@ def main() -> None:
                 plain_warm = plain_warm or warm
                 assert warm is not None and plain_warm is not None
                 print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, merge {r['wall']:6.2f} s"
-                      f" -> {r['wall'] / base:.2f}x (paired {paired:.2f}x), "
+                      f" -> {r['wall'] / base:.2f}x (paired {paired:.2f}x; "
+                      f"{r['wall'] / floor:.2f}x that and an output's write+hash), "
                       f"{r['wall'] / plain_wall:.2f}x the plain "
                       f"merge; warm {warm:6.2f} s -> {warm / base:.2f}x, "
                       f"{warm / plain_warm:.2f}x; memory beyond the idle process "
