@@ -511,10 +511,12 @@ def test_columns_are_ordered_as_a_stable_sort_orders_them() -> None:
     against ``torch.sort(stable=True)``: the same values and the same children, ties (and
     -0 against +0) in the children's order, for every number of children up to 40 and for
     float32, float16 and bfloat16 pieces; float64 and very many children take torch.sort
-    itself."""
-    from fedrc_edge.strategies.ordering import column_map
+    itself. Each case runs with fresh arrays and with one ``Scratch`` lent to every case in
+    turn (as a merge lends its workspace's), of other sizes before it."""
+    from fedrc_edge.strategies.ordering import Scratch, column_map
 
     torch.manual_seed(3)
+    lent = Scratch()
     cases = [(n, torch.float32) for n in range(1, 41)] + [
         (7, torch.float16), (8, torch.bfloat16), (300, torch.float32), (7, torch.float64)]
     for n, dtype in cases:
@@ -526,15 +528,16 @@ def test_columns_are_ordered_as_a_stable_sort_orders_them() -> None:
         v[0, 400:410] = torch.tensor([3.4e38, -3.4e38] * 5, dtype=torch.float32).to(dtype)
         v[:, 410:420] = torch.randint(0, 3, (n, 10)).to(dtype)  # many ties, in any order
         rank = torch.randint(0, n, (2000,))
-        seen: list[tuple[np.ndarray, np.ndarray]] = []
-
-        picked = column_map(v, functools.partial(_recorded, seen=seen, rank=rank), block=512)
-        assert [x.shape[1] for x, _ in seen] == [512, 512, 512, 464]
-        got = torch.from_numpy(np.concatenate([x for x, _ in seen], axis=1))
-        idx = torch.from_numpy(np.concatenate([c for _, c in seen], axis=1))
         want = torch.sort(v.double(), dim=0, stable=True)
-        assert torch.equal(got, want.values), (n, dtype)
-        assert torch.equal(idx, want.indices), (n, dtype)
-        assert got.dtype == torch.float64 and idx.dtype == torch.int64
-        assert torch.equal(torch.from_numpy(picked), want.values.gather(0, rank[None])[0])
-        assert not torch.signbit(got[got == 0]).any(), (n, dtype)  # -0 is +0
+        for scratch in (None, lent):
+            seen: list[tuple[np.ndarray, np.ndarray]] = []
+            picked = column_map(v, functools.partial(_recorded, seen=seen, rank=rank),
+                                block=512, scratch=scratch)
+            assert [x.shape[1] for x, _ in seen] == [512, 512, 512, 464]
+            got = torch.from_numpy(np.concatenate([x for x, _ in seen], axis=1))
+            idx = torch.from_numpy(np.concatenate([c for _, c in seen], axis=1))
+            assert torch.equal(got, want.values), (n, dtype)
+            assert torch.equal(idx, want.indices), (n, dtype)
+            assert got.dtype == torch.float64 and idx.dtype == torch.int64
+            assert torch.equal(torch.from_numpy(picked), want.values.gather(0, rank[None])[0])
+            assert not torch.signbit(got[got == 0]).any(), (n, dtype)  # -0 is +0

@@ -22,9 +22,9 @@ from ..formats.checkpoint import Checkpoint
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
 from ..strategies import Strategy, is_parameter, state_name
-from ..strategies.base import Workspace
 from ..strategies.node import NodeAggregation
 from ..strategies.robust import RobustPlan, SetMeasures, group_of
+from ..strategies.workspace import Workspace
 
 CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
 FLOATS = ("F64", "F32", "F16", "BF16")
@@ -341,7 +341,8 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
         # no weighted sum to check: finite norms mean finite values, else each is looked at
         if not norms_finite and not all(bool(torch.isfinite(p).all()) for p in values):
             _refuse_non_finite(info.name, edges)
-        center = centering.center(values, torch.tensor(weights, dtype=torch.float64))
+        center = centering.center(values, torch.tensor(weights, dtype=torch.float64),
+                                  workspace.ordering)
     elif not norms_finite and not node.sum_is_finite():
         # finite norms mean finite values, whose mean (the weights sum to one) is finite
         _refuse_non_finite(info.name, edges)

@@ -22,6 +22,7 @@ from ..formats.checkpoint import STATE_PREFIX
 from ..maths.weights import ChildWeights, cap_weights
 from .params import MAX_WEIGHT, Param
 from .weightings import WEIGHTING_PARAMS, Weighting, weighting
+from .workspace import Workspace
 
 if TYPE_CHECKING:
     import torch
@@ -109,30 +110,6 @@ class Finished:
     state: dict[str, torch.Tensor] = field(default_factory=dict)
     up: dict[str, torch.Tensor] = field(default_factory=dict)
     next_start: torch.Tensor | None = None
-
-
-class Workspace:
-    """Buffers lent to one aggregation after another (the merge's pieces, each a node
-    aggregation of its own): a fresh 2 MiB buffer a piece cost the kernel's zeroing of its
-    pages, a third of a 2-edge merge's aggregation time. What a borrowed buffer holds is
-    valid until the next borrower of its slot writes it."""
-
-    def __init__(self) -> None:
-        self._buffers: dict[tuple[int, torch.dtype], torch.Tensor] = {}
-
-    def borrow(self, slot: int, shape: tuple[int, ...] | torch.Size, dtype: torch.dtype
-               ) -> torch.Tensor:
-        """An uninitialised tensor of ``shape`` and ``dtype``, the storage of ``slot``."""
-        import torch
-
-        n = 1
-        for d in shape:
-            n *= d
-        buf = self._buffers.get((slot, dtype))
-        if buf is None or buf.numel() < n:
-            buf = self._buffers[(slot, dtype)] = torch.empty(n, dtype=dtype)
-        part = buf[:n]
-        return part if len(shape) == 1 else part.view(shape)
 
 
 class WeightedMean:

@@ -20,9 +20,9 @@ from .base import (
     Strategy,
     Tier,
     WeightedMean,
-    Workspace,
     is_parameter,
 )
+from .workspace import Workspace
 
 if TYPE_CHECKING:
     import torch

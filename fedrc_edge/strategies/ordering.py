@@ -44,11 +44,10 @@ _VALUE, _CHILD = (1, 0) if sys.byteorder == "little" else (0, 1)  # int32 halves
 
 class Ranks:
     """One block of columns, each column's children in order: rank r is the r-th smallest
-    value of every column. Valid until the next block of the same thread (its arrays are
-    reused)."""
+    value of every column. Valid until the next block (its arrays are reused)."""
 
     def __init__(self, keys: np.ndarray | None, ordered: np.ndarray | None = None,
-                 children: np.ndarray | None = None, scratch: _Scratch | None = None
+                 children: np.ndarray | None = None, scratch: Scratch | None = None
                  ) -> None:
         self._keys, self._ordered, self._children = keys, ordered, children
         self._scratch = scratch
@@ -101,21 +100,23 @@ def at_rank(rows: np.ndarray, rank: np.ndarray) -> np.ndarray:
 
 
 def column_map(values: Rows, rule: Callable[[Ranks], np.ndarray],
-               block: int = BLOCK) -> np.ndarray:
+               block: int = BLOCK, scratch: Scratch | None = None) -> np.ndarray:
     """``rule`` of every column of ``values`` (one row of coordinates a child: a list of
     equal-length tensors, or a children x coordinates tensor), given the column's children
     in order: one float64 a coordinate, a block of columns at a time. Rows of one float
-    dtype of at most 32 bits are ordered as they are; others as float64."""
+    dtype of at most 32 bits are ordered as they are; others as float64. The result and
+    the work arrays are ``scratch``'s (lent by a caller that calls again: the result is
+    then valid until the next call with it), else fresh."""
     import numpy as np
     import torch
 
     rows = list(values)
     n, width = len(rows), rows[0].numel()
-    out = np.empty(width)
+    scratch = Scratch() if scratch is None else scratch
+    out = scratch.take("out", (width,), np.float64)
     keyed = len({r.dtype for r in rows}) == 1 and n <= MAX_KEYED and \
         rows[0].dtype in (torch.float32, torch.float16, torch.bfloat16)
     source = [r.float().numpy() if keyed else r.double().numpy() for r in rows]
-    scratch = _Scratch()
     for a in range(0, width, block):
         b = min(width, a + block)
         part = [r[a:b] for r in source]
@@ -123,9 +124,10 @@ def column_map(values: Rows, rule: Callable[[Ranks], np.ndarray],
     return out
 
 
-class _Scratch:
-    """One thread's arrays, reused from block to block: fresh arrays of a block's size
-    each cost the kernel's page faults (about as much as the work on them)."""
+class Scratch:
+    """Arrays reused from block to block (and from call to call, when lent): fresh arrays
+    of a block's size each cost the kernel's page faults (about as much as the work on
+    them). One thread's at a time."""
 
     def __init__(self) -> None:
         self._flat: dict[str, np.ndarray] = {}
@@ -142,7 +144,7 @@ class _Scratch:
         return flat[:size].reshape(shape)
 
 
-def _keyed(v: list[np.ndarray], scratch: _Scratch) -> Ranks:
+def _keyed(v: list[np.ndarray], scratch: Scratch) -> Ranks:
     """A block of float32 values (one row a child) ordered by the network over their keys:
     float32's bits mapped so that signed integer order is the values' order (negative
     values' magnitude bits flipped) in the value half, the child's index in the other."""

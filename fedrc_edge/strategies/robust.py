@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, ClassVar
 from ..errors import FedrcError, UsageError
 from ..maths.option_values import integer, number
 from .base import is_buffer, is_parameter
-from .ordering import Ranks, at_rank, column_map
+from .ordering import Ranks, Scratch, at_rank, column_map
 
 if TYPE_CHECKING:
     import torch
@@ -185,11 +185,13 @@ class RobustRule:
         """The rule's decisions from the whole set's measures."""
         return RobustPlan(list(weights), record=self.to_json(), rule=self)
 
-    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
+    def center(self, values: Rows, weights: torch.Tensor, scratch: Scratch | None = None
+               ) -> torch.Tensor:
         """Per coordinate (column) of ``values`` (a row of elements a child: equal-length
         tensors, or one children x elements tensor), the rule's value: here the weighted
         mean (a rule that is not coordinate-wise changes the children's values or weights
-        instead)."""
+        instead). ``scratch``: the ordering's arrays, lent by a caller that calls again
+        (the value is then valid until its next call)."""
         import torch
 
         w = weights.double()
@@ -229,7 +231,8 @@ class Clip(RobustRule):
         return {"rule": self.name, "clip_factor": self.factor}
 
 
-def weighted_median(values: Rows, weights: torch.Tensor) -> torch.Tensor:
+def weighted_median(values: Rows, weights: torch.Tensor, scratch: Scratch | None = None
+                    ) -> torch.Tensor:
     """Per column of ``values`` (a row a child), the smallest value whose cumulative
     weight reaches half the total; on an exact tie (the cumulative weight is one half), the
     mean of it and the next value. Cumulative weights are summed in rank order."""
@@ -256,15 +259,16 @@ def weighted_median(values: Rows, weights: torch.Tensor) -> torch.Tensor:
             low = np.where(tie, (low + ranks.pick(np.minimum(first + 1, n - 1))) / 2, low)
         return low
 
-    return torch.from_numpy(column_map(values, median))
+    return torch.from_numpy(column_map(values, median, scratch=scratch))
 
 
 class Median(RobustRule):
     name = "median"
     coordinatewise = True
 
-    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
-        return weighted_median(values, weights)
+    def center(self, values: Rows, weights: torch.Tensor, scratch: Scratch | None = None
+               ) -> torch.Tensor:
+        return weighted_median(values, weights, scratch)
 
 
 class TrimmedMean(RobustRule):
@@ -286,7 +290,8 @@ class TrimmedMean(RobustRule):
                     f"(floor(beta n) = 0): it is the weighted mean"]
         return []
 
-    def center(self, values: Rows, weights: torch.Tensor) -> torch.Tensor:
+    def center(self, values: Rows, weights: torch.Tensor, scratch: Scratch | None = None
+               ) -> torch.Tensor:
         """The kept ranks summed in rank order."""
         import numpy as np
         import torch
@@ -307,7 +312,7 @@ class TrimmedMean(RobustRule):
             return np.where(total > 0, wsum / np.where(total > 0, total, 1.0),
                             plain / (n - 2 * k))
 
-        return torch.from_numpy(column_map(values, trimmed))
+        return torch.from_numpy(column_map(values, trimmed, scratch=scratch))
 
     def to_json(self) -> dict[str, object]:
         return {"rule": self.name, "trim_beta": self.beta}
