@@ -13,15 +13,7 @@ import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from .base import (
-    BufferAggregate,
-    Child,
-    Finished,
-    Strategy,
-    Tier,
-    WeightedMean,
-    is_parameter,
-)
+from .base import BufferAggregate, Child, Finished, Strategy, Tier, WeightedMean, is_parameter
 from .workspace import Workspace
 
 if TYPE_CHECKING:

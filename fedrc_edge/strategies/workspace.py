@@ -1,7 +1,7 @@
 """Buffers lent to one aggregation after another: the merge aggregates a model in pieces,
 each piece a node aggregation of its own, and fresh buffers a piece cost the kernel's
-zeroing of their pages (a third of a 2-edge merge's summing, and two thirds of the
-coordinate-wise rules' page faults). A borrowed buffer's contents are valid until the next
+zeroing of their pages (half the widening copies of a 2-edge merge; nearly all the page
+faults of a median merge's ordering). A borrowed buffer's contents are valid until the next
 borrower of the same slot writes it, so results taken from a workspace are used (written,
 copied) before the next piece starts.
 """
