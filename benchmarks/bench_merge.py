@@ -136,11 +136,7 @@ def write_and_hash(data: bytes, path: Path) -> float:
     with open(path, "wb") as fh:
         for at in range(0, len(view), 1 << 20):
             fh.write(view[at:at + (1 << 20)])
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 20):
-            h.update(chunk)
-    wall = time.perf_counter() - t
+    wall = time.perf_counter() - t + read_and_hash([path])
     path.unlink()
     return wall
 

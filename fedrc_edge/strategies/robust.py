@@ -41,6 +41,7 @@ from ..errors import FedrcError, UsageError
 from ..maths.option_values import integer, number
 from .base import is_buffer, is_parameter
 from .ordering import Ranks, Scratch, at_rank, column_map
+from .workspace import Workspace
 
 if TYPE_CHECKING:
     import torch
@@ -79,7 +80,7 @@ class SetMeasures:
     pairwise: list[list[float]] | None = None
     floors: dict[str, float] = field(default_factory=dict)  # the smallest yardstick a group has
     base: dict[str, float] = field(default_factory=dict)  # squared norm of the start, by group
-    _buffer: torch.Tensor | None = field(default=None, repr=False)
+    _room: Workspace = field(default_factory=Workspace, repr=False, compare=False)
 
     def add(self, group: str | None, parts: Sequence[torch.Tensor],
             start: torch.Tensor | None) -> bool:
@@ -122,10 +123,7 @@ class SetMeasures:
 
         if fresh:
             return torch.sub(p, start)
-        buf = self._buffer
-        if buf is None or buf.numel() < p.numel() or buf.dtype != p.dtype:
-            buf = self._buffer = torch.empty(p.numel(), dtype=p.dtype)
-        return torch.sub(p, start, out=buf[:p.numel()].view(p.shape))
+        return torch.sub(p, start, out=self._room.borrow(0, p.shape, p.dtype))
 
     def set_floors(self, min_update_scale: float) -> None:
         """Each group's floor: ``min_update_scale`` times the norm of what the children

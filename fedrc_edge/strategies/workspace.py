@@ -8,6 +8,7 @@ copied) before the next piece starts.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 from .ordering import Scratch
@@ -29,9 +30,7 @@ class Workspace:
         """An uninitialised tensor of ``shape`` and ``dtype``, the storage of ``slot``."""
         import torch
 
-        n = 1
-        for d in shape:
-            n *= d
+        n = math.prod(shape)
         buf = self._buffers.get((slot, dtype))
         if buf is None or buf.numel() < n:
             buf = self._buffers[(slot, dtype)] = torch.empty(n, dtype=dtype)
