@@ -356,6 +356,48 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
 
 
 
+def test_the_reading_thread_hashes_when_the_hashing_thread_is_behind(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the hashing thread slowed (1 ms an update), the merge's reading thread hashes
+    pieces too: each signed edge's recorded sha256 is still its file's (hashlib over the
+    bytes), every signature verifies, and the merged bytes are the unslowed merge's."""
+    import hashlib
+    import threading
+    import time
+
+    from fedrc_edge.cloud import streaming
+    from fedrc_edge.formats.signing import load_roster, load_signing_key, new_key_pair
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
+    monkeypatch.setattr(streaming, "CHUNK", 1000)
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    edges = []
+    for i, ident in enumerate(("a", "b", "c")):
+        new_key_pair(keys / ident)
+        p = tmp_path / f"{ident}.fedrc"
+        write_checkpoint(p, header(ident=ident, n=10 + i, mean=90.0 + 5 * i, var=40.0 + i),
+                         _tensors(1.0 + i), force=True,
+                         sign_key=load_signing_key(keys / f"{ident}.key"))
+        edges.append(p)
+    merge(edges, tmp_path / "fast.fedrc", MergeOptions(roster=load_roster(keys)))
+    update, by = streaming._update, []
+
+    def slowed(hs: object, parts: list[memoryview]) -> None:
+        by.append(threading.current_thread().name)
+        if by[-1] == "fedrc-merge-hashing":
+            time.sleep(0.001)
+        update(hs, parts)
+
+    monkeypatch.setattr(streaming, "_update", slowed)
+    out = tmp_path / "slowed.fedrc"
+    merge(edges, out, MergeOptions(roster=load_roster(keys)))
+    assert "MainThread" in by and "fedrc-merge-hashing" in by
+    assert [c.sha256 for c in read_header(out).children] == [
+        hashlib.sha256(p.read_bytes()).hexdigest() for p in edges]
+    assert out.read_bytes() == (tmp_path / "fast.fedrc").read_bytes()
+
+
 def test_small_pieces_hashed_together_change_no_digest(tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """Pieces under ``SMALL`` bytes are hashed with the edge's next piece or once they add

@@ -1,7 +1,8 @@
 """The merge's one pass over the edges' tensors, piece by piece (``cloud_round.merge``):
 a reader thread reads, hashes and decodes the next pieces while this thread aggregates one
 across the edges with the strategy's node aggregation (and a robust rule), and writes it.
-Each edge's sha256 comes from the same reads, on a second thread.
+Each edge's sha256 comes from the same reads, on a second thread (``HashQueue``), helped by
+the reading thread when it falls behind.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ import queue
 import struct
 import threading
 from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import torch
@@ -25,6 +27,7 @@ from ..strategies import Strategy, is_parameter, state_name
 from ..strategies.node import NodeAggregation
 from ..strategies.robust import RobustPlan, SetMeasures, group_of
 from ..strategies.workspace import Workspace
+from .hash_queue import HashQueue
 
 CHUNK = 1 << 18  # elements a piece: the float64 accumulator stays in cache across edges
 FLOATS = ("F64", "F32", "F16", "BF16")
@@ -149,9 +152,10 @@ class _Prefetch:
 
 class Hashing:
     """Each input's sha256 (the edges', then the base's) from the reads the merge makes
-    anyway, on a second thread: an input laid out as the first edge is hashed as its
-    pieces are read (header first, its signature last), so the bytes aggregated are the
-    bytes hashed; any other input is hashed by a read of its own.
+    anyway, on a second thread (the reading thread lends a hand whenever it would wait
+    for it: ``HashQueue``): an input laid out as the first edge is hashed as its pieces
+    are read (header first, its signature last), so the bytes aggregated are the bytes
+    hashed; any other input is hashed by a read of its own.
 
     Pieces are read into buffers reused in turn, ``depth`` an edge (a fresh buffer a piece
     cost its zeroing and the kernel's page faults, a tenth of the merge): a piece's buffer
@@ -174,15 +178,15 @@ class Hashing:
         self.edges = edges
         self.inline = [_same_layout(e, order) for e in edges]
         self.hashers = [hashlib.sha256() for _ in edges]
-        self.pool = ThreadPoolExecutor(max_workers=1)
-        self.pending: list[Future[None]] = []
+        self.queue = HashQueue()
         self.prefixes: dict[int, Any] = {}
         for e, hs, ok in zip(edges, self.hashers, self.inline, strict=True):
             if ok:
                 hs.update(struct.pack("<Q", len(e.file.header_bytes)) + e.file.header_bytes)
-        self.apart = {i: self.pool.submit(e.hash_and_verify)
-                      for i, (e, ok) in enumerate(zip(edges, self.inline, strict=True))
-                      if not ok}
+        apart = [i for i, ok in enumerate(self.inline) if not ok]
+        self.pool = ThreadPoolExecutor(max_workers=1) if apart else None
+        self.apart = {i: self.pool.submit(edges[i].hash_and_verify)
+                      for i in apart} if self.pool is not None else {}
 
     def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
              ) -> torch.Tensor:
@@ -203,9 +207,9 @@ class Hashing:
         return bytes_to_flat(raw, info.dtype)
 
     def _hash(self, i: int) -> None:
-        """Edge ``i``'s pieces held so far, to its hash on the hashing thread, in order."""
+        """Edge ``i``'s pieces held so far, to its hash, in order."""
         parts, self.held[i], self.held_bytes[i] = self.held[i], [], 0
-        self.pending.append(self.pool.submit(_update, self.hashers[i], parts))
+        self.queue.submit(i, partial(_update, self.hashers[i], parts))
 
     def _buffer(self, i: int, size: int) -> memoryview:
         """Edge ``i``'s next buffer in turn, ``size`` bytes of it."""
@@ -220,10 +224,7 @@ class Hashing:
     def bound(self) -> None:
         """At most two pieces an edge waiting to be hashed (memory stays bounded, and a
         buffer is hashed before it is read into again)."""
-        keep = 2 * sum(self.inline)
-        for f in self.pending[:-keep]:
-            f.result()
-        del self.pending[:-keep]
+        self.queue.bound(2 * sum(self.inline))
 
     def digests(self) -> list[str]:
         """Every input's sha256, each signature verified (a failing one refused)."""
@@ -233,10 +234,8 @@ class Hashing:
                 self._hash(i)
             sig = e.signature()
             if ok and sig is not None:
-                self.pending.append(self.pool.submit(_snapshot_then_update, self.prefixes, i,
-                                                     hs, sig))
-        for f in self.pending:
-            f.result()
+                self.queue.submit(i, partial(_snapshot_then_update, self.prefixes, i, hs, sig))
+        self.queue.bound(0)
         out = []
         for i, (e, hs, ok) in enumerate(zip(self.edges, self.hashers, self.inline,
                                             strict=True)):
@@ -252,7 +251,9 @@ class Hashing:
         return out
 
     def close(self) -> None:
-        self.pool.shutdown(wait=True)
+        self.queue.close()
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
 
 
 def _update(hs: Any, parts: list[memoryview]) -> None:
