@@ -2,12 +2,13 @@
 the worker falls behind, by the thread that reads the pieces (``streaming.Hashing``).
 
 Why not a ``ThreadPoolExecutor``: a pool's caller can only wait for a queued task, never run
-it. At 8 edges hashing is the merge's longest chain (sha256 at about 1.6 GB/s against reads
-and float64 sums of about twice that): with one hashing thread the reading thread waited for
-it a fifth of every merge. Here the reading thread, instead of waiting, takes the oldest
-update it may run (none of its input's earlier updates still running) and hashes it itself,
-so both cores hash whenever the worker is behind, and the reading thread leaves the worker
-alone when it is not (a merge bound by its aggregation, a robust rule's, is unchanged).
+it. At 8 edges hashing is the merge's longest chain: one hashing thread was busy 0.85–0.96 s
+of a 1.04–1.23 s merge while the reading thread's own work took 0.56–0.62 s, the rest spent
+waiting (docs/benchmarks.md, the sixth round). Here the reading thread, instead of waiting,
+takes the oldest update it may run (none of its input's earlier updates still running) and
+hashes it itself, so both cores hash whenever the worker is behind, and the reading thread
+leaves the worker alone when it is not (a merge bound by its aggregation, a robust rule's,
+is unchanged).
 """
 
 from __future__ import annotations
