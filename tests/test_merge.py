@@ -356,20 +356,10 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
 
 
 
-def test_the_reading_thread_hashes_when_the_hashing_thread_is_behind(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """With the hashing thread slowed (1 ms an update), the merge's reading thread hashes
-    pieces too: each signed edge's recorded sha256 is still its file's (hashlib over the
-    bytes), every signature verifies, and the merged bytes are the unslowed merge's."""
-    import hashlib
-    import threading
-    import time
+def _signed_edges(tmp_path: Path) -> tuple[list[Path], Path]:
+    """Three edges, each signed by its own key in ``tmp_path/keys`` (the roster)."""
+    from fedrc_edge.formats.signing import load_signing_key, new_key_pair
 
-    from fedrc_edge.cloud import streaming
-    from fedrc_edge.formats.signing import load_roster, load_signing_key, new_key_pair
-
-    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
-    monkeypatch.setattr(streaming, "CHUNK", 1000)
     keys = tmp_path / "keys"
     keys.mkdir()
     edges = []
@@ -380,6 +370,24 @@ def test_the_reading_thread_hashes_when_the_hashing_thread_is_behind(
                          _tensors(1.0 + i), force=True,
                          sign_key=load_signing_key(keys / f"{ident}.key"))
         edges.append(p)
+    return edges, keys
+
+
+def test_the_reading_thread_hashes_when_the_hashing_thread_is_behind(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the hashing thread slowed (1 ms an update), the merge's reading thread hashes
+    pieces too: each signed edge's recorded sha256 is still its file's (hashlib over the
+    bytes), every signature verifies, and the merged bytes are the unslowed merge's."""
+    import hashlib
+    import threading
+    import time
+
+    from fedrc_edge.cloud import streaming
+    from fedrc_edge.formats.signing import load_roster
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
+    monkeypatch.setattr(streaming, "CHUNK", 1000)
+    edges, keys = _signed_edges(tmp_path)
     merge(edges, tmp_path / "fast.fedrc", MergeOptions(roster=load_roster(keys)))
     update, by = streaming._update, []
 
@@ -406,20 +414,11 @@ def test_small_pieces_hashed_together_change_no_digest(tmp_path: Path,
     the end (2^40), each signed edge's recorded sha256 is the file's (hashlib), every
     signature verifies, and the merged bytes are the same."""
     from fedrc_edge.cloud import streaming
-    from fedrc_edge.formats.signing import load_roster, load_signing_key, new_key_pair
+    from fedrc_edge.formats.signing import load_roster
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")
     monkeypatch.setattr(streaming, "CHUNK", 1000)
-    keys = tmp_path / "keys"
-    keys.mkdir()
-    edges = []
-    for i, ident in enumerate(("a", "b", "c")):
-        new_key_pair(keys / ident)
-        p = tmp_path / f"{ident}.fedrc"
-        write_checkpoint(p, header(ident=ident, n=10 + i, mean=90.0 + 5 * i, var=40.0 + i),
-                         _tensors(1.0 + i), force=True,
-                         sign_key=load_signing_key(keys / f"{ident}.key"))
-        edges.append(p)
+    edges, keys = _signed_edges(tmp_path)
     merged = []
     for small in (0, 4000, 12_000, 1 << 40):
         monkeypatch.setattr(streaming, "SMALL", small)
