@@ -47,7 +47,8 @@ def _inputs(log: Path) -> dict[int, dict[str, np.ndarray]]:
     return out
 
 
-def _expected_prediction(ckpt: Path, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def _expected_logits(ckpt: Path, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The model's logits at the image's resolution, computed here (classes x H x W)."""
     model = build_model("deeplabv3plus-tiny", 11).eval()
     model.load_state_dict(load_state_dict(ckpt))
     x = cv2.resize(image, (size[1], size[0]), interpolation=cv2.INTER_LINEAR) / 255.0
@@ -55,7 +56,15 @@ def _expected_prediction(ckpt: Path, image: np.ndarray, size: tuple[int, int]) -
     with torch.no_grad():
         up = F.interpolate(model(t), size=image.shape[:2], mode="bilinear",
                            align_corners=False)
-    return up[0].numpy().argmax(axis=0).astype(np.uint8)
+    return up[0].numpy()
+
+
+def _is_an_argmax(pred: np.ndarray, logits: np.ndarray, tol: float = 1e-4) -> bool:
+    """Every pixel's class has the largest logit, up to float rounding: the command
+    normalises in float32 where this file does in float64, so a pixel whose two best
+    classes are within rounding (seen: 4.5e-8 apart) may go either way."""
+    mine = np.take_along_axis(logits, pred[None].astype(np.int64), axis=0)[0]
+    return bool(np.all(mine >= logits.max(axis=0) - tol))
 
 
 def test_predictions_open_as_foxglove_images(tmp_path: Path, example_logs: Path,
@@ -106,7 +115,9 @@ def test_predictions_open_as_foxglove_images(tmp_path: Path, example_logs: Path,
 
         assert np.array_equal(arr("/camera/image", 3), img)
         pred = arr("/fedrc/prediction", 1)
-        assert np.array_equal(pred, _expected_prediction(g1, img, (48, 64)))
+        logits = _expected_logits(g1, img, (48, 64))
+        assert _is_an_argmax(pred, logits)
+        assert (pred != logits.argmax(axis=0)).mean() < 0.001
         overlay = (img * 0.5 + colours[pred] * 0.5).astype(np.uint8)
         assert np.abs(arr("/fedrc/overlay", 3).astype(int) - overlay).max() <= 1
         truth = np.where(mask < 11, mask, 255)
