@@ -33,8 +33,8 @@ class HashQueue:
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._waiting: deque[_Update] = deque()  # submitted, not started, in order
-        self._unfinished: deque[_Update] = deque()  # submitted, oldest first, the done
-        # ones at its left end dropped
+        # submitted, oldest first; done ones leave once every older one is done
+        self._unfinished: deque[_Update] = deque()
         self._running: set[int] = set()  # keys with an update running
         self._error: BaseException | None = None
         self._closed = False
