@@ -183,10 +183,10 @@ class Hashing:
         for e, hs, ok in zip(edges, self.hashers, self.inline, strict=True):
             if ok:
                 hs.update(struct.pack("<Q", len(e.file.header_bytes)) + e.file.header_bytes)
-        apart = [i for i, ok in enumerate(self.inline) if not ok]
-        self.pool = ThreadPoolExecutor(max_workers=1) if apart else None
-        self.apart = {i: self.pool.submit(edges[i].hash_and_verify)
-                      for i in apart} if self.pool is not None else {}
+        self.pool = ThreadPoolExecutor(max_workers=1)  # its thread starts only if used
+        self.apart = {i: self.pool.submit(e.hash_and_verify)
+                      for i, (e, ok) in enumerate(zip(edges, self.inline, strict=True))
+                      if not ok}
 
     def read(self, i: int, e: Checkpoint, info: TensorInfo, lo: int, hi: int
              ) -> torch.Tensor:
@@ -252,8 +252,7 @@ class Hashing:
 
     def close(self) -> None:
         self.queue.close()
-        if self.pool is not None:
-            self.pool.shutdown(wait=True)
+        self.pool.shutdown(wait=True)
 
 
 def _update(hs: Any, parts: list[memoryview]) -> None:
