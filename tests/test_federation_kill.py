@@ -5,6 +5,7 @@ temp file is left behind after the next run."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import random
@@ -15,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from fedrc_edge.cli import main
+from fedrc_edge.files import storage
 from fedrc_edge.formats.checkpoint import load_all
 
 from .killing import ForkServer
@@ -129,3 +131,67 @@ def test_killed_cloud_run_publishes_one_global(tmp_path: Path, started: Path,
         shutil.rmtree(fed)
     print(f"cloud run kills: {outcomes}")
     assert outcomes["killed before publishing"] >= 1, outcomes
+
+
+def _killed_after_linking(published: Path) -> Path:
+    """What a writer SIGKILLed between linking its temp file into place and removing it
+    leaves: a second name of the published file, unlocked (the process is gone)."""
+    temp = published.parent / f".{published.name}.k1ll3d00.tmp"
+    os.link(published, temp)
+    return temp
+
+
+@pytest.mark.parametrize("killed_after", ["global", "record"])
+def test_a_cloud_killed_after_publishing_leaves_no_temp_after_the_next_run(
+        tmp_path: Path, started: Path, example_logs: Path, killed_after: str) -> None:
+    """Killed after linking the global (no record yet, ``CURRENT`` unmoved) or the record
+    (``CURRENT`` unmoved): the next run finishes the round and removes the temp file."""
+    ready = tmp_path / "ready"
+    shutil.copytree(started, ready)
+    for edge, logs in (("A", "city-a"), ("B", "city-b")):
+        _ok(_edge(ready, example_logs / logs, edge, tmp_path / "cache"))
+    fed = tmp_path / "fed"
+    shutil.copytree(ready, fed)
+    _ok(["cloud", "run", str(fed), "--once"])
+    r1 = fed / "rounds/000001"
+    published = (r1 / "global.fedrc").read_bytes()
+    temp = _killed_after_linking(r1 / {"global": "global.fedrc",
+                                       "record": "record.json"}[killed_after])
+    if killed_after == "global":
+        (r1 / "record.json").unlink()
+    shutil.copy(ready / "CURRENT", fed / "CURRENT")
+    _ok(["cloud", "run", str(fed), "--once"])
+    assert not temp.exists() and not _leftovers(fed), _leftovers(fed)
+    assert (r1 / "global.fedrc").read_bytes() == published
+    assert json.loads((fed / "CURRENT").read_text())["round"] == 1
+    assert sorted(p.name for p in r1.iterdir()) == ["edges", "global.fedrc", "record.json"]
+
+
+def test_an_edge_killed_after_publishing_leaves_no_temp_after_the_next_run(
+        tmp_path: Path, started: Path, example_logs: Path) -> None:
+    fed = tmp_path / "fed"
+    shutil.copytree(started, fed)
+    run = _edge(fed, example_logs / "city-a", "A", tmp_path / "cache")
+    _ok(run)
+    mine = fed / "rounds/000001/edges/A/contribution.fedrc"
+    temp = _killed_after_linking(mine)
+    _ok(run)
+    assert not temp.exists() and not _leftovers(fed), _leftovers(fed)
+    assert [p.name for p in mine.parent.iterdir()] == ["contribution.fedrc"]
+
+
+def test_a_create_only_write_that_finds_its_file_sweeps_only_dead_writers_temps(
+        tmp_path: Path) -> None:
+    """A refusal object is named by its content, so the cloud redoing a killed step writes
+    it again and finds it there: that attempt removes the dead writer's temp file, and
+    leaves a live writer's (it holds the temp file's lock) alone."""
+    path = tmp_path / "refused.0123456789abcdef.json"
+    path.write_bytes(b"{}")
+    dead = _killed_after_linking(path)
+    live = tmp_path / f".{path.name}.l1ve0000.tmp"
+    live.write_bytes(b"{")
+    with open(live, "rb") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert storage.create_only(path, b"{}") is False
+        assert not dead.exists() and live.exists()
+    assert path.read_bytes() == b"{}"

@@ -200,11 +200,13 @@ def _catch_up(layout: Layout, manifest: Manifest, opts: CloudOptions, say: Say
     """The newest closed round and the open round's listing. ``CURRENT`` is a hint: every
     round after it whose global and record the cloud published is closed (an old genuine
     ``CURRENT`` planted again, or a cloud stopped before moving it), and ``CURRENT`` is
-    moved on; a global without its record is a step to finish (the caller does)."""
+    moved on; a global without its record is a step to finish (the caller does). The
+    temp files a cloud killed after publishing left in such a round's folder are removed."""
     cur = current_round(layout, manifest)
     start = cur.round
     objs = read_round(layout, manifest, cur.round + 1)
     while objs.global_ is not None:
+        storage.sweep_folder_temps(layout.round_folder(objs.round))
         record, _ = read_record(manifest, objs)
         if record is None:
             break

@@ -67,6 +67,7 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
             continue
         if any(storage.name(c.loc) == storage.name(mine) for c in objs.contributions
                if c.id == me):
+            storage.sweep_temps(mine)  # an instance killed right after publishing left one
             return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: edge {me} has "
                               "contributed; waiting for the cloud to close it", str(mine))
         break

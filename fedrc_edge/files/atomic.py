@@ -8,6 +8,7 @@ import hashlib
 import os
 import stat
 import tempfile
+from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO
@@ -34,12 +35,12 @@ class AtomicFile:
         self.path = Path(path)
         self.where = str(self.path)
         self.force = force
-        if self.path.exists() and not force:
-            raise FedrcError(f"{self.path} exists; pass --force to overwrite it")
         parent = self.path.parent
         if not parent.is_dir():
             raise FedrcError(f"{parent} is not a folder")
-        sweep_stale_temps(self.path)
+        sweep_stale_temps(self.path)  # first: a writer killed after publishing left one too
+        if self.path.exists() and not force:
+            raise FedrcError(f"{self.path} exists; pass --force to overwrite it")
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
         self._fd = fd
         self._tmp = Path(tmp)
@@ -184,11 +185,21 @@ def _umask() -> int:
 
 
 def sweep_stale_temps(path: Path) -> list[Path]:
-    """Remove temp files of ``path`` left by writers that died (their lock is gone). Only
-    regular files are ours: a FIFO, a device or a link planted under such a name is left
-    alone (opened without blocking or following, never read)."""
+    """Remove temp files of ``path`` left by writers that died (their lock is gone): one
+    killed while writing, or between publishing the output (its link) and removing the
+    temp file. Only regular files are ours: a FIFO, a device or a link planted under such a
+    name is left alone (opened without blocking or following, never read)."""
+    return _sweep(path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"))
+
+
+def sweep_folder(folder: Path) -> list[Path]:
+    """``sweep_stale_temps`` for every output in a folder whose writers are all ours."""
+    return _sweep(folder.glob(".*.tmp"))
+
+
+def _sweep(temps: Iterable[Path]) -> list[Path]:
     removed = []
-    for tmp in path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"):
+    for tmp in temps:
         try:
             fd = os.open(tmp, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_NOCTTY)
         except OSError:
