@@ -201,12 +201,15 @@ def _catch_up(layout: Layout, manifest: Manifest, opts: CloudOptions, say: Say
     round after it whose global and record the cloud published is closed (an old genuine
     ``CURRENT`` planted again, or a cloud stopped before moving it), and ``CURRENT`` is
     moved on; a global without its record is a step to finish (the caller does). The
-    temp files a cloud killed after publishing left in such a round's folder are removed."""
+    temp files a cloud killed after publishing left beside such a round's global or record
+    are removed."""
     cur = current_round(layout, manifest)
     start = cur.round
     objs = read_round(layout, manifest, cur.round + 1)
     while objs.global_ is not None:
-        storage.sweep_folder_temps(layout.round_folder(objs.round))
+        storage.sweep_temps(objs.global_.loc)
+        storage.sweep_temps(layout.record_path(objs.round, manifest.seal_for(
+            opts.sign_key, objs.round, "record", CLOUD_ID)))
         record, _ = read_record(manifest, objs)
         if record is None:
             break

@@ -8,7 +8,6 @@ import hashlib
 import os
 import stat
 import tempfile
-from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO
@@ -189,17 +188,8 @@ def sweep_stale_temps(path: Path) -> list[Path]:
     killed while writing, or between publishing the output (its link) and removing the
     temp file. Only regular files are ours: a FIFO, a device or a link planted under such a
     name is left alone (opened without blocking or following, never read)."""
-    return _sweep(path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"))
-
-
-def sweep_folder(folder: Path) -> list[Path]:
-    """``sweep_stale_temps`` for every output in a folder whose writers are all ours."""
-    return _sweep(folder.glob(".*.tmp"))
-
-
-def _sweep(temps: Iterable[Path]) -> list[Path]:
     removed = []
-    for tmp in temps:
+    for tmp in path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"):
         try:
             fd = os.open(tmp, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_NOCTTY)
         except OSError:

@@ -543,16 +543,6 @@ def sweep_temps(out: Location) -> None:
         sweep_stale_temps(local)
 
 
-def sweep_folder_temps(folder: Location) -> None:
-    """``sweep_temps`` for every output of a local folder whose writers are all ours (on a
-    store, nothing to do)."""
-    local = local_path(location(folder))
-    if local is not None and local.is_dir():
-        from .atomic import sweep_folder
-
-        sweep_folder(local)
-
-
 def copy_file(src: Location, dst: Location, force: bool = False) -> None:
     """Copy a file or object to another location of any kind, streamed (memory bounded by
     the read blocks), atomic and create-only unless ``force``."""

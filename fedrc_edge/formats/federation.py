@@ -455,7 +455,6 @@ def write_record(layout: Layout, manifest: Manifest, record: RoundRecord,
     path = layout.record_path(record.round, manifest.seal_for(key, record.round, "record",
                                                               CLOUD_ID))
     doc = manifest.sign(record.body(), key, "record")
-    storage.sweep_temps(path)
     return storage.create_only(path, (json.dumps(doc, indent=1) + "\n").encode())
 
 
