@@ -161,14 +161,17 @@ def test_failed_upload_leaves_no_object_and_no_open_upload(
         s3: S3Server, monkeypatch: pytest.MonkeyPatch) -> None:
     """Three parts are uploaded, then completing the upload fails (as a dropped connection
     would): the multipart upload is aborted, and no object of that name appears."""
-    import s3fs
+    from fedrc_edge.files import s3_upload
 
-    monkeypatch.setattr(storage, "PART_BYTES", 5 << 20)
-    def broken(self: Any) -> None:
-        raise OSError("connection reset by peer")
+    real = s3_upload.S3Upload._call
 
-    monkeypatch.setattr(s3fs.core.S3File, "commit", broken)
-    out = storage.output(f"s3://{BUCKET}/big.fedrc")
+    def broken(self: Any, method: str, **kwargs: Any) -> Any:
+        if method == "complete_multipart_upload":
+            raise OSError("connection reset by peer")
+        return real(self, method, **kwargs)
+
+    monkeypatch.setattr(s3_upload.S3Upload, "_call", broken)
+    out = storage.RemoteOutput(f"s3://{BUCKET}/big.fedrc", part_bytes=5 << 20)
     out.write(os.urandom(12 << 20))
     out.seal()
     with pytest.raises(FedrcError, match="cannot write s3://fleet/big.fedrc"):

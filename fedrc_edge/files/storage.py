@@ -433,9 +433,11 @@ class RemoteOutput(AtomicFile):
     Without ``force`` the upload completes only if no object of that name exists
     (``If-None-Match: *``, where the store takes it; elsewhere a check just before)."""
 
-    def __init__(self, url: str, force: bool = False, mode: int | None = None) -> None:
+    def __init__(self, url: str, force: bool = False, mode: int | None = None,
+                 part_bytes: int = PART_BYTES) -> None:
         self._no_write_back_yet(None)  # a spill file: uploaded, not kept
         self.url = url
+        self.part_bytes = part_bytes
         self.path = Path(name(url))
         self.where = url
         self.force = force
@@ -448,50 +450,40 @@ class RemoteOutput(AtomicFile):
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
 
     def publish(self) -> None:
-        """Upload the sealed spill file; abort the upload on any failure."""
+        """Upload the sealed spill file whole and check what the store holds (its size,
+        and its ETag where that is an MD5); abort the upload on any failure."""
         try:
-            upload(self._tmp, self.url, self.force)
+            upload(self._tmp, self.url, self.force, self.part_bytes)
         finally:
             self._tmp.unlink(missing_ok=True)
             self._close()
 
 
-def upload(local: Path, url: str, force: bool) -> None:
-    """Copy a local file to ``url`` in parts, completing the upload only at the end."""
+def upload(local: Path, url: str, force: bool, part_bytes: int = PART_BYTES) -> None:
+    """Copy a local file to ``url`` whole, completing the upload only at the end and
+    checking what the store holds before returning (S3: :mod:`.s3_upload`; other stores:
+    their fsspec backend's whole-file put, create-only by a check just before)."""
     fs, path = filesystem(url)
-    conditional = not force and _takes_if_none_match(fs)
-    if not force and not conditional and fs.exists(path):
+    if _takes_if_none_match(fs):
+        from .s3_upload import S3Upload
+
+        try:
+            S3Upload(fs, path, local, part_bytes, create_only=not force).run()
+        except OSError as exc:
+            raise FedrcError(f"cannot write {url}: {exc}") from exc
+        return
+    if not force and fs.exists(path):
         raise FedrcError(f"{url} exists; pass --force to overwrite it")
     try:
-        out = fs.open(path, "xb" if conditional else "wb", block_size=PART_BYTES,
-                      autocommit=False)
+        fs.put_file(str(local), path)
+        fs.invalidate_cache(path)
+        got = fs.info(path)
     except OSError as exc:
         raise FedrcError(f"cannot write {url}: {exc}") from exc
-    try:
-        with open(local, "rb") as fh:
-            while data := fh.read(PART_BYTES):
-                out.write(data)
-        out.commit()
-    except FileExistsError as exc:
-        _discard(out)
-        raise FedrcError(f"{url} exists (written by someone else meanwhile); pass --force "
-                         "to overwrite it") from exc
-    except BaseException as exc:
-        _discard(out)
-        if isinstance(exc, OSError):
-            raise FedrcError(f"cannot write {url}: {exc}") from exc
-        raise
-    finally:
-        out.closed = True  # committed or discarded: nothing is left to flush
-
-
-def _discard(out: Any) -> None:
-    """Abort an upload after a failure; the store failing again here (s3fs raises its
-    errors as OSError) is not reported: the first failure is the one to report."""
-    try:
-        out.discard()
-    except OSError:
-        pass
+    size = local.stat().st_size
+    if int(got.get("size", -1)) != size:
+        raise FedrcError(f"{url}: the store holds {got.get('size')} bytes, not the {size} "
+                         "bytes uploaded")
 
 
 def _takes_if_none_match(fs: Any) -> bool:
@@ -525,11 +517,22 @@ def create_exclusive(url: str, data: bytes) -> bool:
     """Create a small object only if there is none (one conditional put); False when one
     exists."""
     fs, path = filesystem(url)
-    try:
-        with fs.open(path, "xb" if _takes_if_none_match(fs) else "wb") as out:
-            out.write(data)
-    except FileExistsError:
+    if _takes_if_none_match(fs):
+        from .s3_upload import ObjectExists, S3Upload
+
+        try:
+            S3Upload(fs, path, data, max(PART_BYTES, len(data)), create_only=True).run()
+        except ObjectExists:
+            return False
+        except OSError as exc:
+            raise FedrcError(f"cannot write {url}: {exc}") from exc
+        return True
+    if fs.exists(path):
         return False
+    try:
+        fs.pipe_file(path, data)
+    except OSError as exc:
+        raise FedrcError(f"cannot write {url}: {exc}") from exc
     return True
 
 

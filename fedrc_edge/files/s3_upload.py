@@ -1,0 +1,193 @@
+"""A local file uploaded to one S3 object whole, and proved whole before it is reported.
+
+s3fs's buffered writer, opened with ``autocommit=False`` (the only way to complete an
+upload at the end), uploads a part only when its buffer fills; its ``commit()`` completes
+the multipart upload with the parts sent so far, so the last partial part of every object
+over one part was dropped (a 66,496,020-byte ResNet-18 checkpoint stored as 50,331,648
+bytes). This module speaks the S3 calls themselves through s3fs's client
+(``call_s3``: its retries and error translation): one ``PutObject`` up to one part, else
+``CreateMultipartUpload``, every part, ``CompleteMultipartUpload``; then a ``HeadObject``
+checks the stored size and, where the store's ETags are MD5s, the ETag computed here from
+the bytes sent. Written by hand because no library does the four things together:
+create-only completion (``If-None-Match: *``), the check after it, settling a lost
+response from what the store holds, and aborting on failure (boto3's transfer manager
+does none of the first three).
+
+A create-only write whose response was lost and whose retry is then refused
+(``PreconditionFailed``, or ``NoSuchUpload`` for a completion that had gone through) is
+settled by what the store holds: the object is ours when its size and ETag are the ones
+this upload computed, else someone else wrote it first.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import FedrcError
+
+MIN_PART_BYTES = 5 << 20  # S3 refuses a part under 5 MiB but the last
+MAX_PARTS = 10_000  # S3's limit of parts per upload
+_MD5_ETAG = re.compile(r"^[0-9a-f]{32}(-[0-9]+)?$")
+
+
+class ObjectExists(FedrcError):
+    """A create-only upload found an object of that name that is not this upload's."""
+
+
+@dataclass(frozen=True)
+class Uploaded:
+    """What the store holds after an upload: the object's size and ETag (quotes off)."""
+
+    size: int
+    etag: str
+
+
+@dataclass
+class _Sent:
+    """What was sent: each part's MD5 (binary), as one ``PutObject`` or as parts."""
+
+    md5s: list[bytes]
+    multipart: bool
+
+    def etag(self) -> str:
+        """The ETag an S3 store reports for these bytes: the MD5 of a single put, the MD5
+        of the parts' MD5s and their count for a multipart upload."""
+        if not self.multipart:
+            return self.md5s[0].hex()
+        return f"{hashlib.md5(b''.join(self.md5s)).hexdigest()}-{len(self.md5s)}"
+
+
+def _strip(etag: object) -> str:
+    return str(etag or "").strip('"').lower()
+
+
+class S3Upload:
+    """One local file to one object. ``part_bytes``: the multipart part size (S3 needs at
+    least 5 MiB; files up to one part go as one ``PutObject``); ``create_only``: complete
+    only where no object of that name exists (``If-None-Match: *``)."""
+
+    def __init__(self, fs: Any, path: str, local: Path | bytes, part_bytes: int,
+                 create_only: bool) -> None:
+        """``local``: the file to upload, or a small object's bytes (one put)."""
+        if part_bytes < MIN_PART_BYTES:
+            raise ValueError(f"part_bytes must be at least {MIN_PART_BYTES}")
+        self.fs = fs
+        self.bucket, self.key, _ = fs.split_path(path)
+        self.url = f"s3://{self.bucket}/{self.key}"
+        self.local = local
+        self.create_only = create_only
+        self.size = len(local) if isinstance(local, bytes) else local.stat().st_size
+        # the part size grows where 10,000 parts would not hold the file
+        self.part_bytes = max(part_bytes, -(-self.size // MAX_PARTS))
+
+    def _call(self, method: str, **kwargs: Any) -> Any:
+        return self.fs.call_s3(method, Bucket=self.bucket, Key=self.key, **kwargs)
+
+    def _match(self) -> dict[str, str]:
+        return {"IfNoneMatch": "*"} if self.create_only else {}
+
+    def run(self) -> Uploaded:
+        """Upload, then check what the store holds; an upload that fails is aborted."""
+        try:
+            if self.size <= self.part_bytes:
+                sent = self._put()
+            else:
+                sent = self._multipart()
+        except FileExistsError as exc:
+            raise ObjectExists(f"{self.url} exists (written by someone else meanwhile); "
+                               "pass --force to overwrite it") from exc
+        return self._check(sent)
+
+    def _put(self) -> _Sent:
+        data = self.local if isinstance(self.local, bytes) else self.local.read_bytes()
+        sent = _Sent([hashlib.md5(data).digest()], multipart=False)
+        try:
+            self._call("put_object", Body=data, **self._match())
+        except FileExistsError:
+            if not self._is_ours(sent):
+                raise
+        return sent
+
+    def _multipart(self) -> _Sent:
+        assert isinstance(self.local, Path)
+        upload_id = self._call("create_multipart_upload")["UploadId"]
+        sent = _Sent([], multipart=True)
+        total = 0
+        parts: list[dict[str, Any]] = []
+        try:
+            with open(self.local, "rb") as fh:
+                number = 1
+                while data := fh.read(self.part_bytes):
+                    md5 = hashlib.md5(data).digest()
+                    got = self._call("upload_part", UploadId=upload_id, PartNumber=number,
+                                     Body=data)
+                    etag = _strip(got.get("ETag"))
+                    if _MD5_ETAG.match(etag) and etag != md5.hex():
+                        raise FedrcError(f"{self.url}: the store holds part {number} as "
+                                         f"ETag {etag}, not the MD5 of the bytes sent "
+                                         f"({md5.hex()})")
+                    sent.md5s.append(md5)
+                    total += len(data)
+                    parts.append({"PartNumber": number, "ETag": got["ETag"]})
+                    number += 1
+            if total != self.size:
+                raise FedrcError(f"{self.local}: changed size while it was uploaded")
+            try:
+                self._call("complete_multipart_upload", UploadId=upload_id,
+                           MultipartUpload={"Parts": parts}, **self._match())
+            except (FileExistsError, FileNotFoundError):
+                # refused, or the upload is gone because a lost response had completed it:
+                # a refused upload is still open and is aborted either way
+                self._abort(upload_id)
+                if not self._is_ours(sent):
+                    raise FileExistsError(self.url) from None
+        except BaseException:
+            self._abort(upload_id)
+            raise
+        return sent
+
+    def _abort(self, upload_id: str) -> None:
+        """Abort after a failure; the store failing again here is not reported (the first
+        failure is), and an upload already completed is no longer open."""
+        try:
+            self._call("abort_multipart_upload", UploadId=upload_id)
+        except OSError:
+            pass
+
+    def _head(self) -> dict[str, Any] | None:
+        self.fs.invalidate_cache(f"{self.bucket}/{self.key}")
+        try:
+            head: dict[str, Any] = self._call("head_object")
+        except FileNotFoundError:
+            return None
+        return head
+
+    def _is_ours(self, sent: _Sent) -> bool:
+        """Whether the object of that name is this upload's bytes (size and MD5 ETag)."""
+        head = self._head()
+        if head is None or int(head.get("ContentLength", -1)) != self.size:
+            return False
+        return _strip(head.get("ETag")) == sent.etag()
+
+    def _check(self, sent: _Sent) -> Uploaded:
+        """The stored object's size against the file's, and its ETag against the one
+        computed from the bytes sent where the store's ETags are MD5s."""
+        head = self._head()
+        if head is None:
+            raise FedrcError(f"{self.url}: the store reports no object after the upload")
+        size = int(head.get("ContentLength", -1))
+        etag = _strip(head.get("ETag"))
+        want = sent.etag()
+        if size != self.size or (_MD5_ETAG.match(etag) and etag != want):
+            try:  # never leave a wrong object published under the output's name
+                self._call("delete_object")
+            except OSError:
+                pass
+            raise FedrcError(f"{self.url}: the store holds {size} bytes (ETag {etag}), not "
+                             f"the {self.size} bytes uploaded (ETag {want})")
+        self.fs.invalidate_cache(f"{self.bucket}/{self.key}")
+        return Uploaded(size, etag)
