@@ -19,7 +19,7 @@ import typer
 from .. import __version__
 from ..errors import FedrcError, UsageError
 from ..files import backends
-from . import checkpoints, cloud, edge, experiments, keys, logs
+from . import checkpoints, cloud, edge, experiments, keys, logs, watch
 from .common import (
     LOCAL,
     interrupted,
@@ -46,7 +46,7 @@ COMMANDS: tuple[tuple[str, Callable[..., None]], ...] = (
     ("predict", checkpoints.predict), ("demo", experiments.demo), ("import", logs.import_),
     ("simulate", experiments.simulate), ("report", experiments.report),
     ("models", checkpoints.models), ("strategies", checkpoints.strategies),
-    ("export", checkpoints.export), ("status", cloud.status),
+    ("export", checkpoints.export), ("status", watch.status),
 )
 GROUPS = (("cloud", cloud.cloud_app), ("edge", edge.edge_app), ("keys", keys.keys_app))
 for _name, _command in COMMANDS:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -23,10 +23,13 @@ from .common import (
     DeviceOpt,
     FedArg,
     ForceOpt,
+    ImageTopicOpt,
     IntervalOpt,
     JsonOpt,
     KrumFOpt,
     KrumMOpt,
+    LabelSpaceOpt,
+    MaskTopicOpt,
     MetricsFileOpt,
     MinUpdateScaleOpt,
     OnceOpt,
@@ -241,14 +244,21 @@ def cloud_start(
     by_folder: Annotated[bool, typer.Option(
         "--by-folder", help="With --eval-logs: also score each immediate subfolder (a "
                             "city) as `fedrc evaluate --by-folder` does.")] = False,
+    label_space: LabelSpaceOpt = None,
+    image_topic: ImageTopicOpt = "/camera/image",
+    mask_topic: MaskTopicOpt = "/camera/labels",
+    device: DeviceOpt = "auto",
     as_json: JsonOpt = False,
 ) -> None:
     """Start a federation at FED: round 0's global (a copy of --base), and the manifest
     with the rules (signed with --sign-key; then every object is sealed by its writer and
     --trusted-keys names each party's key file). An existing federation is refused:
-    starting again is a new FED."""
+    starting again is a new FED. With --eval-logs, the base is scored on them first
+    (--label-space and the topics as `fedrc evaluate` takes them, kept in the manifest):
+    logs that cannot be scored are refused before the federation exists."""
     from ..cloud.runner import start_federation
-    from ..formats.federation import Rules
+    from ..formats.federation import EvalSettings, Rules
+    from ..maths.labels import SPACES
     from ..maths.option_values import duration, integer
 
     roster = roster_from(trusted_keys)
@@ -266,8 +276,16 @@ def cloud_start(
                           is not None else (edges or 64), 1))
     if by_folder and not eval_logs:
         raise UsageError("--by-folder needs --eval-logs")
+    if label_space is not None:
+        known_name("label space", label_space, SPACES)
+    if not eval_logs and (label_space is not None or image_topic != "/camera/image"
+                          or mask_topic != "/camera/labels"):
+        raise UsageError("--label-space and the topics say how --eval-logs are read: give "
+                         "--eval-logs")
     manifest = start_federation(fed, base, rules, roster, load_key(sign_key),
-                                list(eval_logs or []), eval_by_folder=by_folder)
+                                list(eval_logs or []), eval_by_folder=by_folder,
+                                eval_settings=EvalSettings(label_space, image_topic,
+                                                           mask_topic), device=device)
     emit({"federation": str(fed), "round": 0, "base_sha256": manifest.base_sha256,
           "rules": rules.to_json(), "signed": manifest.signer is not None}, as_json,
          f"started federation {fed}: round 0 is {manifest.base_sha256[:16]}..., quorum "
@@ -296,9 +314,8 @@ def cloud_run(
     contributed, with merge's checks and screening, publish the next global, and record
     who was merged, refused or late. One line per action; stops when the federation ends,
     or at SIGTERM."""
-    import time
-
     from ..cloud.runner import CloudAction, CloudOptions, cloud_step
+    from ..federation.runner_loop import RunnerLoop
     from ..formats.federation import Layout, read_manifest
     from ..runtime.polling import poll
 
@@ -313,20 +330,25 @@ def cloud_run(
     def say(action: CloudAction) -> None:
         log.info(f"{utc_now()} cloud {action.action}: {action.message}")
 
-    def step() -> CloudAction:
-        started = time.time()
-        action = cloud_step(fed, opts, say=lambda line: log.info(
-            f"{utc_now()} cloud: {line}"), manifest=manifest)
-        ended = time.time()
+    def page(action: CloudAction, ended: float) -> None:
         if status_page and (action.action == "closed"
                             or ended - last_page[0] >= STATUS_PAGE_EVERY_S):
-            write_status_page(fed, ended)  # each page reads every round: not every poll
-            last_page[0] = ended
-        if metrics_file is not None:
-            from ..federation.metrics_file import cloud_gauges, write_metrics
+            last_page[0] = ended  # each page reads every round: not every poll
+            from .watch import write_status_page
 
-            write_metrics(metrics_file, cloud_gauges(fed, manifest, action, started, ended))
-        return action
+            write_status_page(fed, ended)
+
+    def gauges(action: CloudAction, started: float, ended: float) -> list[Any]:
+        from ..federation.metrics_file import cloud_gauges
+
+        return cloud_gauges(fed, manifest, action, started, ended)
+
+    loop = RunnerLoop({"federation": str(fed)}, metrics_file,
+                      lambda line: log.info(f"{utc_now()} cloud: {line}"), gauges, page)
+
+    def step() -> CloudAction:
+        return loop.run(lambda: cloud_step(fed, opts, say=lambda line: log.info(
+            f"{utc_now()} cloud: {line}"), manifest=manifest))
 
     last = poll(step, lambda a: a.action == "federation-ended", once, interval, say)
     if as_json:
@@ -365,35 +387,3 @@ def cloud_policy(
     emit(policy.to_json(), False, "\n".join(
         f"{r['path']:<60} owner {r['owner']:<16} mode {r['mode']}  # {r['why']}"
         for r in policy.folders))
-
-
-def write_status_page(fed: PathOrURL, when: float) -> None:
-    """The status page into FED/status/ (the cloud's to write)."""
-    from ..federation.page import render, write
-    from ..federation.status import federation_status
-
-    write(storage.join(storage.location(fed), "status"),
-          render(federation_status(fed), when, "the cloud's step (fedrc cloud run)"))
-
-
-def status(
-    fed: FedArg,
-    trusted_keys: TrustedKeysOpt = None,
-    html_dir: Annotated[PathOrURL | None, typer.Option(
-        "--html", **LOC, help="Also write the status page: DIR/index.html and its "
-                              "pictures (static, offline, no script).")] = None,
-    as_json: JsonOpt = False,
-) -> None:
-    """The federation at a glance: its rules and whom it trusts, the current round, per
-    round the global's sha256, each edge's status (merged, refused, late, pending) and
-    weight, and every foreign object its readers ignored. With --trusted-keys, a manifest
-    that is not the cloud's is refused, as the edges refuse it."""
-    import time
-
-    from ..federation.page import render, write
-    from ..federation.status import federation_status, status_lines
-
-    doc = federation_status(fed, roster_from(trusted_keys))
-    if html_dir is not None:
-        write(storage.location(html_dir), render(doc, time.time(), "fedrc status"))
-    emit(doc, as_json, "\n".join(status_lines(doc)))

@@ -194,7 +194,6 @@ def edge_run(
     it, run the same ingest as `fedrc ingest` from it, and publish the edge checkpoint into
     the round (create-only: a second instance of this edge is told and exits 0). Stops when
     the federation ends, or at SIGTERM."""
-    import time
 
     from ..edge.edge_round import IngestOptions
     from ..edge.executors import make_executor
@@ -227,17 +226,18 @@ def edge_run(
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc edge run {edge_id}", not as_json) as sink:
-            def step() -> EdgeAction:
-                started = time.time()
-                action = edge_step(fed, logdirs, replace(opts, executor=ex), sink, manifest,
-                                   lambda line: log.info(f"{utc_now()} edge {edge_id}: "
-                                                         f"{line}"))
-                if metrics_file is not None:
-                    from ..federation.metrics_file import edge_gauges, write_metrics
+            from ..federation.metrics_file import edge_gauges
+            from ..federation.runner_loop import RunnerLoop
 
-                    write_metrics(metrics_file, edge_gauges(fed, edge_id, action, started,
-                                                            time.time()))
-                return action
+            loop: RunnerLoop[EdgeAction] = RunnerLoop(
+                {"federation": str(fed), "edge": edge_id}, metrics_file,
+                lambda line: log.info(f"{utc_now()} edge {edge_id}: {line}"),
+                lambda a, t0, t1: edge_gauges(fed, edge_id, a, t0, t1))
+
+            def step() -> EdgeAction:
+                return loop.run(lambda: edge_step(
+                    fed, logdirs, replace(opts, executor=ex), sink, manifest,
+                    lambda line: log.info(f"{utc_now()} edge {edge_id}: {line}")))
 
             last = poll(step, lambda a: a.action == "federation-ended", once, interval, say)
     finally:

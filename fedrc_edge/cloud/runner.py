@@ -13,6 +13,7 @@ the files alone, so a cloud killed anywhere is resumed by running it again
 
 from __future__ import annotations
 
+import secrets
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from ..formats.federation import (
     Contribution,
     Current,
     EdgeOutcome,
+    EvalSettings,
     Ignored,
     Layout,
     Manifest,
@@ -36,6 +38,7 @@ from ..formats.federation import (
     RoundObjects,
     RoundRecord,
     Rules,
+    StepError,
     current_round,
     read_manifest,
     read_record,
@@ -63,17 +66,29 @@ def _quiet(_: str) -> None:
 def start_federation(fed: str | Path, base: str | Path, rules: Rules,
                      roster: Roster | None = None, sign_key: SigningKey | None = None,
                      eval_logs: Sequence[str | Path] = (), clock: Callable[[], float] = time.time,
-                     eval_by_folder: bool = False) -> Manifest:
+                     eval_by_folder: bool = False, eval_settings: EvalSettings | None = None,
+                     device: str = "auto") -> Manifest:
     """Create a federation at ``fed`` from the global checkpoint ``base``: round 0's global,
-    ``CURRENT``, then the manifest (signed with ``sign_key``). An existing federation is
-    refused; a start that was interrupted before its manifest is completed by the same
-    command with the same base."""
+    ``CURRENT``, then the manifest (signed with ``sign_key``), with a random nonce that
+    makes its identity its own. The evaluation logs are checked first, by scoring the base
+    on them as each round's global will be (readable, labelled, a label space that fits
+    the model): a mistake there is refused before anything is written. An existing
+    federation is refused; a start that was interrupted before its manifest is completed
+    by the same command with the same base."""
     layout = Layout(location(fed))
     if storage.read_if_present(layout.manifest, MAX_SMALL) is not None:
         raise FedrcError(f"{fed}: a federation exists there already; starting again is a "
                          "new federation: give another folder or prefix")
     sha = _check_base(base, roster)
-    manifest = _new_manifest(sha, rules, roster, sign_key, eval_logs, eval_by_folder)
+    settings = eval_settings or EvalSettings()
+    if eval_logs:
+        try:
+            _evaluate(location(base), [str(d) for d in eval_logs], device, eval_by_folder,
+                      settings)
+        except FedrcError as exc:
+            raise FedrcError(f"--eval-logs: {exc}") from exc
+    manifest = _new_manifest(sha, rules, roster, sign_key, eval_logs, eval_by_folder,
+                             settings if eval_logs else None)
     g0 = layout.global_path(0, manifest.seal_for(sign_key, 0, "global", CLOUD_ID))
     storage.ensure_folder(storage.parent(g0))
     found = read_round(layout, manifest, 0).global_
@@ -89,7 +104,8 @@ def start_federation(fed: str | Path, base: str | Path, rules: Rules,
 
 
 def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: SigningKey | None,
-                  eval_logs: Sequence[str | Path], eval_by_folder: bool) -> Manifest:
+                  eval_logs: Sequence[str | Path], eval_by_folder: bool,
+                  settings: EvalSettings | None) -> Manifest:
     """The manifest of a new federation: signed, with every party's public key, when the
     cloud signs (then every object is sealed by its writer, so the roster must give keys,
     not only fingerprints)."""
@@ -110,7 +126,8 @@ def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: Signi
     manifest = Manifest(created_at(), sha, rules,
                         None if roster is None else dict(roster.fingerprints),
                         tuple(str(d) for d in eval_logs), keys=keys,
-                        eval_by_folder=eval_by_folder)
+                        eval_by_folder=eval_by_folder, eval=settings,
+                        nonce=secrets.token_hex(16))
     return manifest if sign_key is None else manifest.signed(sign_key)
 
 
@@ -183,7 +200,7 @@ def cloud_step(fed: str | Path, opts: CloudOptions | None = None,
                                f"refusals (at least {rules.min_edges}); waiting for more")
         objs = read_round(layout, manifest, r)
     assert objs.global_ is not None
-    record = _record_round(layout, manifest, objs, closed_by or "deadline", opts, clock)
+    record = _record_round(layout, manifest, objs, closed_by or "deadline", opts, clock, say)
     write_pointer(layout, manifest, Pointer(r, storage.name(objs.global_.loc),
                                             record.global_sha256, record.closed_at),
                   opts.sign_key)
@@ -347,20 +364,28 @@ def _refusal(c: Contribution, exc: FedrcError, sha: str | None = None) -> EdgeOu
 
 
 def _record_round(layout: Layout, manifest: Manifest, objs: RoundObjects, closed_by: str,
-                  opts: CloudOptions, clock: Callable[[], float]) -> RoundRecord:
+                  opts: CloudOptions, clock: Callable[[], float], say: Say) -> RoundRecord:
     """Round r's record (create-only under the cloud's sealed name; one the cloud signed
     already is the record), from the global the round published, the refusals, and what
-    else sits in the round's folder."""
+    else sits in the round's folder. An evaluation that fails for any reason never blocks
+    it: the record is written without metrics, with the failure's kind and message."""
     existing, _ = read_record(manifest, objs)
     if existing is not None:
         return existing
     assert objs.global_ is not None
     head = read_header(objs.global_.loc)
     edges, ignored = round_outcomes(manifest, objs, head, closed=True)
-    metrics = _evaluate(objs.global_.loc, manifest.eval_logs, opts.device,
-                        manifest.eval_by_folder)
+    metrics, failed = None, None
+    try:
+        metrics = _evaluate(objs.global_.loc, manifest.eval_logs, opts.device,
+                            manifest.eval_by_folder, manifest.eval or EvalSettings())
+    except Exception as exc:  # noqa: BLE001 - whatever fails, the round is recorded
+        failed = StepError.of(exc)
+        say(f"round {objs.round}: evaluation failed ({failed.kind}): {failed.message}; the "
+            "round is recorded without metrics, the next round's evaluation tries again")
     record = RoundRecord(objs.round, storage.sha256(objs.global_.loc), clock(), closed_by,
-                         tuple(edges), metrics, (), tuple(ignored[:MAX_IGNORED]), len(ignored))
+                         tuple(edges), metrics, (), tuple(ignored[:MAX_IGNORED]), len(ignored),
+                         failed)
     if not write_record(layout, manifest, record, opts.sign_key):
         found, _ = read_record(manifest, read_round(layout, manifest, objs.round))
         if found is not None:
@@ -400,16 +425,19 @@ class RoundMetrics(RoundScores):
     worst: NotRequired[Worst]
 
 
-def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder: bool
-              ) -> RoundMetrics | None:
-    """The new global's metrics on the cloud's own logs (both definitions); with
-    ``by_folder``, each immediate subfolder's too (``groups``) and the lowest (``worst``),
-    as `fedrc evaluate --by-folder` gives them."""
+def _evaluate(checkpoint: Location, logs: Sequence[str], device: str, by_folder: bool,
+              settings: EvalSettings) -> RoundMetrics | None:
+    """The new global's metrics on the cloud's own logs (both definitions), read with the
+    manifest's label space and topics; with ``by_folder``, each immediate subfolder's too
+    (``groups``) and the lowest (``worst``), as `fedrc evaluate --by-folder` gives them."""
     if not logs:
         return None
     from ..applications.evaluation import evaluate
+    from ..vehicle_logs.reader import Topics
 
-    doc = evaluate(checkpoint, list(logs), device=device, by_folder=by_folder)
+    doc = evaluate(checkpoint, list(logs), settings.label_space, device=device,
+                   topics=Topics(settings.image_topic, settings.mask_topic),
+                   by_folder=by_folder)
     out = RoundMetrics(frames=doc["frames"], paper={k: doc["paper"][k] for k in HEADLINE},
                        dataset={k: doc["dataset"][k] for k in HEADLINE})
     if by_folder:

@@ -91,6 +91,12 @@ def cloud_gauges(fed: str | Path, manifest: Manifest, action: CloudAction, start
                                                     and e.weight is not None]))
         if record.metrics:
             gauges += _scores(base, record.metrics)
+        gauges.append(Gauge("fedrc_round_eval_failed", "1 when the newest closed round's "
+                            "evaluation failed (the round is recorded without metrics; the "
+                            "next round's evaluation tries again).", [(
+                                {**base, "kind": record.eval_error.kind}
+                                if record.eval_error else base,
+                                float(record.eval_error is not None))]))
     return gauges
 
 

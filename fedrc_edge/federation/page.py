@@ -167,6 +167,9 @@ def _rounds_table(rounds: Sequence[RoundStatus], started_at: str | None) -> str:
         closed = _parse(rd.get("closed_at"))
         took = "" if closed is None or previous is None else f"{closed - previous:.0f} s"
         scores = _score_text(rd.get("metrics"))
+        failed = rd.get("eval_error")
+        if failed:
+            scores = f"evaluation failed ({failed['kind']}): {failed['message']}"
         sha = rd["global_sha256"]
         rows.append(f"<tr data-round=\"{rd['round']}\"><td>{rd['round']}</td>"
                     f"<td>{_e(rd.get('closed_at') or 'open')}</td>"

@@ -44,6 +44,7 @@ class RoundStatus(TypedDict):
     closed_at: NotRequired[str]  # a closed round with a record
     closed_by: NotRequired[str]
     metrics: NotRequired[RoundMetrics | None]  # the record's, as the cloud wrote them
+    eval_error: NotRequired[dict[str, str]]  # the evaluation failed: its kind and message
     quorum: NotRequired[int]  # the open round
     deadline: NotRequired[str | None]
 
@@ -105,6 +106,9 @@ def _closed_round(layout: Layout, manifest: Manifest, r: int) -> RoundStatus:
         # a record's metrics have RoundMetrics' shape: `formats.federation` checks it
         doc["metrics"] = None if record.metrics is None else cast(RoundMetrics,
                                                                   dict(record.metrics))
+        if record.eval_error is not None:
+            doc["eval_error"] = {"kind": record.eval_error.kind,
+                                 "message": record.eval_error.message}
     _list_ignored(doc, [*ignored, *([foreign] if foreign else [])])
     return doc
 
@@ -150,6 +154,9 @@ def status_lines(doc: FederationStatus) -> list[str]:
         metrics = rd.get("metrics")
         if metrics:
             head += f", mIoU {metrics['paper']['mIoU']:.2f} (paper)"
+        failed = rd.get("eval_error")
+        if failed:
+            head += f", evaluation failed ({failed['kind']}): {failed['message']}"
         lines.append(head)
         for e in rd["edges"]:
             weight = "" if e["weight"] is None else f" weight {e['weight']:.4f}"

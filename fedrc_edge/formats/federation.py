@@ -16,6 +16,7 @@ import calendar
 import hashlib
 import json
 import math
+import re
 import time
 import urllib.parse
 from collections.abc import Mapping
@@ -153,15 +154,38 @@ class Manifest:
     signature: str | None = None
     keys: Mapping[str, str] | None = None  # {id: raw public key (hex)}: who seals what
     eval_by_folder: bool = False  # score each new global on each subfolder of eval_logs too
+    eval: EvalSettings | None = None  # how eval_logs are read (label space, topics)
+    nonce: str | None = None  # random at cloud start: this federation's identity is its own
 
     def body(self) -> dict[str, object]:
-        """The signed part: everything but the signature."""
-        return {"format": FORMAT, "version": VERSION, "created_at": self.created_at,
-                "base_sha256": self.base_sha256, "rules": self.rules.to_json(),
-                "roster": None if self.roster is None else dict(self.roster),
-                "keys": None if self.keys is None else dict(self.keys),
-                "eval_logs": list(self.eval_logs), "eval_by_folder": self.eval_by_folder,
-                "signer": None if self.signer is None else self.signer.to_json()}
+        """The signed part: everything but the signature. Fields a later version added
+        are written only when set, so an older manifest's body (and signature) is as it
+        was."""
+        out: dict[str, object] = {
+            "format": FORMAT, "version": VERSION, "created_at": self.created_at,
+            "base_sha256": self.base_sha256, "rules": self.rules.to_json(),
+            "roster": None if self.roster is None else dict(self.roster),
+            "keys": None if self.keys is None else dict(self.keys),
+            "eval_logs": list(self.eval_logs), "eval_by_folder": self.eval_by_folder,
+            "signer": None if self.signer is None else self.signer.to_json()}
+        if self.eval is not None:
+            out["eval"] = self.eval.to_json()
+        if self.nonce is not None:
+            out["nonce"] = self.nonce
+        return out
+
+    @property
+    def identity(self) -> str:
+        """What every seal and cloud signature of this federation covers: the sha256 of
+        the manifest's body without its signer, which holds a random nonce written at
+        `cloud start`, so two federations from the same base and keys never accept each
+        other's objects (formats/federation.md §8). A manifest without a nonce (written
+        before 2026-12-24) keeps the base's sha256, as its objects were sealed with it."""
+        if self.nonce is None:
+            return self.base_sha256
+        body = {k: v for k, v in self.body().items() if k != "signer"}
+        text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
 
     @property
     def is_signed(self) -> bool:
@@ -188,24 +212,24 @@ class Manifest:
         if key is None:
             raise UsageError(f"the federation is signed: {writer} needs --sign-key to name "
                              "what it writes")
-        return seal(key, self.base_sha256, r, role, writer)
+        return seal(key, self.identity, r, role, writer)
 
     def seal_holds(self, seal_hex: str, r: int, role: str, writer: str) -> bool:
         public = self.public_key(writer)
-        return public is not None and seal_holds(public, seal_hex, self.base_sha256, r, role,
+        return public is not None and seal_holds(public, seal_hex, self.identity, r, role,
                                                  writer)
 
     def sign(self, body: Mapping[str, Any], key: SigningKey | None, role: str
              ) -> dict[str, Any]:
         """A cloud record as written: signed in a signed federation."""
         return dict(body) if not self.is_signed or key is None else sign_record(
-            body, key, self.base_sha256, role)
+            body, key, self.identity, role)
 
     def record_holds(self, obj: Mapping[str, Any], role: str) -> bool:
         """A cloud record is the cloud's (always, in an unsigned federation)."""
         public = self.public_key(CLOUD_ID)
         return not self.is_signed or (public is not None and record_holds(
-            obj, public, self.base_sha256, role))
+            obj, public, self.identity, role))
 
     def to_bytes(self) -> bytes:
         return (json.dumps({**self.body(), "signature": self.signature}, indent=1) + "\n"
@@ -239,6 +263,32 @@ class Manifest:
             roster.check(where, CLOUD_ID, SignatureCheck(check.signed, check.fingerprint))
 
 
+def _nonce(value: object) -> str:
+    if not isinstance(value, str) or not re.fullmatch(r"[0-9a-f]{32,128}", value):
+        raise ValueError("nonce: 32 to 128 lowercase hex digits")
+    return value
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """How the cloud reads its evaluation logs (``--eval-logs``): the label space of their
+    masks (None: each log's own metadata) and the image and mask topics."""
+
+    label_space: str | None = None
+    image_topic: str = "/camera/image"
+    mask_topic: str = "/camera/labels"
+
+    def to_json(self) -> dict[str, object]:
+        return {"label_space": self.label_space, "image_topic": self.image_topic,
+                "mask_topic": self.mask_topic}
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, Any]) -> EvalSettings:
+        space = obj["label_space"]
+        return cls(None if space is None else str(space), str(obj["image_topic"]),
+                   str(obj["mask_topic"]))
+
+
 def parse_manifest(data: bytes, where: str) -> Manifest:
     """A manifest from its bytes, its fields checked."""
     obj = _json_object(data, where)
@@ -256,7 +306,9 @@ def parse_manifest(data: bytes, where: str) -> Manifest:
                         None if signer is None else Signer.from_json(signer),
                         None if obj["signature"] is None else str(obj["signature"]),
                         None if keys is None else {str(k): str(v) for k, v in keys.items()},
-                        bool(obj.get("eval_by_folder", False)))
+                        bool(obj.get("eval_by_folder", False)),
+                        None if obj.get("eval") is None else EvalSettings.from_json(obj["eval"]),
+                        None if obj.get("nonce") is None else _nonce(obj["nonce"]))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise FedrcError(f"{where}: manifest field missing or malformed ({exc})") from None
 
@@ -391,23 +443,72 @@ class RoundRecord:
     warnings: tuple[str, ...] = field(default=())
     ignored: tuple[Ignored, ...] = field(default=())
     ignored_count: int = 0
+    eval_error: StepError | None = None  # the evaluation failed: no metrics, and why
 
     def body(self) -> dict[str, object]:
-        return {"round": self.round, "global_sha256": self.global_sha256,
-                "closed_at": self.closed_at, "closed_by": self.closed_by,
-                "edges": [e.to_json() for e in self.edges],
-                "metrics": None if self.metrics is None else dict(self.metrics),
-                "warnings": list(self.warnings),
-                "ignored": [i.to_json() for i in self.ignored],
-                "ignored_count": self.ignored_count}
+        out: dict[str, object] = {
+            "round": self.round, "global_sha256": self.global_sha256,
+            "closed_at": self.closed_at, "closed_by": self.closed_by,
+            "edges": [e.to_json() for e in self.edges],
+            "metrics": None if self.metrics is None else dict(self.metrics),
+            "warnings": list(self.warnings),
+            "ignored": [i.to_json() for i in self.ignored],
+            "ignored_count": self.ignored_count}
+        if self.eval_error is not None:
+            out["eval_error"] = self.eval_error.to_json()
+        return out
 
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> RoundRecord:
+        err = obj.get("eval_error")
         return cls(int(obj["round"]), str(obj["global_sha256"]), float(obj["closed_at"]),
                    str(obj["closed_by"]), tuple(EdgeOutcome.from_json(e) for e in obj["edges"]),
                    _metrics(obj.get("metrics")), tuple(obj.get("warnings") or ()),
                    tuple(Ignored.from_json(i) for i in obj.get("ignored") or ()),
-                   int(obj.get("ignored_count") or 0))
+                   int(obj.get("ignored_count") or 0),
+                   None if err is None else StepError.from_json(err))
+
+
+STEP_ERROR_KINDS = ("bad-input", "store", "out-of-memory", "disk-full", "bug")
+
+
+@dataclass(frozen=True)
+class StepError:
+    """Work after a round's merge that failed (its evaluation, say) and did not block the
+    round: a machine-readable kind (``STEP_ERROR_KINDS``) and the one-line message."""
+
+    kind: str
+    message: str
+
+    def to_json(self) -> dict[str, object]:
+        return {"kind": self.kind, "message": self.message}
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, Any]) -> StepError:
+        kind = str(obj["kind"])
+        if kind not in STEP_ERROR_KINDS:
+            raise ValueError(f"eval_error: unknown kind {kind!r}")
+        return cls(kind, str(obj["message"])[:1000])
+
+    @classmethod
+    def of(cls, exc: BaseException) -> StepError:
+        """The kind of an exception: bad input (exit 3's), the store's, memory, a full
+        disk, else a bug of ours."""
+        import errno
+
+        from ..files.backends import backend_error
+
+        text = " ".join(str(exc).split())[:500] or type(exc).__name__
+        if isinstance(exc, MemoryError):
+            return cls("out-of-memory", text)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return cls("disk-full", text)
+        store = backend_error(exc)
+        if store is not None:
+            return cls("store", store[:500])
+        if isinstance(exc, FedrcError):
+            return cls("bad-input", text)
+        return cls("bug", f"{type(exc).__name__}: {text}")
 
 
 def _metrics(value: object) -> Mapping[str, Any] | None:
