@@ -163,14 +163,10 @@ def test_failed_upload_leaves_no_object_and_no_open_upload(
     would): the multipart upload is aborted, and no object of that name appears."""
     from fedrc_edge.files import s3_upload
 
-    real = s3_upload.S3Upload._call
-
     def broken(self: Any, method: str, **kwargs: Any) -> Any:
-        if method == "complete_multipart_upload":
-            raise OSError("connection reset by peer")
-        return real(self, method, **kwargs)
+        raise OSError("connection reset by peer")
 
-    monkeypatch.setattr(s3_upload.S3Upload, "_call", broken)
+    monkeypatch.setattr(s3_upload.S3Upload, "_commit", broken)  # the completion fails
     out = storage.RemoteOutput(f"s3://{BUCKET}/big.fedrc", part_bytes=5 << 20)
     out.write(os.urandom(12 << 20))
     out.seal()

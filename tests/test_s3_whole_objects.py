@@ -89,41 +89,38 @@ def test_a_create_only_output_is_never_overwritten_and_force_replaces_it(s3: S3S
     _no_open_uploads(s3)
 
 
-@pytest.mark.parametrize("size", (5, PART + 5))
-def test_a_create_only_write_that_finds_its_own_bytes_settles_as_written(
-        s3: S3Server, size: int, tmp_path: Path) -> None:
-    """A lost response to our own create-only write (the object landed, the client saw
-    an error and its retry was refused): the object of that name holding exactly these
-    bytes is ours, not someone else's. The store's state after such a loss is made with
-    boto3 (same bytes, put as one object or as parts of the same size)."""
-    data = random.Random(size).randbytes(size)
-    key = f"settle/{size}.bin"
-    c = s3.client()
-    if size <= PART:
-        c.put_object(Bucket=BUCKET, Key=key, Body=data)
-    else:
-        up = c.create_multipart_upload(Bucket=BUCKET, Key=key)["UploadId"]
-        parts = [{"PartNumber": i + 1, "ETag": c.upload_part(
-            Bucket=BUCKET, Key=key, UploadId=up, PartNumber=i + 1,
-            Body=data[i * PART:(i + 1) * PART])["ETag"]} for i in range(2)]
-        c.complete_multipart_upload(Bucket=BUCKET, Key=key, UploadId=up,
-                                    MultipartUpload={"Parts": parts})
-    from fedrc_edge.files.s3_upload import ObjectExists, S3Upload
+def _commits(method: str, path: str) -> bool:
+    """The request that makes an object appear: a put of a whole object (not a part) or
+    a multipart completion."""
+    return (method == "PUT" and "partNumber=" not in path) or (
+        method == "POST" and "uploadId=" in path)
 
-    fs, path = backends.filesystem(f"s3://{BUCKET}/{key}")
-    other = data[:-1] + bytes([data[-1] ^ 1])
-    if size <= PART:
-        assert storage.create_exclusive(f"s3://{BUCKET}/{key}", data) is True
-        assert storage.create_exclusive(f"s3://{BUCKET}/{key}", other) is False
-    else:
-        local = tmp_path / "settle.bin"
-        local.write_bytes(data)
-        S3Upload(fs, path, local, PART, create_only=True).run()
-        local.write_bytes(other)
-        with pytest.raises(ObjectExists):
-            S3Upload(fs, path, local, PART, create_only=True).run()
-    assert _stored(s3, key) == data
-    _no_open_uploads(s3)
+
+@pytest.mark.parametrize("size", (5, PART + 5))
+def test_a_lost_response_to_a_create_only_write_is_settled_by_what_the_store_holds(
+        server: S3Server, monkeypatch: pytest.MonkeyPatch, size: int) -> None:
+    """Through a fault-injecting proxy: the server stores the object, then the connection
+    is cut before the client has the answer (``reset-after``); botocore retries, the
+    store refuses the retry (the object exists): the write is this one's (its size and MD5
+    ETag are the ones sent) and succeeds. A refusal on the first attempt is someone
+    else's object, even one holding the same bytes (a second instance racing this one)."""
+    from .fault_proxy import Fault, Plan, fault_proxy
+
+    data = random.Random(size).randbytes(size)
+    plan = Plan([Fault("reset-after", _commits)])
+    for k, v in CREDENTIALS.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv(backends.OPTIONS_ENV, raising=False)
+    with fault_proxy(server.endpoint, plan) as endpoint:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", endpoint)
+        url = f"s3://{BUCKET}/lost/{size}.bin"
+        storage.write_bytes(url, data)
+        assert [k for k, _, _ in plan.injected] == ["reset-after"]
+        with pytest.raises(FedrcError, match="exists"):
+            storage.write_bytes(url, data)  # refused at once: not this write's object
+        assert storage.create_exclusive(url, data) is False
+    assert _stored(server, f"lost/{size}.bin") == data
+    _no_open_uploads(server)
 
 
 def _run(args: list[str], capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:

@@ -86,11 +86,13 @@ class RunnerLoop(Generic[T]):
         self.after = after
         self.failing = _previous(metrics_file)
 
-    def _write(self, gauges: Sequence[Gauge]) -> None:
+    def _write(self, gauges: Callable[[], Sequence[Gauge]]) -> None:
+        """The metrics file, with the failure gauges; gathering the gauges (they read the
+        store) or writing the file failing never fails the step."""
         if self.metrics_file is None:
             return
         try:
-            write_metrics(self.metrics_file, [*gauges, *failure_gauges(self.base,
+            write_metrics(self.metrics_file, [*gauges(), *failure_gauges(self.base,
                                                                       self.failing)])
         except Exception as exc:  # noqa: BLE001 - never fails the step; tried next step
             err = StepError.of(exc)
@@ -107,7 +109,7 @@ class RunnerLoop(Generic[T]):
             prev = self.failing
             self.failing = Failing((prev.count if prev else 0) + 1,
                                    prev.since if prev else started, err)
-            self._write([])
+            self._write(lambda: [])
             raise
         ended = time.time()
         self.failing = None
@@ -118,5 +120,5 @@ class RunnerLoop(Generic[T]):
                 err = StepError.of(exc)
                 self.log(f"status page not written ({err.kind}): {err.message}; tried "
                          "again at the next step")
-        self._write(self.gauges(action, started, ended))
+        self._write(lambda: self.gauges(action, started, ended))
         return action

@@ -13,6 +13,10 @@ from typing import Any
 from ..errors import FedrcError, UsageError
 
 OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
+# botocore's standard retry mode (exponential backoff with full jitter, at most 20 s a
+# wait) for every S3 request, unless the storage options give ``config_kwargs.retries``:
+# 8 attempts in all, inside s3fs's own loop of 5 (formats/federation.md §9)
+S3_RETRIES = {"mode": "standard", "max_attempts": 8}
 
 
 def configure(options: Mapping[str, Any]) -> None:
@@ -65,6 +69,10 @@ def _filesystem(scheme: str, options_text: str, env: tuple[str | None, ...], pid
     opts = options()
     if scheme in ("s3", "s3a") and "session" not in opts:
         opts["session"] = _aws_session()
+    if scheme in ("s3", "s3a"):
+        config = dict(opts.get("config_kwargs") or {})
+        config.setdefault("retries", dict(S3_RETRIES))
+        opts["config_kwargs"] = config
     try:
         fs = cls(**opts, skip_instance_cache=True)
         if scheme in ("s3", "s3a"):

@@ -16,22 +16,30 @@ does none of the first three).
 A create-only write whose response was lost and whose retry is then refused
 (``PreconditionFailed``, or ``NoSuchUpload`` for a completion that had gone through) is
 settled by what the store holds: the object is ours when its size and ETag are the ones
-this upload computed, else someone else wrote it first.
+this upload computed and it carries this write's random tag (user metadata
+``fedrc-write``), else someone else wrote it first, even of the same bytes (a second
+instance of the same edge racing this one is told so).
 """
 
 from __future__ import annotations
 
 import hashlib
 import re
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..errors import FedrcError
 
+WRITE_TAG = "fedrc-write"  # user metadata (x-amz-meta-fedrc-write): this write's random id
 MIN_PART_BYTES = 5 << 20  # S3 refuses a part under 5 MiB but the last
 MAX_PARTS = 10_000  # S3's limit of parts per upload
 _MD5_ETAG = re.compile(r"^[0-9a-f]{32}(-[0-9]+)?$")
+
+
+class _Refused(Exception):
+    """A create-only commit refused (the object exists, or the upload is gone)."""
 
 
 class ObjectExists(FedrcError):
@@ -80,6 +88,7 @@ class S3Upload:
         self.url = f"s3://{self.bucket}/{self.key}"
         self.local = local
         self.create_only = create_only
+        self.token = secrets.token_hex(16)
         self.size = len(local) if isinstance(local, bytes) else local.stat().st_size
         # the part size grows where 10,000 parts would not hold the file
         self.part_bytes = max(part_bytes, -(-self.size // MAX_PARTS))
@@ -87,8 +96,32 @@ class S3Upload:
     def _call(self, method: str, **kwargs: Any) -> Any:
         return self.fs.call_s3(method, Bucket=self.bucket, Key=self.key, **kwargs)
 
+    def _tag(self) -> dict[str, str]:
+        """User metadata naming this write: what tells its object from another writer's
+        of the same bytes when a lost response is settled."""
+        return {WRITE_TAG: self.token}
+
     def _match(self) -> dict[str, str]:
         return {"IfNoneMatch": "*"} if self.create_only else {}
+
+    def _commit(self, method: str, **kwargs: Any) -> None:
+        """The request that makes the object appear (a put, or the completion), create-only
+        unless forced, through botocore (its retries); a refusal is :class:`_Refused`, for
+        the caller to settle from what the store holds."""
+        from botocore.exceptions import ClientError
+        from fsspec.asyn import sync
+        from s3fs.errors import translate_boto_error
+
+        call = getattr(self.fs.s3, method)
+        try:
+            sync(self.fs.loop, call, Bucket=self.bucket, Key=self.key, **kwargs,
+                 **self._match())
+        except ClientError as exc:
+            response = getattr(exc, "response", {}) or {}
+            code = response.get("Error", {}).get("Code")
+            if code in ("PreconditionFailed", "NoSuchUpload", "ConditionalRequestConflict"):
+                raise _Refused(code) from exc
+            raise translate_boto_error(exc) from exc
 
     def run(self) -> Uploaded:
         """Upload, then check what the store holds; an upload that fails is aborted."""
@@ -106,15 +139,15 @@ class S3Upload:
         data = self.local if isinstance(self.local, bytes) else self.local.read_bytes()
         sent = _Sent([hashlib.md5(data).digest()], multipart=False)
         try:
-            self._call("put_object", Body=data, **self._match())
-        except FileExistsError:
+            self._commit("put_object", Body=data, Metadata=self._tag())
+        except _Refused:
             if not self._is_ours(sent):
-                raise
+                raise FileExistsError(self.url) from None
         return sent
 
     def _multipart(self) -> _Sent:
         assert isinstance(self.local, Path)
-        upload_id = self._call("create_multipart_upload")["UploadId"]
+        upload_id = self._call("create_multipart_upload", Metadata=self._tag())["UploadId"]
         sent = _Sent([], multipart=True)
         total = 0
         parts: list[dict[str, Any]] = []
@@ -137,9 +170,9 @@ class S3Upload:
             if total != self.size:
                 raise FedrcError(f"{self.local}: changed size while it was uploaded")
             try:
-                self._call("complete_multipart_upload", UploadId=upload_id,
-                           MultipartUpload={"Parts": parts}, **self._match())
-            except (FileExistsError, FileNotFoundError):
+                self._commit("complete_multipart_upload", UploadId=upload_id,
+                             MultipartUpload={"Parts": parts})
+            except _Refused:
                 # refused, or the upload is gone because a lost response had completed it:
                 # a refused upload is still open and is aborted either way
                 self._abort(upload_id)
@@ -167,11 +200,12 @@ class S3Upload:
         return head
 
     def _is_ours(self, sent: _Sent) -> bool:
-        """Whether the object of that name is this upload's bytes (size and MD5 ETag)."""
+        """Whether the object of that name is this write's: its tag, size and MD5 ETag."""
         head = self._head()
         if head is None or int(head.get("ContentLength", -1)) != self.size:
             return False
-        return _strip(head.get("ETag")) == sent.etag()
+        tag = {str(k).lower(): v for k, v in (head.get("Metadata") or {}).items()}
+        return tag.get(WRITE_TAG) == self.token and _strip(head.get("ETag")) == sent.etag()
 
     def _check(self, sent: _Sent) -> Uploaded:
         """The stored object's size against the file's, and its ETag against the one

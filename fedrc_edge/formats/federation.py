@@ -177,15 +177,14 @@ class Manifest:
     @property
     def identity(self) -> str:
         """What every seal and cloud signature of this federation covers: the sha256 of
-        the manifest's body without its signer, which holds a random nonce written at
-        `cloud start`, so two federations from the same base and keys never accept each
-        other's objects (formats/federation.md §8). A manifest without a nonce (written
-        before 2026-12-24) keeps the base's sha256, as its objects were sealed with it."""
+        ``BASE_SHA256:NONCE``, the nonce random at `cloud start`, so two federations from
+        the same base and keys never accept each other's objects (formats/federation.md
+        §8); the manifest's other fields are covered by its own signature. A manifest
+        without a nonce (written before 2026-12-24) keeps the base's sha256, as its
+        objects were sealed with it."""
         if self.nonce is None:
             return self.base_sha256
-        body = {k: v for k, v in self.body().items() if k != "signer"}
-        text = json.dumps(body, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()
+        return hashlib.sha256(f"{self.base_sha256}:{self.nonce}".encode()).hexdigest()
 
     @property
     def is_signed(self) -> bool:
