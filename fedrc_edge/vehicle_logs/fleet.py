@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
@@ -161,6 +161,8 @@ class FileDoc(TypedDict):
     complete: bool
     chunks_lost: int
     damage: list[dict[str, object]]
+    # messages dropped for want of their channel (a lost chunk defined it); only when any
+    unknown_channel: NotRequired[int]
 
 
 class VehicleDoc(GaussianDoc):
@@ -186,10 +188,13 @@ class FleetDoc(TypedDict):
 
 def file_record(f: FileStats) -> FileDoc:
     r = f.report
-    return FileDoc(path=f.path, sha256=f.sha256, bytes=f.bytes, frames=r["pairs"],
-                   skipped=r["skipped"], skip_reasons=r.get("skip_reasons", {}),
-                   unlabeled=r["unlabeled"], outside_labels=r["outside_labels"],
-                   complete=r["complete"], chunks_lost=r["chunks_lost"], damage=r["damage"])
+    doc = FileDoc(path=f.path, sha256=f.sha256, bytes=f.bytes, frames=r["pairs"],
+                  skipped=r["skipped"], skip_reasons=r.get("skip_reasons", {}),
+                  unlabeled=r["unlabeled"], outside_labels=r["outside_labels"],
+                  complete=r["complete"], chunks_lost=r["chunks_lost"], damage=r["damage"])
+    if r.get("unknown_channel"):
+        doc["unknown_channel"] = int(r["unknown_channel"])
+    return doc
 
 
 def find_logs(dirs: Sequence[str | Path]) -> list[LogFile]:

@@ -36,6 +36,9 @@ def inspect_log(path: Location, topics: Topics = DEFAULT_TOPICS,
                      f"({(rep.last_stamp - rep.first_stamp) / 1e9:.3f} s)")
     lines.append(f"  chunks {rep.chunks} ({rep.chunks_lost} lost), "
                  + ("complete" if rep.complete else "INCOMPLETE"))
+    if rep.unknown_channel:
+        lines.append(f"  messages without a channel: {rep.unknown_channel} (their channel's "
+                     "definition was lost)")
     for d in rep.damage:
         lines.append(f"  damage at byte {d['offset']}: {d['what']}")
     for reason, count in rep.skip_reasons.items():

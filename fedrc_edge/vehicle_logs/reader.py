@@ -75,11 +75,17 @@ class FileReport:
     complete: bool = False
     chunks: int = 0
     chunks_lost: int = 0
+    unknown_channel: int = 0  # messages dropped: no intact record defines their channel
     damage: list[dict[str, object]] = field(default_factory=list)
     topics: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, object]:
-        return dict(self.__dict__)
+        """Every field; ``unknown_channel`` only when messages were lost that way (the
+        documents of intact logs are as they were before it existed)."""
+        out = dict(self.__dict__)
+        if not self.unknown_channel:
+            del out["unknown_channel"]
+        return out
 
 
 @dataclass
@@ -328,5 +334,6 @@ class VehicleLog:
         rep.label_space = meta.get("label_space") or None
         rep.complete = sc.complete
         rep.chunks, rep.chunks_lost = sc.chunks, sc.chunks_lost
+        rep.unknown_channel = sc.unknown_channel
         rep.damage = [d.to_json() for d in sc.damage]
 

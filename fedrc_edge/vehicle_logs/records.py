@@ -40,13 +40,19 @@ _PIECE = 1 << 20
 
 @dataclass
 class Damage:
-    """One loss in one file, in words a user can act on."""
+    """One loss in one file, in words a user can act on; ``kind`` names a loss that
+    readers count apart (``unknown-channel``: messages whose channel's definition was
+    lost with a damaged chunk)."""
 
     offset: int
     what: str
+    kind: str | None = None
 
     def to_json(self) -> dict[str, object]:
-        return {"offset": self.offset, "what": self.what}
+        out: dict[str, object] = {"offset": self.offset, "what": self.what}
+        if self.kind is not None:
+            out["kind"] = self.kind
+        return out
 
 
 @dataclass
@@ -64,6 +70,22 @@ class ScanResult:
     chunks: int = 0
     chunks_lost: int = 0
     complete: bool = False  # the footer was reached
+    # messages dropped because no intact record defines their channel (or its schema)
+    unknown_channel: int = 0
+    # the summary's Schema and Channel records, read once the first message of an unknown
+    # channel is met (a chunk that defined it was lost); None: not read yet
+    summary: tuple[dict[int, Schema], dict[int, Channel]] | None = None
+    load_summary: Any = None  # () -> the summary's (schemas, channels), set by the walk
+
+
+def record_bound(opcode: int, limit: int) -> int:
+    """The longest top-level record read whole under ``--max-chunk-bytes`` = ``limit``. The
+    limit bounds a chunk's records as they are once decompressed (its declared
+    ``uncompressed_size``, checked before decompressing), the same for every compression;
+    the chunk record around them may be longer by its header and by the worst-case
+    expansion of zstd and lz4 on incompressible data (under 1/128 of the size and 4 KiB).
+    Any other record is bounded by the limit itself."""
+    return limit + limit // 128 + 4096 if opcode == Opcode.CHUNK else limit
 
 
 def _parse(opcode: int, body: bytes | bytearray) -> object | None:
@@ -169,22 +191,27 @@ def _partial_chunk(body: bytes) -> tuple[str, bytes, int] | None:
     return compression, body[start:], size
 
 
-def _summary_chunk_offsets(fh: IO[bytes] | DigestingReader, size: int) -> list[int]:
-    """Chunk start offsets from the summary's chunk indexes; empty when there is no usable
-    summary. Walked here with every length checked against the file: the mcap package's
-    summary reader reads a record's declared length in one allocation (a damaged length of
-    2^60 raised MemoryError)."""
+def _summary_records(fh: IO[bytes] | DigestingReader, size: int, limits: DecodeLimits
+                     ) -> tuple[list[int], dict[int, Schema], dict[int, Channel]]:
+    """The summary section's chunk start offsets (from its chunk indexes) and its Schema
+    and Channel records (MCAP writers repeat them there, so that a reader whose chunk
+    defining them is lost still knows every channel); empty when there is no usable
+    summary. Walked here with every length checked against the file and the limits: the
+    mcap package's summary reader reads a record's declared length in one allocation (a
+    damaged length of 2^60 raised MemoryError)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
     tail = len(MAGIC) + 9 + 20
     if size < len(MAGIC) + tail:
-        return []
+        return [], schemas, channels
     fh.seek(size - tail)
     footer = fh.read(tail)
     if footer[-len(MAGIC):] != MAGIC or footer[0] != Opcode.FOOTER:
-        return []
+        return [], schemas, channels
     (summary_start,) = struct.unpack_from("<Q", footer, 9)
     end = size - tail
     if not len(MAGIC) <= summary_start < end:
-        return []
+        return [], schemas, channels
     offsets = []
     pos = summary_start
     while pos + 9 <= end:
@@ -192,14 +219,28 @@ def _summary_chunk_offsets(fh: IO[bytes] | DigestingReader, size: int) -> list[i
         head = fh.read(9)
         (length,) = struct.unpack_from("<Q", head, 1)
         if pos + 9 + length > end:
-            return []
+            return [], {}, {}
         if head[0] == Opcode.CHUNK_INDEX and length >= 24:
             body = fh.read(24)
             (start,) = struct.unpack_from("<Q", body, 16)
             if len(MAGIC) <= start < size:
                 offsets.append(start)
+        elif head[0] in (Opcode.SCHEMA, Opcode.CHANNEL) and length <= limits.max_chunk_bytes:
+            try:
+                rec = _parse(head[0], fh.read(length))
+            except (McapError, ValueError, struct.error, UnicodeDecodeError):
+                rec = None  # a damaged definition defines nothing
+            if isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
         pos += 9 + length
-    return sorted(offsets)
+    return sorted(offsets), schemas, channels
+
+
+def _summary_chunk_offsets(fh: IO[bytes] | DigestingReader, size: int,
+                           limits: DecodeLimits) -> list[int]:
+    return _summary_records(fh, size, limits)[0]
 
 
 def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LIMITS,
@@ -223,6 +264,20 @@ def _walk(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanR
     """The records of an opened log, in file order (see the module's rules)."""
     if fh.read(8) != MAGIC:
         raise FedrcError(f"{p}: not an MCAP file")
+    result.load_summary = lambda: _summary_records(fh, size, limits)[1:]
+    try:
+        yield from _records(fh, size, p, result, limits)
+    finally:
+        if result.unknown_channel:
+            lost = [d.offset for d in result.damage if d.what.startswith("chunk lost")]
+            result.damage.append(Damage(
+                lost[0] if lost else 0, f"{result.unknown_channel} message(s) "
+                "skipped: no intact record defines their channel (the chunk that did was "
+                "lost, and the summary does not repeat it)", "unknown-channel"))
+
+
+def _records(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanResult,
+             limits: DecodeLimits) -> Iterator[tuple[Channel, Message]]:
     indexed: list[int] | None = None
     pos = 8
     while True:
@@ -237,7 +292,7 @@ def _walk(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanR
         else:
             opcode = head[0]
             (length,) = struct.unpack_from("<Q", head, 1)
-            if length > limits.max_chunk_bytes:
+            if length > record_bound(opcode, limits.max_chunk_bytes):
                 broken = (f"record length {length} above the limit of "
                           f"{limits.max_chunk_bytes} (--max-chunk-bytes)")
             elif pos + 9 + length > size:
@@ -247,7 +302,7 @@ def _walk(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanR
         if broken:
             result.framing_broken = True
             if indexed is None:
-                indexed = _summary_chunk_offsets(fh, size)
+                indexed = _summary_chunk_offsets(fh, size, limits)
             nxt = [o for o in indexed if o > pos]
             result.damage.append(Damage(pos, broken + (
                 f"; resuming at the next indexed chunk (byte {nxt[0]})" if nxt else "")))
@@ -284,8 +339,18 @@ def _record(record: object, result: ScanResult) -> Iterator[tuple[Channel, Messa
             result.first_metadata.setdefault(record.name, dict(record.metadata))
     elif isinstance(record, Message):
         channel = result.channels.get(record.channel_id)
+        if channel is None and result.summary is None and result.load_summary is not None:
+            result.summary = result.load_summary()
+            schemas, channels = result.summary
+            for k, v in schemas.items():
+                result.schemas.setdefault(k, v)
+            for k, v in channels.items():
+                result.channels.setdefault(k, v)
+            channel = result.channels.get(record.channel_id)
         if channel is not None:
             yield channel, record
+        else:
+            result.unknown_channel += 1
 
 
 def _chunk(chunk: Chunk, result: ScanResult, offset: int, limits: DecodeLimits
