@@ -36,7 +36,8 @@ def main(path: str) -> None:
     for _ in whole.frames():
         pass
     print(f"{path}: {whole.report.pairs} pairs in {whole.report.chunks} chunks\n")
-    print("| chunk flipped | pairs kept | chunks lost | messages without a channel | damage entries |")
+    print("| chunk flipped | pairs kept | chunks lost | messages without a channel "
+          "| damage entries |")
     print("|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for k, (start, end) in enumerate(chunk_spans(data)):

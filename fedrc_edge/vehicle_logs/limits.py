@@ -14,9 +14,10 @@ from dataclasses import dataclass
 class DecodeLimits:
     """``max_chunk_bytes``: a chunk whose records are larger than this once decompressed
     (its declared uncompressed size: the same measure for zstd, lz4 and no compression)
-    is damage, and so is any other record larger than this; ``max_chunk_records``: records one chunk may hold before the rest of it is given
-    up (bounds the time a chunk of tiny records takes); ``max_pixels``: width x height of one
-    image or mask, read from its header before it is decoded."""
+    is damage, and so is any other record larger than this; ``max_chunk_records``: records
+    one chunk may hold before the rest of it is given up (bounds the time a chunk of tiny
+    records takes); ``max_pixels``: width x height of one image or mask, read from its
+    header before it is decoded."""
 
     max_chunk_bytes: int = 1 << 30
     max_chunk_records: int = 1_000_000
