@@ -138,8 +138,9 @@ AllowSplitsOpt = Annotated[
 
 
 MaxChunkOpt = Annotated[
-    int, typer.Option(help="Largest MCAP chunk (bytes, compressed or not); a larger one is "
-                           "damage and is skipped.")
+    int, typer.Option(help="Largest MCAP chunk, as its records' uncompressed bytes (the "
+                           "same for every compression); a larger one is damage and is "
+                           "skipped.")
 ]
 
 
