@@ -1,6 +1,7 @@
-"""Start-up: `fedrc --version` and `fedrc inspect CKPT` against a bare `python -c "import
-torch"` and an empty interpreter, each the best of 7 runs, measured in one run (target:
-both commands at most 0.5 s).
+"""Start-up: `fedrc --version`, `fedrc --help` and `fedrc inspect CKPT` against a bare
+`python -c "import torch"` and an empty interpreter, each the best of 7 runs, measured in
+one run (targets, issue 49: `--version` at most 0.1x `import torch`, `inspect` at most
+0.2x).
 
     python benchmarks/bench_start.py
 """
@@ -35,11 +36,15 @@ def main() -> None:
         empty = best([sys.executable, "-c", "pass"])
         torch = best([sys.executable, "-c", "import torch"])
         version = best([*fedrc, "--version"])
+        helped = best([*fedrc, "--help"])
         inspect = best([*fedrc, "inspect", str(ckpt)])
     print(f"python -c pass            {empty:.3f} s")
     print(f'python -c "import torch"  {torch:.3f} s')
-    print(f"fedrc --version           {version:.3f} s = {version / torch:.2f}x import torch")
-    print(f"fedrc inspect CKPT        {inspect:.3f} s = {inspect / torch:.2f}x import torch")
+    print(f"fedrc --version           {version:.3f} s = {version / torch:.2f}x import torch "
+          "(target 0.1x)")
+    print(f"fedrc --help              {helped:.3f} s = {helped / torch:.2f}x import torch")
+    print(f"fedrc inspect CKPT        {inspect:.3f} s = {inspect / torch:.2f}x import torch "
+          "(target 0.2x)")
 
 
 if __name__ == "__main__":

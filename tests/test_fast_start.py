@@ -52,3 +52,43 @@ def test_python_dash_m_runs_the_cli() -> None:
         res = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True,
                              text=True, check=True)
         assert res.stdout.startswith("fedrc ")
+
+
+HEAVY_PROBE = """
+import contextlib, io, json, sys
+from fedrc_edge.cli import main
+with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    try:
+        code = main(json.loads(sys.argv[1]))
+    except SystemExit as exc:
+        code = exc.code
+heavy = ("numpy", "torch", "s3fs", "botocore", "aiobotocore", "aiohttp", "gcsfs", "adlfs")
+print(json.dumps({"code": code,
+                  "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(heavy))}))
+"""
+
+
+def _every_help() -> list[list[str]]:
+    """`--version`, `--help` and every command's and group's `--help`, from the
+    application itself (a command added later is covered)."""
+    from fedrc_edge.cli import COMMANDS, GROUPS
+
+    out = [["--version"], ["--help"]]
+    out += [[name, "--help"] for name, _ in COMMANDS]
+    for group, app in GROUPS:
+        out.append([group, "--help"])
+        out += [[group, c.name or "", "--help"] for c in app.registered_commands]
+    return out
+
+
+def test_version_and_every_help_import_no_numeric_stack_nor_store_client() -> None:
+    """Issue 49: before, `fedrc --version` imported numpy (cli.cloud -> maths.weights ->
+    maths.stats) and every help did too. Checked in a fresh interpreter, by sys.modules."""
+    import json
+
+    helps = _every_help()
+    assert len(helps) > 25
+    for argv in helps:
+        res = subprocess.run([sys.executable, "-c", HEAVY_PROBE, json.dumps(argv)],
+                             check=True, capture_output=True, text=True)
+        assert json.loads(res.stdout) == {"code": 0, "heavy": []}, argv

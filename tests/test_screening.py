@@ -18,7 +18,7 @@ from fedrc_edge.cloud.screening import ClaimError, check_edge_claims, screen_upd
 from fedrc_edge.errors import FedrcError
 from fedrc_edge.formats.checkpoint import load_all, read_header, write_checkpoint
 from fedrc_edge.formats.header import Header
-from fedrc_edge.maths.weights import cap_weights
+from fedrc_edge.maths.weight_bound import cap_weights
 
 from .helpers import SHA0, header, model_tensors
 

@@ -123,7 +123,7 @@ def test_messages_say_what_to_do(tmp_path: Path, example_logs: Path,
     png = tmp_path / "image.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
     assert main(["inspect", str(png)]) == 3
-    assert "looks like a PNG image, neither a .fedrc checkpoint nor an .mcap" in _err(capsys)
+    assert "is a PNG image: not an MCAP file, nor a .fedrc checkpoint" in _err(capsys)
     assert main(["init", "--model", "deeplabv3plus-tiyn", "--label-space", "camvid11",
                  "--out", str(tmp_path / "y.fedrc")]) == 2
     assert "unknown model 'deeplabv3plus-tiyn' (did you mean 'deeplabv3plus-tiny'?)" \
@@ -189,3 +189,43 @@ def test_a_wrong_label_space_override_is_said_and_refused(
     assert main([*ingest, "--allow-label-loss", "--out", str(tmp_path / "e.fedrc")]) == 0
     warned = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
     assert len(warned) == 2 and all("check --label-space" in w for w in warned)
+
+
+LFS = (b"version https://git-lfs.github.com/spec/v1\n"
+       b"oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e2ca24d17e2393\n"
+       b"size 12345\n")  # a pointer as `git lfs` writes it (its spec, v1)
+
+
+def test_a_git_lfs_pointer_is_named_as_one(tmp_path: Path, g0: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 49: a log left as a Git LFS pointer was `not a safetensors file (header
+    length ... is invalid)` in inspect and `not an MCAP file` elsewhere."""
+    log = tmp_path / "fleet" / "veh-1" / "drive.mcap"
+    log.parent.mkdir(parents=True)
+    log.write_bytes(LFS)
+    for argv in (["inspect", str(log)], ["stats", str(tmp_path / "fleet"), "--no-cache"],
+                 ["ingest", str(tmp_path / "fleet"), "--base", str(g0), "--edge-id", "e",
+                  "--out", str(tmp_path / "e.fedrc")]):
+        capsys.readouterr()
+        assert main(argv) == 3, argv
+        err = _err(capsys)
+        assert "a Git LFS pointer" in err and "git lfs pull" in err, (argv, err)
+
+
+def test_inspect_decides_by_content_and_says_what_it_tried(
+        tmp_path: Path, g0: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A checkpoint named .mcap is inspected as the checkpoint it is; a file that is
+    neither names both formats, whatever its name."""
+    named = tmp_path / "really-a-checkpoint.mcap"
+    named.write_bytes(g0.read_bytes())
+    assert main(["inspect", str(named), "--json"]) == 0
+    assert '"kind": "global"' in capsys.readouterr().out
+    text = tmp_path / "notes.mcap"
+    text.write_bytes(b"just some notes, not a log\n")
+    assert main(["inspect", str(text)]) == 3
+    err = _err(capsys)
+    assert "not an MCAP file (no MCAP magic), nor a .fedrc checkpoint" in err, err
+    broken = tmp_path / "cut.fedrc"
+    broken.write_bytes(g0.read_bytes()[:200])
+    assert main(["inspect", str(broken)]) == 3
+    assert "not an MCAP file (no MCAP magic), nor a readable .fedrc checkpoint" in _err(capsys)

@@ -7,6 +7,7 @@ from typing import Any
 
 from ..errors import FedrcError
 from ..files import storage
+from ..files.sniff import SNIFF_BYTES, known_kind
 from ..formats.checkpoint import open_checkpoint
 from ..vehicle_logs.limits import DEFAULT_LIMITS, DecodeLimits
 
@@ -16,35 +17,31 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
                  ) -> tuple[dict[str, Any], str]:
     """Describe a checkpoint or a vehicle log (a local path or a URL), told apart by their
-    first bytes."""
+    content (the first bytes), never by the name; a file that is neither says what it is
+    where it can (a Git LFS pointer, an image, a pickle) and which formats were tried."""
     path = storage.location(file)
     if not storage.is_file(path):
         if storage.is_dir(path):
             raise FedrcError(f"{path}: is a folder; inspect takes one .fedrc or .mcap file")
         raise FedrcError(f"{path}: no such file")
-    with storage.Source(path) as src:
-        magic = src.pread(8, 0)
-    if magic == MCAP_MAGIC:
+    with storage.Source(path, prefetch=False) as src:
+        head = src.pread(SNIFF_BYTES, 0)
+    if head.startswith(MCAP_MAGIC):
         from ..vehicle_logs.inspect import inspect_log
 
         return inspect_log(path, limits=limits)
-    if len(magic) < 8:
-        raise FedrcError(f"{path}: is {len(magic)} bytes long, neither a checkpoint nor a log")
-    kind = next((what for sig, what in KNOWN_MAGIC if magic.startswith(sig)), None)
+    kind = known_kind(head)
     if kind is not None:
-        raise FedrcError(f"{path}: looks like {kind}, neither a .fedrc checkpoint nor an "
-                         ".mcap vehicle log")
-    return inspect_checkpoint(path)
-
-
-# what a file given to `inspect` by mistake usually is, by its first bytes
-KNOWN_MAGIC = (
-    (b"\x89PNG\r\n\x1a\n", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"),
-    (b"PK\x03\x04", "a zip archive (a TorchScript model or a torch.save file?)"),
-    (b"\x1f\x8b", "a gzip file"), (b"%PDF", "a PDF document"),
-    (b"\x80\x02", "a Python pickle (never loaded here)"),
-    (b"\x80\x04", "a Python pickle (never loaded here)"),
-)
+        raise FedrcError(f"{path}: is {kind}: not an MCAP file, nor a .fedrc checkpoint")
+    if len(head) < 9 or head[8:9] != b"{":  # safetensors: u64 header length, then JSON
+        raise FedrcError(f"{path}: not an MCAP file (no MCAP magic), nor a .fedrc checkpoint "
+                         f"(no safetensors JSON header); its first bytes are {head[:16]!r}")
+    try:
+        return inspect_checkpoint(path)
+    except FedrcError as exc:
+        why = str(exc).removeprefix(f"{path}: ")
+        raise FedrcError(f"{path}: not an MCAP file (no MCAP magic), nor a readable .fedrc "
+                         f"checkpoint: {why}") from exc
 
 
 def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:

@@ -261,7 +261,7 @@ def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms: parameters (default and range), default weighting,
     the tiers their server rule can act at, and the state they keep; then the weightings
     any of them can use (--weighting), with their parameters."""
-    from ..maths.weights import DEFAULT_BOUND
+    from ..maths.weight_bound import DEFAULT_BOUND
     from ..strategies import ALGORITHMS
     from ..strategies.params import MAX_WEIGHT
     from ..strategies.weightings import WEIGHTINGS

@@ -13,7 +13,7 @@ from ..errors import UsageError
 from ..files import storage
 from ..files.storage import PathOrURL
 from ..maths.option_values import number
-from ..maths.weights import DEFAULT_BOUND
+from ..maths.weight_bound import DEFAULT_BOUND
 from .common import (
     LOC,
     LOCAL,

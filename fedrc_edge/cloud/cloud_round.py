@@ -33,7 +33,8 @@ from ..formats.signing import (
 )
 from ..maths.option_values import integer, number
 from ..maths.stats import Gaussian
-from ..maths.weights import ChildWeights, cap_weights, child_weights
+from ..maths.weight_bound import cap_weights
+from ..maths.weights import ChildWeights, child_weights
 from ..models import check_model_header, check_model_tensors, tensor_specs
 from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
 from ..strategies import Strategy, is_parameter, state_name, strategy_from_json

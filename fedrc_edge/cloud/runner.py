@@ -296,8 +296,7 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
         write_refusals(layout, manifest, r, list(refused.values()), opts.sign_key)
     kept = [c for c in objs.contributions if c.id not in refused]
     out = layout.global_path(r, manifest.seal_for(opts.sign_key, r, "global", CLOUD_ID))
-    merge_opts = _merge_options(manifest, cur, opts, roster)
-    storage.sweep_temps(out)
+    merge_opts = _merge_options(manifest, cur, opts, roster)  # merge's writer sweeps temps
     while len(kept) >= manifest.rules.min_edges and kept:
         try:
             return merge([c.loc for c in kept], out, merge_opts)

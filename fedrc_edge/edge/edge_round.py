@@ -16,12 +16,7 @@ from ..errors import FedrcError, UsageError
 from ..files import storage
 from ..files.guards import check_folder_writable, check_not_splits, check_output, check_readable
 from ..files.storage import Location, location
-from ..formats.checkpoint import (
-    Written,
-    check_model_fit,
-    open_checkpoint,
-    stage_checkpoint,
-)
+from ..formats.checkpoint import Written, open_checkpoint, stage_checkpoint
 from ..formats.header import BaseRef, ChildRecord, FileRecord, GaussianRecord, Header
 from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, require_valid
@@ -131,6 +126,8 @@ def open_base(path: str | Path, roster: Roster | None = None) -> Base:
         if header.kind != "global":
             raise FedrcError(f"{path}: is an {header.kind} checkpoint; ingest starts "
                              "from a global checkpoint")
+        from ..models.from_checkpoint import check_model_fit
+
         check_model_fit(ck)
         sha, check = ck.hash_and_verify()
         require_valid(str(path), check)

@@ -75,8 +75,7 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
     if found != r:
         raise FedrcError(f"{base}: is round {found}'s global under round {r}'s name; "
                          "refused (a global planted from another round)")
-    storage.ensure_folder(storage.parent(mine))
-    storage.sweep_temps(mine)
+    storage.ensure_folder(storage.parent(mine))  # the output's writer sweeps dead temps
     if say is not None:
         say(f"round {r + 1}: edge {me} training from round {r}'s global")
     try:

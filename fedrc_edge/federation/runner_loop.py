@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Generic, TypeVar
 
 from ..files import storage
-from ..formats.federation import StepError
+from ..formats.step_error import StepError
 from .metrics_file import Gauge, write_metrics
 
 T = TypeVar("T")

@@ -17,6 +17,8 @@ OPTIONS_ENV = "FEDRC_STORAGE_OPTIONS"
 # wait) for every S3 request, unless the storage options give ``config_kwargs.retries``:
 # 8 attempts in all, inside s3fs's own loop of 5 (formats/federation.md §9)
 S3_RETRIES = {"mode": "standard", "max_attempts": 8}
+# the standard variables that set botocore's retries: where one is set, it decides
+RETRY_ENV = ("AWS_MAX_ATTEMPTS", "AWS_RETRY_MODE")
 
 
 def configure(options: Mapping[str, Any]) -> None:
@@ -50,7 +52,8 @@ def _strip(url: str) -> str:
 # the standard variables a store's client reads when it is made: a filesystem made before
 # one of them changed (a long-lived process, a test with another server) is not reused
 CLIENT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID",
-              "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_DEFAULT_REGION")
+              "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE", "AWS_DEFAULT_REGION",
+              *RETRY_ENV)
 
 
 @lru_cache(maxsize=16)
@@ -69,7 +72,7 @@ def _filesystem(scheme: str, options_text: str, env: tuple[str | None, ...], pid
     opts = options()
     if scheme in ("s3", "s3a") and "session" not in opts:
         opts["session"] = _aws_session()
-    if scheme in ("s3", "s3a"):
+    if scheme in ("s3", "s3a") and not any(os.environ.get(k) for k in RETRY_ENV):
         config = dict(opts.get("config_kwargs") or {})
         config.setdefault("retries", dict(S3_RETRIES))
         opts["config_kwargs"] = config

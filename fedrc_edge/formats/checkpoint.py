@@ -271,18 +271,6 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         return {name: ck.read(name) for name in ck.model_names}
 
 
-def check_model_fit(ck: Checkpoint) -> None:
-    """The header names a known model with its label space's class count, and the file's
-    model tensors are exactly that model's (names, shapes, kinds of dtype)."""
-    from ..models import check_model_header, check_model_tensors, tensor_specs
-
-    m = ck.header.model
-    check_model_header(str(ck.path), m)
-    check_model_tensors(str(ck.path), m.name, tensor_specs(m.name, m.num_classes),
-                        {n: (ck.file.by_name[n].dtype, ck.file.by_name[n].shape)
-                         for n in ck.model_names})
-
-
 def load_all(path: str | Path) -> tuple[Header, dict[str, torch.Tensor]]:
     """A checkpoint's header and every tensor (strategy state and signature included)."""
     with open_checkpoint(path) as ck:

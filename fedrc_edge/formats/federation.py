@@ -15,7 +15,6 @@ from __future__ import annotations
 import calendar
 import hashlib
 import json
-import math
 import re
 import time
 import urllib.parse
@@ -27,8 +26,10 @@ from ..errors import FedrcError, UsageError
 from ..files import bounded_json, storage
 from ..files.storage import Listed, Location, encode_id
 from .header import Signer
+from .record_metrics import check_metrics
 from .seals import record_holds, seal, seal_holds, sign_record
 from .signing import CLOUD_ID, Roster, SignatureCheck, SigningKey, check_signature
+from .step_error import StepError
 
 FORMAT = "fedrc-federation"
 VERSION = 2
@@ -462,90 +463,10 @@ class RoundRecord:
         err = obj.get("eval_error")
         return cls(int(obj["round"]), str(obj["global_sha256"]), float(obj["closed_at"]),
                    str(obj["closed_by"]), tuple(EdgeOutcome.from_json(e) for e in obj["edges"]),
-                   _metrics(obj.get("metrics")), tuple(obj.get("warnings") or ()),
+                   check_metrics(obj.get("metrics")), tuple(obj.get("warnings") or ()),
                    tuple(Ignored.from_json(i) for i in obj.get("ignored") or ()),
                    int(obj.get("ignored_count") or 0),
                    None if err is None else StepError.from_json(err))
-
-
-STEP_ERROR_KINDS = ("bad-input", "store", "out-of-memory", "disk-full", "bug")
-
-
-@dataclass(frozen=True)
-class StepError:
-    """Work after a round's merge that failed (its evaluation, say) and did not block the
-    round: a machine-readable kind (``STEP_ERROR_KINDS``) and the one-line message."""
-
-    kind: str
-    message: str
-
-    def to_json(self) -> dict[str, object]:
-        return {"kind": self.kind, "message": self.message}
-
-    @classmethod
-    def from_json(cls, obj: Mapping[str, Any]) -> StepError:
-        kind = str(obj["kind"])
-        if kind not in STEP_ERROR_KINDS:
-            raise ValueError(f"eval_error: unknown kind {kind!r}")
-        return cls(kind, str(obj["message"])[:1000])
-
-    @classmethod
-    def of(cls, exc: BaseException) -> StepError:
-        """The kind of an exception: bad input (exit 3's), the store's, memory, a full
-        disk, else a bug of ours."""
-        import errno
-
-        from ..files.backends import backend_error
-
-        text = " ".join(str(exc).split())[:500] or type(exc).__name__
-        if isinstance(exc, MemoryError):
-            return cls("out-of-memory", text)
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return cls("disk-full", text)
-        store = backend_error(exc)
-        if store is not None:
-            return cls("store", store[:500])
-        if isinstance(exc, FedrcError):
-            return cls("bad-input", text)
-        return cls("bug", f"{type(exc).__name__}: {text}")
-
-
-def _metrics(value: object) -> Mapping[str, Any] | None:
-    """A record's ``metrics``, checked for the shape its readers (status, the page, the
-    metrics file) rely on: ``frames`` and the ``paper`` and ``dataset`` scores, the same
-    for each of ``groups``, and ``worst``'s groups and values. Anything else is a
-    malformed record (ValueError), never a reader's crash."""
-    if value is None:
-        return None
-    _scored(value)
-    assert isinstance(value, Mapping)
-    groups = value.get("groups", {})
-    worst = value.get("worst", {})
-    if not isinstance(groups, Mapping) or not isinstance(worst, Mapping):
-        raise ValueError("metrics: groups and worst must be objects")
-    for group in groups.values():
-        _scored(group)
-    for by_metric in worst.values():
-        if not isinstance(by_metric, Mapping) or not all(
-                isinstance(w, Mapping) and isinstance(w.get("group"), str)
-                and _number(w.get("value")) for w in by_metric.values()):
-            raise ValueError("metrics: worst must name a group and a value")
-    return value
-
-
-def _scored(obj: object) -> None:
-    if not isinstance(obj, Mapping) or not isinstance(obj.get("frames"), int):
-        raise ValueError("metrics: an object with frames")
-    for definition in ("paper", "dataset"):
-        scores = obj.get(definition)
-        if not isinstance(scores, Mapping) or "mIoU" not in scores or not all(
-                isinstance(k, str) and (v is None or _number(v)) for k, v in scores.items()):
-            raise ValueError(f"metrics: {definition} must map metrics to numbers")
-
-
-def _number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) \
-        and math.isfinite(value)
 
 
 def write_record(layout: Layout, manifest: Manifest, record: RoundRecord,

@@ -15,6 +15,7 @@ from ..errors import FedrcError
 if TYPE_CHECKING:
     import torch
 
+    from ..formats.checkpoint import Checkpoint
     from ..formats.header import Header
     from ..formats.signing import Roster
     from .deeplab import DeepLabV3Plus
@@ -60,7 +61,7 @@ def check_model_values(where: str, tensors: dict[str, torch.Tensor]) -> None:
 def load_checkpoint_model(path: str | Path, roster: Roster | None = None,
                           max_pixels: int = MAX_INPUT_PIXELS) -> LoadedModel:
     """Open, verify and check a checkpoint, and build its model with its weights."""
-    from ..formats.checkpoint import STATE_PREFIX, check_model_fit, open_checkpoint
+    from ..formats.checkpoint import STATE_PREFIX, open_checkpoint
     from ..formats.signing import CLOUD_ID, require_valid
     from . import build_model
 
@@ -80,3 +81,16 @@ def load_checkpoint_model(path: str | Path, roster: Roster | None = None,
     model = build_model(header.model.name, header.model.num_classes)
     model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith(STATE_PREFIX)})
     return LoadedModel(header, sha, model)
+
+
+def check_model_fit(ck: Checkpoint) -> None:
+    """The header names a known model with its label space's class count, and the file's
+    model tensors are exactly that model's (names, shapes, kinds of dtype). Here, in the
+    models' layer, so that the file formats below it never import a model."""
+    from . import check_model_header, check_model_tensors, tensor_specs
+
+    m = ck.header.model
+    check_model_header(str(ck.path), m)
+    check_model_tensors(str(ck.path), m.name, tensor_specs(m.name, m.num_classes),
+                        {n: (ck.file.by_name[n].dtype, ck.file.by_name[n].shape)
+                         for n in ck.model_names})

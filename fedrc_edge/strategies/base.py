@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 from ..errors import FedrcError, UsageError
 from ..formats.checkpoint import STATE_PREFIX
-from ..maths.weights import ChildWeights, cap_weights
+from ..maths.weight_bound import cap_weights
+from ..maths.weights import ChildWeights
 from .params import MAX_WEIGHT, Param
 from .weightings import WEIGHTING_PARAMS, Weighting, weighting
 from .workspace import Workspace

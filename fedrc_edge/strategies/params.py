@@ -53,7 +53,7 @@ class Param:
 
 # The bound on any one child's weight, a parameter of every strategy (formats/strategies.md,
 # "The bound on one child's weight"); absent: no bound. `fedrc init` writes
-# maths.weights.DEFAULT_BOUND.
+# maths.weight_bound.DEFAULT_BOUND.
 MAX_WEIGHT = Param("max_weight", 1.0, "the most weight any one child may take (raised to "
                    "1/K for K children); the excess goes to the others in their ratios",
                    0.0, 1.0, low_open=True)

@@ -262,8 +262,14 @@ def scan(path: str | Path, result: ScanResult, limits: DecodeLimits = DEFAULT_LI
 def _walk(fh: IO[bytes] | DigestingReader, size: int, p: Location, result: ScanResult,
           limits: DecodeLimits) -> Iterator[tuple[Channel, Message]]:
     """The records of an opened log, in file order (see the module's rules)."""
-    if fh.read(8) != MAGIC:
-        raise FedrcError(f"{p}: not an MCAP file")
+    head = fh.read(8)
+    if head != MAGIC:
+        from ..files.sniff import SNIFF_BYTES, known_kind
+
+        fh.seek(0)
+        kind = known_kind(fh.read(SNIFF_BYTES))
+        raise FedrcError(f"{p}: " + (f"is {kind}, not an MCAP file" if kind else
+                                     "not an MCAP file"))
     result.load_summary = lambda: _summary_records(fh, size, limits)[1:]
     try:
         yield from _records(fh, size, p, result, limits)
