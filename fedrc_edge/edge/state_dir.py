@@ -311,6 +311,21 @@ class StateDir:
         local = storage.local_path(new)
         if local is not None:
             local.mkdir(parents=True)
+        try:
+            self._write_round(new, name, round_, base_sha, checkpoint, checkpoint_sha,
+                              checkpoint_bytes, states)
+        except BaseException:
+            # no pointer names the new folder yet: remove what it holds (a full disk, a
+            # failed write), so that the next run finds the state as it was before
+            if storage.exists(new) and _only_state_files(new):
+                _remove_tree(new)
+            raise
+
+    def _write_round(self, new: Location, name: str, round_: int, base_sha: str,
+                     checkpoint: Location, checkpoint_sha: str, checkpoint_bytes: int,
+                     states: dict[tuple[str, str], dict[str, torch.Tensor]]) -> None:
+        """The new state folder's files, then ``CURRENT`` switched to it."""
+        local = storage.local_path(new)
         written = set()
         for (kind, ident), tensors in states.items():
             meta = {"model": self.model, "strategy": self.strategy, "base_sha256": base_sha,
