@@ -1,8 +1,10 @@
 """A fault-injecting HTTP proxy between a store client and moto's S3 server, on localhost:
 every request is forwarded as it came, except those a planned fault matches, which are
 answered 503 SlowDown without reaching the server (``slowdown``), cut before the server
-sees them (``reset-before``), or forwarded and then cut before the client gets the
-answer (``reset-after``: the server acted, the response is lost).
+sees them (``reset-before``), forwarded and then cut before the client gets the answer
+(``reset-after``: the server acted, the response is lost), or answered with half of its
+body before the connection is cut (``short-body``: a read that returns fewer bytes than
+the object has).
 
 Written here (on the standard library's HTTP server and client) rather than taken from a
 fault-injection library because the faults must be chosen per S3 request kind (a part, a
@@ -20,13 +22,13 @@ from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import urlsplit
 
-Match = Callable[[str, str], bool]  # (method, path with query) -> this request?
+Match = Callable[[str, str, dict[str, str]], bool]  # (method, path+query, headers) -> it?
 HOP = {"connection", "keep-alive", "proxy-connection", "transfer-encoding", "upgrade"}
 
 
 @dataclass
 class Fault:
-    kind: str  # slowdown | reset-before | reset-after
+    kind: str  # slowdown | reset-before | reset-after | short-body
     match: Match
     times: int = 1
 
@@ -37,12 +39,14 @@ class Plan:
 
     faults: list[Fault] = field(default_factory=list)
     injected: list[tuple[str, str, str]] = field(default_factory=list)
+    requests: int = 0  # every request seen
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def take(self, method: str, path: str) -> str | None:
+    def take(self, method: str, path: str, headers: dict[str, str]) -> str | None:
         with self.lock:
+            self.requests += 1
             for f in self.faults:
-                if f.times > 0 and f.match(method, path):
+                if f.times > 0 and f.match(method, path, headers):
                     f.times -= 1
                     self.injected.append((f.kind, method, path))
                     return f.kind
@@ -61,7 +65,8 @@ def _handler(upstream: str, plan: Plan) -> type[BaseHTTPRequestHandler]:
         def _forward(self) -> None:
             length = int(self.headers.get("Content-Length") or 0)
             body = self.rfile.read(length) if length else b""
-            fault = plan.take(self.command, self.path)
+            fault = plan.take(self.command, self.path,
+                              {k.lower(): v for k, v in self.headers.items()})
             if fault == "reset-before":
                 self.close_connection = True
                 self.connection.close()
@@ -93,6 +98,11 @@ def _handler(upstream: str, plan: Plan) -> type[BaseHTTPRequestHandler]:
             if not head:
                 self.send_header("Content-Length", str(len(data)))
             self.end_headers()
+            if fault == "short-body" and len(data) > 1:  # half the body, then cut
+                self.wfile.write(data[: len(data) // 2])
+                self.close_connection = True
+                self.connection.close()
+                return
             if self.command != "HEAD":
                 self.wfile.write(data)
 

@@ -89,7 +89,7 @@ def test_a_create_only_output_is_never_overwritten_and_force_replaces_it(s3: S3S
     _no_open_uploads(s3)
 
 
-def _commits(method: str, path: str) -> bool:
+def _commits(method: str, path: str, headers: dict[str, str]) -> bool:
     """The request that makes an object appear: a put of a whole object (not a part) or
     a multipart completion."""
     return (method == "PUT" and "partNumber=" not in path) or (

@@ -69,6 +69,17 @@ class _Sent:
         return f"{hashlib.md5(b''.join(self.md5s)).hexdigest()}-{len(self.md5s)}"
 
 
+def _failed(method: str, exc: BaseException) -> OSError:
+    """A request that failed past the client's retries, naming the S3 request and the
+    store's answer (its error code and message)."""
+    request = "".join(w.title() for w in method.split("_"))
+    cause: Any = exc if getattr(exc, "response", None) else exc.__cause__
+    error = (getattr(cause, "response", None) or {}).get("Error", {})
+    answer = f"{error.get('Code')}: {error.get('Message')}" if error.get("Code") else \
+        " ".join(str(exc).split())
+    return OSError(f"{request} failed after the client's retries: {answer}")
+
+
 def _strip(etag: object) -> str:
     return str(etag or "").strip('"').lower()
 
@@ -94,7 +105,12 @@ class S3Upload:
         self.part_bytes = max(part_bytes, -(-self.size // MAX_PARTS))
 
     def _call(self, method: str, **kwargs: Any) -> Any:
-        return self.fs.call_s3(method, Bucket=self.bucket, Key=self.key, **kwargs)
+        try:
+            return self.fs.call_s3(method, Bucket=self.bucket, Key=self.key, **kwargs)
+        except (FileNotFoundError, FileExistsError):
+            raise
+        except OSError as exc:
+            raise _failed(method, exc) from exc
 
     def _tag(self) -> dict[str, str]:
         """User metadata naming this write: what tells its object from another writer's
@@ -121,7 +137,9 @@ class S3Upload:
             code = response.get("Error", {}).get("Code")
             if code in ("PreconditionFailed", "NoSuchUpload", "ConditionalRequestConflict"):
                 raise _Refused(code) from exc
-            raise translate_boto_error(exc) from exc
+            raise _failed(method, translate_boto_error(exc)) from exc
+        except OSError as exc:
+            raise _failed(method, exc) from exc
 
     def run(self) -> Uploaded:
         """Upload, then check what the store holds; an upload that fails is aborted."""
@@ -181,7 +199,22 @@ class S3Upload:
         except BaseException:
             self._abort(upload_id)
             raise
+        self._abort_orphans()
         return sent
+
+    def _abort_orphans(self) -> None:
+        """Abort every upload still open under this key once the object is written: a
+        ``CreateMultipartUpload`` whose response was lost opened one this writer never
+        learnt the id of (and a racing writer's upload could only be refused now). Open
+        uploads are billed storage; none is left once a write completes."""
+        try:
+            listed = self.fs.call_s3("list_multipart_uploads", Bucket=self.bucket,
+                                     Prefix=self.key)
+        except OSError:
+            return  # best effort: the write itself succeeded
+        for u in listed.get("Uploads", []):
+            if u.get("Key") == self.key:
+                self._abort(str(u["UploadId"]))
 
     def _abort(self, upload_id: str) -> None:
         """Abort after a failure; the store failing again here is not reported (the first
