@@ -27,6 +27,7 @@ SLOW_MODULES = frozenset({
     "test_packaging", "test_interrupts", "test_export", "test_compositions",
     "test_simulate", "test_strategies_end_to_end", "test_validation", "test_fast_start",
     "test_state_confinement", "test_hostile_checkpoints", "test_hostile_logs",
+    "test_store_faults", "test_soak", "test_full_disks",
 })
 
 

@@ -4,7 +4,8 @@ answered 503 SlowDown without reaching the server (``slowdown``), cut before the
 sees them (``reset-before``), forwarded and then cut before the client gets the answer
 (``reset-after``: the server acted, the response is lost), or answered with half of its
 body before the connection is cut (``short-body``: a read that returns fewer bytes than
-the object has).
+the object has); ``hang`` holds a request unanswered (never forwarded) until the test
+releases it, so that a process can be killed with its upload half done.
 
 Written here (on the standard library's HTTP server and client) rather than taken from a
 fault-injection library because the faults must be chosen per S3 request kind (a part, a
@@ -28,7 +29,7 @@ HOP = {"connection", "keep-alive", "proxy-connection", "transfer-encoding", "upg
 
 @dataclass
 class Fault:
-    kind: str  # slowdown | reset-before | reset-after | short-body
+    kind: str  # slowdown | reset-before | reset-after | short-body | hang
     match: Match
     times: int = 1
 
@@ -40,6 +41,7 @@ class Plan:
     faults: list[Fault] = field(default_factory=list)
     injected: list[tuple[str, str, str]] = field(default_factory=list)
     requests: int = 0  # every request seen
+    release: threading.Event = field(default_factory=threading.Event)  # ends a hang
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def take(self, method: str, path: str, headers: dict[str, str]) -> str | None:
@@ -67,6 +69,9 @@ def _handler(upstream: str, plan: Plan) -> type[BaseHTTPRequestHandler]:
             body = self.rfile.read(length) if length else b""
             fault = plan.take(self.command, self.path,
                               {k.lower(): v for k, v in self.headers.items()})
+            if fault == "hang":  # the request is held, never forwarded, until released
+                plan.release.wait(300)
+                fault = "reset-before"
             if fault == "reset-before":
                 self.close_connection = True
                 self.connection.close()

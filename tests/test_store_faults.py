@@ -189,3 +189,66 @@ def test_an_abort_that_meets_a_fault_is_retried_and_leaves_no_open_upload(
     c = server.client()
     assert not c.list_multipart_uploads(Bucket=BUCKET).get("Uploads")
     assert "Contents" not in c.list_objects_v2(Bucket=BUCKET, Prefix="aborted/")
+
+
+def test_a_killed_upload_resumes_from_the_parts_the_store_holds(
+        server: S3Server, g0: Path, example_logs: Path, tmp_path: Path) -> None:
+    """Issue 44, item 6: an edge (with a local --state-dir) is killed (SIGKILL) while its
+    contribution's third part is on the wire, two of its N parts acknowledged. The next
+    step trains nothing and sends at most N - 2 parts; the object's sha256 is the one the
+    state folder recorded for the checkpoint that first step staged; no upload is left
+    open and nothing is left in the uploads folder."""
+    import hashlib
+    import signal
+    import time
+
+    fed = "s3://faults/resume"
+    direct = Runner(server.endpoint)
+    assert direct("cloud", "start", fed, "--base", str(g0), "--quorum", "1")[0] == 0
+    state = tmp_path / "state"
+    edge = [sys.executable, "-m", "fedrc_edge.cli", "edge", "run", fed,
+            str(example_logs / "city-a"), "--edge-id", "A", "--local-steps", "1",
+            "--state-dir", str(state), "--once", "--json"]
+
+    def contribution_part(n: int | None):  # type: ignore[no-untyped-def]
+        def match(method: str, path: str, headers: dict[str, str]) -> bool:
+            return method == "PUT" and "/edges/" in path and (
+                f"partNumber={n}" in path if n else "partNumber=" in path)
+        return match
+
+    plan = Plan([Fault("hang", contribution_part(3))])
+    with fault_proxy(server.endpoint, plan) as endpoint:
+        first = subprocess.Popen(edge, cwd=ROOT, env=Runner(endpoint).env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 600
+        while not plan.injected and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert plan.injected, first.communicate()[1][-2000:]
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+        plan.release.set()
+    c = server.client()
+    assert len(c.list_multipart_uploads(Bucket=BUCKET).get("Uploads", [])) == 1
+    size = next(state.glob("uploads/*.spill")).stat().st_size
+    parts = -(-size // (16 << 20))
+    assert parts >= 4
+    counting = Plan([Fault("slowdown", contribution_part(None), times=0)])
+    seen: list[str] = []
+
+    def count(method: str, path: str, headers: dict[str, str]) -> bool:
+        if contribution_part(None)(method, path, headers):
+            seen.append(path)
+        return False
+
+    counting.faults.append(Fault("slowdown", count, times=1))
+    with fault_proxy(server.endpoint, counting) as endpoint:
+        code, doc, err = Runner(endpoint)(*edge[3:-1])
+    assert code == 0 and doc["action"] == "contributed", err
+    assert "resumed" in doc["message"]
+    assert len(seen) <= parts - 2, seen
+    pointer = json.loads((state / "CURRENT").read_text())
+    key = doc["path"].removeprefix("s3://faults/")
+    stored = c.get_object(Bucket=BUCKET, Key=key)["Body"].read()
+    assert hashlib.sha256(stored).hexdigest() == pointer["checkpoint_sha256"] == doc["sha256"]
+    assert not c.list_multipart_uploads(Bucket=BUCKET).get("Uploads")
+    assert not list((state / "uploads").iterdir())

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ..errors import FedrcError
 from ..files import storage
+from ..files.resumable import ResumeFolder, resumable_uploads
 from ..files.storage import location
 from ..formats.checkpoint import read_header
 from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
@@ -68,6 +69,9 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
         if any(storage.name(c.loc) == storage.name(mine) for c in objs.contributions
                if c.id == me):
             storage.sweep_temps(mine)  # an instance killed right after publishing left one
+            resume = _resume_folder(fed, opts)
+            for pending in resume.all_pending() if resume is not None else []:
+                pending.discard()  # published already: nothing is left to resume
             return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: edge {me} has "
                               "contributed; waiting for the cloud to close it", str(mine))
         break
@@ -76,10 +80,19 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
         raise FedrcError(f"{base}: is round {found}'s global under round {r}'s name; "
                          "refused (a global planted from another round)")
     storage.ensure_folder(storage.parent(mine))  # the output's writer sweeps dead temps
+    resume = _resume_folder(fed, opts)
+    if resume is not None:
+        resumed = _resume_upload(resume, mine, r, say)
+        if resumed is not None:
+            return resumed
     if say is not None:
         say(f"round {r + 1}: edge {me} training from round {r}'s global")
     try:
-        written = ingest(logdirs, base, mine, replace(opts, force=False), progress)
+        if resume is None:
+            written = ingest(logdirs, base, mine, replace(opts, force=False), progress)
+        else:
+            with resumable_uploads(resume.folder):
+                written = ingest(logdirs, base, mine, replace(opts, force=False), progress)
     except FedrcError:
         if storage.info(mine) is None:
             raise
@@ -88,3 +101,38 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
                           str(mine))
     return EdgeAction("contributed", r + 1, f"round {r + 1}: contributed {mine} (trained "
                       f"from round {r}'s global)", written.path, written.sha256)
+
+
+UPLOADS = "uploads"  # in a local --state-dir: contributions whose upload may resume
+
+
+def _resume_folder(fed: str | Path, opts: IngestOptions) -> ResumeFolder | None:
+    """Where a contribution to a bucket spills and journals its upload: the edge's local
+    state folder's ``uploads/`` (none without a local state folder, or for a federation
+    in a folder, whose writes are local and atomic)."""
+    state = None if opts.state_dir is None else storage.local_path(location(opts.state_dir))
+    if state is None or storage.local_path(location(fed)) is not None:
+        return None
+    return ResumeFolder(state / UPLOADS)
+
+
+def _resume_upload(resume: ResumeFolder, mine: storage.Location, r: int,
+                   say: Callable[[str], None] | None) -> EdgeAction | None:
+    """Finish this round's contribution from the upload an earlier step left (killed, or
+    the store out past the retries): the parts the store holds are kept, the rest sent.
+    Uploads left for any other name (a round that closed without them) are aborted."""
+    target = None
+    for pending in resume.all_pending():
+        if pending.url == str(mine) and pending.exists():
+            target = pending
+        else:
+            pending.discard()
+    if target is None:
+        return None
+    sha = storage.sha256(target.spill)
+    sent = storage.upload(target.spill, str(mine), False, journal=target.journal)
+    target.spill.unlink(missing_ok=True)
+    if say is not None:
+        say(f"round {r + 1}: resumed the contribution's upload ({sent} part(s) sent)")
+    return EdgeAction("contributed", r + 1, f"round {r + 1}: contributed {mine} (its "
+                      f"upload resumed: {sent} part(s) sent)", str(mine), sha)

@@ -24,6 +24,7 @@ instance of the same edge racing this one is told so).
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import secrets
 from dataclasses import dataclass
@@ -90,8 +91,12 @@ class S3Upload:
     only where no object of that name exists (``If-None-Match: *``)."""
 
     def __init__(self, fs: Any, path: str, local: Path | bytes, part_bytes: int,
-                 create_only: bool) -> None:
-        """``local``: the file to upload, or a small object's bytes (one put)."""
+                 create_only: bool, journal: Path | None = None) -> None:
+        """``local``: the file to upload, or a small object's bytes (one put);
+        ``journal``: where a multipart upload records its id and every part's ETag as it
+        goes, so that an upload interrupted (the process killed, the link down past the
+        retries) resumes from the parts the store holds instead of from byte 0; it is
+        left open for that, and removed once the object is written."""
         if part_bytes < MIN_PART_BYTES:
             raise ValueError(f"part_bytes must be at least {MIN_PART_BYTES}")
         self.fs = fs
@@ -100,6 +105,8 @@ class S3Upload:
         self.local = local
         self.create_only = create_only
         self.token = secrets.token_hex(16)
+        self.journal = journal
+        self.parts_sent = 0  # parts uploaded by this run (a resumed one skips the rest)
         self.size = len(local) if isinstance(local, bytes) else local.stat().st_size
         # the part size grows where 10,000 parts would not hold the file
         self.part_bytes = max(part_bytes, -(-self.size // MAX_PARTS))
@@ -165,25 +172,29 @@ class S3Upload:
 
     def _multipart(self) -> _Sent:
         assert isinstance(self.local, Path)
-        upload_id = self._call("create_multipart_upload", Metadata=self._tag())["UploadId"]
+        resumed = self._resume()
+        if resumed is not None:
+            upload_id, held = resumed
+        else:
+            upload_id = self._call("create_multipart_upload", Metadata=self._tag())["UploadId"]
+            held = {}
         sent = _Sent([], multipart=True)
         total = 0
         parts: list[dict[str, Any]] = []
         try:
+            self._record(upload_id, [{"PartNumber": n, "ETag": e}
+                                     for n, e in sorted(held.items())])
             with open(self.local, "rb") as fh:
                 number = 1
                 while data := fh.read(self.part_bytes):
                     md5 = hashlib.md5(data).digest()
-                    got = self._call("upload_part", UploadId=upload_id, PartNumber=number,
-                                     Body=data)
-                    etag = _strip(got.get("ETag"))
-                    if _MD5_ETAG.match(etag) and etag != md5.hex():
-                        raise FedrcError(f"{self.url}: the store holds part {number} as "
-                                         f"ETag {etag}, not the MD5 of the bytes sent "
-                                         f"({md5.hex()})")
+                    etag = held.get(number)
+                    if etag is None or _strip(etag) != md5.hex():
+                        etag = self._part(upload_id, number, data, md5)
                     sent.md5s.append(md5)
+                    parts.append({"PartNumber": number, "ETag": etag})
+                    self._record(upload_id, parts)
                     total += len(data)
-                    parts.append({"PartNumber": number, "ETag": got["ETag"]})
                     number += 1
             if total != self.size:
                 raise FedrcError(f"{self.local}: changed size while it was uploaded")
@@ -196,11 +207,69 @@ class S3Upload:
                 self._abort(upload_id)
                 if not self._is_ours(sent):
                     raise FileExistsError(self.url) from None
-        except BaseException:
-            self._abort(upload_id)
-            raise
+        except BaseException as exc:
+            if self.journal is None or isinstance(exc, FileExistsError | FedrcError):
+                self._abort(upload_id)
+                self._forget()
+            raise  # with a journal, a failure of the transport leaves it to resume
+        self._forget()
         self._abort_orphans()
         return sent
+
+    def _part(self, upload_id: str, number: int, data: bytes, md5: bytes) -> str:
+        got = self._call("upload_part", UploadId=upload_id, PartNumber=number, Body=data)
+        self.parts_sent += 1
+        etag = _strip(got.get("ETag"))
+        if _MD5_ETAG.match(etag) and etag != md5.hex():
+            raise FedrcError(f"{self.url}: the store holds part {number} as ETag {etag}, "
+                             f"not the MD5 of the bytes sent ({md5.hex()})")
+        return str(got["ETag"])
+
+    def _record(self, upload_id: str, parts: list[dict[str, Any]]) -> None:
+        """The journal: this upload and the parts the store acknowledged so far."""
+        if self.journal is None:
+            return
+        from .atomic import write_all
+        from .storage import output
+
+        doc = {"url": self.url, "upload_id": upload_id, "token": self.token,
+               "size": self.size, "part_bytes": self.part_bytes,
+               "parts": {str(p["PartNumber"]): p["ETag"] for p in parts}}
+        write_all(output(self.journal, force=True), json.dumps(doc).encode())
+
+    def _forget(self) -> None:
+        if self.journal is not None:
+            self.journal.unlink(missing_ok=True)
+
+    def _resume(self) -> tuple[str, dict[int, str]] | None:
+        """The upload a journal names and the parts the store still holds of it, when the
+        journal is this upload's (same object, size and part size) and the upload is open;
+        else None (a stale journal's upload is aborted). Each part is checked against the
+        local file as it is read (its MD5 against the ETag)."""
+        if self.journal is None or not self.journal.is_file():
+            return None
+        try:
+            doc = json.loads(self.journal.read_bytes()[:1 << 20])
+            same = (doc["url"] == self.url and doc["size"] == self.size
+                    and doc["part_bytes"] == self.part_bytes)
+            upload_id = str(doc["upload_id"])
+            recorded = {int(k): str(v) for k, v in doc["parts"].items()}
+            token = str(doc["token"])
+        except (ValueError, KeyError, TypeError, AttributeError):
+            self._forget()
+            return None
+        if not same:
+            self._abort(upload_id)
+            self._forget()
+            return None
+        try:
+            listed = self._call("list_parts", UploadId=upload_id)
+        except (FileNotFoundError, OSError):
+            self._forget()
+            return None
+        stored = {int(p["PartNumber"]): str(p["ETag"]) for p in listed.get("Parts", [])}
+        self.token = token  # the object's tag is the first try's
+        return upload_id, {n: e for n, e in recorded.items() if stored.get(n) == e}
 
     def _abort_orphans(self) -> None:
         """Abort every upload still open under this key once the object is written: a

@@ -30,6 +30,7 @@ from typing import IO, Any
 from ..errors import FedrcError, UsageError
 from .atomic import HASH_CHUNK, AtomicFile, write_all
 from .backends import filesystem
+from .resumable import CURRENT_FOLDER
 
 Location = str | Path  # a local path, or an fsspec URL (a str with a scheme)
 READ_BLOCK = 16 << 20  # bytes fetched per range request when streaming
@@ -443,7 +444,16 @@ class RemoteOutput(AtomicFile):
         self.force = force
         if not force and info(url) is not None:
             raise FedrcError(f"{url} exists; pass --force to overwrite it")
-        fd, tmp = tempfile.mkstemp(prefix=f".{name(url)}.", suffix=".spill")
+        self._journal: Path | None = None
+        resume = CURRENT_FOLDER.get()
+        if resume is None:
+            fd, tmp = tempfile.mkstemp(prefix=f".{name(url)}.", suffix=".spill")
+        else:  # a spill and a journal that outlive this process, for the upload to resume
+            pending = resume.pending(url)
+            pending.discard()  # an earlier try's: this write replaces it
+            tmp = str(pending.spill)
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+            self._journal = pending.journal
         self._fd = fd
         self._tmp = Path(tmp)
         self._done = False
@@ -451,27 +461,42 @@ class RemoteOutput(AtomicFile):
 
     def publish(self) -> None:
         """Upload the sealed spill file whole and check what the store holds (its size,
-        and its ETag where that is an MD5); abort the upload on any failure."""
+        and its ETag where that is an MD5); abort the upload on any failure, except where
+        uploads are resumable (:func:`resumable_uploads`): then a failure of the transport
+        keeps the spill and its journal for the next run to resume."""
+        done = False
         try:
-            upload(self._tmp, self.url, self.force, self.part_bytes)
+            upload(self._tmp, self.url, self.force, self.part_bytes, self._journal)
+            done = True
         finally:
-            self._tmp.unlink(missing_ok=True)
+            if done or self._journal is None or not self._journal.is_file():
+                self._tmp.unlink(missing_ok=True)
             self._close()
 
+    def abort(self) -> None:
+        """Give the output up before it is published (its spill and journal go too)."""
+        super().abort()
+        if self._journal is not None:
+            self._journal.unlink(missing_ok=True)
 
-def upload(local: Path, url: str, force: bool, part_bytes: int = PART_BYTES) -> None:
+
+def upload(local: Path, url: str, force: bool, part_bytes: int = PART_BYTES,
+           journal: Path | None = None) -> int:
     """Copy a local file to ``url`` whole, completing the upload only at the end and
     checking what the store holds before returning (S3: :mod:`.s3_upload`; other stores:
-    their fsspec backend's whole-file put, create-only by a check just before)."""
+    their fsspec backend's whole-file put, create-only by a check just before); with
+    ``journal``, a multipart upload resumes from the parts it records. Returns the parts
+    (or puts) sent."""
     fs, path = filesystem(url)
     if _takes_if_none_match(fs):
         from .s3_upload import S3Upload
 
+        up = S3Upload(fs, path, local, part_bytes, create_only=not force, journal=journal)
         try:
-            S3Upload(fs, path, local, part_bytes, create_only=not force).run()
+            up.run()
         except OSError as exc:
             raise FedrcError(f"cannot write {url}: {exc}") from exc
-        return
+        return up.parts_sent or 1
     if not force and fs.exists(path):
         raise FedrcError(f"{url} exists; pass --force to overwrite it")
     try:
@@ -484,6 +509,7 @@ def upload(local: Path, url: str, force: bool, part_bytes: int = PART_BYTES) -> 
     if int(got.get("size", -1)) != size:
         raise FedrcError(f"{url}: the store holds {got.get('size')} bytes, not the {size} "
                          "bytes uploaded")
+    return 1
 
 
 def _takes_if_none_match(fs: Any) -> bool:
