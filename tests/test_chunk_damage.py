@@ -23,7 +23,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
 from fedrc_edge.vehicle_logs.limits import DecodeLimits
-from fedrc_edge.vehicle_logs.reader import VehicleLog
+from fedrc_edge.vehicle_logs.reader import FileReport, VehicleLog
 
 IMAGE_DEF = (  # sensor_msgs/msg/Image as ROS 2 defines it, with its dependencies
     "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
@@ -85,6 +85,19 @@ def _chunks(data: bytes) -> list[tuple[int, int, list[int]]]:
     return [(a, b, s) for (a, b), s in zip(spans, stamps, strict=True)]
 
 
+def _flipped(tmp: Path, data: bytes, chunks: list[tuple[int, int, list[int]]], k: int
+             ) -> tuple[FileReport, int]:
+    """The report of the log with the middle byte of chunk k's records flipped, and the
+    pairs it should keep: those whose two messages (one stamp) lie in intact chunks."""
+    start, end, _ = chunks[k]
+    damaged = bytearray(data)
+    damaged[(start + end) // 2] ^= 0xFF
+    bad = tmp / f"bad-{k}.mcap"
+    bad.write_bytes(bytes(damaged))
+    intact = [t for j, (_, _, s) in enumerate(chunks) if j != k for t in s]
+    return _read(bad).report, sum(intact.count(t) == 2 for t in set(intact))
+
+
 def _read(path: Path, limits: DecodeLimits | None = None) -> VehicleLog:
     log = VehicleLog(path, limits=limits or DecodeLimits())
     for _ in log.frames():
@@ -104,15 +117,8 @@ def test_one_flipped_byte_costs_only_its_chunks_pairs(tmp_path: Path, compressio
     assert _read(path).report.pairs == PAIRS
     total = sum(len(s) for _, _, s in chunks)
     assert total == 2 * PAIRS
-    for k, (start, end, stamps) in enumerate(chunks):
-        damaged = bytearray(data)
-        damaged[(start + end) // 2] ^= 0xFF
-        bad = tmp_path / f"bad-{k}.mcap"
-        bad.write_bytes(bytes(damaged))
-        rep = _read(bad).report
-        intact = [t for j, (_, _, s) in enumerate(chunks) if j != k for t in s]
-        # a pair survives when both its messages (one stamp) are in intact chunks
-        expected = sum(intact.count(t) == 2 for t in set(intact))
+    for k, (_, _, stamps) in enumerate(chunks):
+        rep, expected = _flipped(tmp_path, data, chunks, k)
         assert rep.chunks_lost == 1, (k, rep.damage)
         if summary or k > 0:
             assert rep.pairs == expected, (k, rep.pairs, expected, rep.damage)
@@ -208,17 +214,12 @@ def test_one_flipped_byte_costs_only_its_chunks_pairs_with_other_writers(
     assert _read(path).report.pairs == PAIRS
     checked = [r.uncompressed_crc != 0 or r.compression != "" for r in StreamReader(
         io.BytesIO(data), emit_chunks=True).records if isinstance(r, Chunk)]
-    for k, (start, end, _) in enumerate(chunks):
-        damaged = bytearray(data)
-        damaged[(start + end) // 2] ^= 0xFF
-        bad = tmp_path / f"bad-{k}.mcap"
-        bad.write_bytes(bytes(damaged))
-        rep = _read(bad).report
-        intact = [t for j, (_, _, s) in enumerate(chunks) if j != k for t in s]
+    for k in range(len(chunks)):
+        rep, expected = _flipped(tmp_path, data, chunks, k)
         if not checked[k]:  # no CRC, no compression: the flip is found only where it
             # breaks a record's framing inside the chunk; it costs at most the chunk
-            assert sum(intact.count(t) == 2 for t in set(intact)) <= rep.pairs <= PAIRS
+            assert expected <= rep.pairs <= PAIRS
             continue
         assert rep.chunks_lost == 1, (k, rep.damage)
-        assert rep.pairs == sum(intact.count(t) == 2 for t in set(intact)), (k, rep.damage)
+        assert rep.pairs == expected, (k, rep.damage)
         assert rep.unknown_channel == 0

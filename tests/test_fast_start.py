@@ -19,7 +19,9 @@ with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.St
         code = main(json.loads(sys.argv[1]))
     except SystemExit as exc:
         code = exc.code
-print(json.dumps({"code": code, "torch": "torch" in sys.modules}))
+heavy = ("numpy", "torch", "s3fs", "botocore", "aiobotocore", "aiohttp", "gcsfs", "adlfs")
+print(json.dumps({"code": code, "torch": "torch" in sys.modules,
+                  "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(heavy))}))
 """
 
 
@@ -44,7 +46,7 @@ def test_no_torch_for_commands_that_need_no_model(checkpoint: Path, example_logs
         res = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv)], check=True,
                              capture_output=True, text=True)
         doc = json.loads(res.stdout)
-        assert doc == {"code": 0, "torch": False}, (argv, doc)
+        assert (doc["code"], doc["torch"]) == (0, False), (argv, doc)
 
 
 def test_python_dash_m_runs_the_cli() -> None:
@@ -53,19 +55,6 @@ def test_python_dash_m_runs_the_cli() -> None:
                              text=True, check=True)
         assert res.stdout.startswith("fedrc ")
 
-
-HEAVY_PROBE = """
-import contextlib, io, json, sys
-from fedrc_edge.cli import main
-with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-    try:
-        code = main(json.loads(sys.argv[1]))
-    except SystemExit as exc:
-        code = exc.code
-heavy = ("numpy", "torch", "s3fs", "botocore", "aiobotocore", "aiohttp", "gcsfs", "adlfs")
-print(json.dumps({"code": code,
-                  "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(heavy))}))
-"""
 
 
 def _every_help() -> list[list[str]]:
@@ -89,6 +78,7 @@ def test_version_and_every_help_import_no_numeric_stack_nor_store_client() -> No
     helps = _every_help()
     assert len(helps) > 25
     for argv in helps:
-        res = subprocess.run([sys.executable, "-c", HEAVY_PROBE, json.dumps(argv)],
+        res = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv)],
                              check=True, capture_output=True, text=True)
-        assert json.loads(res.stdout) == {"code": 0, "heavy": []}, argv
+        doc = json.loads(res.stdout)
+        assert (doc["code"], doc["heavy"]) == (0, []), (argv, doc)
