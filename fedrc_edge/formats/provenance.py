@@ -7,12 +7,14 @@ import shlex
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .. import __version__
 from ..errors import FedrcError
 from ..files import storage
-from .header import InputRecord, Provenance
+
+if TYPE_CHECKING:  # the records are imported where they are made: `fedrc --version`
+    from .header import InputRecord, Provenance  # records its command line, no header
 
 _command: list[str] | None = None
 
@@ -37,6 +39,8 @@ def created_at() -> str:
 def file_input(role: str, path: str | Path, sha256: str | None = None) -> InputRecord:
     """One input of a command as provenance records it: its path or URL as given, the
     sha256 of the bytes read and their count."""
+    from .header import InputRecord
+
     p = storage.location(path)
     found = storage.info(p)
     if found is None:
@@ -57,6 +61,8 @@ def provenance(
     device: str = "cpu",
 ) -> Provenance:
     """The provenance record of a file being written now, by this command line."""
+    from .header import Provenance
+
     return Provenance("fedrc-edge", __version__, created_at(),
                       shlex.join(_command or [Path(sys.argv[0]).name, *sys.argv[1:]]),
                       config, seed, _torch_version(), device, tuple(inputs))
