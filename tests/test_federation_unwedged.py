@@ -147,7 +147,9 @@ def test_a_failing_step_is_counted_in_the_metrics_file_across_runs(
 
     for n in (1, 2):
         assert main(["cloud", "run", str(fed), "--once", "--metrics-file",
-                     str(metrics)]) == 3
+                     str(metrics), "--status-page"]) == 3
+        page = (fed / "status" / "index.html").read_text()
+        assert f"The cloud's step is failing:</strong> {n} step(s) in a row" in page
         fams = families()
         assert fams["fedrc_step_errors_total"].samples[0].value == float(n)
         assert fams["fedrc_last_step_error"].samples[0].labels["kind"] == "bad-input"

@@ -314,6 +314,8 @@ def cloud_run(
     contributed, with merge's checks and screening, publish the next global, and record
     who was merged, refused or late. One line per action; stops when the federation ends,
     or at SIGTERM."""
+    import time
+
     from ..cloud.runner import CloudAction, CloudOptions, cloud_step
     from ..federation.runner_loop import RunnerLoop
     from ..formats.federation import Layout, read_manifest
@@ -343,8 +345,16 @@ def cloud_run(
 
         return cloud_gauges(fed, manifest, action, started, ended)
 
+    def failing(f: Any) -> None:
+        if status_page:
+            from .watch import write_status_page
+
+            write_status_page(fed, time.time(), (f.count, f.since, f.last.kind,
+                                                 f.last.message))
+
     loop = RunnerLoop({"federation": str(fed)}, metrics_file,
-                      lambda line: log.info(f"{utc_now()} cloud: {line}"), gauges, page)
+                      lambda line: log.info(f"{utc_now()} cloud: {line}"), gauges, page,
+                      failing)
 
     def step() -> CloudAction:
         return loop.run(lambda: cloud_step(fed, opts, say=lambda line: log.info(

@@ -11,13 +11,16 @@ from ..files.storage import PathOrURL
 from .common import LOC, FedArg, JsonOpt, TrustedKeysOpt, emit, roster_from
 
 
-def write_status_page(fed: PathOrURL, when: float) -> None:
-    """The status page into FED/status/ (the cloud's to write)."""
+def write_status_page(fed: PathOrURL, when: float,
+                      failing: tuple[int, float, str, str] | None = None) -> None:
+    """The status page into FED/status/ (the cloud's to write); ``failing``: the banner of
+    a step that keeps failing."""
     from ..federation.page import render, write
     from ..federation.status import federation_status
 
     write(storage.join(storage.location(fed), "status"),
-          render(federation_status(fed), when, "the cloud's step (fedrc cloud run)"))
+          render(federation_status(fed), when, "the cloud's step (fedrc cloud run)",
+                 failing))
 
 
 def status(

@@ -24,6 +24,7 @@ from ..formats.federation import IgnoredDoc, OutcomeDoc
 from .status import FederationStatus, RoundStatus
 
 STYLE = """
+.failing{border:2px solid #b00020;padding:.5em;background:#fff0f0}
 body { font: 14px/1.4 system-ui, sans-serif; margin: 1.5em; color: #1d2733; }
 h1 { font-size: 1.4em; margin: 0 0 .2em; } h2 { font-size: 1.1em; margin: 1.4em 0 .4em; }
 table { border-collapse: collapse; } td, th { border: 1px solid #c9d1da; padding: 3px 7px; }
@@ -45,9 +46,11 @@ class Page:
     pictures: Mapping[str, bytes]
 
 
-def render(doc: FederationStatus, generated_at: float, by: str) -> Page:
+def render(doc: FederationStatus, generated_at: float, by: str,
+           failing: tuple[int, float, str, str] | None = None) -> Page:
     """The page of a `fedrc status` document; ``by`` says what wrote it (``fedrc status``
-    or the cloud's step) and ``generated_at`` when."""
+    or the cloud's step) and ``generated_at`` when; ``failing`` (steps failed in a row,
+    since when, the last error's kind and message) puts a banner on top."""
     rounds = list(doc["rounds"])
     edges = _edges(doc)
     pictures = {"weights.png": _weights_png(rounds, edges),
@@ -56,6 +59,10 @@ def render(doc: FederationStatus, generated_at: float, by: str) -> Page:
         f"<h1>Federation <code>{_e(doc['federation'])}</code></h1>",
         f"<p class=\"muted\">Round {doc['round']}{' (ended)' if doc['ended'] else ''}. "
         f"Page written {_utc(generated_at)} by {_e(by)}{_last_step(by, generated_at)}.</p>",
+        *([] if failing is None else [
+            f"<p class=\"failing\" id=\"failing\"><strong>The cloud's step is failing:</strong> "
+            f"{failing[0]} step(s) in a row since {_utc(failing[1])}; the last error "
+            f"({_e(failing[2])}): {_e(failing[3])}</p>"]),
         _rules(doc), "<h2>Edges by round</h2>", _grid(rounds, edges), _last_seen(rounds, edges),
         "<h2>Rounds</h2>", _rounds_table(rounds, doc.get("started_at")),
         "<h2>Cloud weights by round</h2>",

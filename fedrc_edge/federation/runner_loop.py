@@ -78,12 +78,15 @@ class RunnerLoop(Generic[T]):
 
     def __init__(self, base: dict[str, str], metrics_file: str | Path | None, log: Log,
                  gauges: Callable[[T, float, float], Sequence[Gauge]],
-                 after: Callable[[T, float], None] | None = None) -> None:
+                 after: Callable[[T, float], None] | None = None,
+                 on_failure: Callable[[Failing], None] | None = None) -> None:
+        """``on_failure``: told of each failing step (the status page's banner)."""
         self.base = base
         self.metrics_file = metrics_file
         self.log = log
         self.gauges = gauges
         self.after = after
+        self.on_failure = on_failure
         self.failing = _previous(metrics_file)
 
     def _write(self, gauges: Callable[[], Sequence[Gauge]]) -> None:
@@ -110,6 +113,11 @@ class RunnerLoop(Generic[T]):
             self.failing = Failing((prev.count if prev else 0) + 1,
                                    prev.since if prev else started, err)
             self._write(lambda: [])
+            if self.on_failure is not None:
+                try:
+                    self.on_failure(self.failing)
+                except Exception as again:  # noqa: BLE001 - the step's error is reported
+                    self.log(f"status page not written ({StepError.of(again).kind})")
             raise
         ended = time.time()
         self.failing = None
