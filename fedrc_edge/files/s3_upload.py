@@ -229,13 +229,12 @@ class S3Upload:
         """The journal: this upload and the parts the store acknowledged so far."""
         if self.journal is None:
             return
-        from .atomic import write_all
-        from .storage import output
+        from .atomic import AtomicFile, write_all
 
         doc = {"url": self.url, "upload_id": upload_id, "token": self.token,
                "size": self.size, "part_bytes": self.part_bytes,
                "parts": {str(p["PartNumber"]): p["ETag"] for p in parts}}
-        write_all(output(self.journal, force=True), json.dumps(doc).encode())
+        write_all(AtomicFile(self.journal, force=True), json.dumps(doc).encode())
 
     def _forget(self) -> None:
         if self.journal is not None:
