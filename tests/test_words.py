@@ -229,3 +229,34 @@ def test_inspect_decides_by_content_and_says_what_it_tried(
     broken.write_bytes(g0.read_bytes()[:200])
     assert main(["inspect", str(broken)]) == 3
     assert "not an MCAP file (no MCAP magic), nor a readable .fedrc checkpoint" in _err(capsys)
+
+
+def test_key_mistakes_name_the_path_and_what_was_expected(
+        tmp_path: Path, g0: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 47, item 4: a key path that is a folder gave `error: Is a directory: 3`, a
+    public key given to --sign-key `private key is readable by others`."""
+    assert main(["keys", "new", "--out", str(tmp_path / "A")]) == 0
+    assert main(["keys", "new", "--out", str(tmp_path / "cloud")]) == 0
+    (tmp_path / "B.pub").mkdir()
+    (tmp_path / "junk.pub").write_text("hello\n")
+    init = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+            "--input-size", "32x32", "--out", str(tmp_path / "g.fedrc"), "--sign-key"]
+    cases = [
+        (init + [str(tmp_path / "A.pub")], "A.pub: is a public key, where a private key is "
+                                           "expected"),
+        (init + [str(tmp_path / "B.pub")], "B.pub: is a folder, where a private key file is "
+                                           "expected"),
+    ]
+    for entry, why in (("B.pub", "is a folder, where a key file is expected"),
+                       ("junk.pub", "not a key file (no PEM block)"),
+                       ("A.key", "is a private key, where a public key is expected")):
+        roster = tmp_path / f"roster-{entry}.toml"
+        roster.write_text(f'cloud = "cloud.pub"\nX = "{entry}"\n')
+        cases.append((["merge", str(g0), "--trusted-keys", str(roster), "--out",
+                       str(tmp_path / "x.fedrc")], f"entry 'X': {tmp_path / entry}: {why}"))
+    for argv, expected in cases:
+        capsys.readouterr()
+        assert main(argv) == 3, argv
+        err = _err(capsys)
+        assert expected in err, (argv, err)
+        assert "Errno" not in err and ": 3" not in err

@@ -24,10 +24,12 @@ def read_small(path: str | Path, what: str, limit: int = CONFIG_BYTES) -> bytes:
         raise FedrcError(f"{p}: no such {what} file") from None
     except OSError as exc:
         raise FedrcError(f"{p}: cannot read the {what} file ({exc.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise FedrcError(f"{p}: is {kind}, where a {what} file is expected")
     with os.fdopen(fd, "rb") as fh:
-        st = os.fstat(fh.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise FedrcError(f"{p}: the {what} file is not a regular file")
         if st.st_size > limit:
             raise FedrcError(f"{p}: {st.st_size} bytes is too large for a {what} file "
                              f"(limit {limit})")

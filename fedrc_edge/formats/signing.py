@@ -104,6 +104,9 @@ def load_signing_key(path: str | Path) -> SigningKey:
     """A private key file; refused when others can read it, as ssh refuses such keys."""
     p = Path(path)
     data = read_small(p, "private key", KEY_BYTES)
+    if b"PUBLIC KEY" in data and b"PRIVATE KEY" not in data:
+        raise FedrcError(f"{p}: is a public key, where a private key is expected (--sign-key "
+                         f"takes the .key file `fedrc keys new` wrote beside the .pub)")
     mode = p.stat().st_mode
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise FedrcError(f"{p}: private key is readable by others (mode {stat.S_IMODE(mode):o});"
@@ -117,10 +120,17 @@ def load_signing_key(path: str | Path) -> SigningKey:
     return SigningKey(key, p)
 
 
-def load_public_key(path: str | Path) -> Ed25519PublicKey:
-    """A ``.pub`` file (PEM), or the public half of a ``.key`` file."""
+def load_public_key(path: str | Path, private_ok: bool = True) -> Ed25519PublicKey:
+    """A ``.pub`` file (PEM), or the public half of a ``.key`` file (unless
+    ``private_ok`` is False: a roster names public keys, never a private one)."""
     p = Path(path)
     data = read_small(p, "key", KEY_BYTES)
+    if b"PRIVATE KEY" in data and not private_ok:
+        raise FedrcError(f"{p}: is a private key, where a public key is expected (a roster "
+                         "names each party's .pub; keep the .key to its owner)")
+    if b"-----BEGIN" not in data:
+        raise FedrcError(f"{p}: not a key file (no PEM block), where an Ed25519 public key "
+                         "(.pub, from `fedrc keys new`) is expected")
     try:
         if b"PRIVATE KEY" in data:
             private = serialization.load_pem_private_key(data, password=None)
@@ -164,7 +174,7 @@ def load_roster(path: str | Path) -> Roster:
     keys: dict[str, str] = {}
     if p.is_dir():
         for pub in sorted(p.glob("*.pub")):
-            key = load_public_key(pub)
+            key = load_public_key(pub, private_ok=False)
             fps[pub.stem], keys[pub.stem] = fingerprint(key), _raw(key).hex()
     elif p.is_file():
         try:
@@ -199,7 +209,10 @@ def _roster_entry(roster: Path, ident: str, value: str) -> tuple[str, str | None
             raise FedrcError(f"{roster}: {ident!r} has a malformed fingerprint")
         return hexpart, None
     key_path = Path(value) if os.path.isabs(value) else roster.parent / value
-    key = load_public_key(key_path)
+    try:
+        key = load_public_key(key_path, private_ok=False)
+    except FedrcError as exc:
+        raise FedrcError(f"{roster}: entry {ident!r}: {exc}") from exc
     return fingerprint(key), _raw(key).hex()
 
 
