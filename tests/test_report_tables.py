@@ -105,3 +105,16 @@ def test_the_pareto_front_by_hand(tmp_path: Path) -> None:
     assert "| C | 17.0 [16, 18] | 15.00 [14.00, 16.00] |  |" in md
     plot_pareto(list(points.values()), tmp_path / "p.png", "t")
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_references_labelled_in_another_case_are_the_references(tmp_path: Path) -> None:
+    """The paper's table spells FedAvg and FedRC so (experiments/camvid-table.toml's
+    labels): the report finds them, and its rounds to target are the ones worked out by
+    hand above (95%, hold 3: FedAvg censored, FedRC 4)."""
+    _table(tmp_path / "x")
+    path = tmp_path / "x" / "metrics.csv"
+    text = path.read_text().replace("fedavg-seed", "FedAvg-seed").replace(",fedavg,", ",FedAvg,")
+    path.write_text(text.replace("fedrc-seed", "FedRC-seed").replace(",fedrc,", ",FedRC,"))
+    md = (tmp_path / "x").joinpath("report.md")
+    write_report(tmp_path / "x")
+    assert "| 95% | 3 | 48.45 | > 8 (2/2 censored) | 4 (0/2 censored) | n/a" in md.read_text()

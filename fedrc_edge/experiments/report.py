@@ -72,12 +72,19 @@ def load_rows(out: Path) -> list[MetricsRow]:
     return [r for r in read_metrics(path) if horizon is None or r.round <= horizon]
 
 
+REFERENCES = ("fedavg", "fedrc")  # the comparison's baseline and its method
+
+
 def curves(rows: list[MetricsRow], definition: str, group: str = "") -> Curves:
-    """strategy -> seed -> round -> row, of one test group ("": the whole test set)."""
+    """strategy -> seed -> round -> row, of one test group ("": the whole test set). An
+    entry labelled with the name of a reference in another case (``label = "FedAvg"``, as
+    the paper's table spells it) is that reference: rounds to target and FedRC's
+    reduction are found for it."""
     out: Curves = {}
     for r in rows:
         if r.definition == definition and r.group == group:
-            out.setdefault(r.strategy, {}).setdefault(r.seed, {})[r.round] = r
+            key = r.strategy.lower() if r.strategy.lower() in REFERENCES else r.strategy
+            out.setdefault(key, {}).setdefault(r.seed, {})[r.round] = r
     return out
 
 
