@@ -119,7 +119,11 @@ def _handler(upstream: str, plan: Plan) -> type[BaseHTTPRequestHandler]:
 @contextmanager
 def fault_proxy(upstream: str, plan: Plan) -> Iterator[str]:
     """A proxy to ``upstream`` on a free localhost port; yields its endpoint URL."""
-    server = ThreadingHTTPServer(("127.0.0.1", 0), _handler(upstream, plan))
+    class Server(ThreadingHTTPServer):
+        def handle_error(self, request: object, client_address: object) -> None:
+            pass  # a client that gave up on a cut connection: an injected fault's echo
+
+    server = Server(("127.0.0.1", 0), _handler(upstream, plan))
     server.daemon_threads = True
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
