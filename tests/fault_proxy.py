@@ -85,7 +85,8 @@ def _handler(upstream: str, plan: Plan) -> type[BaseHTTPRequestHandler]:
                 self.end_headers()
                 self.wfile.write(msg)
                 return
-            conn = http.client.HTTPConnection(target.hostname, target.port, timeout=120)
+            conn = http.client.HTTPConnection(target.hostname or "127.0.0.1", target.port,
+                                              timeout=120)
             headers = {k: v for k, v in self.headers.items() if k.lower() not in HOP}
             conn.request(self.command, self.path, body=body, headers=headers)
             resp = conn.getresponse()
