@@ -2,13 +2,14 @@
 runners as OS processes, talking to moto's S3 server on localhost through a
 fault-injecting proxy (tests/fault_proxy.py), with one fault of each kind (503 SlowDown,
 a connection reset before the server sees the request, one reset after it acted, half a
-body) at each request kind (list, head, get, ranged get, put, multipart create, part,
-complete). The outcome, every round's global tensors and merged edges, equals the
+body) at each request kind (list, head, ranged get, put, multipart create, part,
+complete), for each runner's step in turn (cloud start, each edge, the cloud's close).
+The outcome, every round's global tensors and merged edges, equals the
 fault-free run's; no multipart upload is left open. A fault that outlasts the client's
 retries ends the step with one error line naming the request and the store's answer
 (exit 3), and the next step picks up from the files.
 
-The model is ResNet-18 at 32x32 (66 MiB: five 16 MiB parts), so that every upload of a
+The model is ResNet-18 at 32x32 (66 MiB: four 16 MiB parts), so that every upload of a
 checkpoint is multipart and every read of one is ranged."""
 
 from __future__ import annotations
@@ -97,13 +98,19 @@ class Runner:
         return p.returncode, doc, p.stderr
 
 
+def _steps(fed: str, g0: Path, logs: Path) -> list[tuple[str, list[str]]]:
+    """The federation's steps, each a runner and its arguments."""
+    return [("cloud start", ["cloud", "start", fed, "--base", str(g0), "--quorum", "2",
+                             "--rounds", "1"]),
+            ("edge A", ["edge", "run", fed, str(logs / "city-a"), "--edge-id", "A",
+                        "--local-steps", "1", "--once"]),
+            ("edge B", ["edge", "run", fed, str(logs / "city-b"), "--edge-id", "B",
+                        "--local-steps", "1", "--once"]),
+            ("cloud run", ["cloud", "run", fed, "--once"])]
+
+
 def _federation(run: Runner, fed: str, g0: Path, logs: Path) -> None:
-    for args in (["cloud", "start", fed, "--base", str(g0), "--quorum", "2", "--rounds", "1"],
-                 ["edge", "run", fed, str(logs / "city-a"), "--edge-id", "A",
-                  "--local-steps", "1", "--once"],
-                 ["edge", "run", fed, str(logs / "city-b"), "--edge-id", "B",
-                  "--local-steps", "1", "--once"],
-                 ["cloud", "run", fed, "--once"]):
+    for _, args in _steps(fed, g0, logs):
         code, _, err = run(*args)
         assert code == 0, (args, err)
 
@@ -128,14 +135,25 @@ def test_every_fault_kind_at_every_request_kind_changes_nothing(
     clean = _outcome(server, "clean/", tmp_path)
     planned = [(k, r) for r in REQUESTS for k in KINDS
                if not (k == "short-body" and r not in ("ranged-get", "list"))]
-    plan = Plan([Fault(k, _is(r)) for k, r in planned])
-    with fault_proxy(server.endpoint, plan) as endpoint:
-        _federation(Runner(endpoint), "s3://faults/faulty", g0, example_logs)
-    faulty = _outcome(server, "faulty/", tmp_path)
-    missing = [p for p, f in zip(planned, plan.faults, strict=True) if f.times > 0]
-    print(f"injected {len(plan.injected)} faults in {plan.requests} requests: "
-          f"{sorted({(k, m) for k, m, _ in plan.injected})}")
+    matrix: dict[str, set[tuple[str, str]]] = {}
+    met: set[tuple[str, str]] = set()
+    for step, args in _steps("s3://faults/faulty", g0, example_logs):
+        # every runner meets the whole plan: one fault of each kind at each request kind
+        plan = Plan([Fault(k, _is(r)) for k, r in planned])
+        with fault_proxy(server.endpoint, plan) as endpoint:
+            code, _, err = Runner(endpoint)(*args)
+        assert code == 0, (step, err)
+        matrix[step] = {(k, r) for (k, r), f in zip(planned, plan.faults, strict=True)
+                        if f.times == 0}
+        met |= matrix[step]
+        print(f"{step}: {len(plan.injected)} faults in {plan.requests} requests: "
+              f"{sorted(matrix[step])}")
+    missing = sorted(set(planned) - met)
     assert not missing, f"planned faults never met their request: {missing}"
+    for step in ("edge A", "edge B", "cloud run"):  # each upload and reads a checkpoint
+        assert {r for _, r in matrix[step]} >= {"list", "ranged-get", "create", "part",
+                                                 "complete"}, (step, matrix[step])
+    faulty = _outcome(server, "faulty/", tmp_path)
     assert faulty["merged"] == clean["merged"] == ["A", "B"]
     assert faulty["tensors"].keys() == clean["tensors"].keys()
     for k, v in clean["tensors"].items():
