@@ -30,6 +30,9 @@ def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
         from ..vehicle_logs.inspect import inspect_log
 
         return inspect_log(path, limits=limits)
+    if len(head) < 8:
+        raise FedrcError(f"{path}: is {len(head)} bytes long: not an MCAP file, nor a .fedrc "
+                         "checkpoint")
     kind = known_kind(head)
     if kind is not None:
         raise FedrcError(f"{path}: is {kind}: not an MCAP file, nor a .fedrc checkpoint")
