@@ -79,8 +79,8 @@ class KindedPlan(Plan):
 
 
 def _env(endpoint: str, **extra: str) -> dict[str, str]:
-    return {**os.environ, **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint,
-            "PYTHONPATH": str(ROOT), **extra}
+    return {**{k: v for k, v in os.environ.items() if k != "FEDRC_STORAGE_OPTIONS"},
+            **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint, "PYTHONPATH": str(ROOT), **extra}
 
 
 def _argv(*args: str) -> list[str]:

@@ -87,8 +87,9 @@ class Runner:
     """`fedrc` as an OS process against ``endpoint`` (the proxy or the server)."""
 
     def __init__(self, endpoint: str, extra: dict[str, str] | None = None) -> None:
-        self.env = {**os.environ, **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint,
-                    "PYTHONPATH": str(ROOT), **(extra or {})}
+        self.env = {**{k: v for k, v in os.environ.items() if k != "FEDRC_STORAGE_OPTIONS"},
+                    **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint, "PYTHONPATH": str(ROOT),
+                    **(extra or {})}
 
     def __call__(self, *args: str) -> tuple[int, dict[str, Any], str]:
         p = subprocess.run([sys.executable, "-m", "fedrc_edge.cli", *args, "--json"],

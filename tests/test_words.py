@@ -225,10 +225,11 @@ def test_inspect_decides_by_content_and_says_what_it_tried(
     assert main(["inspect", str(text)]) == 3
     err = _err(capsys)
     assert "not an MCAP file (no MCAP magic), nor a .fedrc checkpoint" in err, err
-    broken = tmp_path / "cut.fedrc"
+    broken = tmp_path / "cut.mcap"  # a checkpoint cut short, named as a log
     broken.write_bytes(g0.read_bytes()[:200])
     assert main(["inspect", str(broken)]) == 3
-    assert "not an MCAP file (no MCAP magic), nor a readable .fedrc checkpoint" in _err(capsys)
+    err = _err(capsys)
+    assert "MCAP" not in err and "header" in err, err  # judged as the checkpoint it is
 
 
 def test_key_mistakes_name_the_path_and_what_was_expected(

@@ -39,12 +39,7 @@ def inspect_file(file: str | Path, limits: DecodeLimits = DEFAULT_LIMITS
     if len(head) < 9 or head[8:9] != b"{":  # safetensors: u64 header length, then JSON
         raise FedrcError(f"{path}: not an MCAP file (no MCAP magic), nor a .fedrc checkpoint "
                          f"(no safetensors JSON header); its first bytes are {head[:16]!r}")
-    try:
-        return inspect_checkpoint(path)
-    except FedrcError as exc:
-        why = str(exc).removeprefix(f"{path}: ")
-        raise FedrcError(f"{path}: not an MCAP file (no MCAP magic), nor a readable .fedrc "
-                         f"checkpoint: {why}") from exc
+    return inspect_checkpoint(path)  # a safetensors header: judged as the checkpoint it is
 
 
 def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:

@@ -27,8 +27,9 @@ def read_small(path: str | Path, what: str, limit: int = CONFIG_BYTES) -> bytes:
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
         os.close(fd)
-        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
-        raise FedrcError(f"{p}: is {kind}, where a {what} file is expected")
+        if stat.S_ISDIR(st.st_mode):
+            raise FedrcError(f"{p}: is a folder, where a {what} file is expected")
+        raise FedrcError(f"{p}: the {what} file is not a regular file")
     with os.fdopen(fd, "rb") as fh:
         if st.st_size > limit:
             raise FedrcError(f"{p}: {st.st_size} bytes is too large for a {what} file "
