@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -39,14 +38,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.fixture(autouse=True)
-def _isolated_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+def _isolated_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FEDRC_CACHE_DIR", str(tmp_path / "stats-cache"))
-    # `--storage-option` in an in-process command sets this for the workers it starts
-    # and never unsets it: a later test's runners (OS processes) would inherit an endpoint
-    # of a server long gone
-    monkeypatch.delenv("FEDRC_STORAGE_OPTIONS", raising=False)
-    yield
-    os.environ.pop("FEDRC_STORAGE_OPTIONS", None)
 
 
 @pytest.fixture

@@ -79,7 +79,7 @@ class KindedPlan(Plan):
 
 
 def _env(endpoint: str, **extra: str) -> dict[str, str]:
-    return {**{k: v for k, v in os.environ.items() if k != "FEDRC_STORAGE_OPTIONS"},
+    return {**os.environ,
             **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint, "PYTHONPATH": str(ROOT), **extra}
 
 

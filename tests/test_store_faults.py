@@ -87,7 +87,7 @@ class Runner:
     """`fedrc` as an OS process against ``endpoint`` (the proxy or the server)."""
 
     def __init__(self, endpoint: str, extra: dict[str, str] | None = None) -> None:
-        self.env = {**{k: v for k, v in os.environ.items() if k != "FEDRC_STORAGE_OPTIONS"},
+        self.env = {**os.environ,
                     **CREDENTIALS, "AWS_ENDPOINT_URL": endpoint, "PYTHONPATH": str(ROOT),
                     **(extra or {})}
 

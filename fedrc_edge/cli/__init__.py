@@ -143,10 +143,26 @@ def _config_defaults(argv: list[str]) -> tuple[list[str], dict[str, Any] | None]
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps errors to exit statuses and one-line messages."""
     from ..formats.provenance import set_command
-    from ..runtime.interrupts import Stopped
 
     args = list(sys.argv[1:] if argv is None else argv)
     set_command(args)
+    saved_options = os.environ.get(backends.OPTIONS_ENV)
+    try:
+        return _main(args)
+    finally:
+        # --storage-option hands its options to this command's workers through the
+        # environment; a caller that runs several commands in one process (the tests, a
+        # library user) must not inherit one command's endpoint in the next
+        if saved_options is None:
+            os.environ.pop(backends.OPTIONS_ENV, None)
+        else:
+            os.environ[backends.OPTIONS_ENV] = saved_options
+
+
+def _main(args: list[str]) -> int:
+    """``main`` without the environment's bookkeeping."""
+    from ..runtime.interrupts import Stopped
+
     try:
         args, defaults = _config_defaults(args)
         # standalone: usage errors print and exit 2

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Generic, TypeVar
 
+from ..errors import FedrcError
 from ..files import storage
 from ..formats.step_error import StepError
 from .metrics_file import Gauge, write_metrics
@@ -44,7 +45,7 @@ def _previous(path: str | Path | None) -> Failing | None:
         return None
     try:
         data = storage.read_if_present(storage.location(path), MAX_METRICS_BYTES)
-    except Exception:  # noqa: BLE001 - an unreadable file is no count, never a failure
+    except (FedrcError, OSError):  # an unreadable file is no count, never a failure
         return None
     if data is None:
         return None

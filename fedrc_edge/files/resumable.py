@@ -12,8 +12,22 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .backends import filesystem
+
+MAX_JOURNAL = 1 << 20  # bytes of an upload journal read back
+
+
+def read_journal(path: Path) -> dict[str, Any] | None:
+    """An upload journal's JSON object (``url``, ``upload_id``, ``token``, ``size``,
+    ``part_bytes``, ``parts``), or None when it is absent or unreadable."""
+    try:
+        doc = json.loads(path.read_bytes()[:MAX_JOURNAL])
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and isinstance(doc.get("url"), str) \
+        and isinstance(doc.get("upload_id"), str) else None
 
 
 @dataclass(frozen=True)
@@ -29,14 +43,14 @@ class PendingUpload:
 
     def discard(self) -> None:
         """Abort the upload the journal names (best effort) and remove both files."""
-        if self.journal.is_file():
+        doc = read_journal(self.journal)
+        if doc is not None:
             try:
-                doc = json.loads(self.journal.read_bytes()[:1 << 20])
                 fs, path = filesystem(self.url)
                 bucket, key, _ = fs.split_path(path)
                 fs.call_s3("abort_multipart_upload", Bucket=bucket, Key=key,
-                           UploadId=str(doc["upload_id"]))
-            except (OSError, ValueError, KeyError, TypeError):
+                           UploadId=doc["upload_id"])
+            except OSError:
                 pass
         self.journal.unlink(missing_ok=True)
         self.spill.unlink(missing_ok=True)
@@ -59,12 +73,11 @@ class ResumeFolder:
         """Every upload left pending here (its journal names its object)."""
         out = []
         for j in sorted(self.folder.glob("*.upload.json")) if self.folder.is_dir() else []:
-            try:
-                url = str(json.loads(j.read_bytes()[:1 << 20])["url"])
-            except (OSError, ValueError, KeyError, TypeError):
+            doc = read_journal(j)
+            if doc is None:
                 j.unlink(missing_ok=True)
                 continue
-            out.append(self.pending(url))
+            out.append(self.pending(doc["url"]))
         return out
 
 

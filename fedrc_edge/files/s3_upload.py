@@ -245,10 +245,13 @@ class S3Upload:
         journal is this upload's (same object, size and part size) and the upload is open;
         else None (a stale journal's upload is aborted). Each part is checked against the
         local file as it is read (its MD5 against the ETag)."""
-        if self.journal is None or not self.journal.is_file():
+        from .resumable import read_journal
+
+        doc = read_journal(self.journal) if self.journal is not None else None
+        if doc is None:
+            self._forget()
             return None
         try:
-            doc = json.loads(self.journal.read_bytes()[:1 << 20])
             same = (doc["url"] == self.url and doc["size"] == self.size
                     and doc["part_bytes"] == self.part_bytes)
             upload_id = str(doc["upload_id"])
