@@ -3,11 +3,17 @@
 one run (targets, issue 49: `--version` at most 0.1x `import torch`, `inspect` at most
 0.2x).
 
+Every command runs as a user's would: with its bytecode cached. A pip-installed package has
+it from the install; here the children run without PYTHONDONTWRITEBYTECODE (which this
+workplace sets, and which would make every run compile fedrc_edge's modules from source,
+about 0.1 s) and the best of 7 follows a first run that writes the cache.
+
     python benchmarks/bench_start.py
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -17,11 +23,15 @@ from pathlib import Path
 from common import machine
 
 
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def best(argv: list[str], repeat: int = 7) -> float:
+    subprocess.run(argv, check=True, capture_output=True, env=ENV)  # writes the bytecode
     times = []
     for _ in range(repeat):
         t = time.perf_counter()
-        subprocess.run(argv, check=True, capture_output=True)
+        subprocess.run(argv, check=True, capture_output=True, env=ENV)
         times.append(time.perf_counter() - t)
     return min(times)
 

@@ -82,3 +82,29 @@ def test_version_and_every_help_import_no_numeric_stack_nor_store_client() -> No
                              check=True, capture_output=True, text=True)
         doc = json.loads(res.stdout)
         assert (doc["code"], doc["heavy"]) == (0, []), (argv, doc)
+
+
+def test_version_is_answered_before_the_application_is_built() -> None:
+    """`fedrc --version` is printed by the entry point itself: neither typer nor any command
+    module, nor a key library, is imported (the rest of its start-up is the interpreter's)."""
+    probe = ("import sys\nfrom fedrc_edge.cli import run\nsys.argv = ['fedrc', '--version']\n"
+             "try:\n    run()\nexcept SystemExit as exc:\n    code = exc.code\n"
+             "mods = sorted(m for m in sys.modules if m.split('.')[0] in "
+             "('typer', 'click', 'pydantic', 'cryptography', 'numpy') "
+             "or m.startswith('fedrc_edge.cli.'))\n"
+             "print(code, mods, file=sys.stderr)")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True)
+    assert res.stdout.startswith("fedrc ")
+    assert res.stderr.strip() == "0 []", res.stderr
+
+
+def test_inspect_of_a_checkpoint_loads_no_key_library(checkpoint: Path) -> None:
+    """An unsigned checkpoint's `inspect` has no signature to check: cryptography, whose
+    import costs about a tenth of the command's start, is not imported."""
+    import json
+
+    probe = PROBE.replace('heavy = ("numpy",', 'heavy = ("cryptography", "numpy",')
+    res = subprocess.run([sys.executable, "-c", probe, json.dumps(["inspect", str(checkpoint)])],
+                         check=True, capture_output=True, text=True)
+    assert json.loads(res.stdout)["heavy"] == []

@@ -43,8 +43,10 @@ def _package_imports() -> dict[str, set[str]]:
             parts = here.split(".")
             base = ".".join(parts[: len(parts) - node.level + 1] + ([node.module] or [])
                             if node.module else parts[: len(parts) - node.level + 1])
-            hits = [base] if base in mods else []
-            hits += [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in mods]
+            subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in mods]
+            # `from . import sub` names submodules only: it runs no more of the package's
+            # __init__ than importing any of its modules does
+            hits = subs + ([base] if base in mods and len(subs) < len(node.names) else [])
             deps[name].update(h for h in hits if h not in (name, "fedrc_edge"))
     return deps
 

@@ -17,15 +17,17 @@ import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from typing import TYPE_CHECKING, Any
 
 from ..errors import FedrcError
 from ..files.small_files import read_small
 from .header import Signer
+
+if TYPE_CHECKING:  # cryptography is imported where a key is used: `inspect` needs none
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+        Ed25519PrivateKey,
+        Ed25519PublicKey,
+    )
 
 DOMAIN = b"fedrc-checkpoint-signature-v1\x00"
 SIGNATURE_TENSOR = "__fedrc__.signature"
@@ -54,6 +56,8 @@ def fingerprint(public: Ed25519PublicKey) -> str:
 
 
 def _raw(public: Ed25519PublicKey) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
     return public.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
 
 
@@ -90,6 +94,9 @@ def new_key_pair(out: str | Path, force: bool = False) -> tuple[Path, Path, str]
     if base.parent.exists() and not base.parent.is_dir():
         raise FedrcError(f"{base.parent} is not a folder")
     base.parent.mkdir(parents=True, exist_ok=True, mode=0o700)  # `keys/cloud` in a new folder
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     private = Ed25519PrivateKey.generate()
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                 serialization.NoEncryption())
@@ -111,6 +118,9 @@ def load_signing_key(path: str | Path) -> SigningKey:
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise FedrcError(f"{p}: private key is readable by others (mode {stat.S_IMODE(mode):o});"
                          f" run: chmod 600 {p}")
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:
@@ -131,6 +141,9 @@ def load_public_key(path: str | Path, private_ok: bool = True) -> Ed25519PublicK
     if b"-----BEGIN" not in data:
         raise FedrcError(f"{p}: not a key file (no PEM block), where an Ed25519 public key "
                          "(.pub, from `fedrc keys new`) is expected")
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     try:
         if b"PRIVATE KEY" in data:
             private = serialization.load_pem_private_key(data, password=None)
@@ -240,6 +253,9 @@ def check_signature(record: Signer | None, signature: bytes | None, prefix_diges
     fp = record.fingerprint
     if signature is None:
         return SignatureCheck(True, fp, False, "the signature tensor is missing or misplaced")
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     try:
         public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(record.public_key))
     except ValueError:
