@@ -42,6 +42,7 @@ from ..strategies.robust import RobustPlan, RobustRule, SetMeasures, group_of
 from .screening import (
     ClaimError,
     Screening,
+    check_base_rules,
     check_disjoint_logs,
     check_edge_claims,
     screen_updates,
@@ -85,9 +86,11 @@ class MergeOptions:
             require_tensorboard()
 
 
-def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool
-                 ) -> None:
-    """Everything that can be refused from the headers alone, before any tensor is read."""
+def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_logs: bool,
+                 base: Checkpoint | None = None) -> None:
+    """Everything that can be refused from the headers alone, before any tensor is read:
+    with ``base``, each edge against the base's round and rules (so that the edge that
+    breaks them is named, not the honest one beside it), else against the first edge."""
     first = edges[0]
     ids: set[str] = set()
     theirs = _layout(first)
@@ -106,9 +109,13 @@ def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_lo
             roster.check(where, h.id, SignatureCheck(h.signer is not None, fp))
         if h.base is None or h.base != first.header.base:
             raise FedrcError(f"{where}: started from a different base than {first.path}")
+        if base is not None and base.header.round != h.base.round:
+            raise _not_the_base(base.path, h, f"this is round {base.header.round}")
         if h.model != first.header.model:
             raise FedrcError(f"{where}: model {h.model.to_json()} differs from {first.path}'s")
-        if h.strategy != first.header.strategy:
+        if base is not None:  # the base's rules are the rules, not what the edges report
+            check_base_rules(where, h.strategy, base.header.strategy, str(base.path))
+        elif h.strategy != first.header.strategy:
             raise FedrcError(f"{where}: strategy differs from {first.path}'s")
         _check_edge_model(e, h)
         mine = _layout(e)
@@ -170,11 +177,15 @@ def merge(
         for p in edge_paths:
             edges.append(open_checkpoint(p))
         edges.sort(key=lambda e: e.header.id)
-        _check_edges(edges, opts.roster, opts.allow_shared_logs)
+        if opts.base_path is not None:
+            base = open_checkpoint(opts.base_path)
+        _check_edges(edges, opts.roster, opts.allow_shared_logs, base)
         strategy = strategy_from_json(edges[0].header.strategy.to_json(),
                                       f"{edges[0].path}: strategy")
+        if base is None and strategy.needs_base():
+            raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
+                             "the edges started from)")
         _check_upward(edges, strategy)
-        base = _open_merge_base(edges[0].header, strategy, opts)
         res = _merge_one_thread(edges, base, strategy, out, opts)
         if opts.tensorboard is not None:
             with EventLog(run_folder(opts.tensorboard, "cloud")) as events:
@@ -185,24 +196,6 @@ def merge(
             e.close()
         if base is not None:
             base.close()
-
-
-def _open_merge_base(head: Header, strategy: Strategy, opts: MergeOptions
-                     ) -> Checkpoint | None:
-    """``--base``, opened, its round the one the edges trained from (its sha256 and
-    signature are checked from the pass's own reads: ``_check_base``); None without one,
-    refused if the strategy needs it."""
-    if opts.base_path is None:
-        if strategy.needs_base():
-            raise FedrcError(f"strategy {strategy.name} needs --base (the global checkpoint "
-                             "the edges started from)")
-        return None
-    assert head.base is not None  # _check_edges
-    base = open_checkpoint(opts.base_path)
-    if base.header.round != head.base.round:
-        base.close()
-        raise _not_the_base(opts.base_path, head, f"this is round {base.header.round}")
-    return base
 
 
 def _not_the_base(path: str | Path, head: Header, why: str) -> FedrcError:
@@ -253,6 +246,10 @@ def _merge_warnings(edges: list[Checkpoint], base: Checkpoint | None, opts: Merg
     if len(edges) == 1:
         warnings.append("one edge: its update is not screened (the screen compares edges "
                         "with each other); merge a round's edges together")
+    if base is None:
+        warnings.append("no --base: merged by the strategy the edges report "
+                        f"({edges[0].header.strategy.name}, its parameters and bound as they "
+                        "state them); pass --base to hold them to the global's rules")
     if base is None and len(edges) > 1:
         warnings.append("no --base: screened each edge's parameter norm |edge| against the "
                         "median of the others' (catches a scaled model, not a poisoned update "
@@ -460,7 +457,8 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
     p = cw.parent
     return Header(
         kind="global", id="cloud", round=head.base.round + 1, model=head.model,
-        strategy=head.strategy, stats=GaussianRecord(p.n, p.mean, p.var), children=children,
+        strategy=head.strategy if base is None else base.header.strategy,  # the same, checked
+        stats=GaussianRecord(p.n, p.mean, p.var), children=children,
         label_pixels=_pooled_labels(edges), base=head.base,
         provenance=provenance(config, inputs, seed=None),
         signer=None if opts.sign_key is None else opts.sign_key.signer_record())

@@ -48,12 +48,13 @@ from ..formats.federation import (
     write_record,
     write_refusals,
 )
-from ..formats.header import Header
+from ..formats.header import Header, StrategyRecord
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
 from ..maths.metrics import HEADLINE, Worst
 from ..strategies.robust import robust_from_json
 from .cloud_round import Merged, MergeOptions, check_edge_alone, merge
+from .screening import check_base_rules
 
 Say = Callable[[str], None]
 SIZE_FACTOR = 3  # a contribution holds the model and at most two models' worth of state
@@ -287,7 +288,8 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
     refused, _ = read_refusals(manifest, objs)
     roster = manifest.roster_of(f"{layout.root} (manifest roster)")
     base = storage.info(cur.global_loc)
-    fresh = [_precheck(c, cur, None if base is None else base.size, roster)
+    rules = read_header(cur.global_loc).strategy if base is not None else None
+    fresh = [_precheck(c, cur, None if base is None else base.size, roster, rules)
              for c in objs.contributions if c.id not in refused]
     for outcome in (o for o in fresh if isinstance(o, EdgeOutcome)):
         refused[outcome.id] = outcome
@@ -325,11 +327,12 @@ def _merge_options(manifest: Manifest, cur: Current, opts: CloudOptions,
         robust=None if rules.robust is None else robust_from_json(rules.robust))
 
 
-def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Roster | None
-              ) -> EdgeOutcome | None:
+def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Roster | None,
+              rules: StrategyRecord | None = None) -> EdgeOutcome | None:
     """A contribution checked once before any merge, from what costs no tensor read: its
     size against the base's (from the listing), then its bounded header (merge's header
-    checks, its id against the folder's, its base against the round's global)."""
+    checks, its id against the folder's, its base against the round's global, its strategy
+    against that global's ``rules``)."""
     if base_size is not None and not base_size // SIZE_FACTOR <= c.size <= \
             SIZE_FACTOR * base_size + (64 << 20):
         return EdgeOutcome(c.id, "", "refused", None, f"{c.size} bytes, where round "
@@ -344,6 +347,8 @@ def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Rost
             if cur.global_sha256 is not None and (h.base is None
                                                   or h.base.sha256 != cur.global_sha256):
                 raise FedrcError(f"{c.loc}: did not train from round {cur.round}'s global")
+            if rules is not None:
+                check_base_rules(str(c.loc), h.strategy, rules, f"round {cur.round}'s global")
     except FedrcError as exc:
         return _refusal(c, exc, sha="")
     return None

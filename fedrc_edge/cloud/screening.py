@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from ..errors import ClaimError, FedrcError
-from ..formats.header import GaussianRecord, Header
+from ..formats.header import GaussianRecord, Header, StrategyRecord
 from ..maths.stats import Gaussian, pool
 from ..strategies.robust import yardstick
 
@@ -95,6 +95,24 @@ def check_edge_claims(where: str, header: Header) -> Gaussian:
         raise ClaimError(where, "stats.var", f"{edge.var!r} is not the pooling of its "
                          f"vehicles (Eq. 8 gives {pooled.var!r})")
     return edge
+
+
+def check_base_rules(where: str, child: StrategyRecord, base: StrategyRecord, base_name: str
+                     ) -> None:
+    """A child trains by its base's rules: a strategy record that differs from the base's
+    in any field (name, weighting, tiers, any parameter, ``max_weight`` included) is
+    refused, naming the field, whatever the number of children (issue 47: one edge alone
+    could drop the bound it was given)."""
+    diff = child.first_difference(base)
+    if diff is None:
+        return
+    key, mine, theirs = diff
+
+    def said(v: object) -> str:
+        return "absent" if v is None else repr(v)
+
+    raise ClaimError(where, f"strategy.{key}", f"{said(mine)}, where its base ({base_name}) "
+                     f"has {said(theirs)}: a child is merged by its base's rules")
 
 
 def check_disjoint_logs(edges: Sequence[tuple[str, Header]]) -> None:

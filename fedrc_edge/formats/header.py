@@ -98,6 +98,17 @@ class StrategyRecord:
         return _emit((("name", self.name), ("weighting", self.weighting),
                       ("tiers", self.tiers)), self.values)
 
+    def first_difference(self, rule: StrategyRecord
+                         ) -> tuple[str, JSONValue | None, JSONValue | None] | None:
+        """The first field (name, weighting, tiers, then each parameter, ``max_weight``
+        among them) whose value here differs from ``rule``'s, with both values (None:
+        absent); None when the two records are the same rules."""
+        mine, theirs = self.to_json(), rule.to_json()
+        for key in dict.fromkeys([*theirs, *mine]):
+            if mine.get(key) != theirs.get(key) or (key in mine) != (key in theirs):
+                return key, mine.get(key), theirs.get(key)
+        return None
+
 
 @dataclass(frozen=True)
 class GaussianRecord(_Plain):
