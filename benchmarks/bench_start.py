@@ -22,7 +22,6 @@ from pathlib import Path
 
 from common import machine
 
-
 ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
 

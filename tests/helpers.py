@@ -23,7 +23,8 @@ def header(kind: str = "edge", ident: str = "e1", round_: int = 1, n: int = 10,
         "strategy": {"name": strategy, "weighting": weighting},
         "stats": {"n": n, "mean": mean, "var": var},
         "children": [{"id": f"{ident}-v1", "kind": "vehicle", "n": n, "mean": mean, "var": var,
-                      "distance": 0.0, "weight": 1.0, "proportion": 1.0, "frames": n}],
+                      "distance": 0.0, "weight": 1.0, "proportion": 1.0, "frames": n,
+                      "steps": 1000}],  # room for the counters of model_tensors
         "base": {"sha256": base_sha, "round": round_ - 1},
         "provenance": provenance({}, [], seed=0).to_json(),
     }

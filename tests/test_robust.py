@@ -26,7 +26,7 @@ import torch
 from fedrc_edge.cloud.cloud_round import MergeOptions, merge
 from fedrc_edge.edge.edge_round import IngestOptions, ingest
 from fedrc_edge.edge.training import TrainConfig, TrainResult
-from fedrc_edge.errors import FedrcError
+from fedrc_edge.errors import ClaimError, FedrcError
 from fedrc_edge.files.atomic import sha256_file
 from fedrc_edge.formats.checkpoint import load_all, write_checkpoint
 from fedrc_edge.formats.header import Header
@@ -226,9 +226,10 @@ OFF = 1e9  # a screen that lets everything through: the rule alone decides
 
 
 def _merged(base: Path, edges: list[Path], out: Path, rule: str | None = None,
-            screen: float = OFF, **params: Any) -> Header:
+            screen: float = OFF, floor: float | None = None, **params: Any) -> Header:
+    extra = {} if floor is None else {"min_update_scale": floor}
     return merge(edges, out, MergeOptions(base_path=base, max_update_ratio=screen, force=True,
-                                          robust=make_robust(rule, params))).header
+                                          robust=make_robust(rule, params), **extra)).header
 
 
 def _scaled(f: int, factor: float) -> Callable[[int, dict[str, torch.Tensor]],
@@ -283,18 +284,27 @@ def test_a_colluding_majority_holds_against_nothing(tmp_path: Path) -> None:
         assert _error(out, base, honest) > 100, rule
 
 
-def test_zero_update_sybils_no_longer_make_the_honest_edge_an_outlier(tmp_path: Path) -> None:
-    """Two edges with zero update and one honest: the floor (1% of the base's norm) keeps
-    the honest edge in (before: 1e308 x the median of the others, refused). The plain mean
-    moves by the honest edge's weight (1/6 here); a majority of sybils stalls the median:
-    it holds the model where it was (the documented cost of a robust rule)."""
+def test_zero_update_sybils_are_a_majority_the_floor_trades_against(tmp_path: Path) -> None:
+    """Two edges with zero update and one honest: a majority of sybils, past the one
+    hostile participant the screen is built for. At the default floor (0.1% of the base's
+    norm, under the honest edges' scale: formats/checkpoint.md §8) the honest edge is
+    refused as an outlier, named, and the round does not move the model: a stall, as a
+    majority of sybils stalls the median. An operator who raises the floor (1%, the old
+    default, which let a 10.1x reversed update pass beside one honest edge) keeps the
+    honest edge in: the plain mean moves by its weight (1/6 here)."""
     base, edges, honest = _fleet(tmp_path, 3, lambda i, u: {k: v * 0 for k, v in u.items()}
                                  if i >= 1 else None)
     out = tmp_path / "g1.fedrc"
-    h = _merged(base, edges, out, screen=10.0)
+    with pytest.raises(ClaimError, match=r"e0\.fedrc: update: norm .* the lower median"):
+        _merged(base, edges, out, screen=10.0)
+    h = merge(edges, out, MergeOptions(base_path=base, max_update_ratio=10.0, force=True,
+                                       drop_outliers=True)).header
+    assert h.screening is not None and h.screening.outliers == ("e0",)
+    assert _error(out, base, honest) == pytest.approx(1.0, rel=1e-6)  # did not move
+    h = _merged(base, edges, out, screen=10.0, floor=0.01)
     assert h.screening is not None and h.screening.outliers == ()
     assert _error(out, base, honest) == pytest.approx(5 / 6, rel=1e-5)  # 1/6 of the update
-    _merged(base, edges, out, "median", screen=10.0)
+    _merged(base, edges, out, "median", screen=10.0, floor=0.01)
     assert _error(out, base, honest) == pytest.approx(1.0, rel=1e-6)  # did not move
 
 

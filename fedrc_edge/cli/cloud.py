@@ -13,6 +13,7 @@ from ..errors import UsageError
 from ..files import storage
 from ..files.storage import PathOrURL
 from ..maths.option_values import number
+from ..maths.update_floor import DEFAULT_MIN_UPDATE_SCALE
 from ..maths.weight_bound import DEFAULT_BOUND
 from .common import (
     LOC,
@@ -174,7 +175,7 @@ def merge(
     trim_beta: TrimBetaOpt = None,
     krum_f: KrumFOpt = None,
     krum_m: KrumMOpt = None,
-    min_update_scale: MinUpdateScaleOpt = 0.01,
+    min_update_scale: MinUpdateScaleOpt = DEFAULT_MIN_UPDATE_SCALE,
     tensorboard: TensorboardOpt = None,
     as_json: JsonOpt = False,
 ) -> None:

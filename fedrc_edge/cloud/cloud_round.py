@@ -6,6 +6,7 @@ one tensor per edge); each edge's sha256 is computed from the same reads, in fil
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +34,7 @@ from ..formats.signing import (
 )
 from ..maths.option_values import integer, number
 from ..maths.stats import Gaussian
+from ..maths.update_floor import DEFAULT_MIN_UPDATE_SCALE
 from ..maths.weight_bound import cap_weights
 from ..maths.weights import ChildWeights, child_weights
 from ..models import check_model_header, check_model_tensors, tensor_specs
@@ -66,7 +68,7 @@ class MergeOptions:
     allow_shared_logs: bool = False  # two edges may list the same log (by sha256)
     tensorboard: Path | None = None  # TensorBoard runs: the cloud's weights by round
     # the screen's floor: this fraction of the base's norm, per group of tensors
-    min_update_scale: float = 0.01
+    min_update_scale: float = DEFAULT_MIN_UPDATE_SCALE
     robust: RobustRule | None = None  # a robust rule in place of the weighted mean
     # pieces a reader thread reads ahead (0: read in turn). Off by default: on two cores the
     # edges are already hashed on a second thread, and a third thread made the merge 5-15%
@@ -372,7 +374,8 @@ def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
         specs.append((t.name, t.dtype, t.shape))
         if is_parameter(t.name, t.dtype in FLOATS):
             specs += [(state_name(key, t.name), "F32", t.shape) for key in cloud_keys]
-    return Plan(weights, chosen, steps, order, specs, cloud_keys)
+    room = [math.ceil(sum(c.steps or 0.0 for c in e.header.children)) for e in edges]
+    return Plan(weights, chosen, steps, order, specs, cloud_keys, room)
 
 
 def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,

@@ -45,6 +45,9 @@ class Plan:
     order: list[TensorInfo]
     specs: list[tuple[str, str, tuple[int, ...]]]
     cloud_keys: tuple[str, ...]
+    # per edge, what its reported training can add to an integer buffer (BatchNorm's
+    # num_batches_tracked): the optimizer steps its vehicles report, summed
+    counter_room: list[int] | None = None
 
 
 def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
@@ -65,6 +68,10 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
                 state_parts = {k: [] for k in plan.cloud_keys} \
                     if is_parameter(info.name, info.dtype in FLOATS) else {}
             _check_buffer_piece(info.name, piece.parts, edges)
+            if piece.start is not None and plan.counter_room is not None \
+                    and info.dtype not in FLOATS:
+                _check_counter_piece(info.name, piece.parts, piece.start, plan.counter_room,
+                                     edges)
             new, new_state = _aggregate_piece(strategy, piece, plan, edges, norms, robust,
                                               workspace)
             writer.write_part(new, piece.last)
@@ -281,6 +288,24 @@ def _check_buffer_piece(name: str, parts: list[torch.Tensor], edges: list[Checkp
     for e, p in zip(edges, parts, strict=True):
         if p.numel() and float(p.min()) < 0:
             raise ClaimError(str(e.path), f"tensor {name!r}", "has a negative running variance")
+
+
+def _check_counter_piece(name: str, parts: list[torch.Tensor], start: torch.Tensor,
+                         room: list[int], edges: list[Checkpoint]) -> None:
+    """An integer buffer (BatchNorm's ``num_batches_tracked``) counts training steps: an
+    edge's may exceed the base's by at most the steps its vehicles report, and is never
+    below zero (a counter of 2^62 was merged into every layer of the global before)."""
+    base = start.long()
+    for e, p, extra in zip(edges, parts, room, strict=True):
+        if not p.numel():
+            continue
+        over = p.long() - base
+        if int(over.max()) > extra or int(p.min()) < 0:
+            worst = int(p.long().max()) if int(over.max()) > extra else int(p.min())
+            raise ClaimError(str(e.path), f"tensor {name!r}",
+                             f"counter {worst} where the base has {int(base.max())} and the "
+                             f"edge's vehicles report {extra} training steps: a counter "
+                             "grows by at most one a step")
 
 
 def numel(shape: tuple[int, ...]) -> int:

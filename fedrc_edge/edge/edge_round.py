@@ -22,6 +22,7 @@ from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, require_valid
 from ..maths.labels import check_compatible, label_space
 from ..maths.option_values import check_ident, integer, number
+from ..maths.update_floor import DEFAULT_MIN_UPDATE_SCALE
 from ..maths.weights import ChildWeights
 from ..models import build_model
 from ..models.device import pick_device
@@ -77,7 +78,8 @@ class IngestOptions:
     strategy: str | None = None
     weighting: str | None = None
     robust: RobustRule | None = None  # a robust rule over the vehicles in place of the mean
-    min_update_scale: float = 0.01  # the clip bound's floor: this fraction of the start's norm
+    # the clip bound's floor: this fraction of the start's norm
+    min_update_scale: float = DEFAULT_MIN_UPDATE_SCALE
 
     def __post_init__(self) -> None:
         integer("--seed", self.seed)
@@ -354,7 +356,7 @@ class _Edge:
     model_id: tuple[str, int]  # name, classes
     events: EventLog | None = None  # TensorBoard: each vehicle's loss, lr, samples/s
     robust: RobustRule | None = None
-    min_update_scale: float = 0.01
+    min_update_scale: float = DEFAULT_MIN_UPDATE_SCALE
     robust_records: list[dict[str, object]] = field(default_factory=list)  # per edge round
 
     def track(self, vid: str, res: TrainResult, first_step: int, r2: int) -> None:
