@@ -1,7 +1,16 @@
 """The paper's Table 3 (CamVid column) beside this tool's run of experiments/camvid-table.toml
 (issue 45): each configuration's mIoU, mF1, mPrecision and mRecall (the paper's per-image
 definition, percent) at rounds 13 and 40, mean ± std over the seeds run so far, with the
-paper's figure beside each (the paper reports one value per configuration, at its end).
+paper's figure beside each (the paper reports one value per configuration, at its end);
+then rounds to target on both definitions (paper, dataset) and both horizons (13, 40),
+FedRC's reduction against FedAvg beside the paper's four figures, and every city's mIoU at
+round 40 with the worst marked. Only finished runs (40 rounds) count.
+
+Rounds to target, the rule written before the run (docs/results/camvid.md): the target is
+95% of the best of FedAvg's mean curve within the horizon; a run reaches it at the first
+round from which it holds the target 3 rounds running, all within the horizon; a run that
+does not is censored ("> H"). A configuration's figure is the median over its seeds with
+censored runs counted as longest ("> H" when the median is censored).
 
     python experiments/table3.py out/camvid-table/metrics.csv
 """
@@ -23,6 +32,110 @@ PAPER = {
     "FedRC": (80.12, 87.70, 91.34, 86.16), "FedDyn+FedRC": (None, None, None, None),
 }
 METRICS = ("mIoU", "mF1", "mPrecision", "mRecall")
+# the paper's claims: FedRC's fewer rounds than FedAvg, percent
+PAPER_REDUCTION = {"mIoU": 38.7, "mPrecision": 37.5, "mRecall": 35.5, "mF1": 40.6}
+HORIZONS = (13, 40)
+HOLD = 3
+
+
+Curves = dict[tuple[str, int], dict[int, float]]  # (configuration, seed) -> round -> value
+
+
+def finished_curves(rows: list[dict[str, str]], definition: str, metric: str,
+                    group: str = "") -> Curves:
+    """Every finished run's curve of ``metric`` on ``definition`` (``group``: a city)."""
+    out: Curves = defaultdict(dict)
+    for r in rows:
+        if r["definition"] == definition and r["group"] == group:
+            out[(r["strategy"], int(r["seed"]))][int(r["round"])] = float(r[metric])
+    return {k: v for k, v in out.items() if max(v) >= 40}
+
+
+def rounds_to(curve: dict[int, float], target: float, horizon: int) -> int | None:
+    """The first round from which ``curve`` holds ``target`` HOLD rounds, within the
+    horizon; None (censored) if none."""
+    for r in range(1, horizon - HOLD + 2):
+        if all(curve.get(r + i, -1.0) >= target for i in range(HOLD)):
+            return r
+    return None
+
+
+def censored_median(values: list[int | None]) -> int | None:
+    """The lower median with censored runs counted as longest (None if it is censored)."""
+    ordered = sorted(values, key=lambda v: float("inf") if v is None else v)
+    return ordered[(len(ordered) - 1) // 2]
+
+
+def target_of(curves: Curves, horizon: int) -> float:
+    fedavg = [c for (s, _), c in curves.items() if s == "FedAvg"]
+    mean = [statistics.mean(c[r] for c in fedavg) for r in range(1, horizon + 1)]
+    return 0.95 * max(mean)
+
+
+def rounds_table(rows: list[dict[str, str]]) -> None:
+    """Rounds to target by configuration, definition, horizon and metric, and FedRC's
+    reduction against FedAvg beside the paper's."""
+    reductions: dict[tuple[str, int, str], str] = {}
+    for definition in ("paper", "dataset"):
+        for horizon in HORIZONS:
+            print(f"\n#### {definition} definition, horizon {horizon}\n")
+            print("| configuration | " + " | ".join(METRICS) + " |")
+            print("|---|" + "---|" * len(METRICS))
+            med: dict[tuple[str, str], int | None] = {}
+            cells: dict[str, list[str]] = defaultdict(list)
+            for m in METRICS:
+                curves = finished_curves(rows, definition, m)
+                target = target_of(curves, horizon)
+                for s in PAPER:
+                    got = [rounds_to(c, target, horizon) for (cs, _), c in sorted(
+                        curves.items()) if cs == s]
+                    if not got:
+                        cells[s].append("n/a")
+                        continue
+                    med[(s, m)] = censored_median(got)
+                    shown = ", ".join(f"> {horizon}" if g is None else str(g) for g in got)
+                    mm = med[(s, m)]
+                    cells[s].append(f"{'> ' + str(horizon) if mm is None else mm} ({shown})")
+            for s in PAPER:
+                print(f"| {s} | " + " | ".join(cells[s]) + " |")
+            for m in METRICS:
+                a, f = med.get(("FedAvg", m), None), med.get(("FedRC", m), None)
+                if ("FedAvg", m) not in med or ("FedRC", m) not in med:
+                    reductions[(definition, horizon, m)] = "n/a"
+                elif a is None and f is not None:
+                    reductions[(definition, horizon, m)] = f"> {100 * (1 - f / horizon):.1f}%"
+                elif a is None or f is None:
+                    reductions[(definition, horizon, m)] = "n/a (FedRC censored)"
+                else:
+                    reductions[(definition, horizon, m)] = f"{100 * (a - f) / a:.1f}%"
+    print("\n#### FedRC's fewer rounds to target than FedAvg (median over seeds)\n")
+    print("| metric | paper | " + " | ".join(
+        f"{d} H{h}" for d in ("paper", "dataset") for h in HORIZONS) + " |")
+    print("|---|---|" + "---|" * (2 * len(HORIZONS)))
+    for m in ("mIoU", "mPrecision", "mRecall", "mF1"):
+        print(f"| {m} | {PAPER_REDUCTION[m]}% | " + " | ".join(
+            reductions[(d, h, m)] for d in ("paper", "dataset") for h in HORIZONS) + " |")
+
+
+def cities_table(rows: list[dict[str, str]]) -> None:
+    """Every city's mIoU at round 40 (paper definition, mean over seeds), worst in bold."""
+    groups = sorted({r["group"] for r in rows if r["group"]})
+    print("\n#### mIoU by test city at round 40 (paper definition, mean over seeds)\n")
+    print("| configuration | " + " | ".join(groups) + " | worst |")
+    print("|---|" + "---|" * (len(groups) + 1))
+    for s in PAPER:
+        means = {}
+        for g in groups:
+            curves = [c for (cs, _), c in finished_curves(rows, "paper", "mIoU", g).items()
+                      if cs == s]
+            if curves:
+                means[g] = statistics.mean(c[40] for c in curves)
+        if not means:
+            continue
+        worst = min(means, key=means.__getitem__)
+        print(f"| {s} | " + " | ".join(
+            (f"**{means[g]:.2f}**" if g == worst else f"{means[g]:.2f}") if g in means
+            else "n/a" for g in groups) + f" | {worst} |")
 
 
 def main(path: str) -> None:
@@ -63,6 +176,10 @@ def main(path: str) -> None:
             p = "n/a" if paper[i] is None else f"{paper[i]:.2f}"
             cells += [cell(s, 13, m), cell(s, 40, m), p]
         print(f"| {s} | {len(seeds[s])} | " + " | ".join(cells) + " |")
+    with open(path, newline="") as fh:
+        every = list(csv.DictReader(fh))
+    rounds_table(every)
+    cities_table(every)
 
 
 if __name__ == "__main__":
