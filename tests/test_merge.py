@@ -44,19 +44,20 @@ def _edges(tmp_path: Path, specs: list[tuple[str, float, int, float, float]]) ->
 
 
 def test_fedrc_weighted_average_and_header(tmp_path: Path) -> None:
-    edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 30, 60.0, 20.0),
+    # b holds 14 of 29 frames: under the others' 15, so its n is not held (plausibility)
+    edges = _edges(tmp_path, [("a", 1.0, 10, 100.0, 40.0), ("b", 3.0, 14, 60.0, 20.0),
                               ("c", 2.0, 5, 90.0, 80.0)])
     res = merge(edges, tmp_path / "g.fedrc")
     header, tensors = load_all(tmp_path / "g.fedrc")
     header = header.to_json()
-    kids = [(10, 100.0, 40.0), (30, 60.0, 20.0), (5, 90.0, 80.0)]
+    kids = [(10, 100.0, 40.0), (14, 60.0, 20.0), (5, 90.0, 80.0)]
     weights, distances, parent = _fedrc_from_the_paper(kids)
     expect = math.fsum(w * s for w, s in zip(weights, [1.0, 3.0, 2.0], strict=True))
     assert torch.allclose(tensors[CONV], torch.full((11, 64, 1, 1), expect))
     assert torch.allclose(tensors[RUNNING], torch.full((64,), 2 * expect))
     assert int(tensors[COUNTER]) == 30  # counters: maximum, not averaged
     assert [c["weight"] for c in header["children"]] == pytest.approx(weights, rel=1e-12)
-    assert [c["proportion"] for c in header["children"]] == [10 / 45, 30 / 45, 5 / 45]
+    assert [c["proportion"] for c in header["children"]] == [10 / 29, 14 / 29, 5 / 29]
     assert [c["distance"] for c in header["children"]] == pytest.approx(distances, rel=1e-12)
     assert [c["sha256"] for c in header["children"]] == [sha256_file(p) for p in edges]
     assert (header["stats"]["n"], header["stats"]["mean"], header["stats"]["var"]) == \
@@ -334,7 +335,7 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
     monkeypatch.setattr(streaming, "CHUNK", 1000)
     gen = torch.Generator().manual_seed(5)
     edges = []
-    for i, (n, m, v) in enumerate([(10, 100.0, 40.0), (30, 60.0, 20.0), (5, 90.0, 80.0),
+    for i, (n, m, v) in enumerate([(10, 100.0, 40.0), (26, 60.0, 20.0), (5, 90.0, 80.0),
                                    (12, 70.0, 30.0)]):
         tensors = {k: torch.rand(t.shape, generator=gen) if t.is_floating_point() else t
                    for k, t in _tensors(1.0).items()}
@@ -346,7 +347,7 @@ def test_reused_read_buffers_hash_and_merge_every_piece(tmp_path: Path,
     merge(edges, tmp_path / "g.fedrc", MergeOptions(max_weight=1.0))
     header, merged = load_all(tmp_path / "g.fedrc")
     assert [c.sha256 for c in header.children] == [sha256_file(p) for p in edges]
-    weights, _, _ = _fedrc_from_the_paper([(10, 100.0, 40.0), (30, 60.0, 20.0),
+    weights, _, _ = _fedrc_from_the_paper([(10, 100.0, 40.0), (26, 60.0, 20.0),
                                            (5, 90.0, 80.0), (12, 70.0, 30.0)])
     inputs = [load_all(p)[1] for p in edges]
     for name, got in merged.items():

@@ -362,9 +362,11 @@ def test_a_single_edge_is_never_screened_and_krum_refuses_it(tmp_path: Path) -> 
 
 
 def test_a_fabricated_heavy_edge_is_held_by_count_not_by_weight(tmp_path: Path) -> None:
-    """e0 claims 10^6 frames of near-constant images (a consistent, plausible lie) and sends
-    -9.9 x its update: it takes the cap's 0.5 of the weight and passes the screen. The
-    plain mean and the weighted median follow it; the trimmed mean cuts it by count."""
+    """e0 claims 10^6 frames of near-constant images (a consistent lie) and sends -9.9 x its
+    update. With the plausibility rule off and an explicit cap of 0.5 it takes the cap's
+    0.5 of the weight and passes the screen: the plain mean and the weighted median follow
+    it; the trimmed mean cuts it by count. By default its n is held to the others' total
+    (formats/strategies.md, "Plausible frame counts") and the plain mean holds too."""
     base, edges, honest = _fleet(
         tmp_path, 5, lambda i, u: _params_times(u, -9.9) if i == 0 else None,
         claims=lambda i: {"n": 10**6, "var": 0.01} if i == 0 else {}, weighting="fedrc")
@@ -372,9 +374,11 @@ def test_a_fabricated_heavy_edge_is_held_by_count_not_by_weight(tmp_path: Path) 
 
     def run(rule: str | None, **params: Any) -> float:
         merge(edges, out, MergeOptions(base_path=base, max_weight=0.5, force=True,
-                                       robust=make_robust(rule, params)))
+                                       robust=make_robust(rule, params), plausibility=None))
         return _error(out, base, honest)
 
+    merge(edges, out, MergeOptions(base_path=base, force=True))
+    assert _error(out, base, honest) < 0.6
     assert run(None) > 3
     assert run("trimmed-mean", trim_beta=0.2) < 0.6
     assert run("median") > 3

@@ -55,27 +55,27 @@ def test_the_bound_by_value(children: list[tuple[int, float, float]], cap: float
     assert make_strategy("fedrc").weights(cw, 1) == cw.fedrc  # no bound: the paper's
 
 
-def test_init_bounds_by_default_and_one_flag_lifts_it(
+def test_init_writes_a_bound_only_when_given(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 45: no default bound (the paper's weights); `--max-weight W` adds one."""
     a, b = tmp_path / "a.fedrc", tmp_path / "b.fedrc"
     base = ["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
             "--input-size", "24x32"]
     assert main([*base, "--out", str(a)]) == 0
-    assert main([*base, "--out", str(b), "--max-weight", "1"]) == 0
-    assert read_header(a).strategy.to_json() == {"name": "fedrc", "weighting": "fedrc",
-                                                 "max_weight": 0.5}
-    assert read_header(b).strategy.to_json()["max_weight"] == 1.0
+    assert main([*base, "--out", str(b), "--max-weight", "0.5"]) == 0
+    assert read_header(a).strategy.to_json() == {"name": "fedrc", "weighting": "fedrc"}
+    assert read_header(b).strategy.to_json()["max_weight"] == 0.5
     assert main([*base, "--out", str(tmp_path / "c.fedrc"), "--max-weight", "0"]) == 2
     capsys.readouterr()
     assert main(["strategies", "--json"]) == 0  # where a user finds it
     bound = json.loads(capsys.readouterr().out)["bound"]
-    assert bound["name"] == "max_weight" and bound["init_default"] == 0.5
+    assert bound["name"] == "max_weight" and bound["init_default"] is None
 
 
 def test_a_heavy_vehicle_is_held_to_the_bound_at_its_edge(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """One vehicle with 24 frames beside two of 2: the proportions and FedRC's weights both
-    give it most of the edge; the default bound holds it to 0.5."""
+    give it most of the edge; a bound of 0.5 given at init holds it there."""
     logs = tmp_path / "logs"
     for i, (vid, n) in enumerate((("big", 24), ("small-1", 2), ("small-2", 2))):
         (logs / vid).mkdir(parents=True)
@@ -84,7 +84,7 @@ def test_a_heavy_vehicle_is_held_to_the_bound_at_its_edge(
                           vid, "camvid11")
     g0, e = tmp_path / "g0.fedrc", tmp_path / "e.fedrc"
     assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "24x32", "--out", str(g0)]) == 0
+                 "--input-size", "24x32", "--max-weight", "0.5", "--out", str(g0)]) == 0
     assert main(["ingest", str(logs), "--base", str(g0), "--edge-id", "city",
                  "--local-steps", "1", "--batch-size", "2", "--out", str(e)]) == 0
     kids = {c.id: c for c in read_header(e).children}
@@ -104,11 +104,13 @@ def test_a_heavy_vehicle_is_held_to_the_bound_at_its_edge(
 
 def test_a_fabricated_heavy_edge_is_held_to_the_bound_at_the_cloud(tmp_path: Path) -> None:
     """An edge that claims 10^6 frames with its parent's Gaussian takes all but all of
-    FedRC's weight, and all of the proportions'; under the default bound it takes 0.5, and
-    the merged model shows it."""
+    FedRC's weight, and all of the proportions'; under a bound of 0.5 (given at init; the
+    plausibility rule off, so that the bound alone is what holds it: with two peers of 40
+    frames it would hold its n to 80, tests/test_plausible_n.py) it takes 0.5, and the
+    merged model shows it."""
     g0 = tmp_path / "g0.fedrc"
     assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "24x32", "--out", str(g0)]) == 0
+                 "--input-size", "24x32", "--max-weight", "0.5", "--out", str(g0)]) == 0
     strategy = read_header(g0).strategy.to_json()
     edges = []
     for ident, scale, n, mean, var in (("liar", 9.0, 1_000_000, 100.0, 50.0 / 1_000_000),
@@ -117,7 +119,7 @@ def test_a_fabricated_heavy_edge_is_held_to_the_bound_at_the_cloud(tmp_path: Pat
         h["strategy"] = strategy  # the federation's record, as every edge copies it
         write_checkpoint(tmp_path / f"{ident}.fedrc", h, model_tensors(scale), force=True)
         edges.append(tmp_path / f"{ident}.fedrc")
-    out = merge(edges, tmp_path / "g1.fedrc", MergeOptions())
+    out = merge(edges, tmp_path / "g1.fedrc", MergeOptions(plausibility=None))
     kids = {c.id: c for c in out.header.children}
     assert kids["liar"].uncapped_weight is not None and kids["liar"].uncapped_weight > 0.999
     assert kids["liar"].weight == 0.5

@@ -79,6 +79,11 @@ def inspect_checkpoint(path: storage.Location) -> tuple[dict[str, Any], str]:
     if bound is not None:
         lines.append(f"  bound     no child above weight {bound} (raised to 1/K for K "
                      "children); before: the weighting's weight")
+    held = dict(h.screening.held or {}) if h.screening is not None else {}
+    for ident, rec in held.items():
+        r = rec if isinstance(rec, dict) else {}
+        lines.append(f"  held      {ident}: n={r.get('n')} weighed as {r.get('plausible_n')} "
+                     f"({r.get('why')}); its weight at most that share")
     for c in h.children:
         before = "" if c.uncapped_weight is None else f" (before {c.uncapped_weight:.4f})"
         loss = "" if c.start_loss is None else f" start_loss={c.start_loss:.4f}"

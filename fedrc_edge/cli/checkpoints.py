@@ -292,6 +292,9 @@ def strategies(as_json: JsonOpt = False) -> None:
                   for p in w["params"]]
     bound = _param_rows((MAX_WEIGHT,))[0]
     lines.append(f"every strategy, any weighting: {bound['name']} in {bound['range']}: "
-                 f"{bound['help']} (fedrc init: {DEFAULT_BOUND:g}; absent: no bound)")
+                 f"{bound['help']} (fedrc init: "
+                 f"{'none' if DEFAULT_BOUND is None else format(DEFAULT_BOUND, 'g')}, unless "
+                 "--max-weight; absent: no bound; at the cloud an edge's n is held to plausible "
+                 "limits instead: formats/strategies.md)")
     emit({"strategies": rows, "weightings": weightings,
           "bound": {**bound, "init_default": DEFAULT_BOUND}}, as_json, "\n".join(lines))

@@ -87,11 +87,10 @@ def init(
                                             "`fedrc strategies`.")
     ] = None,
     max_weight: Annotated[
-        float, typer.Option(help="The most weight any one child may take, at both tiers (a "
-                                 "vehicle at its edge, an edge at the cloud; raised to 1/K "
-                                 "for K children): FedRC's weights and the proportions both "
-                                 "come from what each child reports of itself. 1: no bound, "
-                                 "the weighting's weights as they are.")
+        float | None, typer.Option(help="An explicit cap on any one child's weight, both "
+                                        "tiers (at least 1/K of K). Default: none, the paper's "
+                                        "weights; at the cloud an edge's self-reported n is "
+                                        "held to plausible limits (formats/strategies.md).")
     ] = DEFAULT_BOUND,
     input_size: Annotated[
         str | None, typer.Option(help="Training input size HxW (images resized bilinearly; "
@@ -119,8 +118,9 @@ def init(
     known_name("model", model, MODELS)
     known_name("label space", label_space, SPACES)
     known_name("strategy", strategy, ALGORITHMS)
-    strat = make_strategy(strategy, weighting, {
-        "max_weight": number("--max-weight", max_weight, 0.0, 1.0, low_open=True),
+    bound = None if max_weight is None else number("--max-weight", max_weight, 0.0, 1.0,
+                                                   low_open=True)
+    strat = make_strategy(strategy, weighting, {**({} if bound is None else {"max_weight": bound}),
         **key_values(param or []), **given_params(mu=mu, alpha=alpha, beta=beta,
                                              server_lr=server_lr)}, tiers)
     key = load_key(sign_key)

@@ -33,6 +33,7 @@ from ..formats.signing import (
     SigningKey,
 )
 from ..maths.option_values import integer, number
+from ..maths.plausibility import Hold, Plausibility, cap_each
 from ..maths.stats import Gaussian
 from ..maths.update_floor import DEFAULT_MIN_UPDATE_SCALE
 from ..maths.weight_bound import cap_weights
@@ -70,6 +71,8 @@ class MergeOptions:
     # the screen's floor: this fraction of the base's norm, per group of tensors
     min_update_scale: float = DEFAULT_MIN_UPDATE_SCALE
     robust: RobustRule | None = None  # a robust rule in place of the weighted mean
+    # self-reported n held to what its peers and its history make plausible (None: off)
+    plausibility: Plausibility | None = Plausibility()
     # pieces a reader thread reads ahead (0: read in turn). Off by default: on two cores the
     # edges are already hashed on a second thread, and a third thread made the merge 5-15%
     # slower (docs/benchmarks.md, 2026-12-18); on more cores it can overlap the reads too
@@ -361,11 +364,26 @@ class _Pass:
     seen: SetMeasures | None = None
 
 
+def _holds(edges: list[Checkpoint], stats: list[Gaussian], base: Checkpoint | None,
+           opts: MergeOptions) -> list[Hold | None]:
+    """Each edge's n against its peers' and the base's record of it (the round before)."""
+    if opts.plausibility is None:
+        return [None] * len(edges)
+    before = {} if base is None else {c.id: c.n for c in base.header.children
+                                      if c.kind == "edge"}
+    return opts.plausibility.holds([g.n for g in stats],
+                                   [before.get(e.header.id) for e in edges])
+
+
 def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
-          chosen: list[float]) -> Plan:
+          chosen: list[float], holds: list[Hold | None]) -> Plan:
     weights = strategy.bound(chosen)
     if opts.max_weight is not None:
         weights = cap_weights(weights, opts.max_weight)
+    if any(holds):  # a held edge takes at most its plausible share
+        total = sum(h.plausible if h is not None else _edge_gaussian(e).n
+                    for e, h in zip(edges, holds, strict=True))
+        weights = cap_each(weights, [h.plausible / total if h else 1.0 for h in holds])
     steps = [float(e.header.steps or 0) for e in edges]
     order = [t for t in edges[0].file.tensors if not t.name.startswith(STATE_PREFIX)]
     cloud_keys = strategy.node_state("cloud")
@@ -375,7 +393,8 @@ def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
         if is_parameter(t.name, t.dtype in FLOATS):
             specs += [(state_name(key, t.name), "F32", t.shape) for key in cloud_keys]
     room = [math.ceil(sum(c.steps or 0.0 for c in e.header.children)) for e in edges]
-    return Plan(weights, chosen, steps, order, specs, cloud_keys, room)
+    held = {e.header.id: h for e, h in zip(edges, holds, strict=True) if h is not None}
+    return Plan(weights, chosen, steps, order, specs, cloud_keys, room, held)
 
 
 def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
@@ -385,12 +404,14 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     pieces, the edges' hashes and signatures from the same reads, the screen, then the
     header written last. ``measures``: the set's, for a rule that needs them first."""
     stats = [_edge_gaussian(e) for e in edges]
-    cw = child_weights(stats)
+    holds = _holds(edges, stats, base, opts)
+    cw = child_weights([g if h is None else replace(g, n=h.plausible)
+                        for g, h in zip(stats, holds, strict=True)])
     if strategy.needs_start_loss:  # every edge has one (_check_upward)
         cw = replace(cw, losses=[float(e.header.start_loss or 0.0) for e in edges])
     assert edges[0].header.base is not None  # _check_edges
     plan = _plan(edges, strategy, opts,
-                 strategy.chosen_weights(cw, edges[0].header.base.round + 1))
+                 strategy.chosen_weights(cw, edges[0].header.base.round + 1), holds)
     robust = _robust_plan(opts.robust, measures, plan, edges)
     header = _global_header(edges, base, stats, cw, plan, strategy, opts)
     if base is not None:
@@ -421,7 +442,7 @@ def _merge(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
         header = _with_digests(header, digests)
         if base is not None or len(edges) > 1:
             header = replace(header, screening=_screening_record(
-                screened or screen, opts, plan.weights, plan.chosen, robust))
+                screened or screen, opts, plan, robust))
         out_sha = writer.finish({META_KEY: dumps_header(header)}, digest=True)
         assert out_sha is not None
     except BaseException:
@@ -447,7 +468,7 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
     assert head.base is not None  # _check_edges
     children = tuple(
         ChildRecord(e.header.id, "edge", g.n, g.mean, g.var, d, w, pr, sha256=_PLACEHOLDER,
-                    uncapped_weight=u if _bounded(strategy, opts) else None,
+                    uncapped_weight=u if _bounded(strategy, opts) or plan.held else None,
                     start_loss=e.header.start_loss)
         for e, g, d, w, pr, u in zip(edges, stats, cw.distances, plan.weights,
                                      cw.proportion, plan.chosen, strict=True))
@@ -495,8 +516,9 @@ def _robust_plan(rule: RobustRule | None, measures: SetMeasures | None, plan: Pl
 _SCREEN_ROOM = 768  # header bytes reserved per edge for the screening record
 
 
-def _screening_record(screen: Screening, opts: MergeOptions, weights: list[float],
-                      chosen: list[float], robust: RobustPlan | None) -> ScreeningRecord:
+def _screening_record(screen: Screening, opts: MergeOptions, plan: Plan,
+                      robust: RobustPlan | None) -> ScreeningRecord:
+    weights, chosen = plan.weights, plan.chosen
     params = screen.groups.get("parameters")
     return ScreeningRecord(
         measure=screen.measure, max_update_ratio=screen.ratio_limit,
@@ -506,7 +528,8 @@ def _screening_record(screen: Screening, opts: MergeOptions, weights: list[float
         yardstick=params.yardstick if params is not None else None,
         min_update_scale=opts.min_update_scale,
         buffers={g: gs.to_json() for g, gs in screen.groups.items() if g != "parameters"},
-        robust=robust.record if robust is not None else None)
+        robust=robust.record if robust is not None else None,
+        held={k: h.to_json() for k, h in plan.held.items()} or None)
 
 
 def _check_upward(edges: list[Checkpoint], strategy: Strategy) -> None:

@@ -13,7 +13,7 @@ import struct
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
@@ -23,6 +23,7 @@ from ..errors import ClaimError, FedrcError
 from ..formats.checkpoint import Checkpoint
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
+from ..maths.plausibility import Hold
 from ..strategies import Strategy, is_parameter, state_name
 from ..strategies.node import NodeAggregation
 from ..strategies.robust import RobustPlan, SetMeasures, group_of
@@ -48,6 +49,7 @@ class Plan:
     # per edge, what its reported training can add to an integer buffer (BatchNorm's
     # num_batches_tracked): the optimizer steps its vehicles report, summed
     counter_room: list[int] | None = None
+    held: dict[str, Hold] = field(default_factory=dict)  # by edge id: n held to plausible
 
 
 def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,

@@ -291,6 +291,7 @@ class ScreeningRecord:
     min_update_scale: float | None = None
     buffers: Mapping[str, JSONValue] | None = None  # per buffer group: norms, yardstick, ratios
     robust: Mapping[str, JSONValue] | None = None  # the robust rule and what it decided
+    held: Mapping[str, JSONValue] | None = None  # edges whose n was held to a plausible one
     extra: Extra = ()
 
     def ratios(self) -> Mapping[str, float]:

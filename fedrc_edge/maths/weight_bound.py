@@ -9,9 +9,12 @@ from collections.abc import Sequence
 
 from ..errors import FedrcError
 
-# `fedrc init`'s bound on one child's weight (docs/results/camvid-weightings.md, "The bound"):
-# the largest weight at which one child alone cannot decide a weighted median
-DEFAULT_BOUND = 0.5
+# `fedrc init`'s bound on one child's weight: none (issue 45). A bound on every weight made
+# two honest children equal and cost FedRC its lead on CamVid; what self-reported statistics
+# can buy at the cloud is held by plausibility instead (maths/plausibility.py). 0.5, the
+# largest weight at which one child alone cannot decide a weighted median, is the value to
+# give `--max-weight` for an explicit cap (docs/results/camvid-weightings.md, "The bound").
+DEFAULT_BOUND: float | None = None
 
 
 def cap_weights(weights: Sequence[float], cap: float) -> list[float]:

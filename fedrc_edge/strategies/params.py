@@ -52,8 +52,8 @@ class Param:
 
 
 # The bound on any one child's weight, a parameter of every strategy (formats/strategies.md,
-# "The bound on one child's weight"); absent: no bound. `fedrc init` writes
-# maths.weight_bound.DEFAULT_BOUND.
+# "The bound on one child's weight"); absent: no bound. `fedrc init` writes it only when
+# given (maths.weight_bound.DEFAULT_BOUND is None).
 MAX_WEIGHT = Param("max_weight", 1.0, "the most weight any one child may take (raised to "
                    "1/K for K children); the excess goes to the others in their ratios",
                    0.0, 1.0, low_open=True)
