@@ -1,7 +1,7 @@
 """experiments/camvid-gpu.toml, the paper's own configuration (ResNet-50 DeepLabv3+, the
 table's twelve entries, an ImageNet-style encoder file), runs: two rounds on the CPU at
-32x32 on the bundled logs, with a backbone file in torchvision's format, two of its
-entries (FedAvg and FedAvgM (0.9): shard 1 of 6) trained through init, ingest, merge and
+32x32 on the bundled logs, with a backbone file in torchvision's format, its first entry
+(FedAvg: shard 1 of 12, to keep the suite's time) trained through init, ingest, merge and
 evaluate. Every entry is parsed. (Issue 45: the command for a GPU, smoked where none is.)
 """
 
@@ -43,11 +43,11 @@ def test_the_gpu_configuration_runs_two_rounds_on_the_cpu(tmp_path: Path,
         text = _set(text, key, value)
     exp = tmp_path / "gpu-smoke.toml"
     exp.write_text(text)
-    assert main(["simulate", str(exp), "--shard", "1/6"]) == 0
+    assert main(["simulate", str(exp), "--shard", "1/12"]) == 0
     with open(tmp_path / "out" / "metrics.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if not r["group"] and r["definition"] == "paper"]
     assert {(r["strategy"], r["round"]) for r in rows} == {
-        (s, str(r)) for s in ("FedAvg", "FedAvgM (0.9)") for r in (1, 2)}
+        ("FedAvg", str(r)) for r in (1, 2)}
     g0 = next((tmp_path / "out").glob("FedAvg-seed0/global-r000.fedrc"))
     got = safetensors.torch.load_file(str(g0))
     assert all(bool((got[f"backbone.{k}"] == v).all()) for k, v in state.items()

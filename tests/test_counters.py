@@ -75,8 +75,9 @@ def test_a_forged_counter_is_refused_naming_the_tensor(
     assert main(["merge", str(fed["a"]), str(bad), "--base", str(fed["g0"]),
                  "--out", str(tmp_path / "g1.fedrc")]) == 3
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {bad}: tensor {name!r}: counter {value} where the base "
-                          "has 0"), err
+    want = f"counter {value} where the base has 0" if value > 0 else f"counter {value} is " \
+        "negative"
+    assert err.startswith(f"error: {bad}: tensor {name!r}: {want}"), err
     assert not (tmp_path / "g1.fedrc").exists()
 
 
@@ -94,3 +95,24 @@ def test_the_bound_is_the_reported_steps_to_the_step(fed: dict[str, Path],
     over = forged(fed["b"], tmp_path / "over.fedrc", None, steps + 1)
     assert main(["merge", str(fed["a"]), str(over), "--base", str(fed["g0"]),
                  "--out", str(tmp_path / "g2.fedrc")]) == 3
+
+
+def test_an_edge_whose_vehicles_report_no_steps_has_its_counters_taken_as_the_bases(
+        fed: dict[str, Path], tmp_path: Path) -> None:
+    """`steps` is optional for other writers (formats/checkpoint.md §3; a Flower-run edge
+    has none): its file is accepted, and its counters, unbounded by anything it reports,
+    count as the base's in the maximum."""
+    head = _head(fed["b"])
+    kids = head["children"]
+    assert isinstance(kids, list)
+    for c in kids:
+        c.pop("steps")
+    tensors = safetensors.torch.load_file(str(fed["b"]))
+    for k in tensors:
+        if k.endswith("num_batches_tracked"):
+            tensors[k] = torch.tensor(2 ** 62, dtype=tensors[k].dtype)
+    quiet = tmp_path / "b.fedrc"
+    write_checkpoint(quiet, head, tensors, force=True)
+    assert main(["merge", str(fed["a"]), str(quiet), "--base", str(fed["g0"]),
+                 "--out", str(tmp_path / "g1.fedrc")]) == 0
+    assert counters(tmp_path / "g1.fedrc") == counters(fed["a"])  # a's, the only reported

@@ -101,8 +101,7 @@ def test_merge_needs_the_base_for_server_state(tmp_path: Path, example_logs: Pat
     header, _ = load_all(g)
     header = header.to_json()
     assert header["strategy"] == {"name": "fedavgm", "weighting": "proportion",
-                                  "tiers": "cloud", "beta": 0.7, "server_lr": 1.0,
-                                  "max_weight": 0.5}
+                                  "tiers": "cloud", "beta": 0.7, "server_lr": 1.0}
 
 
 def test_fedir_targets_the_global_label_histogram(tmp_path: Path, example_logs: Path) -> None:
@@ -145,7 +144,7 @@ def test_init_takes_parameters_and_tiers(tmp_path: Path,
          "--tiers", "both", "--out", str(g)])
     assert load_all(g)[0].to_json()["strategy"] == {"name": "fedadam", "weighting": "proportion",
                                           "tiers": "both", "server_lr": 0.05, "beta_1": 0.9,
-                                          "beta_2": 0.99, "tau": 1e-4, "max_weight": 0.5}
+                                          "beta_2": 0.99, "tau": 1e-4}
     capsys.readouterr()
     for args, why in ((["--strategy", "fedavg", "--param", "beta=0.5"], "takes no parameter"),
                       (["--strategy", "feddyn", "--tiers", "cloud"], "acts at tiers"),

@@ -364,6 +364,13 @@ class _Pass:
     seen: SetMeasures | None = None
 
 
+def _counter_room(h: Header) -> int | None:
+    """What an edge's reported training can add to a counter: its vehicles' steps, summed;
+    None when no vehicle reports steps (optional for other writers: formats/checkpoint.md)."""
+    steps = [c.steps for c in h.children if c.steps is not None]
+    return math.ceil(sum(steps)) if steps else None
+
+
 def _holds(edges: list[Checkpoint], stats: list[Gaussian], base: Checkpoint | None,
            opts: MergeOptions) -> list[Hold | None]:
     """Each edge's n against its peers' and the base's record of it (the round before)."""
@@ -392,7 +399,7 @@ def _plan(edges: list[Checkpoint], strategy: Strategy, opts: MergeOptions,
         specs.append((t.name, t.dtype, t.shape))
         if is_parameter(t.name, t.dtype in FLOATS):
             specs += [(state_name(key, t.name), "F32", t.shape) for key in cloud_keys]
-    room = [math.ceil(sum(c.steps or 0.0 for c in e.header.children)) for e in edges]
+    room = [_counter_room(e.header) for e in edges]
     held = {e.header.id: h for e, h in zip(edges, holds, strict=True) if h is not None}
     return Plan(weights, chosen, steps, order, specs, cloud_keys, room, held)
 

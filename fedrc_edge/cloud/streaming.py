@@ -47,8 +47,9 @@ class Plan:
     specs: list[tuple[str, str, tuple[int, ...]]]
     cloud_keys: tuple[str, ...]
     # per edge, what its reported training can add to an integer buffer (BatchNorm's
-    # num_batches_tracked): the optimizer steps its vehicles report, summed
-    counter_room: list[int] | None = None
+    # num_batches_tracked): the optimizer steps its vehicles report, summed (None: none
+    # reported, and the edge's counters are taken as the base's)
+    counter_room: list[int | None] | None = None
     held: dict[str, Hold] = field(default_factory=dict)  # by edge id: n held to plausible
 
 
@@ -293,20 +294,29 @@ def _check_buffer_piece(name: str, parts: list[torch.Tensor], edges: list[Checkp
 
 
 def _check_counter_piece(name: str, parts: list[torch.Tensor], start: torch.Tensor,
-                         room: list[int], edges: list[Checkpoint]) -> None:
+                         room: list[int | None], edges: list[Checkpoint]) -> None:
     """An integer buffer (BatchNorm's ``num_batches_tracked``) counts training steps: an
     edge's may exceed the base's by at most the steps its vehicles report, and is never
-    below zero (a counter of 2^62 was merged into every layer of the global before)."""
+    below zero (a counter of 2^62 was merged into every layer of the global before). An
+    edge whose vehicles report no steps (another writer's) is not refused: its counter is
+    taken as the base's (in ``parts``, after its bytes were hashed; BatchNorm with a
+    momentum never reads a counter)."""
     base = start.long()
-    for e, p, extra in zip(edges, parts, room, strict=True):
+    for i, (e, p, extra) in enumerate(zip(edges, parts, room, strict=True)):
         if not p.numel():
             continue
+        if int(p.min()) < 0:
+            raise ClaimError(str(e.path), f"tensor {name!r}", f"counter {int(p.min())} is "
+                             "negative")
+        if extra is None:
+            parts[i] = start.to(p.dtype)
+            continue
         over = p.long() - base
-        if int(over.max()) > extra or int(p.min()) < 0:
-            worst = int(p.long().max()) if int(over.max()) > extra else int(p.min())
+        if int(over.max()) > extra:
             raise ClaimError(str(e.path), f"tensor {name!r}",
-                             f"counter {worst} where the base has {int(base.max())} and the "
-                             f"edge's vehicles report {extra} training steps: a counter "
+                             f"counter {int(p.long().max())} where the base has "
+                             f"{int(base.max())} and the edge's vehicles report {extra} "
+                             "training steps: a counter "
                              "grows by at most one a step")
 
 
