@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import shutil
 from pathlib import Path
 
 import pytest
@@ -48,6 +49,12 @@ def test_simulate_resumes_and_reports(tmp_path: Path, example_logs: Path,
     assert (out / "fedavg-seed0" / "global-r001.fedrc").stat().st_mtime_ns == first
     assert main(["simulate", str(exp)]) == 0
     assert "everything done already: 8 rounds of 4 runs" in capsys.readouterr().err
+    # a finished run is its metrics rows: without its globals (another machine ran it,
+    # metrics.csv was copied here) it is not run again
+    shutil.rmtree(out / "fedrc-seed1")
+    assert main(["simulate", str(exp)]) == 0
+    assert "everything done already: 8 rounds of 4 runs" in capsys.readouterr().err
+    assert not (out / "fedrc-seed1").exists()
     with open(out / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
     whole = [r for r in rows if r["group"] == ""]

@@ -1,6 +1,7 @@
 """`fedrc simulate EXPERIMENT.toml`: strategies x seeds x rounds through the same library
 code and files as `init`, `ingest`, `merge` and `evaluate`. Resumable: a round whose global
-checkpoint and metrics rows exist is not redone.
+checkpoint and metrics rows exist is not redone, and a run whose every round has its rows is
+finished, whether or not its globals are still on disk (they stay on the machine that ran it).
 
 Layout under ``out``: ``RUN/global-rNNN.fedrc``, ``RUN/rNNN/EDGE.fedrc``, ``RUN/state/EDGE``,
 ``metrics.csv`` (one row per run, round and definition; with ``keep = "globals"``, the
@@ -325,6 +326,8 @@ def _run(exp: Experiment, s: _Session) -> SimulationResult:
     mine = [run for i, run in enumerate(exp.runs()) if i % n == k - 1]
     _say_resume(s.say, mine, done)
     for run in mine:
+        if all(run.key(rnd) in done for rnd in range(1, run.rounds + 1)):
+            continue  # finished: its rows are the record, its globals may be gone
         rules = exp.file.rules(run.entry)
         rdir = exp.out / run.dirname
         rdir.mkdir(exist_ok=True)
