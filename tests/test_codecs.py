@@ -18,7 +18,8 @@ from safetensors.torch import save_file
 from fedrc_edge.codecs import CODECS, CodecError, parse_codec, side_name
 from fedrc_edge.errors import FedrcError, UsageError
 
-SPEC_DTYPES = {"F32": np.float32, "F16": np.float16, "I8": np.int8, "I64": np.int64}
+SPEC_DTYPES = {"F32": np.float32, "F16": np.float16, "I8": np.int8, "I32": np.int32,
+               "I64": np.int64}
 
 
 def read_raw(path: Path) -> dict[str, np.ndarray]:
@@ -109,6 +110,9 @@ def test_topk_keeps_the_largest_magnitudes_in_index_order() -> None:
     enc = c.encode("w", x)
     assert enc.tensors[side_name("w", "indices")].tolist() == [1, 3, 5]
     assert enc.tensors["w"].tolist() == [-5.0, 3.0, 4.0]
+    wide = {**enc.tensors, side_name("w", "indices"): enc.tensors[side_name(
+        "w", "indices")].long()}  # another writer's I64 indices: the spec allows both
+    assert torch.equal(c.decode("w", wide, (10,)), c.decode("w", enc.tensors, (10,)))
     assert parse_codec("topk:k=0.31").encode("w", x).tensors["w"].numel() == 4
     assert parse_codec("topk:k=0.0001").encode("w", x).tensors["w"].numel() == 1
 
@@ -134,11 +138,11 @@ def test_error_feedback_sends_everything_eventually() -> None:
 
 
 def test_topk_a_larger_than_part_tensor_keeps_its_budget() -> None:
-    """A ResNet-50-sized layer (2.36 M values): 1% kept, bytes 10 per kept value."""
+    """A ResNet-50-sized layer (2.36 M values): 1% kept, 6 bytes a kept value."""
     x = torch.randn(2_359_296)
     enc = parse_codec("topk:k=0.01").encode("w", x)
     m = math.ceil(0.01 * x.numel())
-    assert enc.tensors["w"].numel() == m and enc.nbytes == m * 10
+    assert enc.tensors["w"].numel() == m and enc.nbytes == m * 6  # I32 index, F16 value
     kept = x.abs()[enc.tensors[side_name("w", "indices")]].min()
     assert int((x.abs() > kept).sum()) < m
 
@@ -168,7 +172,7 @@ FUZZ = [
     ("topk:k=0.2", IDX, lambda t: torch.cat([t[:1], t[:-1]]), "repeated", "twice"),
     ("topk:k=0.2", IDX, lambda t: t[:-1], "count", "holds 3 values"),
     ("topk:k=0.2", "w", lambda t: torch.cat([t, t[:1]]), "count", "holds 5 values"),
-    ("topk:k=0.2", IDX, lambda t: t.to(torch.int32), "dtype", "is int32"),
+    ("topk:k=0.2", IDX, lambda t: t.to(torch.int16), "dtype", "is int16"),
     ("topk:k=0.2", "w", lambda t: t.clone().fill_(float("nan")), "non-finite", "not finite"),
     ("topk:k=0.2,values=int8", side_name("w", "scale"), lambda t: t * 0, "scale",
      "not positive"),

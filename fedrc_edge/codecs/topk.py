@@ -1,6 +1,7 @@
 """``topk``: the ``k`` fraction of the delta's values largest in magnitude (at least one
 of a non-empty tensor), as Deep Gradient Compression sends them (Lin et al., ICLR 2018):
-their flat indices, strictly increasing, and their values in f16 or in int8 with one
+their flat indices, strictly increasing (int32, or int64 for a tensor of 2^31 values or
+more), and their values in f16 or in int8 with one
 float32 scale. The rest is carried to the next round by error feedback
 (`Codec.compress`)."""
 
@@ -40,7 +41,8 @@ class TopK(Codec):
         idx = torch.topk(x.abs(), m, sorted=False).indices.sort().values if m else \
             torch.zeros(0, dtype=torch.int64)
         v = x[idx]
-        out = {side_name(name, "indices"): idx.to(torch.int64)}
+        wide = x.numel() > 2 ** 31 - 1
+        out = {side_name(name, "indices"): idx.to(torch.int64 if wide else torch.int32)}
         if self.values["values"] == "f16":
             out[name] = v.to(torch.float16)
         else:
@@ -55,7 +57,7 @@ class TopK(Codec):
         n = numel_of(shape)
         m = kept(n, float(self.values["k"]))
         ikey = side_name(name, "indices")
-        idx = take(stored, ikey, (torch.int64,), m)
+        idx = take(stored, ikey, (torch.int32, torch.int64), m).long()
         if m:
             lo, hi = int(idx.min()), int(idx.max())
             if lo < 0 or hi >= n:
