@@ -2,7 +2,8 @@
 (issue 45): each configuration's mIoU, mF1, mPrecision and mRecall (the paper's per-image
 definition, percent) at rounds 13 and 40, mean ± std over the seeds run so far, with the
 paper's figure beside each (the paper reports one value per configuration, at its end);
-then rounds to target on both definitions (paper, dataset) and both horizons (13, 40),
+then the paper's ranking beside ours (each metric: ranks, who falls behind FedAvg,
+Spearman's rho); rounds to target on both definitions (paper, dataset) and both horizons (13, 40),
 FedRC's reduction against FedAvg beside the paper's four figures, and every city's mIoU at
 round 40 with the worst marked. Only finished runs (40 rounds) count.
 
@@ -138,6 +139,60 @@ def cities_table(rows: list[dict[str, str]]) -> None:
             else "n/a" for g in groups) + f" | {worst} |")
 
 
+def ranks(values: dict[str, float]) -> dict[str, float]:
+    """1 for the highest value; ties share their mean rank."""
+    ordered = sorted(values, key=lambda k: -values[k])
+    out: dict[str, float] = {}
+    i = 0
+    while i < len(ordered):
+        j = i
+        while j + 1 < len(ordered) and values[ordered[j + 1]] == values[ordered[i]]:
+            j += 1
+        for k in ordered[i:j + 1]:
+            out[k] = (i + j) / 2 + 1
+        i = j + 1
+    return out
+
+
+def spearman(a: dict[str, float], b: dict[str, float]) -> float:
+    """Spearman's rho: Pearson's correlation of the ranks (ties as mean ranks)."""
+    keys = sorted(a)
+    ra, rb = ranks({k: a[k] for k in keys}), ranks({k: b[k] for k in keys})
+    ma, mb = statistics.mean(ra.values()), statistics.mean(rb.values())
+    cov = sum((ra[k] - ma) * (rb[k] - mb) for k in keys)
+    return cov / (sum((ra[k] - ma) ** 2 for k in keys) * sum(
+        (rb[k] - mb) ** 2 for k in keys)) ** 0.5
+
+
+def ranking_table(values: dict[tuple[str, int, str], list[float]]) -> None:
+    """The paper's ranking by final value beside ours at round 40 (mean over seeds), for
+    each metric: each configuration's rank, whether it falls behind FedAvg in each, and
+    Spearman's rho between the two rankings."""
+    for m in METRICS:
+        ours = {s: statistics.mean(values[(s, 40, m)]) for s in PAPER
+                if values.get((s, 40, m)) and PAPER[s][METRICS.index(m)] is not None}
+        if "FedAvg" not in ours or len(ours) < 3:
+            continue
+        paper = {s: float(PAPER[s][METRICS.index(m)]) for s in ours}  # type: ignore[arg-type]
+        rp, ro = ranks(paper), ranks(ours)
+        print(f"\n#### {m}: the paper's ranking beside ours at round 40\n")
+        print("| configuration | paper | paper's rank | ours r40 | our rank | behind FedAvg: "
+              "paper / ours |")
+        print("|---|---|---|---|---|---|")
+        for s in sorted(ours, key=lambda k: rp[k]):
+            behind = ("yes" if paper[s] < paper["FedAvg"] else "no") + " / " + (
+                "yes" if ours[s] < ours["FedAvg"] else "no")
+            print(f"| {s} | {paper[s]:.2f} | {rp[s]:g} | {ours[s]:.2f} | {ro[s]:g} | "
+                  f"{'—' if s == 'FedAvg' else behind} |")
+        agree = sum((paper[s] < paper["FedAvg"]) == (ours[s] < ours["FedAvg"])
+                    for s in ours if s != "FedAvg")
+        early = {s: statistics.mean(values[(s, 13, m)]) for s in ours}
+        print(f"\nSpearman's rho of the two rankings: {spearman(paper, ours):.2f} "
+              f"({len(ours)} configurations; with ours at round 13: "
+              f"{spearman(paper, early):.2f}); behind FedAvg or not, the same in {agree} of "
+              f"{len(ours) - 1}.")
+
+
 def main(path: str) -> None:
     values: dict[tuple[str, int, str], list[float]] = defaultdict(list)
     seeds: dict[str, set[int]] = defaultdict(set)
@@ -178,6 +233,7 @@ def main(path: str) -> None:
         print(f"| {s} | {len(seeds[s])} | " + " | ".join(cells) + " |")
     with open(path, newline="") as fh:
         every = list(csv.DictReader(fh))
+    ranking_table(values)
     rounds_table(every)
     cities_table(every)
 
