@@ -60,6 +60,23 @@ def trained_global(folder: Path, logs: Path, size: str, steps: int) -> Path:
     return g1
 
 
+def two_edges(folder: Path, logs: Path, *train: str) -> dict[str, Path]:
+    """g0.fedrc (the tiny camvid11 model at 32x32) and edges ``a`` and ``b`` trained from
+    it on ``logs/city-a`` and ``city-b`` with the ingest options ``train``: paths by name,
+    and the folder as ``dir``."""
+    from fedrc_edge.cli import main
+
+    g0 = folder / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--out", str(g0)]) == 0
+    out = {"dir": folder, "g0": g0}
+    for e, city in (("a", "city-a"), ("b", "city-b")):
+        out[e] = folder / f"{e}.fedrc"
+        assert main(["ingest", str(logs / city), "--base", str(g0), "--edge-id", e, *train,
+                     "--out", str(out[e])]) == 0
+    return out
+
+
 def write_edge(path: Path, tensors: dict[str, torch.Tensor], **kw: Any) -> Path:
     write_checkpoint(path, header(**kw), tensors, force=True)
     return path

@@ -17,19 +17,13 @@ import torch
 from fedrc_edge.cli import main
 from fedrc_edge.formats.checkpoint import write_checkpoint
 
+from .helpers import two_edges
+
 
 @pytest.fixture(scope="module")
 def fed(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dict[str, Path]:
-    d = tmp_path_factory.mktemp("counters")
-    g0 = d / "g0.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "32x32", "--out", str(g0)]) == 0
-    out = {"dir": d, "g0": g0}
-    for e, city in (("a", "city-a"), ("b", "city-b")):
-        out[e] = d / f"{e}.fedrc"
-        assert main(["ingest", str(example_logs / city), "--base", str(g0), "--edge-id", e,
-                     "--local-steps", "2", "--edge-rounds", "2", "--out", str(out[e])]) == 0
-    return out
+    return two_edges(tmp_path_factory.mktemp("counters"), example_logs, "--local-steps", "2",
+                     "--edge-rounds", "2")
 
 
 def _head(path: Path) -> dict[str, object]:

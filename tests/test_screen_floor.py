@@ -22,6 +22,8 @@ from fedrc_edge.cli import main
 from fedrc_edge.formats.checkpoint import write_checkpoint
 from fedrc_edge.maths.update_floor import DEFAULT_MIN_UPDATE_SCALE
 
+from .helpers import two_edges
+
 NORMS = Path(__file__).parent / "data" / "camvid-screen-norms.csv"
 RATIO = 10.0  # --max-update-ratio's default
 
@@ -30,16 +32,7 @@ RATIO = 10.0  # --max-update-ratio's default
 def honest(tmp_path_factory: pytest.TempPathFactory, example_logs: Path) -> dict[str, Path]:
     """g0 and two honest edges after one local step each (the held-out attack suite's
     training: the smallest honest update there is)."""
-    d = tmp_path_factory.mktemp("floor")
-    g0 = d / "g0.fedrc"
-    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
-                 "--input-size", "32x32", "--out", str(g0)]) == 0
-    out = {"dir": d, "g0": g0}
-    for e, city in (("a", "city-a"), ("b", "city-b")):
-        out[e] = d / f"{e}.fedrc"
-        assert main(["ingest", str(example_logs / city), "--base", str(g0), "--edge-id", e,
-                     "--local-steps", "1", "--out", str(out[e])]) == 0
-    return out
+    return two_edges(tmp_path_factory.mktemp("floor"), example_logs, "--local-steps", "1")
 
 
 def reversed_update(honest: dict[str, Path], factor: float) -> Path:
