@@ -4,8 +4,8 @@ definition, percent) at rounds 13 and 40, mean ± std over the seeds run so far,
 paper's figure beside each (the paper reports one value per configuration, at its end);
 then the paper's ranking beside ours (each metric: ranks, who falls behind FedAvg,
 Spearman's rho); rounds to target on both definitions (paper, dataset) and both horizons (13, 40),
-FedRC's reduction against FedAvg beside the paper's four figures, and every city's mIoU at
-round 40 with the worst marked. Only finished runs (40 rounds) count.
+FedRC's reduction against FedAvg beside the paper's four figures, and every city's value of
+each metric at round 40 with the worst marked. Only finished runs (40 rounds) count.
 
 Rounds to target, the rule written before the run (docs/results/camvid.md): the target is
 95% of the best of FedAvg's mean curve within the horizon; a run reaches it at the first
@@ -118,16 +118,17 @@ def rounds_table(rows: list[dict[str, str]]) -> None:
             reductions[(d, h, m)] for d in ("paper", "dataset") for h in HORIZONS) + " |")
 
 
-def cities_table(rows: list[dict[str, str]]) -> None:
-    """Every city's mIoU at round 40 (paper definition, mean over seeds), worst in bold."""
+def cities_table(rows: list[dict[str, str]], metric: str = "mIoU") -> None:
+    """Every city's ``metric`` at round 40 (paper definition, mean over seeds), worst in
+    bold."""
     groups = sorted({r["group"] for r in rows if r["group"]})
-    print("\n#### mIoU by test city at round 40 (paper definition, mean over seeds)\n")
+    print(f"\n#### {metric} by test city at round 40 (paper definition, mean over seeds)\n")
     print("| configuration | " + " | ".join(groups) + " | worst |")
     print("|---|" + "---|" * (len(groups) + 1))
     for s in PAPER:
         means = {}
         for g in groups:
-            curves = [c for (cs, _), c in finished_curves(rows, "paper", "mIoU", g).items()
+            curves = [c for (cs, _), c in finished_curves(rows, "paper", metric, g).items()
                       if cs == s]
             if curves:
                 means[g] = statistics.mean(c[40] for c in curves)
@@ -235,7 +236,8 @@ def main(path: str) -> None:
         every = list(csv.DictReader(fh))
     ranking_table(values)
     rounds_table(every)
-    cities_table(every)
+    for m in METRICS:
+        cities_table(every, m)
 
 
 if __name__ == "__main__":
