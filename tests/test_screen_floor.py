@@ -85,7 +85,7 @@ def _rows() -> list[dict[str, str]]:
 def test_the_replayed_rounds_cover_the_table() -> None:
     rows = _rows()
     runs = {r["run"] for r in rows}
-    assert len(runs) >= 14, sorted(runs)
+    assert len(runs) >= 44, sorted(runs)  # every run of the table: 5 or 3 seeds an entry
     for run in runs:
         assert {int(r["round"]) for r in rows if r["run"] == run} == set(range(1, 41)), run
     assert {r["group"] for r in rows} == {"parameters", "running_mean", "running_var"}
