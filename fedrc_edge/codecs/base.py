@@ -12,6 +12,7 @@ round's encoding dropped is carried to the next round's delta.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -53,7 +54,7 @@ class Encoded:
 
 
 @dataclass(frozen=True)
-class Codec:
+class Codec(ABC):
     """An update codec with its parameter values (checked at construction)."""
 
     values: Mapping[str, float | str] = field(default_factory=dict)
@@ -79,12 +80,14 @@ class Codec:
         """The header's record of this codec: its name and every parameter's value."""
         return {"name": self.name, "params": dict(self.values)}
 
+    @abstractmethod
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:
-        raise NotImplementedError
+        """The stored tensors of one tensor's delta (formats/codecs.md §2)."""
 
+    @abstractmethod
     def decode(self, name: str, stored: Mapping[str, torch.Tensor],
                shape: tuple[int, ...]) -> torch.Tensor:
-        raise NotImplementedError
+        """The delta of shape ``shape``, after checking the stored form (§3)."""
 
     def compress(self, name: str, delta: torch.Tensor,
                  carry: torch.Tensor | None) -> tuple[Encoded, torch.Tensor | None]:
