@@ -23,6 +23,7 @@ from ..formats.checkpoint import (
     dumps_header,
     open_checkpoint,
 )
+from ..formats.compressed import check_codec, open_decoded
 from ..formats.header import ChildRecord, GaussianRecord, Header, ScreeningRecord
 from ..formats.provenance import file_input, provenance
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
@@ -118,6 +119,10 @@ def _check_edges(edges: list[Checkpoint], roster: Roster | None, allow_shared_lo
             raise _not_the_base(base.path, h, f"this is round {base.header.round}")
         if h.model != first.header.model:
             raise FedrcError(f"{where}: model {h.model.to_json()} differs from {first.path}'s")
+        if base is not None and base.header.codec is not None:
+            check_codec(h, base.header.codec, where)
+        elif h.codec != first.header.codec:
+            check_codec(h, first.header.codec, where)
         if base is not None:  # the base's rules are the rules, not what the edges report
             check_base_rules(where, h.strategy, base.header.strategy, str(base.path))
         elif h.strategy != first.header.strategy:
@@ -184,6 +189,7 @@ def merge(
         edges.sort(key=lambda e: e.header.id)
         if opts.base_path is not None:
             base = open_checkpoint(opts.base_path)
+        edges = [open_decoded(e, base) for e in edges]
         _check_edges(edges, opts.roster, opts.allow_shared_logs, base)
         strategy = strategy_from_json(edges[0].header.strategy.to_json(),
                                       f"{edges[0].path}: strategy")
@@ -492,7 +498,8 @@ def _global_header(edges: list[Checkpoint], base: Checkpoint | None, stats: list
         stats=GaussianRecord(p.n, p.mean, p.var), children=children,
         label_pixels=_pooled_labels(edges), base=head.base,
         provenance=provenance(config, inputs, seed=None),
-        signer=None if opts.sign_key is None else opts.sign_key.signer_record())
+        signer=None if opts.sign_key is None else opts.sign_key.signer_record(),
+        codec=head.codec if base is None or base.header.codec is None else base.header.codec)
 
 
 def _bounded(strategy: Strategy, opts: MergeOptions) -> bool:

@@ -76,9 +76,16 @@ class Codec(ABC):
     def param(self, name: str) -> float | str:
         return self.values[name]
 
+    def record_params(self) -> dict[str, float | int | str]:
+        """Every parameter's value as the header records it (a whole-number parameter as
+        an integer: ``block=256``)."""
+        whole = {p.name for p in self.params if isinstance(p.default, int)}
+        return {k: int(v) if k in whole and isinstance(v, float) else v
+                for k, v in self.values.items()}
+
     def record(self) -> dict[str, object]:
         """The header's record of this codec: its name and every parameter's value."""
-        return {"name": self.name, "params": dict(self.values)}
+        return {"name": self.name, "params": self.record_params()}
 
     @abstractmethod
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:

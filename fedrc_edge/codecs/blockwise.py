@@ -26,7 +26,7 @@ class Int8(Codec):
     summary: ClassVar[str] = "blockwise int8: one signed byte a weight and a float32 " \
                              "scale a block"
     params: ClassVar[tuple[Param, ...]] = (
-        Param("block", 256.0, "values a float32 scale covers (an integer)", 1, 2 ** 24),)
+        Param("block", 256, "values a float32 scale covers (an integer)", 1, 2 ** 24),)
 
     @property
     def block(self) -> int:

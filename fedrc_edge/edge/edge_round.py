@@ -45,6 +45,9 @@ from ..vehicle_logs.fleet import (
 from .executors import Executor, LocalExecutor, VehicleJob
 from .frames import FrameCache, VehicleFrames
 from .state_dir import StateDir
+from ..codecs import Codec
+from ..formats.compressed import codec_of, encode_update
+from ..formats.header import CodecRecord
 from .training import TrainConfig, TrainResult, planned_steps
 
 
@@ -80,6 +83,9 @@ class IngestOptions:
     robust: RobustRule | None = None  # a robust rule over the vehicles in place of the mean
     # the clip bound's floor: this fraction of the start's norm
     min_update_scale: float = DEFAULT_MIN_UPDATE_SCALE
+    # how the contribution's parameters are stored (None: the codec the base records, or
+    # none); a lossy codec keeps what it dropped in the state folder (error feedback)
+    compress: Codec | None = None
 
     def __post_init__(self) -> None:
         integer("--seed", self.seed)
@@ -100,6 +106,17 @@ class IngestOptions:
         if self.weighting is not None and self.weighting != chosen.weighting:
             raise UsageError(f"--weighting {self.weighting} contradicts the base's weighting "
                              f"{chosen.weighting} (chosen at init)")
+        if self.compress is not None and header.codec is not None \
+                and self.compress.record() != header.codec.to_json():
+            raise UsageError(f"--compress {CodecRecord.from_json(self.compress.record()).text()}"
+                             f" contradicts the federation's codec {header.codec.text()} (the "
+                             "base records it)")
+
+    def codec(self, header: Header) -> Codec:
+        """The codec of this contribution: the one asked for, else the base's."""
+        if self.compress is not None:
+            return self.compress
+        return codec_of(header.codec, "the base")
 
 
 def _seed(*parts: object) -> int:
@@ -200,6 +217,9 @@ def _ingest(logdirs: Sequence[str | Path], base: Base, out: Location, opts: Inge
     states = {("vehicle", vid): _flat(st) for vid, st in done.vehicle_state.items()}
     if done.edge_state:
         states[("edge", opts.edge_id)] = _flat(done.edge_state)
+    c = opts.codec(base.header)
+    if c.name != "none":
+        tensors, header = _compressed(c, tensors, header, base, sd, opts.edge_id, states)
     return _commit(out, header, tensors, opts, sd, base.sha256, states)
 
 
@@ -585,6 +605,28 @@ def _nested(flat: dict[str, torch.Tensor]) -> KeyedTensors:
         key, param = name.split(".", 1)
         out.setdefault(key, {})[param] = t
     return out
+
+
+CARRY = "carry"  # the state folder's kind for a codec's error feedback
+
+
+def _compressed(c: Codec, tensors: dict[str, torch.Tensor], header: Header, base: Base,
+                sd: StateDir | None, edge_id: str,
+                states: dict[tuple[str, str], dict[str, torch.Tensor]]
+                ) -> tuple[dict[str, torch.Tensor], Header]:
+    """The contribution's tensors as the codec stores them (formats/codecs.md), the delta
+    from the base plus what the last round's encoding dropped; what this one drops is
+    committed with the checkpoint, in the state folder."""
+    if sd is None and not c.lossless:
+        raise UsageError(f"--compress {c.name} keeps what it drops for the next round "
+                         "(error feedback): it needs --state-dir")
+    shapes = {k: tuple(t.shape) for k, t in tensors.items()}
+    carry = {k.split(".", 1)[1]: t for k, t in sd.load(CARRY, edge_id, shapes).items()} \
+        if sd is not None else {}
+    stored, left = encode_update(c, tensors, base.tensors, carry)
+    if left:
+        states[(CARRY, edge_id)] = {f"{CARRY}.{k}": t for k, t in left.items()}
+    return stored, replace(header, codec=CodecRecord.from_json(c.record()))
 
 
 def _flat(nested: KeyedTensors) -> dict[str, torch.Tensor]:

@@ -56,7 +56,7 @@ def state_file_name(kind: str, ident: str) -> str:
 
 ROUND_NAME = re.compile(r"[0-9]{6}-[0-9a-f]{16}")  # RRRRRR-SHA16: a round folder we wrote
 # a state file, or the temp file of one whose writer was killed (atomic.AtomicFile's names)
-STATE_NAME = re.compile(r"(vehicle|edge)-[^/]+\.safetensors|\.(vehicle|edge)-[^/]+"
+STATE_NAME = re.compile(r"(vehicle|edge|carry)-[^/]+\.safetensors|\.(vehicle|edge|carry)-[^/]+"
                         r"\.safetensors\.[A-Za-z0-9_]+\.tmp")
 SHA256 = re.compile(r"[0-9a-f]{64}")
 MAX_POINTER = 1 << 16

@@ -24,18 +24,20 @@ from ..strategies.robust import RobustRule, robust_from_json
 from .attacks import Attack
 
 if TYPE_CHECKING:
+    from ..codecs import Codec
     from ..vehicle_logs.fleet import VehicleDoc
 
 METRICS = HEADLINE
 LITERAL = MEANS[len(HEADLINE):]  # never-predicted classes left out
 SCORES = MEANS
 COLUMNS = ("run", "strategy", "seed", "round", "definition", *SCORES, "covers",
-           "seconds", "group")  # group: a test subfolder (a city, a sequence); "" the whole set
+           "seconds", "group",  # group: a test subfolder (a city, a sequence); "" the whole set
+           "bytes_up", "bytes_down")  # the round's bytes: all edges' contributions, downloads
 DEFINITIONS = ("paper", "dataset")
 
 # the keys of a [[strategy]] entry that are not the algorithm's parameters
 ENTRY_KEYS = ("name", "weighting", "label", "tiers", "seeds", "rounds", "robust", "attack",
-              "max_update_ratio")
+              "max_update_ratio", "compress")
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,7 @@ class StrategyEntry:
     robust: RobustSpec | None = None
     attack: Attack | None = None
     max_update_ratio: float | None = None
+    compress: str | None = None  # the entry's codec (NAME[:PARAMS]; else the file's)
 
     @staticmethod
     def from_json(obj: Mapping[str, Any]) -> StrategyEntry:
@@ -96,8 +99,10 @@ class StrategyEntry:
             _opt(int, obj.get("rounds")),
             RobustSpec.from_json(obj["robust"], where) if obj.get("robust") else None,
             Attack.from_json(attack) if attack else None,
-            _opt(float, obj.get("max_update_ratio")))
+            _opt(float, obj.get("max_update_ratio")), _opt(str, obj.get("compress")))
         entry.strategy()  # an unknown algorithm or a bad parameter: refused at once
+        if entry.compress is not None:
+            entry_codec(entry.compress, where)
         return entry
 
     def strategy(self) -> Strategy:
@@ -114,7 +119,7 @@ class StrategyEntry:
 
     def to_json(self) -> dict[str, object]:
         out: dict[str, object] = {"name": self.name, **dict(self.params)}
-        for key in ("weighting", "label", "tiers", "rounds", "max_update_ratio"):
+        for key in ("weighting", "label", "tiers", "rounds", "max_update_ratio", "compress"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         if self.seeds is not None:
@@ -155,6 +160,7 @@ class ExperimentFile:
     ray_address: str | None = None
     robust: RobustSpec | None = None
     max_update_ratio: float = 10.0
+    compress: str = "none"  # every entry's codec unless it names its own
 
     @staticmethod
     def from_json(obj: Mapping[str, Any]) -> ExperimentFile:
@@ -187,9 +193,13 @@ class ExperimentFile:
     def runs(self) -> list[Run]:
         """One run per strategy entry and seed; an entry's seeds and rounds may override the
         file's (a longer horizon for the algorithms the comparison turns on)."""
-        return [Run(entry.label or entry.strategy().label(), entry, seed,
-                    entry.rounds if entry.rounds is not None else self.rounds)
+        return [Run(entry.label or _codec_label(entry.strategy().label(), self.codec(entry)),
+                    entry, seed, entry.rounds if entry.rounds is not None else self.rounds)
                 for entry in self.strategy for seed in (entry.seeds or self.seeds)]
+
+    def codec(self, entry: StrategyEntry) -> Codec:
+        """The entry's codec (its own, else the file's)."""
+        return entry_codec(entry.compress or self.compress, f"[[strategy]] {entry.name!r}")
 
     def rules(self, entry: StrategyEntry) -> RunRules:
         """The entry's robust rule, update screen and attack (else the file's)."""
@@ -199,6 +209,24 @@ class ExperimentFile:
                         spec.tiers if spec else "cloud",
                         entry.max_update_ratio if entry.max_update_ratio is not None
                         else self.max_update_ratio, entry.attack)
+
+
+def entry_codec(text: str, where: str) -> Codec:
+    """A ``compress`` value of an experiment file (bad: bad input, exit 3)."""
+    from ..codecs import parse_codec
+
+    try:
+        return parse_codec(text)
+    except UsageError as exc:
+        raise FedrcError(f"{where}: compress: {exc}") from exc
+
+
+def _codec_label(label: str, c: Codec) -> str:
+    """A run's label with its codec when it has one (``FedRC [int8]``)."""
+    if c.name == "none":
+        return label
+    params = ",".join(f"{k}={v}" for k, v in c.record_params().items())
+    return f"{label} [{c.name}{':' + params if params else ''}]"
 
 
 def _opt(kind: type, value: Any) -> Any:
@@ -284,6 +312,8 @@ class MetricsRow:
     covers: str = ""
     seconds: float | None = None
     group: str = ""
+    bytes_up: int | None = None  # the edges' contributions of the round, in bytes
+    bytes_down: int | None = None  # what the edges downloaded to start the round
 
     @property
     def key(self) -> RoundKey:
@@ -300,10 +330,12 @@ class MetricsRow:
             m: None if cells.get(m) in (None, "", "None") else float(str(cells[m]))
             for m in SCORES}
         seconds = cells.get("seconds")
+        up, down = cells.get("bytes_up"), cells.get("bytes_down")
         return MetricsRow(str(cells["run"]), str(cells["strategy"]), int(str(cells["seed"])),
                           int(str(cells["round"])), str(cells["definition"]),
                           Scores.of(scores), cells.get("covers") or "",
-                          float(seconds) if seconds else None, cells.get("group") or "")
+                          float(seconds) if seconds else None, cells.get("group") or "",
+                          int(up) if up else None, int(down) if down else None)
 
     def to_csv(self) -> dict[str, str]:
         """The row's cells as written (scores as Python writes a float, seconds to 0.01)."""
@@ -313,6 +345,8 @@ class MetricsRow:
             v = getattr(self.scores, m)
             out[m] = "" if v is None else str(v)
         out["seconds"] = "" if self.seconds is None else f"{self.seconds:.2f}"
+        out["bytes_up"] = "" if self.bytes_up is None else str(self.bytes_up)
+        out["bytes_down"] = "" if self.bytes_down is None else str(self.bytes_down)
         return out
 
 

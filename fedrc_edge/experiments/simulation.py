@@ -21,7 +21,9 @@ from typing import Any
 
 from ..applications.evaluation import evaluate
 from ..cloud.cloud_round import MergeOptions, merge
+from ..cloud.downlink import publish_global
 from ..cloud.first_global import init_global
+from ..codecs import Codec
 from ..edge.edge_round import IngestOptions, ingest
 from ..edge.executors import Executor, make_executor
 from ..edge.frames import FrameCache
@@ -30,6 +32,8 @@ from ..errors import FedrcError, UsageError
 from ..files.atomic import write_bytes
 from ..files.config_files import packaged_schema, read_toml, validate
 from ..files.guards import SPLIT_NAMES
+from ..files.storage import sha256 as file_sha256
+from ..formats.global_delta import rebuild_global
 from ..formats.header import Header
 from ..maths.weights import child_weights
 from ..runtime.tracking import EventLog, log_merge, require_tensorboard, run_folder
@@ -345,9 +349,11 @@ def _run(exp: Experiment, s: _Session) -> SimulationResult:
 def _round(exp: Experiment, s: _Session, run: Run, rules: RunRules, rnd: int, g: Path,
            nxt: Path) -> None:
     """One round of one run: its edges trained (those not on disk yet), attacked if the
-    run says so, merged into ``nxt``, scored on the test set and recorded."""
+    run says so, merged into ``nxt`` (through the run's codec both ways), scored on the
+    test set and recorded with the bytes it moved."""
     t0 = time.perf_counter()
     rdir = exp.out / run.dirname
+    c = exp.file.codec(run.entry)
     edges, todo = [], []
     for edir in exp.edges:
         e = rdir / f"r{rnd:03d}" / f"{edir.name}.fedrc"
@@ -357,25 +363,58 @@ def _round(exp: Experiment, s: _Session, run: Run, rules: RunRules, rnd: int, g:
                              state_dir=rdir / "state" / edir.name,
                              read=ReadOptions(cache_dir=exp.out / "stats-cache"), force=True,
                              frame_cache=s.frames if s.executor.name == "local" else None,
-                             robust=rules.at("edge"))
+                             robust=rules.at("edge"), compress=c)
         if not e.is_file():
             todo.append((edir, g, e, opts))
         edges.append(e)
     for _ in s.executor.map(_ingest_edge, todo):  # the round's edges, in parallel on Ray
         pass
     _attack(rules, [job[2] for job in todo], g, rnd)
-    merged = merge(edges, nxt, MergeOptions(base_path=g, force=True,
-                                            max_update_ratio=rules.max_update_ratio,
-                                            robust=rules.at("cloud")))
+    merged_to = nxt if c.name == "none" else rdir / f"merged-r{rnd:03d}.fedrc"
+    merged = merge(edges, merged_to, MergeOptions(base_path=g, force=True,
+                                                  max_update_ratio=rules.max_update_ratio,
+                                                  robust=rules.at("cloud")))
+    if c.name != "none":
+        _down(rdir, rnd, c, merged_to, g, nxt)
+    moved = (sum(e.stat().st_size for e in edges), _downloaded(rdir, rnd, g) * len(edges))
     ev = evaluate(nxt, [exp.test], device=s.device, by_folder=True)
     if s.tensorboard is not None:
         _track_round(s.tensorboard, run.dirname, rnd, ev, merged.header)
     secs = time.perf_counter() - t0
-    _record_round(exp.out, run, rnd, _metric_rows(run, rnd, secs, ev),
+    rows = [replace(x, bytes_up=moved[0], bytes_down=moved[1])
+            for x in _metric_rows(run, rnd, secs, ev)]
+    _record_round(exp.out, run, rnd, rows,
                   Confusion.from_json({"strategy": run.label, "round": rnd,
                                        "classes": ev["classes"], "matrix": ev["confusion"]}))
     s.say(f"{run.label} seed {run.seed} round {rnd}/{run.rounds}: mIoU "
           f"{ev['paper']['mIoU']:.2f} (paper) {ev['dataset']['mIoU']:.2f} (dataset), "
-          f"{secs:.1f} s")
+          f"{moved[0] / 2**20:.2f} MiB up, {moved[1] / 2**20:.2f} MiB down, {secs:.1f} s")
     if exp.file.keep == "globals" and rnd > 1:
         shutil.rmtree(rdir / f"r{rnd - 1:03d}", ignore_errors=True)
+
+
+def _down(rdir: Path, rnd: int, c: Codec, merged: Path, g: Path, nxt: Path) -> None:
+    """The round's global as the cloud publishes it under codec ``c`` (``nxt``, and its
+    delta from ``g``), checked as an edge rebuilds it: the same sha256."""
+    carry = rdir / "state" / "cloud"
+    carry.mkdir(parents=True, exist_ok=True)
+    dl = publish_global(merged, g, file_sha256(g), nxt, _delta(rdir, rnd), c,
+                        carry / f"carry-r{rnd - 1:03d}.safetensors",
+                        carry / f"carry-r{rnd:03d}.safetensors", force=True)
+    check = rdir / f".rebuilt-r{rnd:03d}.fedrc"
+    rebuild_global(dl.delta_path, g, check, force=True)  # refused unless sha256 matches
+    check.unlink()
+    merged.unlink()
+    (carry / f"carry-r{rnd - 2:03d}.safetensors").unlink(missing_ok=True)
+
+
+def _delta(rdir: Path, rnd: int) -> Path:
+    return rdir / f"delta-r{rnd:03d}.fedrc"
+
+
+def _downloaded(rdir: Path, rnd: int, g: Path) -> int:
+    """What one edge downloaded to start round ``rnd``: the delta of the round before when
+    the cloud published one (an edge that took part holds the global it is taken
+    against), else the whole global."""
+    delta = _delta(rdir, rnd - 1)
+    return delta.stat().st_size if rnd > 1 and delta.is_file() else g.stat().st_size

@@ -111,6 +111,31 @@ class StrategyRecord:
 
 
 @dataclass(frozen=True)
+class CodecRecord:
+    """``codec``: how the file's parameter tensors are stored (formats/codecs.md §4): the
+    codec's name and every parameter's value; absent means ``none``."""
+
+    name: str
+    params: Mapping[str, JSONValue] = field(default_factory=dict)
+    extra: Extra = ()
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, JSONValue]) -> Self:
+        return cls(obj["name"], dict(obj.get("params") or {}),
+                   _extra(obj, ("name", "params")))
+
+    def to_json(self) -> dict[str, JSONValue]:
+        out: dict[str, JSONValue] = {"name": self.name, "params": dict(self.params)}
+        out.update(self.extra)
+        return out
+
+    def text(self) -> str:
+        """``NAME[:PARAM=VALUE,...]``, as ``--compress`` takes it."""
+        params = ",".join(f"{k}={v}" for k, v in self.params.items())
+        return f"{self.name}:{params}" if params else self.name
+
+
+@dataclass(frozen=True)
 class GaussianRecord(_Plain):
     """``stats``: a node's image Gaussian as it reports it (n images, mean, variance); the
     cloud checks it before it weighs (``cloud.screening``)."""
@@ -341,6 +366,7 @@ class Header:
     start_loss: float | None = None  # an edge's: its vehicles' start losses, frame-weighted
     signer: Signer | None = None
     screening: ScreeningRecord | None = None
+    codec: CodecRecord | None = None  # absent: codec none (the tensors stored whole)
     format: str = "fedrc-checkpoint"
     version: int = 1
     extra: Extra = field(default=())
@@ -362,6 +388,7 @@ class Header:
             signer=None if obj.get("signer") is None else Signer.from_json(obj["signer"]),
             screening=None if obj.get("screening") is None
             else ScreeningRecord.from_json(obj["screening"]),
+            codec=None if obj.get("codec") is None else CodecRecord.from_json(obj["codec"]),
             format=obj["format"], version=obj["version"],
             extra=_extra(obj, _HEADER_KEYS))
 
@@ -386,8 +413,15 @@ class Header:
             out["signer"] = self.signer.to_json()
         if self.screening is not None:
             out["screening"] = self.screening.to_json()
+        if self.codec is not None:
+            out["codec"] = self.codec.to_json()
         out.update(self.extra)
         return out
+
+    @property
+    def codec_name(self) -> str:
+        """The codec the file's tensors are stored with (``none`` when absent)."""
+        return "none" if self.codec is None else self.codec.name
 
 
 _HEADER_KEYS = (*_known(Header),)

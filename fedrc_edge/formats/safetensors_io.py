@@ -101,31 +101,7 @@ class SafetensorsFile:
         raw = self.source.pread(hlen, 8)
         if len(raw) != hlen or not raw.startswith(b"{"):
             raise FedrcError(f"{where}: not a safetensors file (bad header)")
-        try:
-            header = bounded_json.loads(raw.decode("utf-8"))
-        except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError, JsonLimitError
-            raise FedrcError(f"{where}: safetensors header is not valid JSON ({exc})") from exc
-        if not isinstance(header, dict):
-            raise FedrcError(f"{where}: safetensors header is not an object")
-        metadata = header.pop("__metadata__", {}) or {}
-        if not isinstance(metadata, dict) or not all(
-            isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()
-        ):
-            raise FedrcError(f"{where}: safetensors __metadata__ must map strings to strings")
-        if len(header) > MAX_TENSORS:
-            raise FedrcError(f"{where}: too many tensors ({len(header)})")
-        data_size = self.size - 8 - hlen
-        tensors = []
-        for name, entry in header.items():
-            tensors.append(_tensor_info(where, name, entry, data_size))
-        tensors.sort(key=lambda t: t.start)
-        pos = 0
-        for t in tensors:
-            if t.start != pos:
-                raise FedrcError(f"{where}: tensor {t.name!r} overlaps or leaves a gap")
-            pos = t.end
-        if pos != data_size:
-            raise FedrcError(f"{where}: data area is {data_size} bytes, tensors cover {pos}")
+        metadata, tensors = parse_header_json(where, raw, self.size - 8 - hlen)
         return raw, metadata, tensors
 
     def read_bytes(self, info: TensorInfo, start: int = 0, end: int | None = None
@@ -176,6 +152,38 @@ class SafetensorsFile:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+
+def parse_header_json(where: str, raw: bytes, data_size: int
+                      ) -> tuple[dict[str, str], list[TensorInfo]]:
+    """A safetensors header's metadata and tensors (by offset), every entry bounded and the
+    tensors checked to tile a data area of ``data_size`` bytes exactly."""
+    try:
+        header = bounded_json.loads(raw.decode("utf-8"))
+    except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError, JsonLimitError
+        raise FedrcError(f"{where}: safetensors header is not valid JSON ({exc})") from exc
+    if not isinstance(header, dict):
+        raise FedrcError(f"{where}: safetensors header is not an object")
+    metadata = header.pop("__metadata__", {}) or {}
+    if not isinstance(metadata, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()
+    ):
+        raise FedrcError(f"{where}: safetensors __metadata__ must map strings to strings")
+    if len(header) > MAX_TENSORS:
+        raise FedrcError(f"{where}: too many tensors ({len(header)})")
+    tensors = []
+    for name, entry in header.items():
+        tensors.append(_tensor_info(where, name, entry, data_size))
+    tensors.sort(key=lambda t: t.start)
+    pos = 0
+    for t in tensors:
+        if t.start != pos:
+            raise FedrcError(f"{where}: tensor {t.name!r} overlaps or leaves a gap")
+        pos = t.end
+    if pos != data_size:
+        raise FedrcError(f"{where}: data area is {data_size} bytes, tensors cover {pos}")
+    return metadata, tensors
 
 
 def _tensor_info(where: str, name: str, entry: object, data_size: int) -> TensorInfo:

@@ -1,0 +1,240 @@
+"""A checkpoint whose parameter tensors an update codec stores (formats/codecs.md §4): which
+tensors a codec encodes, an update's stored tensors against its base with error feedback,
+and a view that reads a compressed contribution as the float32 checkpoint it stands for.
+
+The view is what lets the merge stream compressed edges exactly as it streams plain ones:
+its tensors are the base's names, dtypes and shapes, and a piece of a tensor is the base's
+piece plus the decoded delta's (each tensor decoded once, when its first piece is read).
+Hashes and signatures stay over the bytes as stored: ``hash_and_verify`` and
+``signature`` read the real file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+import torch
+
+from ..codecs import SIDE_PREFIX, Codec, CodecError, codec
+from ..codecs.base import numel_of
+from ..errors import FedrcError, UsageError
+from ..strategies.base import is_parameter
+from .checkpoint import STATE_PREFIX, Checkpoint
+from .header import CodecRecord, Header
+from .safetensors_io import SafetensorsFile, TensorInfo, bytes_to_flat, tensor_bytes
+from .signing import SIGNATURE_TENSOR, SignatureCheck
+
+
+def encodes(name: str, dtype: str) -> bool:
+    """Whether a tensor is stored by the codec (§1): a float32 parameter, not a BatchNorm
+    buffer, an integer or the signature, or a parameter's float32 state tensor."""
+    if dtype != "F32" or name == SIGNATURE_TENSOR:
+        return False
+    return is_parameter(param_of(name), True)
+
+
+def param_of(name: str) -> str:
+    """The parameter a tensor belongs to: a state tensor ``__fedrc__.KEY.PARAM``'s PARAM,
+    else the tensor itself."""
+    if name.startswith(STATE_PREFIX):
+        return name[len(STATE_PREFIX):].split(".", 1)[-1]
+    return name
+
+
+def codec_of(record: CodecRecord | None, where: str) -> Codec:
+    """The codec a header names (``none`` when it names none), its parameters checked: an
+    unknown codec or parameter in a file is bad input (exit 3), not wrong use."""
+    if record is None:
+        return codec("none")
+    try:
+        return codec(record.name, dict(record.params))
+    except UsageError as exc:
+        raise FedrcError(f"{where}: codec: {exc}") from exc
+
+
+def encode_update(c: Codec, values: Mapping[str, torch.Tensor],
+                  base: Mapping[str, torch.Tensor], carry: Mapping[str, torch.Tensor]
+                  ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """The stored tensors of ``values`` against ``base`` (each encoded tensor's delta from
+    the base's same-named tensor, or from zero for a state tensor the base lacks, plus its
+    carry; the rest whole), in ``values``' order, and the next carry (what the encoding
+    dropped, by tensor name; empty for a lossless codec)."""
+    stored: dict[str, torch.Tensor] = {}
+    new_carry: dict[str, torch.Tensor] = {}
+    for name, value in values.items():
+        b = base.get(name)
+        if b is None and name.startswith(STATE_PREFIX):
+            b = torch.zeros_like(value)
+        if c.name == "none" or b is None or b.shape != value.shape \
+                or not encodes(name, _dtype(value)):
+            stored[name] = value
+            continue
+        before = carry.get(name)
+        enc, left = c.compress(name, (value.float() - b.float()).flatten(),
+                               None if before is None else before.float().flatten())
+        stored.update(enc.tensors)
+        if left is not None:
+            new_carry[name] = left.reshape(value.shape)
+    return stored, new_carry
+
+
+def rebuilt(base: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """A tensor's value from its base and decoded delta: the one float32 sum that every
+    party computes (the cloud's published global and the edges' rebuild agree bit for bit)."""
+    return (base.float().flatten() + delta.float().flatten()).reshape(base.shape)
+
+
+def _dtype(t: torch.Tensor) -> str:
+    return {torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+            torch.float64: "F64"}.get(t.dtype, "other")
+
+
+@dataclass(frozen=True)
+class _Slot:
+    """One tensor of the view: as the base lays it out, where its bytes come from."""
+
+    info: TensorInfo  # its virtual place (base dtype and shape)
+    real: TensorInfo  # the payload (or whole tensor) in the real file
+    encoded: bool
+
+
+class DecodedFile:
+    """A compressed contribution read as the float32 file it stands for: the tensors of
+    the real file, each encoded one as the base's F32 tensor of the same name (§4), the
+    side tensors hidden. Read-only; checked against the codec and the base on opening
+    (every stored tensor accounted for), each tensor decoded when first read."""
+
+    def __init__(self, real: SafetensorsFile, c: Codec, base: SafetensorsFile,
+                 where: str) -> None:
+        self.real, self.codec, self.base, self.where = real, c, base, where
+        self.path, self.size = real.path, real.size
+        self.header_bytes, self.metadata = real.header_bytes, real.metadata
+        self.source, self.data_offset = real.source, real.data_offset
+        self._slots = self._layout()
+        self.tensors = [s.info for s in self._slots]
+        self.by_name = {s.info.name: s.info for s in self._slots}
+        self._slot = {s.info.name: s for s in self._slots}
+        self._cached: tuple[str, bytearray] | None = None
+
+    def _layout(self) -> list[_Slot]:
+        slots, pos = [], 0
+        sides = {t.name for t in self.real.tensors if t.name.startswith(SIDE_PREFIX)}
+        used: set[str] = set()
+        for t in self.real.tensors:
+            if t.name.startswith(SIDE_PREFIX):
+                continue
+            shape = self._base_shape(t.name)
+            if shape is not None:
+                info = TensorInfo(t.name, "F32", shape, pos, pos + 4 * numel_of(shape))
+                used |= {n for n in sides if n.startswith(f"{SIDE_PREFIX}{t.name}/")}
+            else:
+                info = TensorInfo(t.name, t.dtype, t.shape, pos, pos + t.nbytes)
+            slots.append(_Slot(info, t, shape is not None))
+            pos = info.end
+        stray = sorted(sides - used)
+        if stray:
+            raise CodecError("layout", stray[0], f"{self.where}: is a side tensor of no "
+                             "encoded tensor of the base")
+        return slots
+
+    def _base_shape(self, name: str) -> tuple[int, ...] | None:
+        """The shape of an encoded tensor (its base's, or for a state tensor the base
+        lacks, its parameter's), None for a tensor stored whole."""
+        b = self.base.by_name.get(name)
+        if b is None and name.startswith(STATE_PREFIX):
+            b = self.base.by_name.get(param_of(name))
+        if b is None or not encodes(name, b.dtype):
+            return None
+        return b.shape
+
+    def _decoded(self, name: str) -> bytearray:
+        """Tensor ``name``'s float32 value bytes (base + decoded delta), cached until the
+        next tensor is read (the merge reads a tensor's pieces in order)."""
+        if self._cached is not None and self._cached[0] == name:
+            return self._cached[1]
+        slot = self._slot[name]
+        stored = {slot.real.name: self.real.read(slot.real.name)}
+        prefix = f"{SIDE_PREFIX}{name}/"
+        for t in self.real.tensors:
+            if t.name.startswith(prefix):
+                stored[t.name] = self.real.read(t.name)
+        try:
+            delta = self.codec.decode(name, stored, slot.info.shape)
+        except CodecError as exc:
+            raise CodecError(exc.kind, exc.field, f"{self.where}: {exc}") from None
+        start = self.base.by_name.get(name)
+        value = rebuilt(self.base.read(name), delta) if start is not None else \
+            delta.float().reshape(slot.info.shape)
+        data = bytearray(tensor_bytes(value))
+        self._cached = (name, data)
+        return data
+
+    def read_into(self, info: TensorInfo, start: int, view: memoryview) -> memoryview:
+        slot = self._slot[info.name]
+        if not slot.encoded:
+            return self.real.read_into(slot.real, start, view)
+        if not 0 <= start <= start + len(view) <= info.nbytes:
+            raise FedrcError(f"{self.where}: byte range outside tensor {info.name!r}")
+        view[:] = memoryview(self._decoded(info.name))[start:start + len(view)]
+        return view
+
+    def read_bytes(self, info: TensorInfo, start: int = 0, end: int | None = None
+                   ) -> bytearray:
+        stop = info.nbytes if end is None else end
+        data = bytearray(stop - start)
+        self.read_into(info, start, memoryview(data))
+        return data
+
+    def read(self, name: str) -> torch.Tensor:
+        info = self.by_name.get(name)
+        if info is None:
+            raise FedrcError(f"{self.where}: no tensor {name!r}")
+        flat = bytes_to_flat(self.read_bytes(info), info.dtype)
+        return flat.reshape(info.shape)
+
+    def iter_tensors(self) -> Iterator[tuple[str, torch.Tensor]]:
+        for info in self.tensors:
+            yield info.name, self.read(info.name)
+
+    def close(self) -> None:
+        self.real.close()
+
+
+class DecodedCheckpoint(Checkpoint):
+    """A compressed contribution opened against its base: its tensors as ``DecodedFile``
+    reads them; its hash and signature over the file as stored."""
+
+    def __init__(self, real: Checkpoint, base: Checkpoint) -> None:
+        self.stored = real
+        where = str(real.path)
+        view = DecodedFile(real.file, codec_of(real.header.codec, where), base.file, where)
+        super().__init__(real.path, real.header, view)  # type: ignore[arg-type]
+
+    decoded = True
+
+    def signature(self) -> bytes | None:
+        return self.stored.signature()
+
+    def hash_and_verify(self) -> tuple[str, SignatureCheck]:
+        return self.stored.hash_and_verify()
+
+
+def open_decoded(e: Checkpoint, base: Checkpoint | None) -> Checkpoint:
+    """``e`` as the merge reads it: itself when stored whole (codec ``none``), else its
+    decoded view against ``base``, without which it cannot be decoded."""
+    if e.header.codec_name == "none":
+        return e
+    if base is None:
+        raise FedrcError(f"{e.path}: is stored with codec {e.header.codec_name}: merging it "
+                         "needs --base (the global its delta is taken against)")
+    return DecodedCheckpoint(e, base)
+
+
+def check_codec(header: Header, federation: CodecRecord | None, where: str) -> None:
+    """A contribution's codec is its federation's (the base's record; absent: ``none``)."""
+    want = "none" if federation is None else federation.text()
+    have = "none" if header.codec is None else header.codec.text()
+    if have != want:
+        raise FedrcError(f"{where}: codec {have} is not this federation's ({want}, as the "
+                         "base records it)")
