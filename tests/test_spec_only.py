@@ -233,10 +233,12 @@ def test_a_spec_only_experiment_file(tmp_path: Path, logs: Any) -> None:
     _run("simulate", str(exp))
     rows = (tmp_path / "out" / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("run,strategy,seed,round,definition,mIoU")
-    assert rows[0].endswith(",group")  # formats/experiment.md: "" is the whole test set
-    whole = [r for r in rows[1:] if r.endswith(",")]
+    assert rows[0].endswith(",group,bytes_up,bytes_down")  # formats/experiment.md
+    cells = [r.split(",") for r in rows[1:]]
+    whole = [c for c in cells if c[-3] == ""]  # "" is the whole test set
     assert len(whole) == 10 * 2  # the default 10 rounds, two definitions each
-    groups = {r.rsplit(",", 1)[1] for r in rows[1:]} - {""}
+    assert all(int(c[-2]) > 0 and int(c[-1]) > 0 for c in cells)  # bytes up and down
+    groups = {c[-3] for c in cells} - {""}
     assert len(rows) == 1 + 10 * 2 * (1 + len(groups))  # and each test subfolder the same
     assert (tmp_path / "out" / "convergence-paper.png").stat().st_size > 0
 

@@ -17,7 +17,7 @@ import typer
 from .. import __version__
 from ..errors import FedrcError, UsageError
 from ..files import backends
-from . import checkpoints, cloud, edge, experiments, keys, logs, watch
+from . import checkpoints, cloud, edge, experiments, keys, logs, policy, watch
 from .common import (
     LOCAL,
     interrupted,
@@ -47,6 +47,7 @@ COMMANDS: tuple[tuple[str, Callable[..., None]], ...] = (
     ("export", checkpoints.export), ("status", watch.status),
 )
 GROUPS = (("cloud", cloud.cloud_app), ("edge", edge.edge_app), ("keys", keys.keys_app))
+cloud.cloud_app.command("policy")(policy.cloud_policy)
 for _name, _command in COMMANDS:
     app.command(_name)(_command)
 for _name, _group in GROUPS:

@@ -20,6 +20,7 @@ from .common import (
     LOCAL,
     LOCS,
     ClipFactorOpt,
+    CompressOpt,
     ConfigOpt,
     DeviceOpt,
     FedArg,
@@ -39,6 +40,7 @@ from .common import (
     TensorboardOpt,
     TrimBetaOpt,
     TrustedKeysOpt,
+    codec_option,
     emit,
     emit_written,
     given_params,
@@ -105,11 +107,13 @@ def init(
                                    "or .pth)."),
     ] = None,
     sign_key: SignKeyOpt = None,
+    compress: CompressOpt = None,
     force: ForceOpt = False,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Create the round-0 global checkpoint: model, label space and strategy of a federation."""
+    """Create the round-0 global checkpoint: model, label space, strategy and update codec
+    of a federation."""
     from ..cloud.first_global import init_global
     from ..maths.labels import SPACES
     from ..models import MODELS
@@ -126,7 +130,7 @@ def init(
     key = load_key(sign_key)
     res = init_global(out, model, label_space, strat,
                       parse_size(input_size) if input_size else None, seed, backbone_weights,
-                      force, key)
+                      force, key, codec_option(compress))
     h = res.header
     emit(
         {"path": res.path, "sha256": res.sha256, "round": 0, "model": h.model.to_json(),
@@ -242,6 +246,7 @@ def cloud_start(
     max_contributions: Annotated[int | None, typer.Option(
         help="Contributions a round looks at, at most (default: the roster's edges, or "
              "64 without one).")] = None,
+    compress: CompressOpt = None,
     by_folder: Annotated[bool, typer.Option(
         "--by-folder", help="With --eval-logs: also score each immediate subfolder (a "
                             "city) as `fedrc evaluate --by-folder` does.")] = False,
@@ -274,7 +279,8 @@ def cloud_start(
                                                          1.0, low_open=True),
                   robust_json(robust_rule(robust, clip_factor, trim_beta, krum_f, krum_m)),
                   integer("--max-contributions", max_contributions if max_contributions
-                          is not None else (edges or 64), 1))
+                          is not None else (edges or 64), 1),
+                  _codec_rule(compress))
     if by_folder and not eval_logs:
         raise UsageError("--by-folder needs --eval-logs")
     if label_space is not None:
@@ -366,35 +372,7 @@ def cloud_run(
         emit(last.to_json(), True, "")
 
 
-@cloud_app.command("policy")
-def cloud_policy(
-    fed: FedArg,
-    trusted_keys: Annotated[Path, typer.Option("--trusted-keys", **LOCAL, help="The "
-                                               "federation's roster (the cloud and every "
-                                               "edge).")],
-    principal: Annotated[list[str] | None, typer.Option(
-        "--principal", help="ID=ARN: the AWS principal of a party (repeatable; default "
-                            "arn:aws:iam::ACCOUNT-ID:user/fedrc-ID).")] = None,
-    as_json: JsonOpt = False,
-) -> None:
-    """Print what each party may do at the store: for s3:// the bucket policy (one
-    statement per principal) and each principal's IAM policy, where the cloud writes
-    everything and edge ID writes only its own contributions; for a folder, the owner and
-    mode of each folder. Apply them with your store's tools."""
-    from ..cloud.store_policy import store_policy
-
-    principals = {}
-    for item in principal or []:
-        ident, sep, arn = item.partition("=")
-        if not sep or not ident or not arn:
-            raise UsageError(f"--principal {item!r}: expected ID=ARN")
-        principals[ident] = arn
-    roster = roster_from(trusted_keys)
-    assert roster is not None
-    policy = store_policy(str(fed), sorted(roster.fingerprints), principals)
-    if as_json or policy.bucket_policy is not None:
-        emit(policy.to_json(), True, "")
-        return
-    emit(policy.to_json(), False, "\n".join(
-        f"{r['path']:<60} owner {r['owner']:<16} mode {r['mode']}  # {r['why']}"
-        for r in policy.folders))
+def _codec_rule(text: str | None) -> dict[str, object] | None:
+    """``--compress`` as the manifest's rule (None: the base's codec, else none)."""
+    codec = codec_option(text)
+    return None if codec is None else codec.record()

@@ -18,6 +18,7 @@ from ..files import storage
 from ..files.storage import PathOrURL
 
 if TYPE_CHECKING:
+    from ..codecs import Codec
     from ..formats.checkpoint import Written
     from ..strategies.robust import RobustRule
 
@@ -145,6 +146,23 @@ MaxChunkOpt = Annotated[
 
 
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:N.")]
+
+
+CompressOpt = Annotated[
+    str | None,
+    typer.Option(metavar="CODEC",
+                 help="How updates are stored (formats/codecs.md): none, f16, bf16, "
+                      "int8[:block=256] or topk[:k=0.01,values=f16|int8]; see `fedrc "
+                      "codecs`. Lossy codecs keep what they drop for the next round.")]
+
+
+def codec_option(text: str | None) -> Codec | None:
+    """``--compress``'s codec (None when not given)."""
+    if text is None:
+        return None
+    from ..codecs import parse_codec
+
+    return parse_codec(text)
 
 
 ExecutorOpt = Annotated[

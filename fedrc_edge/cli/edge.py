@@ -15,6 +15,7 @@ from .common import (
     LOCS,
     AllowSplitsOpt,
     ClipFactorOpt,
+    CompressOpt,
     ConfigOpt,
     DeviceOpt,
     ExecutorOpt,
@@ -37,6 +38,7 @@ from .common import (
     TensorboardOpt,
     TrimBetaOpt,
     TrustedKeysOpt,
+    codec_option,
     decode_limits,
     emit,
     emit_written,
@@ -106,6 +108,7 @@ def ingest(
     max_chunk_bytes: MaxChunkOpt = 1 << 30,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
+    compress: CompressOpt = None,
     robust: RobustOpt = None,
     clip_factor: ClipFactorOpt = None,
     trim_beta: TrimBetaOpt = None,
@@ -139,7 +142,8 @@ def ingest(
                          allow_splits=allow_splits,
                          allow_label_loss=allow_label_loss, tensorboard=tensorboard,
                          strategy=strategy, weighting=weighting,
-                         robust=robust_rule(robust, clip_factor, trim_beta, krum_f, krum_m))
+                         robust=robust_rule(robust, clip_factor, trim_beta, krum_f, krum_m),
+                         compress=codec_option(compress))
     ex = make_executor(executor, ray_address)
     try:
         with progress(f"fedrc ingest {edge_id}", not as_json) as sink:

@@ -46,7 +46,8 @@ def publish_global(exact: str | Path, prev: str | Path, prev_sha256: str, out: s
     header, values = load_all(exact)
     values.pop(SIGNATURE_TENSOR, None)
     _, prev_values = load_all(prev)
-    carry = _read_carry(carry_in)
+    carry = {k: t for k, t in _read_carry(carry_in).items()  # another layout's: none
+             if k in values and t.shape == values[k].shape and t.dtype == torch.float32}
     published, encoded, left = encode_global(c, values, prev_values, carry)
     head = replace(header, codec=CodecRecord.from_json(c.record()))
     staged = stage_checkpoint(out, head, published, force=force, sign_key=sign_key)

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import torch
 
+from ..codecs import Codec
 from ..errors import UsageError
 from ..files.guards import check_output
 from ..formats.checkpoint import Written, write_checkpoint
-from ..formats.header import Header, ModelRecord, StrategyRecord
+from ..formats.header import CodecRecord, Header, ModelRecord, StrategyRecord
 from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, SigningKey
 from ..maths.labels import default_input_size, target_space
@@ -29,9 +30,12 @@ def init_global(
     backbone_weights: str | Path | None = None,
     force: bool = False,
     sign_key: SigningKey | None = None,
+    codec: Codec | None = None,
 ) -> Written:
     """Write the round-0 global checkpoint (signed with ``sign_key`` if given). The input
-    size defaults to the label space's (``labels.DEFAULT_INPUT_SIZE``)."""
+    size defaults to the label space's (``labels.DEFAULT_INPUT_SIZE``). ``codec``, when
+    given and not ``none``, is recorded as the federation's: every contribution to it and
+    every global after it is stored with it (formats/codecs.md §4)."""
     integer("--seed", seed)
     check_output(out, [backbone_weights] if backbone_weights is not None else [], force)
     space = target_space(label_space)
@@ -51,7 +55,9 @@ def init_global(
         kind="global", id=CLOUD_ID, round=0,
         model=ModelRecord(model, space.num_classes, space.name, input_size),
         strategy=StrategyRecord.from_json(strategy.to_json()), stats=None, children=(),
-        base=None, provenance=provenance(config, inputs, seed=seed))
+        base=None, provenance=provenance(config, inputs, seed=seed),
+        codec=None if codec is None or codec.name == "none"
+        else CodecRecord.from_json(codec.record()))
     return write_checkpoint(out, header, tensors, force=force, sign_key=sign_key)
 
 

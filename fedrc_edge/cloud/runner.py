@@ -14,9 +14,10 @@ the files alone, so a cloud killed anywhere is resumed by running it again
 from __future__ import annotations
 
 import secrets
+import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NotRequired, TypedDict
 
@@ -24,6 +25,7 @@ from ..errors import ClaimError, FedrcError, UsageError
 from ..files import storage
 from ..files.storage import Location, location
 from ..formats.checkpoint import Written, open_checkpoint, read_header
+from ..formats.compressed import check_codec, codec_of, open_decoded
 from ..formats.federation import (
     MAX_IGNORED,
     MAX_SMALL,
@@ -48,12 +50,13 @@ from ..formats.federation import (
     write_record,
     write_refusals,
 )
-from ..formats.header import Header, StrategyRecord
+from ..formats.header import CodecRecord, Header, StrategyRecord
 from ..formats.provenance import created_at
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, TrustError, require_valid
 from ..maths.metrics import HEADLINE, Worst
 from ..strategies.robust import robust_from_json
 from .cloud_round import Merged, MergeOptions, check_edge_alone, merge
+from .downlink import publish_global
 from .screening import check_base_rules
 
 Say = Callable[[str], None]
@@ -80,7 +83,7 @@ def start_federation(fed: str | Path, base: str | Path, rules: Rules,
     if storage.read_if_present(layout.manifest, MAX_SMALL) is not None:
         raise FedrcError(f"{fed}: a federation exists there already; starting again is a "
                          "new federation: give another folder or prefix")
-    sha = _check_base(base, roster)
+    sha, rules = _check_base(base, roster, rules)
     settings = eval_settings or EvalSettings()
     if eval_logs:
         try:
@@ -132,18 +135,26 @@ def _new_manifest(sha: str, rules: Rules, roster: Roster | None, sign_key: Signi
     return manifest if sign_key is None else manifest.signed(sign_key)
 
 
-def _check_base(base: str | Path, roster: Roster | None) -> str:
+def _check_base(base: str | Path, roster: Roster | None, rules: Rules) -> tuple[str, Rules]:
     """The base is a global checkpoint whose signature holds (with a roster: the cloud's);
-    returns its sha256."""
+    returns its sha256, and the rules with the base's codec when the rules name none (a
+    codec the base records is the federation's; another one is refused)."""
     with open_checkpoint(base) as ck:
         if ck.header.kind != "global":
             raise FedrcError(f"{base}: is an {ck.header.kind} checkpoint; a federation "
                              "starts from a global checkpoint (fedrc init)")
         sha, check = ck.hash_and_verify()
+        recorded = ck.header.codec
     require_valid(str(base), check)
     if roster is not None:
         roster.check(str(base), CLOUD_ID, check)
-    return sha
+    wanted = rules.codec_record
+    if recorded is not None and wanted is not None and recorded.text() != wanted.text():
+        raise UsageError(f"--compress {wanted.text()} contradicts the base's codec "
+                         f"{recorded.text()} (chosen at fedrc init)")
+    if recorded is not None and wanted is None:
+        rules = replace(rules, codec=recorded.to_json())
+    return sha, rules
 
 
 @dataclass(frozen=True)
@@ -289,8 +300,9 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
     roster = manifest.roster_of(f"{layout.root} (manifest roster)")
     base = storage.info(cur.global_loc)
     rules = read_header(cur.global_loc).strategy if base is not None else None
-    fresh = [_precheck(c, cur, None if base is None else base.size, roster, rules)
-             for c in objs.contributions if c.id not in refused]
+    fresh = [_precheck(c, cur, None if base is None else base.size, roster, rules,
+                       manifest.rules.codec_record) for c in objs.contributions
+             if c.id not in refused]
     for outcome in (o for o in fresh if isinstance(o, EdgeOutcome)):
         refused[outcome.id] = outcome
         say(f"round {r}: refused {outcome.id} ({outcome.kind}): {outcome.reason}")
@@ -301,7 +313,8 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
     merge_opts = _merge_options(manifest, cur, opts, roster)  # merge's writer sweeps temps
     while len(kept) >= manifest.rules.min_edges and kept:
         try:
-            return merge([c.loc for c in kept], out, merge_opts)
+            return _merge_publish(layout, manifest, cur, r, [c.loc for c in kept], out,
+                                  merge_opts, opts)
         except FedrcError as exc:
             culprit = next((c for c in kept if str(exc).startswith(f"{c.loc}:")), None)
             if culprit is None:
@@ -317,6 +330,32 @@ def _merge_round(layout: Layout, manifest: Manifest, cur: Current, objs: RoundOb
     return None
 
 
+def _merge_publish(layout: Layout, manifest: Manifest, cur: Current, r: int,
+                   edges: list[Location], out: Location, merge_opts: MergeOptions,
+                   opts: CloudOptions) -> Merged | Written:
+    """The merge into round r's global at ``out``; with a codec, the merge's exact global
+    (a local temp file) becomes the published one, ``G_{r-1} + decode(delta)``, with its
+    delta and the cloud's carry beside it (cloud/downlink.py): the global first, so that
+    the round is merged exactly when its global exists; a delta or carry a killed cloud did
+    not write costs the edges a whole download, or the error feedback a round."""
+    record = manifest.rules.codec_record
+    if record is None:
+        return merge(edges, out, merge_opts)
+    c = codec_of(record, "the manifest")
+    with tempfile.TemporaryDirectory(prefix="fedrc-merge-") as tmp:
+        exact = Path(tmp) / "exact.fedrc"
+        merged = merge(edges, exact, replace(merge_opts, sign_key=None))
+        prev = read_round(layout, manifest, cur.round)
+        key = opts.sign_key
+        published = publish_global(
+            exact, cur.global_loc, cur.global_sha256 or storage.sha256(cur.global_loc), out,
+            layout.delta_path(r, manifest.seal_for(key, r, "delta", CLOUD_ID)), c,
+            prev.carry.loc if prev.carry is not None else None,
+            layout.carry_path(r, manifest.seal_for(key, r, "carry", CLOUD_ID)), key)
+    return Merged(published.global_.path, published.global_.sha256, published.global_.header,
+                  merged.warnings)
+
+
 def _merge_options(manifest: Manifest, cur: Current, opts: CloudOptions,
                    roster: Roster | None) -> MergeOptions:
     rules = manifest.rules
@@ -328,20 +367,27 @@ def _merge_options(manifest: Manifest, cur: Current, opts: CloudOptions,
 
 
 def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Roster | None,
-              rules: StrategyRecord | None = None) -> EdgeOutcome | None:
+              rules: StrategyRecord | None = None, codec: CodecRecord | None = None
+              ) -> EdgeOutcome | None:
     """A contribution checked once before any merge, from what costs no tensor read: its
-    size against the base's (from the listing), then its bounded header (merge's header
-    checks, its id against the folder's, its base against the round's global, its strategy
-    against that global's ``rules``)."""
-    if base_size is not None and not base_size // SIZE_FACTOR <= c.size <= \
-            SIZE_FACTOR * base_size + (64 << 20):
+    size against the base's (from the listing; a compressed one only from above), then its
+    bounded header (merge's header checks, on a compressed one's decoded layout against
+    the round's global; its id against the folder's, its base against the round's global,
+    its strategy against that global's ``rules``, its codec against the manifest's)."""
+    low = base_size // SIZE_FACTOR if base_size is not None and codec is None else 0
+    if base_size is not None and not low <= c.size <= SIZE_FACTOR * base_size + (64 << 20):
         return EdgeOutcome(c.id, "", "refused", None, f"{c.size} bytes, where round "
                            f"{cur.round}'s global has {base_size}: not a contribution to it",
                            "invalid")
     try:
         with open_checkpoint(c.loc) as ck:
-            check_edge_alone(ck, roster)
             h = ck.header
+            check_codec(h, codec, str(c.loc))
+            if h.codec_name == "none":
+                check_edge_alone(ck, roster)
+            else:
+                with open_checkpoint(cur.global_loc) as base:
+                    check_edge_alone(open_decoded(ck, base), roster)
             if h.id != c.id:
                 raise FedrcError(f"{c.loc}: claims id {h.id!r} from {c.id!r}'s folder")
             if cur.global_sha256 is not None and (h.base is None

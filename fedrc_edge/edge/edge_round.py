@@ -12,12 +12,14 @@ from pathlib import Path
 
 import torch
 
+from ..codecs import Codec
 from ..errors import FedrcError, UsageError
 from ..files import storage
 from ..files.guards import check_folder_writable, check_not_splits, check_output, check_readable
 from ..files.storage import Location, location
 from ..formats.checkpoint import Written, open_checkpoint, stage_checkpoint
-from ..formats.header import BaseRef, ChildRecord, FileRecord, GaussianRecord, Header
+from ..formats.compressed import codec_of, encode_update
+from ..formats.header import BaseRef, ChildRecord, CodecRecord, FileRecord, GaussianRecord, Header
 from ..formats.provenance import file_input, provenance
 from ..formats.signing import CLOUD_ID, Roster, SigningKey, require_valid
 from ..maths.labels import check_compatible, label_space
@@ -45,9 +47,6 @@ from ..vehicle_logs.fleet import (
 from .executors import Executor, LocalExecutor, VehicleJob
 from .frames import FrameCache, VehicleFrames
 from .state_dir import StateDir
-from ..codecs import Codec
-from ..formats.compressed import codec_of, encode_update
-from ..formats.header import CodecRecord
 from .training import TrainConfig, TrainResult, planned_steps
 
 

@@ -22,6 +22,7 @@ from ..files.resumable import ResumeFolder, resumable_uploads
 from ..files.storage import location
 from ..formats.checkpoint import read_header
 from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
+from ..formats.global_delta import rebuild_global
 from ..runtime.progress import ProgressSink
 from .edge_round import IngestOptions, ingest
 
@@ -75,6 +76,7 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
             return EdgeAction("nothing-to-do", r + 1, f"round {r + 1}: edge {me} has "
                               "contributed; waiting for the cloud to close it", str(mine))
         break
+    base = _local_global(layout, manifest, r, base, opts, say)
     found = read_header(base).round
     if found != r:
         raise FedrcError(f"{base}: is round {found}'s global under round {r}'s name; "
@@ -104,6 +106,42 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
 
 
 UPLOADS = "uploads"  # in a local --state-dir: contributions whose upload may resume
+GLOBALS = "globals"  # in a local --state-dir: the newest global, for the next round's delta
+
+
+def _local_global(layout: Layout, manifest: Manifest, r: int, base: storage.Location,
+                  opts: IngestOptions, say: Callable[[str], None] | None
+                  ) -> storage.Location:
+    """Where this round trains from. In a federation with a codec and a local state
+    folder, a local copy of round r's global: rebuilt from the copy of round r - 1's this
+    edge kept and round r's delta (formats/codecs.md §5: the cloud's global to the byte,
+    or refused), else downloaded whole (an edge that missed rounds, or a round whose delta
+    the cloud did not publish); only the newest copy is kept. Otherwise the global itself."""
+    state = None if opts.state_dir is None else storage.local_path(location(opts.state_dir))
+    if manifest.rules.codec_record is None or state is None:
+        return base
+    folder = state / GLOBALS
+    folder.mkdir(parents=True, exist_ok=True)
+    ident = manifest.identity[:16]  # another federation's copies are never taken for these
+    mine = folder / f"global-{ident}-r{r:06d}.fedrc"
+    prev = folder / f"global-{ident}-r{r - 1:06d}.fedrc"
+    if not mine.is_file():
+        delta = read_round(layout, manifest, r).delta if r > 0 else None
+        how = "downloaded whole"
+        if delta is not None and prev.is_file():
+            try:
+                rebuild_global(delta.loc, prev, mine)
+                how = f"rebuilt from round {r - 1}'s and its delta ({delta.size} bytes)"
+            except FedrcError as exc:  # a delta against another base: take the whole one
+                how = f"downloaded whole (the delta did not rebuild it: {exc})"
+        if not mine.is_file():
+            storage.copy_file(base, mine)
+        if say is not None:
+            say(f"round {r}'s global: {how}")
+    for old in folder.glob("global-*.fedrc"):
+        if old != mine:
+            old.unlink()
+    return mine
 
 
 def _resume_folder(fed: str | Path, opts: IngestOptions) -> ResumeFolder | None:

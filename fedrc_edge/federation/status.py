@@ -20,12 +20,12 @@ from ..formats.federation import (
     Layout,
     Manifest,
     OutcomeDoc,
-    RulesDoc,
     current_round,
     read_manifest,
     read_record,
     read_round,
 )
+from ..formats.federation_rules import RulesDoc
 from ..formats.signing import Roster
 
 TRUST_SIGNED = ("signed: every object is checked against the roster's keys; what no key "

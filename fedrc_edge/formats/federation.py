@@ -25,6 +25,7 @@ from typing import Any, NotRequired, TypedDict
 from ..errors import FedrcError, UsageError
 from ..files import bounded_json, storage
 from ..files.storage import Listed, Location, encode_id
+from .federation_rules import Rules, opt_float
 from .header import Signer
 from .record_metrics import check_metrics
 from .seals import record_holds, seal, seal_holds, sign_record
@@ -68,6 +69,16 @@ class Layout:
     def record_path(self, r: int, seal_hex: str | None) -> Location:
         return storage.join(self.round_folder(r), _sealed("record", seal_hex, ".json"))
 
+    def delta_path(self, r: int, seal_hex: str | None) -> Location:
+        """Round r's global as a delta from round r - 1's (formats/codecs.md §5), beside
+        the whole global, in a federation with a codec."""
+        return storage.join(self.round_folder(r), _sealed("delta", seal_hex, ".fedrc"))
+
+    def carry_path(self, r: int, seal_hex: str | None) -> Location:
+        """What the cloud's encoding of round r's delta dropped (its error feedback, read
+        by the cloud alone when it publishes round r + 1)."""
+        return storage.join(self.round_folder(r), _sealed("carry", seal_hex, ".safetensors"))
+
     def refusals_path(self, r: int, digest: str, seal_hex: str | None) -> Location:
         """One object of refusals (the cloud's, named by its content's digest)."""
         return storage.join(self.round_folder(r), _sealed(f"refused.{digest}", seal_hex,
@@ -85,59 +96,6 @@ class Layout:
 
 def _sealed(stem: str, seal_hex: str | None, ext: str) -> str:
     return f"{stem}.{seal_hex}{ext}" if seal_hex else f"{stem}{ext}"
-
-
-class RulesDoc(TypedDict):
-    """The manifest's ``rules`` (formats/federation.md)."""
-
-    quorum: int
-    min_edges: int
-    deadline_s: float | None
-    rounds: int | None
-    max_update_ratio: float
-    drop_outliers: bool
-    max_weight: float | None
-    max_contributions: int
-    robust: NotRequired[dict[str, object]]
-
-
-@dataclass(frozen=True)
-class Rules:
-    """How rounds close and what the cloud's merge checks (``fedrc cloud start``)."""
-
-    quorum: int
-    min_edges: int = 1
-    deadline_s: float | None = None  # after the previous round closed, on the cloud's clock
-    rounds: int | None = None  # the federation ends after this round
-    max_update_ratio: float = 10.0
-    drop_outliers: bool = False
-    max_weight: float | None = None
-    robust: Mapping[str, Any] | None = None  # the merge's robust rule: {"rule": ..., params}
-    max_contributions: int = 64  # contributions a round looks at (default: the roster's edges)
-
-    def to_json(self) -> RulesDoc:
-        out = RulesDoc(
-            quorum=self.quorum, min_edges=self.min_edges, deadline_s=self.deadline_s,
-            rounds=self.rounds, max_update_ratio=self.max_update_ratio,
-            drop_outliers=self.drop_outliers, max_weight=self.max_weight,
-            max_contributions=self.max_contributions)
-        if self.robust is not None:
-            out["robust"] = dict(self.robust)
-        return out
-
-    @classmethod
-    def from_json(cls, obj: Mapping[str, Any]) -> Rules:
-        robust = obj.get("robust")  # optional: manifests before robust rules have none
-        return cls(int(obj["quorum"]), int(obj["min_edges"]), _opt_float(obj["deadline_s"]),
-                   None if obj["rounds"] is None else int(obj["rounds"]),
-                   float(obj["max_update_ratio"]), bool(obj["drop_outliers"]),
-                   _opt_float(obj["max_weight"]),
-                   dict(robust) if isinstance(robust, Mapping) else None,
-                   int(obj["max_contributions"]))
-
-
-def _opt_float(value: Any) -> float | None:
-    return None if value is None else float(value)
 
 
 @dataclass(frozen=True)
@@ -425,7 +383,7 @@ class EdgeOutcome:
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> EdgeOutcome:
         return cls(str(obj["id"]), str(obj["sha256"]), str(obj["status"]),
-                   _opt_float(obj.get("weight")), obj.get("reason"), obj.get("kind"))
+                   opt_float(obj.get("weight")), obj.get("reason"), obj.get("kind"))
 
 
 @dataclass(frozen=True)
@@ -513,6 +471,8 @@ class RoundObjects:
     refusals: tuple[Listed, ...]
     contributions: tuple[Contribution, ...]
     ignored: tuple[Ignored, ...]
+    delta: Listed | None = None  # the global as a delta from the round before (a codec's)
+    carry: Listed | None = None  # the cloud's error feedback (read by the cloud alone)
 
 
 def read_round(layout: Layout, manifest: Manifest, r: int) -> RoundObjects:
@@ -532,6 +492,8 @@ class _RoundSort:
         self.globals: list[Listed] = []
         self.records: list[Listed] = []
         self.refusals: list[Listed] = []
+        self.deltas: list[Listed] = []
+        self.carries: list[Listed] = []
         self.edges: dict[str, Contribution] = {}
         self.ignored: list[Ignored] = []
         self.ids = {encode_id(i): i for i in (manifest.keys or {}) if i != CLOUD_ID}
@@ -548,7 +510,9 @@ class _RoundSort:
     def _cloud_object(self, e: Listed) -> None:
         for role, ext, into in (("global", ".fedrc", self.globals),
                                 ("record", ".json", self.records),
-                                ("refused", ".json", self.refusals)):
+                                ("refused", ".json", self.refusals),
+                                ("delta", ".fedrc", self.deltas),
+                                ("carry", ".safetensors", self.carries)):
             if not (e.rel.startswith(role + ".") or e.rel == role + ext) \
                     or not e.rel.endswith(ext):
                 continue
@@ -602,7 +566,9 @@ class _RoundSort:
                             self.records[0] if self.records else None,
                             tuple(self.refusals), tuple(edges[:cap]),
                             tuple(sorted(self.ignored, key=lambda i: (i.kind == "unknown-name",
-                                                                       i.path))))
+                                                                       i.path))),
+                            self.deltas[0] if self.deltas else None,
+                            self.carries[0] if self.carries else None)
 
 
 def read_record(manifest: Manifest, objs: RoundObjects) -> tuple[RoundRecord | None,
