@@ -260,7 +260,8 @@ class WeightingRow(TypedDict):
 def strategies(as_json: JsonOpt = False) -> None:
     """List the federated algorithms: parameters (default and range), default weighting,
     the tiers their server rule can act at, and the state they keep; then the weightings
-    any of them can use (--weighting), with their parameters."""
+    any of them can use (--weighting), with their parameters; then the update codecs
+    (--compress), with theirs."""
     from ..maths.weight_bound import DEFAULT_BOUND
     from ..strategies import ALGORITHMS
     from ..strategies.params import MAX_WEIGHT
@@ -296,5 +297,15 @@ def strategies(as_json: JsonOpt = False) -> None:
                  f"{'none' if DEFAULT_BOUND is None else format(DEFAULT_BOUND, 'g')}, unless "
                  "--max-weight; absent: no bound; at the cloud an edge's n is held to plausible "
                  "limits instead: formats/strategies.md)")
-    emit({"strategies": rows, "weightings": weightings,
+    from ..codecs import CODECS
+
+    codecs = [WeightingRow(name=c.name, summary=c.summary, reference="formats/codecs.md",
+                           params=_param_rows(c.params)) for c in CODECS.values()]
+    lines.append("update codecs (--compress CODEC[:PARAM=VALUE,...] at fedrc init, cloud "
+                 "start or ingest):")
+    for c in codecs:
+        lines.append(f"  {c['name']:<10} {c['summary']}")
+        lines += [f"          {p['name']} = {p['default']} in {p['range']}: {p['help']}"
+                  for p in c["params"]]
+    emit({"strategies": rows, "weightings": weightings, "codecs": codecs,
           "bound": {**bound, "init_default": DEFAULT_BOUND}}, as_json, "\n".join(lines))

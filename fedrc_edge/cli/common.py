@@ -153,7 +153,7 @@ CompressOpt = Annotated[
     typer.Option(metavar="CODEC",
                  help="How updates are stored (formats/codecs.md): none, f16, bf16, "
                       "int8[:block=256] or topk[:k=0.01,values=f16|int8]; see `fedrc "
-                      "codecs`. Lossy codecs keep what they drop for the next round.")]
+                      "strategies`. Lossy codecs keep what they drop for the next round.")]
 
 
 def codec_option(text: str | None) -> Codec | None:

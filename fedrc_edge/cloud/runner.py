@@ -382,7 +382,7 @@ def _precheck(c: Contribution, cur: Current, base_size: int | None, roster: Rost
     try:
         with open_checkpoint(c.loc) as ck:
             h = ck.header
-            check_codec(h, codec, str(c.loc))
+            check_codec(h, codec, str(c.loc), "as its manifest says")
             if h.codec_name == "none":
                 check_edge_alone(ck, roster)
             else:

@@ -15,15 +15,16 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import ClassVar
-
-import torch
+from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import FedrcError, UsageError
 from ..strategies.params import Param
 
+if TYPE_CHECKING:
+    import torch
+
 SIDE_PREFIX = "__fedrc_codec__/"
-Stored = dict[str, torch.Tensor]
+Stored = dict[str, "torch.Tensor"]
 
 
 def side_name(name: str, part: str) -> str:
@@ -134,9 +135,12 @@ def take(stored: Mapping[str, torch.Tensor], key: str, dtypes: tuple[torch.dtype
 
 
 def _dtype_name(d: torch.dtype) -> str:
+
     return str(d).removeprefix("torch.")
 
 
 def check_finite(t: torch.Tensor, key: str) -> None:
+    import torch
+
     if t.numel() and not bool(torch.isfinite(t.float()).all()):
         raise CodecError("non-finite", key, "holds a value that is not finite")

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
-
-import torch
+from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import UsageError
 from ..strategies.params import Param
 from .base import Codec, CodecError, Encoded, check_finite, numel_of, side_name, take
+
+if TYPE_CHECKING:
+    import torch
 
 
 def blocks(numel: int, block: int) -> int:
@@ -39,6 +40,8 @@ class Int8(Codec):
                              f"{self.values['block']!r}")
 
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:
+        import torch
+
         x = delta.detach().float().flatten()
         b, n = self.block, x.numel()
         nb = blocks(n, b)
@@ -52,6 +55,8 @@ class Int8(Codec):
 
     def decode(self, name: str, stored: Mapping[str, torch.Tensor],
                shape: tuple[int, ...]) -> torch.Tensor:
+        import torch
+
         n, b = numel_of(shape), self.block
         q = take(stored, name, (torch.int8,), n)
         key = side_name(name, "scales")

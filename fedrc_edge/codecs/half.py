@@ -5,19 +5,28 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
-
-import torch
+from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import FedrcError
 from .base import Codec, Encoded, check_finite, numel_of, take
 
+if TYPE_CHECKING:
+    import torch
+
 
 @dataclass(frozen=True)
 class _Half(Codec):
-    dtype: ClassVar[torch.dtype] = torch.float16
+    dtype_name: ClassVar[str] = "float16"
+
+    @property
+    def dtype(self) -> torch.dtype:
+        import torch
+
+        return getattr(torch, self.dtype_name)
 
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:
+        import torch
+
         t = delta.detach().float().flatten().to(self.dtype)
         if t.numel() and not bool(torch.isfinite(t).all()):
             raise FedrcError(f"{name}: the delta does not fit {self.name} (a value beyond "
@@ -41,4 +50,4 @@ class F16(_Half):
 class BF16(_Half):
     name: ClassVar[str] = "bf16"
     summary: ClassVar[str] = "the delta in bfloat16 (2 bytes a weight, float32's range)"
-    dtype: ClassVar[torch.dtype] = torch.bfloat16
+    dtype_name: ClassVar[str] = "bfloat16"

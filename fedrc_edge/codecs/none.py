@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
-
-import torch
+from typing import TYPE_CHECKING, ClassVar
 
 from .base import Codec, Encoded, check_finite, numel_of, take
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,8 @@ class NoCodec(Codec):
 
     def decode(self, name: str, stored: Mapping[str, torch.Tensor],
                shape: tuple[int, ...]) -> torch.Tensor:
+        import torch
+
         t = take(stored, name, (torch.float32,), numel_of(shape))
         check_finite(t, name)
         return t.reshape(shape)

@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
-
-import torch
+from typing import TYPE_CHECKING, ClassVar
 
 from ..strategies.params import Param
 from .base import Codec, CodecError, Encoded, check_finite, numel_of, side_name, take
+
+if TYPE_CHECKING:
+    import torch
 
 
 def kept(numel: int, k: float) -> int:
@@ -36,6 +37,8 @@ class TopK(Codec):
     )
 
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:
+        import torch
+
         x = delta.detach().float().flatten()
         m = kept(x.numel(), float(self.values["k"]))
         idx = torch.topk(x.abs(), m, sorted=False).indices.sort().values if m else \
@@ -54,6 +57,8 @@ class TopK(Codec):
 
     def decode(self, name: str, stored: Mapping[str, torch.Tensor],
                shape: tuple[int, ...]) -> torch.Tensor:
+        import torch
+
         n = numel_of(shape)
         m = kept(n, float(self.values["k"]))
         ikey = side_name(name, "indices")

@@ -22,6 +22,7 @@ from ..files.resumable import ResumeFolder, resumable_uploads
 from ..files.storage import location
 from ..formats.checkpoint import read_header
 from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
+from ..formats.compressed import codec_of
 from ..formats.global_delta import rebuild_global
 from ..runtime.progress import ProgressSink
 from .edge_round import IngestOptions, ingest
@@ -77,6 +78,9 @@ def edge_step(fed: str | Path, logdirs: Sequence[str | Path], opts: IngestOption
                               "contributed; waiting for the cloud to close it", str(mine))
         break
     base = _local_global(layout, manifest, r, base, opts, say)
+    record = rules.codec_record
+    if opts.compress is None and record is not None:  # the manifest's codec, as the cloud's
+        opts = replace(opts, compress=codec_of(record, str(layout.manifest)))
     found = read_header(base).round
     if found != r:
         raise FedrcError(f"{base}: is round {found}'s global under round {r}'s name; "

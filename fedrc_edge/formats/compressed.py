@@ -231,10 +231,11 @@ def open_decoded(e: Checkpoint, base: Checkpoint | None) -> Checkpoint:
     return DecodedCheckpoint(e, base)
 
 
-def check_codec(header: Header, federation: CodecRecord | None, where: str) -> None:
-    """A contribution's codec is its federation's (the base's record; absent: ``none``)."""
+def check_codec(header: Header, federation: CodecRecord | None, where: str,
+                source: str = "as the base records it") -> None:
+    """A contribution's codec is its federation's (``federation``; None: ``none``)."""
     want = "none" if federation is None else federation.text()
     have = "none" if header.codec is None else header.codec.text()
     if have != want:
-        raise FedrcError(f"{where}: codec {have} is not this federation's ({want}, as the "
-                         "base records it)")
+        raise FedrcError(f"{where}: codec {have} is not this federation's ({want}, "
+                         f"{source})")
