@@ -34,7 +34,9 @@ from pathlib import Path
 import torch
 from common import machine
 
+from fedrc_edge.codecs import parse_codec
 from fedrc_edge.formats.checkpoint import FORMAT, VERSION, write_checkpoint
+from fedrc_edge.formats.compressed import encode_update
 from fedrc_edge.formats.provenance import provenance
 from fedrc_edge.formats.signing import load_signing_key, new_key_pair
 from fedrc_edge.models import build_model
@@ -52,11 +54,12 @@ def status_kb(key):  # VmHWM, unlike ru_maxrss, is not inherited from the parent
                 return int(line.split()[1])
 mode, out, edges = sys.argv[1], sys.argv[2], sys.argv[3:]
 from fedrc_edge.strategies.robust import make_robust
+CODECS = ("int8", "topk")
 ROBUST = {"clip": ("clip", {"clip_factor": 3.0}), "clip-bound": ("clip", {"clip_factor": 1.0}),
           "median": ("median", {}), "trimmed": ("trimmed-mean", {"trim_beta": 0.25}),
           "krum": ("multi-krum", {"krum_f": 1})}
 opts = MergeOptions()
-if mode == "screen":
+if mode == "screen" or mode in CODECS:
     opts = MergeOptions(base_path=Path(edges[0]).parent / "base.fedrc")
 elif mode in ROBUST:
     opts = MergeOptions(base_path=Path(edges[0]).parent / "base.fedrc",
@@ -78,12 +81,15 @@ print(json.dumps({"wall": wall, "warm": warm, "rss_before_kb": before, "peak_kb"
 
 
 ROBUST_MODES = ("clip", "clip-bound", "median", "trimmed", "krum")  # CHILD's ROBUST
+CODEC_MODES = {"int8": "int8", "topk": "topk:k=0.01"}  # CHILD's CODECS: compressed edges
 MODEL = {"name": "deeplabv3plus-resnet50", "num_classes": 19,
          "label_space": "cityscapes-trainid", "input_size": [512, 1024]}
 
 
-def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
-    """N edges (signed ones in ``root/signed``) and their base ``base.fedrc`` beside them."""
+def make_edges(root: Path, n: int, signed: bool, codec: str | None = None) -> list[Path]:
+    """N edges (signed ones in ``root/signed``) and their base ``base.fedrc`` beside them;
+    with ``codec``, each edge's update (a random one, 1% of the weights' scale) stored by
+    it (formats/codecs.md)."""
     torch.manual_seed(0)
     model = build_model("deeplabv3plus-resnet50", 19)
     base = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -99,6 +105,14 @@ def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
     for i in range(n):
         tensors = {k: (v + 0.01 * (i + 1) if v.is_floating_point() else v)
                    for k, v in base.items()}
+        extra: dict[str, object] = {}
+        if codec is not None:
+            c = parse_codec(codec)
+            gen = torch.Generator().manual_seed(i)
+            tensors = {k: (v + 0.01 * torch.randn(v.shape, generator=gen)
+                           if v.is_floating_point() else v) for k, v in base.items()}
+            tensors, _ = encode_update(c, tensors, base, {})
+            extra["codec"] = c.record()
         stats = {"n": 100 + i, "mean": 90.0 + i, "var": 0.2 + 0.01 * i}
         header = {"format": FORMAT, "version": VERSION, "kind": "edge", "id": f"edge-{i}",
                   "round": 1, "model": MODEL,
@@ -106,7 +120,7 @@ def make_edges(root: Path, n: int, signed: bool) -> list[Path]:
                   "children": [{"id": f"veh-{i}", "kind": "vehicle", **stats, "frames": stats["n"],
                                 "distance": 0.0, "weight": 1.0, "proportion": 1.0}],
                   "base": {"sha256": base_sha, "round": 0},
-                  "provenance": provenance({}, [], seed=0).to_json()}
+                  "provenance": provenance({}, [], seed=0).to_json(), **extra}
         key = None
         if signed:
             new_key_pair(keys / f"edge-{i}")
@@ -143,7 +157,7 @@ def write_and_hash(data: bytes, path: Path) -> float:
 
 def main() -> None:
     args = sys.argv[1:]
-    modes = ("plain", "screen", "signed", *ROBUST_MODES, "cli")
+    modes = ("plain", "screen", "signed", *ROBUST_MODES, *CODEC_MODES, "cli")
     if "--modes" in args:  # --modes plain,clip: a subset (plain first: the ratios' baseline)
         at = args.index("--modes")
         modes = tuple(args[at + 1].split(","))
@@ -163,6 +177,10 @@ def main() -> None:
                  "signed": make_edges(signed, max(counts), True)}
         for mode in ROBUST_MODES:
             edges[mode] = edges["plain"]
+        for mode, codec in CODEC_MODES.items():
+            if mode in modes:
+                (Path(tmp) / mode).mkdir()
+                edges[mode] = make_edges(Path(tmp) / mode, max(counts), False, codec)
         edges["screen"] = edges["cli"] = edges["plain"]
         os.sync()  # the edges' writeback would slow the first runs' writes
         size = edges["plain"][0].stat().st_size
@@ -204,6 +222,16 @@ def main() -> None:
                 warm = min((x["warm"] for x in runs if "warm" in x), default=None)
                 grown = (r["peak_kb"] - r["rss_before_kb"]) * 1024
                 plain_wall = plain_wall or r["wall"]
+                if mode in CODEC_MODES:
+                    alone = read_and_hash(sub)
+                    print(f"{n} edges, {mode:<10}: {sub[0].stat().st_size / 2**20:.1f} MiB an "
+                          f"edge; read+hash of the edges {alone:6.2f} s, with the base they "
+                          f"decode against {base:6.2f} s; merge {r['wall']:6.2f} s -> "
+                          f"{r['wall'] / base:.2f}x (paired {paired:.2f}x), "
+                          f"{r['wall'] / alone:.2f}x the edges alone; memory beyond the idle "
+                          f"process {grown / 2**20:7.1f} MiB = {grown / size:.2f}x one float32 "
+                          "checkpoint")
+                    continue
                 if mode == "cli":
                     print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, `fedrc merge` "
                           f"{r['wall']:6.2f} s -> {r['wall'] / base:.2f}x (paired "

@@ -189,7 +189,7 @@ def merge(
         edges.sort(key=lambda e: e.header.id)
         if opts.base_path is not None:
             base = open_checkpoint(opts.base_path)
-        edges = [open_decoded(e, base) for e in edges]
+        edges = [open_decoded(e, base, opts.prefetch + 3) for e in edges]
         _check_edges(edges, opts.roster, opts.allow_shared_logs, base)
         strategy = strategy_from_json(edges[0].header.strategy.to_json(),
                                       f"{edges[0].path}: strategy")

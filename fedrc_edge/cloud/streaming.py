@@ -21,6 +21,7 @@ import torch
 
 from ..errors import ClaimError, FedrcError
 from ..formats.checkpoint import Checkpoint
+from ..formats.compressed import DecodedFile
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
 from ..maths.plausibility import Hold
@@ -96,10 +97,12 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
         count = numel(info.shape)
         for a in range(0, max(count, 1), CHUNK):
             b = min(count, a + CHUNK)
-            parts = [hashing.read(i, e, info, a * item, b * item) for i, e in enumerate(edges)]
             start, state = None, {}
-            if base is not None:
+            if base is not None:  # first: a compressed edge's piece is the base's plus its delta
                 start = hashing.read(len(edges), base, info, a * item, b * item)
+            parts = [_edge_piece(hashing, i, e, info, a, b, item, start)
+                     for i, e in enumerate(edges)]
+            if base is not None:
                 if param:
                     state = {key: _f32_piece(base, state_name(key, info.name), a, b)
                              for key in plan.cloud_keys}
@@ -107,6 +110,16 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             yield _Piece(info, item, a, b, b >= count, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
                  for key in strategy.upward()} if param else {} for e in edges], start, state)
+
+
+def _edge_piece(hashing: Hashing, i: int, e: Checkpoint, info: TensorInfo, a: int, b: int,
+                item: int, start: torch.Tensor | None) -> torch.Tensor:
+    """Elements [a, b) of edge ``i``'s tensor: read (and hashed), or for a tensor a codec
+    stores, the base's piece plus the decoded delta's (formats/codecs.md)."""
+    view = e.file
+    if isinstance(view, DecodedFile) and view.encoded(info.name):
+        return view.piece(info.name, a, b, start)
+    return hashing.read(i, e, info, a * item, b * item)
 
 
 class _Prefetch:

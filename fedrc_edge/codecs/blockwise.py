@@ -67,5 +67,9 @@ class Int8(Codec):
         check_finite(scale, key)
         if scale.numel() and not bool((scale > 0).all()):
             raise CodecError("scale", key, "holds a scale that is not positive")
-        per = scale.repeat_interleave(b)[:n]
-        return (q.float() * per).reshape(shape)
+        out = q.float()  # each value times its block's scale, in place
+        full = n // b
+        out[:full * b].view(full, b).mul_(scale[:full, None])
+        if full * b < n:
+            out[full * b:].mul_(scale[full])
+        return out.reshape(shape)

@@ -105,8 +105,10 @@ class DecodedFile:
     side tensors hidden. Read-only; checked against the codec and the base on opening
     (every stored tensor accounted for), each tensor decoded when first read."""
 
+    keep = 2  # decoded tensors kept (a parameter and its state), an edge
+
     def __init__(self, real: SafetensorsFile, c: Codec, base: SafetensorsFile,
-                 where: str) -> None:
+                 where: str, ring: int = 3) -> None:
         self.real, self.codec, self.base, self.where = real, c, base, where
         self.path, self.size = real.path, real.size
         self.header_bytes, self.metadata = real.header_bytes, real.metadata
@@ -115,7 +117,11 @@ class DecodedFile:
         self.tensors = [s.info for s in self._slots]
         self.by_name = {s.info.name: s.info for s in self._slots}
         self._slot = {s.info.name: s for s in self._slots}
-        self._cached: tuple[str, bytearray] | None = None
+        self._cached: dict[str, torch.Tensor] = {}
+        # the merge's pieces, reused in turn: a piece is aggregated before its buffer's
+        # next turn (``ring``: the merge's reader runs at most ``ring - 3`` pieces ahead)
+        self._ring = [torch.empty(0) for _ in range(ring)]
+        self._turn = 0
 
     def _layout(self) -> list[_Slot]:
         slots, pos = [], 0
@@ -148,11 +154,13 @@ class DecodedFile:
             return None
         return b.shape
 
-    def _decoded(self, name: str) -> bytearray:
-        """Tensor ``name``'s float32 value bytes (base + decoded delta), cached until the
-        next tensor is read (the merge reads a tensor's pieces in order)."""
-        if self._cached is not None and self._cached[0] == name:
-            return self._cached[1]
+    def _delta(self, name: str) -> torch.Tensor:
+        """Tensor ``name``'s decoded delta, flat float32, checked against the codec's spec;
+        cached until another tensor is decoded (the merge reads a tensor's pieces in
+        order, every edge's at each piece)."""
+        hit = self._cached.get(name)
+        if hit is not None:
+            return hit
         slot = self._slot[name]
         stored = {slot.real.name: self.real.read(slot.real.name)}
         prefix = f"{SIDE_PREFIX}{name}/"
@@ -160,15 +168,35 @@ class DecodedFile:
             if t.name.startswith(prefix):
                 stored[t.name] = self.real.read(t.name)
         try:
-            delta = self.codec.decode(name, stored, slot.info.shape)
+            delta = self.codec.decode(name, stored, slot.info.shape).float().flatten()
         except CodecError as exc:
             raise CodecError(exc.kind, exc.field, f"{self.where}: {exc}") from None
+        if len(self._cached) >= self.keep:  # a parameter and its state tensors, in turn
+            self._cached.pop(next(iter(self._cached)))
+        self._cached[name] = delta
+        return delta
+
+    def encoded(self, name: str) -> bool:
+        """Whether tensor ``name`` is stored by the codec (else whole)."""
+        return self._slot[name].encoded
+
+    def piece(self, name: str, lo: int, hi: int, start: torch.Tensor | None) -> torch.Tensor:
+        """Elements [lo, hi) of an encoded tensor's value, given the base's same elements
+        (``start``; None for a state tensor the base lacks, whose base is zero): the merge's
+        path, which reads the base once for every edge."""
+        d = self._delta(name)[lo:hi]
+        if start is None:
+            return d.clone()
+        self._turn = (self._turn + 1) % len(self._ring)  # buffers reused in turn
+        if self._ring[self._turn].numel() < d.numel():
+            self._ring[self._turn] = torch.empty(d.numel())
+        return torch.add(start.float(), d, out=self._ring[self._turn][:d.numel()])
+
+    def _value(self, name: str) -> torch.Tensor:
         start = self.base.by_name.get(name)
-        value = rebuilt(self.base.read(name), delta) if start is not None else \
-            delta.float().reshape(slot.info.shape)
-        data = bytearray(tensor_bytes(value))
-        self._cached = (name, data)
-        return data
+        delta = self._delta(name)
+        return delta.clone() if start is None else \
+            rebuilt(self.base.read(name), delta).flatten()
 
     def read_into(self, info: TensorInfo, start: int, view: memoryview) -> memoryview:
         slot = self._slot[info.name]
@@ -176,7 +204,8 @@ class DecodedFile:
             return self.real.read_into(slot.real, start, view)
         if not 0 <= start <= start + len(view) <= info.nbytes:
             raise FedrcError(f"{self.where}: byte range outside tensor {info.name!r}")
-        view[:] = memoryview(self._decoded(info.name))[start:start + len(view)]
+        data = tensor_bytes(self._value(info.name))
+        view[:] = data[start:start + len(view)]
         return view
 
     def read_bytes(self, info: TensorInfo, start: int = 0, end: int | None = None
@@ -205,10 +234,11 @@ class DecodedCheckpoint(Checkpoint):
     """A compressed contribution opened against its base: its tensors as ``DecodedFile``
     reads them; its hash and signature over the file as stored."""
 
-    def __init__(self, real: Checkpoint, base: Checkpoint) -> None:
+    def __init__(self, real: Checkpoint, base: Checkpoint, ring: int = 3) -> None:
         self.stored = real
         where = str(real.path)
-        view = DecodedFile(real.file, codec_of(real.header.codec, where), base.file, where)
+        view = DecodedFile(real.file, codec_of(real.header.codec, where), base.file, where,
+                           ring)
         super().__init__(real.path, real.header, view)  # type: ignore[arg-type]
 
     decoded = True
@@ -220,15 +250,16 @@ class DecodedCheckpoint(Checkpoint):
         return self.stored.hash_and_verify()
 
 
-def open_decoded(e: Checkpoint, base: Checkpoint | None) -> Checkpoint:
+def open_decoded(e: Checkpoint, base: Checkpoint | None, ring: int = 3) -> Checkpoint:
     """``e`` as the merge reads it: itself when stored whole (codec ``none``), else its
-    decoded view against ``base``, without which it cannot be decoded."""
+    decoded view against ``base``, without which it cannot be decoded (``ring``: the
+    merge's piece buffers an edge, its prefetch + 3)."""
     if e.header.codec_name == "none":
         return e
     if base is None:
         raise FedrcError(f"{e.path}: is stored with codec {e.header.codec_name}: merging it "
                          "needs --base (the global its delta is taken against)")
-    return DecodedCheckpoint(e, base)
+    return DecodedCheckpoint(e, base, ring)
 
 
 def check_codec(header: Header, federation: CodecRecord | None, where: str,
