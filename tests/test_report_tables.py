@@ -118,3 +118,35 @@ def test_references_labelled_in_another_case_are_the_references(tmp_path: Path) 
     md = (tmp_path / "x").joinpath("report.md")
     write_report(tmp_path / "x")
     assert "| 95% | 3 | 48.45 | > 8 (2/2 censored) | 4 (0/2 censored) | n/a" in md.read_text()
+
+
+def test_bytes_per_round_and_to_target_by_hand(tmp_path: Path) -> None:
+    """Issue 46: each round moves 100 bytes up and 10 x round down; FedRC holds the 95%
+    target (48.45) 3 rounds from round 4 (49, 50, 51), so its bytes to target are
+    4 x 100 + 10 x (1 + 2 + 3 + 4) = 500 for both seeds; FedAvg never holds it (7 and 8
+    only: censored)."""
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / "experiment.toml").write_text('rounds = 8\n[[strategy]]\nname = "fedrc"\n')
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for strat in ("fedavg", "fedrc"):
+            for seed in (0, 1):
+                for rnd, v in enumerate(CURVES[strat], start=1):
+                    for definition in ("paper", "dataset"):
+                        w.writerow({"run": f"{strat}-seed{seed}", "strategy": strat,
+                                    "seed": seed, "round": rnd, "definition": definition,
+                                    **{m: v for m in (*METRICS, *LITERAL)}, "group": "",
+                                    "bytes_up": 100, "bytes_down": 10 * rnd})
+    doc = write_report(out).to_json()
+    rows = {b["strategy"]: b for b in doc["definitions"]["paper"]["bytes"]}
+    assert rows["fedrc"]["up_per_round"] == 100 and rows["fedrc"]["down_per_round"] == 45
+    assert rows["fedrc"]["total"] == 8 * 100 + 10 * 36
+    assert rows["fedrc"]["to_target_by_seed"] == {"0": 500, "1": 500}
+    assert rows["fedrc"]["to_target"] == 500
+    assert rows["fedavg"]["to_target"] is None
+    assert rows["fedavg"]["to_target_by_seed"] == {"0": None, "1": None}
+    md = (out / "report.md").read_text()
+    assert "| fedrc | 0.00 | 0.00 | 0.0 | 0.0 |" in md  # MiB: tiny, but a row
+    assert "| fedavg | 0.00 | 0.00 | 0.0 | censored |" in md

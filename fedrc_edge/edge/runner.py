@@ -21,8 +21,8 @@ from ..files import storage
 from ..files.resumable import ResumeFolder, resumable_uploads
 from ..files.storage import location
 from ..formats.checkpoint import read_header
-from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
 from ..formats.compressed import codec_of
+from ..formats.federation import Layout, Manifest, current_round, read_manifest, read_round
 from ..formats.global_delta import rebuild_global
 from ..runtime.progress import ProgressSink
 from .edge_round import IngestOptions, ingest

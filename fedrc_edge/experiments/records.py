@@ -520,6 +520,27 @@ class GroupTables:
 
 
 @dataclass(frozen=True)
+class BytesRow:
+    """One algorithm's bytes (``bytes_up`` and ``bytes_down`` of metrics.csv): per round,
+    the mean over its seeds and rounds within the horizon; to target, each seed's bytes
+    up to its round to target on mIoU (None: censored), and their median (None: the
+    median seed is censored)."""
+
+    strategy: str
+    up_per_round: float
+    down_per_round: float
+    total: float  # the mean over seeds of all the horizon's rounds, up and down
+    by_seed: dict[int, int | None]
+    to_target: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return {"strategy": self.strategy, "up_per_round": self.up_per_round,
+                "down_per_round": self.down_per_round, "total": self.total,
+                "to_target_by_seed": {str(k): v for k, v in self.by_seed.items()},
+                "to_target": self.to_target}
+
+
+@dataclass(frozen=True)
 class DefinitionReport:
     """The report's tables by one metric definition (paper or dataset)."""
 
@@ -530,12 +551,14 @@ class DefinitionReport:
     final_at_shortest: FinalTable | None  # where some algorithms ran fewer rounds
     sensitivity: tuple[SensitivityRow, ...]
     groups: GroupTables | None
+    bytes: tuple[BytesRow, ...] = ()  # where metrics.csv has bytes
 
     def to_json(self) -> dict[str, object]:
         out: dict[str, object] = {
             "rounds_to_target": _rtt_json(self.rounds_to_target),
             "final": _table_json(self.final), "curves_png": self.curves_png,
-            "compositions": [c.to_json() for c in self.compositions]}
+            "compositions": [c.to_json() for c in self.compositions],
+            "bytes": [b.to_json() for b in self.bytes]}
         if self.final_at_shortest is not None:
             out["final_at_shortest"] = _table_json(self.final_at_shortest)
         out["sensitivity"] = [r.to_json() for r in self.sensitivity]

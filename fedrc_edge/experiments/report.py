@@ -20,6 +20,7 @@ from .records import (
     DEFINITIONS,
     METRICS,
     SCORES,
+    BytesRow,
     CloudChild,
     Composition,
     Confusion,
@@ -546,8 +547,57 @@ def _definition(out: Path, rows: list[MetricsRow], definition: str, c: Curves
     md += _sensitivity_md(sens)
     groups, group_md = _by_group(rows, definition, h, rtt, out)
     md += group_md
+    moved = bytes_table(c, rtt, h)
+    md += _bytes_md(moved)
     return DefinitionReport(rtt, table, png.name, tuple(pairs), at_shortest, tuple(sens),
-                            groups), md
+                            groups, tuple(moved)), md
+
+
+def bytes_table(c: Curves, rtt: RoundsToTarget | None, at: int | None) -> list[BytesRow]:
+    """Each algorithm's bytes per round and to target on mIoU (issue 46), from the rows
+    that record them (none: an empty table)."""
+    out = []
+    for strat, seeds in c.items():
+        rows = [row for series in seeds.values() for r, row in series.items()
+                if (at is None or r <= at) and row.bytes_up is not None
+                and row.bytes_down is not None]
+        if not rows:
+            continue
+        target = rtt.metrics.get("mIoU") if rtt is not None else None
+        reached_at = target.rounds[strat].by_seed \
+            if target is not None and strat in target.rounds else {}
+        by_seed: dict[int, int | None] = {}
+        totals = []
+        for seed, series in seeds.items():
+            cum = [(r, (row.bytes_up or 0) + (row.bytes_down or 0))
+                   for r, row in sorted(series.items()) if at is None or r <= at]
+            totals.append(sum(b for _, b in cum))
+            if target is None:
+                continue
+            stop = reached_at.get(seed)
+            by_seed[seed] = None if stop is None else sum(b for r, b in cum if r <= stop)
+        ordered = sorted((math.inf if v is None else v) for v in by_seed.values())
+        mid = statistics.median(ordered) if ordered else math.inf
+        out.append(BytesRow(strat, statistics.mean(x.bytes_up or 0 for x in rows),
+                            statistics.mean(x.bytes_down or 0 for x in rows),
+                            statistics.mean(totals), by_seed,
+                            None if math.isinf(mid) else float(mid)))
+    return out
+
+
+def _bytes_md(rows: list[BytesRow]) -> list[str]:
+    if not rows:
+        return []
+    md = ["### Bytes (all edges, up and down; MiB to target on mIoU)", "",
+          "| algorithm | MiB up / round | MiB down / round | MiB over the horizon | "
+          "MiB to target |", "|---|---|---|---|---|"]
+    mib = 2 ** 20
+    for b in rows:
+        to = ("censored" if b.by_seed else "no target") if b.to_target is None \
+            else f"{b.to_target / mib:.1f}"
+        md.append(f"| {b.strategy} | {b.up_per_round / mib:.2f} | {b.down_per_round / mib:.2f}"
+                  f" | {b.total / mib:.1f} | {to} |")
+    return [*md, ""]
 
 
 def write_report(out: str | Path) -> Report:
