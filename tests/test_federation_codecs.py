@@ -35,7 +35,7 @@ from fedrc_edge.formats.federation import (
 )
 from fedrc_edge.formats.global_delta import read_record
 from fedrc_edge.formats.header import CodecRecord
-from fedrc_edge.formats.signing import load_signing_key, load_roster
+from fedrc_edge.formats.signing import load_roster, load_signing_key
 
 from .s3_server import CREDENTIALS, S3Server, s3_server
 
@@ -105,6 +105,25 @@ def _check(fed: str, tmp_path: Path, lines: list[str], codec: str, read: object)
                     parse_codec(codec).record()["name"] + ":block=256"
         rec = read_record(o.delta.loc)
         assert rec.global_sha256 == storage.sha256(o.global_.loc)
+    # status, the metrics file and the page report each round's bytes from the listing
+    from fedrc_edge.cloud.runner import CloudAction
+    from fedrc_edge.federation.metrics_file import cloud_gauges
+    from fedrc_edge.federation.status import federation_status, status_lines
+
+    doc = federation_status(fed)
+    for o in objs[1:]:
+        moved = doc["rounds"][o.round]["bytes"]
+        assert o.delta is not None and o.global_ is not None
+        assert moved == {"up": sum(c.size for c in o.contributions), "global": o.global_.size,
+                         "delta": o.delta.size, "down_per_edge": o.delta.size}
+    assert any("MiB up" in x and "MiB down an edge" in x for x in status_lines(doc))
+    gauges = {g.name: g for g in cloud_gauges(fed, manifest, CloudAction("closed", 2, ""),
+                                              0.0, 1.0)}
+    delta2 = objs[2].delta
+    assert delta2 is not None
+    assert gauges["fedrc_round_bytes_down"].samples[0][1] == delta2.size
+    assert gauges["fedrc_round_bytes_up"].samples[0][1] == sum(
+        c.size for c in objs[2].contributions)
     # A rebuilt round 1's global from round 0's and the delta; C, which missed round 1,
     # downloaded it whole; both trained from the store's global to the byte
     assert any("round 1's global: rebuilt from round 0's" in x for x in lines), lines

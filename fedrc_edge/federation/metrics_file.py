@@ -19,7 +19,14 @@ from pathlib import Path
 from ..cloud.runner import CloudAction
 from ..edge.runner import EdgeAction
 from ..files import storage
-from ..formats.federation import Layout, Manifest, current_round, read_record, read_round
+from ..formats.federation import (
+    Layout,
+    Manifest,
+    current_round,
+    read_record,
+    read_round,
+    round_bytes,
+)
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,13 @@ def cloud_gauges(fed: str | Path, manifest: Manifest, action: CloudAction, start
         Gauge("fedrc_foreign_objects", "Objects of the open round the readers ignore.",
               [(base, float(len(open_round.ignored)))]),
         *_step(base, action.action, started, ended)]
+    if cur.round:
+        moved = round_bytes(closed)
+        gauges += [Gauge("fedrc_round_bytes_up", "Bytes the edges' contributions to the newest "
+                         "closed round weigh.", [(base, float(moved.up))]),
+                   Gauge("fedrc_round_bytes_down", "Bytes an edge downloads of the newest "
+                         "closed round's global (its delta when the cloud published one).",
+                         [(base, float(moved.down_per_edge or 0))])]
     if record is not None:
         counts = {s: float(sum(e.status == s for e in record.edges))
                   for s in ("merged", "refused")}

@@ -178,14 +178,19 @@ def _rounds_table(rounds: Sequence[RoundStatus], started_at: str | None) -> str:
         if failed:
             scores = f"evaluation failed ({failed['kind']}): {failed['message']}"
         sha = rd["global_sha256"]
+        moved = rd.get("bytes") or {}
+        down = moved.get("down_per_edge")
+        mib = "" if not moved else f"{(moved.get('up') or 0) / 2**20:.2f} / " + (
+            "?" if down is None else f"{down / 2**20:.2f}")
         rows.append(f"<tr data-round=\"{rd['round']}\"><td>{rd['round']}</td>"
                     f"<td>{_e(rd.get('closed_at') or 'open')}</td>"
                     f"<td>{_e(rd.get('closed_by') or '')}</td><td>{took}</td>"
                     f"<td><code>{_e(sha[:12]) if sha else ''}</code></td>"
-                    f"<td>{_e(scores)}</td></tr>")
+                    f"<td>{_e(scores)}</td><td>{_e(mib)}</td></tr>")
         previous = closed if closed is not None else previous
     return ("<table id=\"rounds\"><tr><th>round</th><th>closed</th><th>by</th>"
-            "<th>time to close</th><th>global sha256</th><th>scores (paper mIoU)</th></tr>"
+            "<th>time to close</th><th>global sha256</th><th>scores (paper mIoU)</th>"
+            "<th>MiB up / down an edge</th></tr>"
             + "".join(rows) + "</table>")
 
 

@@ -24,6 +24,7 @@ from ..formats.federation import (
     read_manifest,
     read_record,
     read_round,
+    round_bytes,
 )
 from ..formats.federation_rules import RulesDoc
 from ..formats.signing import Roster
@@ -47,6 +48,7 @@ class RoundStatus(TypedDict):
     eval_error: NotRequired[dict[str, str]]  # the evaluation failed: its kind and message
     quorum: NotRequired[int]  # the open round
     deadline: NotRequired[str | None]
+    bytes: NotRequired[dict[str, int | None]]  # up (contributions), global, delta, per edge
 
 
 class FederationStatus(TypedDict):
@@ -99,7 +101,8 @@ def _closed_round(layout: Layout, manifest: Manifest, r: int) -> RoundStatus:
     head = read_header(objs.global_.loc)
     edges, ignored = round_outcomes(manifest, objs, head, closed=True)
     sha = record.global_sha256 if record is not None else storage.sha256(objs.global_.loc)
-    doc = RoundStatus(round=r, global_sha256=sha, edges=[e.to_json() for e in edges])
+    doc = RoundStatus(round=r, global_sha256=sha, edges=[e.to_json() for e in edges],
+                      bytes=round_bytes(objs).to_json())
     if record is not None:
         doc["closed_at"] = _utc(record.closed_at)
         doc["closed_by"] = record.closed_by
@@ -120,7 +123,8 @@ def _open_round(layout: Layout, manifest: Manifest, cur: Current, r: int) -> Rou
     doc = RoundStatus(round=r, global_sha256=None, edges=[e.to_json() for e in edges],
                       quorum=rules.quorum,
                       deadline=None if rules.deadline_s is None or r != cur.round + 1
-                      else _utc(cur.closed_at + rules.deadline_s))
+                      else _utc(cur.closed_at + rules.deadline_s),
+                      bytes=round_bytes(objs).to_json())
     _list_ignored(doc, ignored)
     return doc
 
@@ -154,6 +158,11 @@ def status_lines(doc: FederationStatus) -> list[str]:
         metrics = rd.get("metrics")
         if metrics:
             head += f", mIoU {metrics['paper']['mIoU']:.2f} (paper)"
+        moved = rd.get("bytes")
+        if moved:
+            head += f", {_mib(moved['up'])} MiB up"
+            if moved.get("down_per_edge") is not None:
+                head += f", {_mib(moved['down_per_edge'])} MiB down an edge"
         failed = rd.get("eval_error")
         if failed:
             head += f", evaluation failed ({failed['kind']}): {failed['message']}"
@@ -166,6 +175,10 @@ def status_lines(doc: FederationStatus) -> list[str]:
         if rd.get("ignored_count"):
             lines.append(f"  ... {rd['ignored_count']} foreign objects in all")
     return lines
+
+
+def _mib(n: int | None) -> str:
+    return "?" if n is None else f"{n / 2**20:.2f}"
 
 
 def _ignored_line(i: IgnoredDoc) -> str:

@@ -475,6 +475,31 @@ class RoundObjects:
     carry: Listed | None = None  # the cloud's error feedback (read by the cloud alone)
 
 
+@dataclass(frozen=True)
+class RoundBytes:
+    """What a round moves, from its listing alone (issue 46): its contributions' bytes
+    (what the edges uploaded), its global whole, its delta when the cloud published one,
+    and what an edge that holds the round before's global downloads of it."""
+
+    up: int
+    global_bytes: int | None
+    delta_bytes: int | None
+
+    @property
+    def down_per_edge(self) -> int | None:
+        return self.delta_bytes if self.delta_bytes is not None else self.global_bytes
+
+    def to_json(self) -> dict[str, int | None]:
+        return {"up": self.up, "global": self.global_bytes, "delta": self.delta_bytes,
+                "down_per_edge": self.down_per_edge}
+
+
+def round_bytes(objs: RoundObjects) -> RoundBytes:
+    return RoundBytes(sum(c.size for c in objs.contributions),
+                      None if objs.global_ is None else objs.global_.size,
+                      None if objs.delta is None else objs.delta.size)
+
+
 def read_round(layout: Layout, manifest: Manifest, r: int) -> RoundObjects:
     """Round r's objects from one listing of its folder: names parsed and seals checked,
     nothing read."""
