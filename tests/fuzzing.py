@@ -338,6 +338,7 @@ class Corpus:
     work: Path
     base: Path  # a valid global checkpoint, mutated as the base of `ingest`
     train_logs: Path  # one city's logs for `ingest`
+    compressed: tuple[Path, ...] = ()  # two top-k edges of one round (issue 46)
 
 
 def run_one(worker: Worker, corpus: Corpus, campaign: Campaign, rng: random.Random) -> None:
@@ -365,6 +366,15 @@ def run_one(worker: Worker, corpus: Corpus, campaign: Campaign, rng: random.Rand
                  str(corpus.work / "cache")]]
         for argv in runs:
             campaign.add(argv, worker.run(argv), f"base/{name}")
+        return
+    if corpus.compressed and rng.random() < 0.25:  # a compressed contribution (issue 46)
+        src, partner = corpus.compressed[:2] if rng.random() < 0.5 \
+            else corpus.compressed[1::-1]
+        target.write_bytes(CHECKPOINT_MUTATORS[name](src.read_bytes(), rng))
+        for argv in (["inspect", str(target)],
+                     ["merge", str(target), str(partner), "--base", str(corpus.base),
+                      "--out", str(out), "--allow-shared-logs"]):
+            campaign.add(argv, worker.run(argv), f"compressed/{name}")
         return
     target.write_bytes(CHECKPOINT_MUTATORS[name](corpus.checkpoint.read_bytes(), rng))
     runs = [["inspect", str(target)], ["merge", str(target), str(corpus.partner), "--out",
@@ -404,4 +414,12 @@ def build_corpus(work: Path) -> Corpus:
                          ["ingest", str(logs_root / "city-b"), "--base", str(g0), "--edge-id",
                           "city-b", "--local-steps", "1", "--out", str(b)]):
                 assert main(args) == 0, args
-    return Corpus(logs, a, b, logs_root / "test", work, g0, logs_root / "city-a")
+    compressed = (work / "ctopk-a.fedrc", work / "ctopk-b.fedrc")
+    for out, codec, city in ((compressed[0], "topk:k=0.05", "city-a"),
+                             (compressed[1], "topk:k=0.05", "city-b")):
+        if not out.exists():
+            with quiet, contextlib.redirect_stderr(io.StringIO()):
+                assert main(["ingest", str(logs_root / city), "--base", str(g0), "--edge-id",
+                             city, "--local-steps", "1", "--compress", codec, "--state-dir",
+                             str(work / f"state-{city}"), "--out", str(out)]) == 0
+    return Corpus(logs, a, b, logs_root / "test", work, g0, logs_root / "city-a", compressed)
