@@ -153,7 +153,9 @@ CompressOpt = Annotated[
     typer.Option(metavar="CODEC",
                  help="How updates are stored (formats/codecs.md): none, f16, bf16, "
                       "int8[:block=256] or topk[:k=0.01,values=f16|int8]; see `fedrc "
-                      "strategies`. Lossy codecs keep what they drop for the next round.")]
+                      "strategies`. Lossy codecs keep what they drop for the next round "
+                      "(--state-dir). int8 moves 3.4-3.9x fewer bytes at no cost in rounds "
+                      "on CamVid (docs/results/codecs.md). Default: the base's, else none.")]
 
 
 def codec_option(text: str | None) -> Codec | None:
