@@ -65,3 +65,17 @@ def g0(tmp_path: Path) -> Path:
     assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
                  "--input-size", "32x32", "--out", str(p)]) == 0
     return p
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Ed25519 keys of a federation's cloud and its three edges A, B and C, and their
+    roster (roster.toml: each id's key file)."""
+    from fedrc_edge.cli import main
+
+    folder = tmp_path_factory.mktemp("keys")
+    for who in ("cloud", "A", "B", "C"):
+        assert main(["keys", "new", "--out", str(folder / who)]) == 0
+    (folder / "roster.toml").write_text("".join(f'{w} = "{w}.pub"\n'
+                                                for w in ("cloud", "A", "B", "C")))
+    return folder

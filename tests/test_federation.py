@@ -45,17 +45,6 @@ def _ok(args: list[str]) -> None:
 
 
 @pytest.fixture(scope="module")
-def keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Ed25519 keys of the cloud and the three edges, and their roster."""
-    folder = tmp_path_factory.mktemp("keys")
-    for who in ("cloud", *EDGES):
-        _ok(["keys", "new", "--out", str(folder / who)])
-    (folder / "roster.toml").write_text("".join(f'{w} = "{w}.pub"\n'
-                                                for w in ("cloud", *EDGES)))
-    return folder
-
-
-@pytest.fixture(scope="module")
 def by_hand(tmp_path_factory: pytest.TempPathFactory, example_logs: Path
             ) -> dict[str, torch.Tensor]:
     """The three rounds by hand: round 1 A, B, C; round 2 A alone (C offline, B's refused);

@@ -46,16 +46,6 @@ def _ok(args: list[str]) -> None:
     assert main(args) == 0, args
 
 
-@pytest.fixture(scope="module")
-def keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    folder = tmp_path_factory.mktemp("keys")
-    for who in ("cloud", *EDGES):
-        _ok(["keys", "new", "--out", str(folder / who)])
-    (folder / "roster.toml").write_text("".join(f'{w} = "{w}.pub"\n'
-                                                for w in ("cloud", *EDGES)))
-    return folder
-
-
 def _logs(example_logs: Path, edge: str) -> Path:
     city, vehicle = EDGES[edge]
     return example_logs / city / vehicle if vehicle else example_logs / city
