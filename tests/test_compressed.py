@@ -322,3 +322,23 @@ def test_decoded_view_in_pieces_at_the_chunk_boundaries(tmp_path: Path, codec: s
                 odd = view.read_bytes(info, 4, 4 * (n - 1))
                 assert np.array_equal(np.frombuffer(bytes(odd), dtype=np.float32),
                                       want[1:-1])
+
+
+@pytest.mark.parametrize("record", [{"name": "zstd", "params": {}},
+                                    {"name": "int8", "params": {"block": 0}},
+                                    {"name": "topk", "params": {"k": 0.01, "level": 3}}])
+def test_an_unknown_codec_or_parameter_in_a_file_is_bad_input(
+        tmp_path: Path, example_logs: Path, g0: Path, record: dict[str, object],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from dataclasses import replace
+
+    from fedrc_edge.formats.header import CodecRecord
+
+    e = _edge(tmp_path, example_logs, g0, "int8")
+    header, tensors = load_all(e)
+    bad = tmp_path / "bad.fedrc"
+    write_checkpoint(bad, replace(header, codec=CodecRecord.from_json(record)), tensors,
+                     force=True)
+    assert main(["merge", str(bad), "--base", str(g0), "--out", str(tmp_path / "g.fedrc")]) == 3
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("error:")]
+    assert len(err) == 1 and "bad.fedrc" in err[0] and "codec" in err[0], err
