@@ -105,7 +105,6 @@ class DecodedFile:
     side tensors hidden. Read-only; checked against the codec and the base on opening
     (every stored tensor accounted for), each tensor decoded when first read."""
 
-    keep = 2  # decoded tensors kept (a parameter and its state), an edge
 
     def __init__(self, real: SafetensorsFile, c: Codec, base: SafetensorsFile,
                  where: str, ring: int = 3) -> None:
@@ -118,6 +117,10 @@ class DecodedFile:
         self.by_name = {s.info.name: s.info for s in self._slots}
         self._slot = {s.info.name: s for s in self._slots}
         self._cached: dict[str, torch.Tensor] = {}
+        # decoded tensors kept: a parameter's and each of its encoded states', read in turn
+        self._keep = 1 + len({s.info.name[len(STATE_PREFIX):].split(".", 1)[0]
+                              for s in self._slots
+                              if s.encoded and s.info.name.startswith(STATE_PREFIX)})
         # the merge's pieces, reused in turn: a piece is aggregated before its buffer's
         # next turn (``ring``: the merge's reader runs at most ``ring - 3`` pieces ahead)
         self._ring = [torch.empty(0) for _ in range(ring)]
@@ -171,7 +174,7 @@ class DecodedFile:
             delta = self.codec.decode(name, stored, slot.info.shape).float().flatten()
         except CodecError as exc:
             raise CodecError(exc.kind, exc.field, f"{self.where}: {exc}") from None
-        if len(self._cached) >= self.keep:  # a parameter and its state tensors, in turn
+        if len(self._cached) >= self._keep:  # a parameter and its state tensors, in turn
             self._cached.pop(next(iter(self._cached)))
         self._cached[name] = delta
         return delta
