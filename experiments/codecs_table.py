@@ -183,6 +183,21 @@ def table(rs: list[Row], horizon: int) -> str:
     return "\n".join(lines)
 
 
+def city_table(configs: dict[str, Config], horizon: int) -> str:
+    """Every city's paper mIoU at the horizon, the mean over seeds (the worst in bold)."""
+    cities = sorted({g for c in configs.values() for g in c.cities})
+    lines = ["| configuration | " + " | ".join(cities) + " |",
+             "|---|" + "---|" * len(cities)]
+    for c in sorted(configs.values(), key=lambda c: (c.algo, _codec_key(c.codec))):
+        vals = {g: statistics.mean(v[horizon] for v in c.cities[g].values())
+                for g in cities if c.cities.get(g)}
+        low = min(vals.values()) if vals else None
+        cells = [("**{:.2f}**" if vals.get(g) == low else "{:.2f}").format(vals[g])
+                 if g in vals else "" for g in cities]
+        lines.append(f"| {c.label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def choose(rs: list[Row], horizon: int) -> str:
     """The rule of docs/results/codecs.md, applied."""
     ref = next(r for r in rs if split(r.label)[1] == "none")
@@ -257,6 +272,8 @@ def main() -> None:
     configs = read(a.metrics, a.horizon)
     rs = rows(configs, a.horizon)
     print(table(rs, a.horizon))
+    print()
+    print(city_table(configs, a.horizon))
     if a.choose:
         print()
         print(choose(rs, a.horizon))

@@ -21,7 +21,7 @@ from fedrc_edge.formats.checkpoint import read_header
 from fedrc_edge.formats.federation import Layout, read_manifest, read_round
 
 from .s3_server import CREDENTIALS, S3Server, requests_in, s3_server
-from .test_federation import (  # noqa: F401 (keys, store: fixtures)
+from .test_federation import (  # noqa: F401 (store: a fixture; keys: conftest's)
     EDGES,
     ROOT,
     SIZE,
@@ -29,7 +29,6 @@ from .test_federation import (  # noqa: F401 (keys, store: fixtures)
     Fed,
     _logs,
     _ok,
-    keys,
     store,
 )
 
