@@ -208,7 +208,8 @@ def test_a_metrics_row_is_written_as_it_was_read() -> None:
 
     cells = dict(zip(COLUMNS, ["fedrc-seed0", "fedrc", "0", "3", "paper", "1.5488529623827154",
                                "20.295306184863644", "", "3.8", "36.5", "", "9/9/7/7/5/3",
-                               "1.97", "city-a"], strict=True))
+                               "1.97", "city-a", "4421380", ""], strict=True))
     row = MetricsRow.from_csv(cells)
     assert row.to_csv() == cells
     assert (row.round, row.value("mIoU"), row.scores.mRecall) == (3, 1.5488529623827154, None)
+    assert (row.bytes_up, row.bytes_down) == (4421380, None)
