@@ -49,7 +49,8 @@ def publish_global(exact: str | Path, prev: str | Path, prev_sha256: str, out: s
     carry = {k: t for k, t in _read_carry(carry_in).items()  # another layout's: none
              if k in values and t.shape == values[k].shape and t.dtype == torch.float32}
     published, encoded, left = encode_global(c, values, prev_values, carry)
-    head = replace(header, codec=CodecRecord.from_json(c.record()))
+    record = CodecRecord.from_json(c.record())
+    head = replace(header, codec=record)
     staged = stage_checkpoint(out, head, published, force=force, sign_key=sign_key)
     try:
         staged.publish()
@@ -57,8 +58,7 @@ def publish_global(exact: str | Path, prev: str | Path, prev_sha256: str, out: s
         staged.abort()
         raise
     written, size = Written(str(out), staged.sha256, staged.header), staged.size
-    rec = DeltaRecord(head.round, prev_sha256, written.sha256, size, head.codec
-                      or CodecRecord.from_json(c.record()))
+    rec = DeltaRecord(head.round, prev_sha256, written.sha256, size, record)
     dsha, dsize = write_delta(delta_out, out, encoded, rec, force=force)
     write_file(carry_out, left or {"none": torch.zeros(0)}, {CARRY_KEY: str(head.round)},
                force=True)

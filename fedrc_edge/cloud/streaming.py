@@ -292,7 +292,7 @@ def _snapshot_then_update(prefixes: dict[int, Any], i: int, hs: Any, sig: bytes)
 def _same_layout(e: Checkpoint, order: list[TensorInfo]) -> bool:
     """Its tensors sit at the same offsets as the first edge's, so one in-order read of the
     tensors hashes the whole file (the signature, if any, last)."""
-    if getattr(e, "decoded", False):  # a compressed edge: its stored bytes are not these
+    if isinstance(e.file, DecodedFile):  # a compressed edge: its stored bytes are not these
         return False
     mine = [(t.start, t.name) for t in e.file.tensors if t.name != SIGNATURE_TENSOR]
     return mine == [(t.start, t.name) for t in order] and (

@@ -13,7 +13,7 @@ round's encoding dropped is carried to the next round's delta.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar
 
@@ -30,6 +30,25 @@ Stored = dict[str, "torch.Tensor"]
 def side_name(name: str, part: str) -> str:
     """The stored name of a side tensor (scales, indices) of model tensor ``name``."""
     return f"{SIDE_PREFIX}{name}/{part}"
+
+
+def side_owner(stored: str) -> str | None:
+    """The model tensor a stored side tensor belongs to (``side_name``'s inverse); None for
+    a name that is not a side tensor's."""
+    if not stored.startswith(SIDE_PREFIX) or "/" not in stored[len(SIDE_PREFIX):]:
+        return None
+    return stored[len(SIDE_PREFIX):].rsplit("/", 1)[0]
+
+
+def sides_by_owner(names: Iterable[str]) -> dict[str, list[str]]:
+    """Stored names grouped by the model tensor whose side tensors they are, in one pass
+    (a reader looks each tensor's sides up, not every name for each tensor)."""
+    out: dict[str, list[str]] = {}
+    for n in names:
+        owner = side_owner(n)
+        if owner is not None:
+            out.setdefault(owner, []).append(n)
+    return out
 
 
 class CodecError(FedrcError):
@@ -87,6 +106,11 @@ class Codec(ABC):
     def record(self) -> dict[str, object]:
         """The header's record of this codec: its name and every parameter's value."""
         return {"name": self.name, "params": self.record_params()}
+
+    def text(self) -> str:
+        """``NAME[:PARAM=VALUE,...]``, as ``--compress`` takes it (``int8:block=256``)."""
+        params = ",".join(f"{k}={v}" for k, v in self.record_params().items())
+        return f"{self.name}:{params}" if params else self.name
 
     @abstractmethod
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:

@@ -107,9 +107,8 @@ class IngestOptions:
                              f"{chosen.weighting} (chosen at init)")
         if self.compress is not None and header.codec is not None \
                 and self.compress.record() != header.codec.to_json():
-            raise UsageError(f"--compress {CodecRecord.from_json(self.compress.record()).text()}"
-                             f" contradicts the federation's codec {header.codec.text()} (the "
-                             "base records it)")
+            raise UsageError(f"--compress {self.compress.text()} contradicts the federation's "
+                             f"codec {header.codec.text()} (the base records it)")
 
     def codec(self, header: Header) -> Codec:
         """The codec of this contribution: the one asked for, else the base's."""

@@ -222,11 +222,8 @@ def entry_codec(text: str, where: str) -> Codec:
 
 
 def _codec_label(label: str, c: Codec) -> str:
-    """A run's label with its codec when it has one (``FedRC [int8]``)."""
-    if c.name == "none":
-        return label
-    params = ",".join(f"{k}={v}" for k, v in c.record_params().items())
-    return f"{label} [{c.name}{':' + params if params else ''}]"
+    """A run's label with its codec when it has one (``FedRC [int8:block=256]``)."""
+    return label if c.name == "none" else f"{label} [{c.text()}]"
 
 
 def _opt(kind: type, value: Any) -> Any:

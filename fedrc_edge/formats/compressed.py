@@ -17,12 +17,18 @@ from dataclasses import dataclass
 import torch
 
 from ..codecs import SIDE_PREFIX, Codec, CodecError, codec
-from ..codecs.base import numel_of
+from ..codecs.base import numel_of, side_owner, sides_by_owner
 from ..errors import FedrcError, UsageError
 from ..strategies.base import is_parameter
 from .checkpoint import STATE_PREFIX, Checkpoint
 from .header import CodecRecord, Header
-from .safetensors_io import SafetensorsFile, TensorInfo, bytes_to_flat, tensor_bytes
+from .safetensors_io import (
+    SafetensorsFile,
+    TensorInfo,
+    bytes_to_flat,
+    dtype_name,
+    tensor_bytes,
+)
 from .signing import SIGNATURE_TENSOR, SignatureCheck
 
 
@@ -67,7 +73,7 @@ def encode_update(c: Codec, values: Mapping[str, torch.Tensor],
         if b is None and name.startswith(STATE_PREFIX):
             b = torch.zeros_like(value)
         if c.name == "none" or b is None or b.shape != value.shape \
-                or not encodes(name, _dtype(value)):
+                or not encodes(name, dtype_name(value.dtype)):
             stored[name] = value
             continue
         before = carry.get(name)
@@ -85,11 +91,6 @@ def rebuilt(base: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return (base.float().flatten() + delta.float().flatten()).reshape(base.shape)
 
 
-def _dtype(t: torch.Tensor) -> str:
-    return {torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
-            torch.float64: "F64"}.get(t.dtype, "other")
-
-
 @dataclass(frozen=True)
 class _Slot:
     """One tensor of the view: as the base lays it out, where its bytes come from."""
@@ -105,13 +106,13 @@ class DecodedFile:
     side tensors hidden. Read-only; checked against the codec and the base on opening
     (every stored tensor accounted for), each tensor decoded when first read."""
 
-
     def __init__(self, real: SafetensorsFile, c: Codec, base: SafetensorsFile,
                  where: str, ring: int = 3) -> None:
         self.real, self.codec, self.base, self.where = real, c, base, where
         self.path, self.size = real.path, real.size
         self.header_bytes, self.metadata = real.header_bytes, real.metadata
         self.source, self.data_offset = real.source, real.data_offset
+        self._sides = sides_by_owner(t.name for t in real.tensors)
         self._slots = self._layout()
         self.tensors = [s.info for s in self._slots]
         self.by_name = {s.info.name: s.info for s in self._slots}
@@ -128,7 +129,6 @@ class DecodedFile:
 
     def _layout(self) -> list[_Slot]:
         slots, pos = [], 0
-        sides = {t.name for t in self.real.tensors if t.name.startswith(SIDE_PREFIX)}
         used: set[str] = set()
         for t in self.real.tensors:
             if t.name.startswith(SIDE_PREFIX):
@@ -136,12 +136,13 @@ class DecodedFile:
             shape = self._base_shape(t.name)
             if shape is not None:
                 info = TensorInfo(t.name, "F32", shape, pos, pos + 4 * numel_of(shape))
-                used |= {n for n in sides if n.startswith(f"{SIDE_PREFIX}{t.name}/")}
+                used.add(t.name)
             else:
                 info = TensorInfo(t.name, t.dtype, t.shape, pos, pos + t.nbytes)
             slots.append(_Slot(info, t, shape is not None))
             pos = info.end
-        stray = sorted(sides - used)
+        stray = sorted(t.name for t in self.real.tensors if t.name.startswith(SIDE_PREFIX)
+                       and side_owner(t.name) not in used)
         if stray:
             raise CodecError("layout", stray[0], f"{self.where}: is a side tensor of no "
                              "encoded tensor of the base")
@@ -166,10 +167,8 @@ class DecodedFile:
             return hit
         slot = self._slot[name]
         stored = {slot.real.name: self.real.read(slot.real.name)}
-        prefix = f"{SIDE_PREFIX}{name}/"
-        for t in self.real.tensors:
-            if t.name.startswith(prefix):
-                stored[t.name] = self.real.read(t.name)
+        for side in self._sides.get(name, ()):
+            stored[side] = self.real.read(side)
         try:
             delta = self.codec.decode(name, stored, slot.info.shape).float().flatten()
         except CodecError as exc:
@@ -195,20 +194,22 @@ class DecodedFile:
             self._ring[self._turn] = torch.empty(d.numel())
         return torch.add(start.float(), d, out=self._ring[self._turn][:d.numel()])
 
-    def _value(self, name: str) -> torch.Tensor:
-        start = self.base.by_name.get(name)
-        delta = self._delta(name)
-        return delta.clone() if start is None else \
-            rebuilt(self.base.read(name), delta).flatten()
-
     def read_into(self, info: TensorInfo, start: int, view: memoryview) -> memoryview:
+        """Bytes [start, start + len(view)) of a tensor: an encoded one's from the elements
+        they cover alone (the base's and the delta's), as ``piece`` gives them."""
         slot = self._slot[info.name]
         if not slot.encoded:
             return self.real.read_into(slot.real, start, view)
-        if not 0 <= start <= start + len(view) <= info.nbytes:
+        stop = start + len(view)
+        if not 0 <= start <= stop <= info.nbytes:
             raise FedrcError(f"{self.where}: byte range outside tensor {info.name!r}")
-        data = tensor_bytes(self._value(info.name))
-        view[:] = data[start:start + len(view)]
+        lo, hi = start // 4, -(-stop // 4)  # the float32 elements the range touches
+        b = self.base.by_name.get(info.name)
+        base = None if b is None else bytes_to_flat(self.base.read_bytes(b, 4 * lo, 4 * hi),
+                                                    "F32")
+        value = self._delta(info.name)[lo:hi].clone() if base is None else \
+            rebuilt(base, self._delta(info.name)[lo:hi])
+        view[:] = tensor_bytes(value)[start - 4 * lo:stop - 4 * lo]
         return view
 
     def read_bytes(self, info: TensorInfo, start: int = 0, end: int | None = None
@@ -243,8 +244,6 @@ class DecodedCheckpoint(Checkpoint):
         view = DecodedFile(real.file, codec_of(real.header.codec, where), base.file, where,
                            ring)
         super().__init__(real.path, real.header, view)  # type: ignore[arg-type]
-
-    decoded = True
 
     def signature(self) -> bytes | None:
         return self.stored.signature()

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from ..codecs import SIDE_PREFIX, Codec, CodecError
+from ..codecs.base import sides_by_owner
 from ..errors import FedrcError
 from ..files import bounded_json, storage
 from .checkpoint import STATE_PREFIX
@@ -86,12 +87,12 @@ def encode_global(c: Codec, values: Mapping[str, torch.Tensor],
     stored, new_carry = encode_update(c, values, prev, carry)
     out: dict[str, torch.Tensor] = {}
     encoded: dict[str, torch.Tensor] = {}
+    sides = sides_by_owner(stored)
     for name, value in values.items():
         if name in stored and stored[name] is value:
             out[name] = value
             continue
-        mine = {k: v for k, v in stored.items()
-                if k == name or k.startswith(f"{SIDE_PREFIX}{name}/")}
+        mine = {k: stored[k] for k in (name, *sides.get(name, ()))}
         encoded.update(mine)
         start = prev.get(name)
         out[name] = rebuilt(start if start is not None else torch.zeros_like(value),
@@ -151,8 +152,9 @@ def rebuild_global(delta: str | Path, base: str | Path, out: str | Path,
         output = storage.output(storage.location(out), force=force)
         try:
             output.write(head)
+            sides = sides_by_owner(d.by_name)
             for info in order:
-                output.write(tensor_bytes(_tensor(d, b, c, info)))
+                output.write(tensor_bytes(_tensor(d, b, c, info, sides)))
             sha = output.seal(digest=True)
             if sha != rec.global_sha256 or output.size() != rec.global_bytes:
                 raise FedrcError(f"{d.path}: rebuilt from {base}, the global has sha256 "
@@ -166,17 +168,16 @@ def rebuild_global(delta: str | Path, base: str | Path, out: str | Path,
     return rec
 
 
-def _tensor(d: SafetensorsFile, b: SafetensorsFile, c: Codec, info: TensorInfo
-            ) -> torch.Tensor:
+def _tensor(d: SafetensorsFile, b: SafetensorsFile, c: Codec, info: TensorInfo,
+            sides: Mapping[str, list[str]]) -> torch.Tensor:
     """One tensor of the global: decoded against the base when the delta encodes it, else
     the delta's whole copy, checked against the global's header."""
     prev = b.by_name.get(info.name)
     zero = prev is None and info.name.startswith(STATE_PREFIX)
     if c.name != "none" and (zero or prev is not None and (prev.dtype, prev.shape) == (
             info.dtype, info.shape)) and encodes(info.name, info.dtype):
-        prefix = f"{SIDE_PREFIX}{info.name}/"
-        stored = {t.name: d.read(t.name) for t in d.tensors
-                  if t.name == info.name or t.name.startswith(prefix)}
+        stored = {n: d.read(n) for n in (info.name, *sides.get(info.name, ()))
+                  if n in d.by_name}
         try:
             delta = c.decode(info.name, stored, info.shape)
         except CodecError as exc:
