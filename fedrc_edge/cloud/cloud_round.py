@@ -6,8 +6,10 @@ one tensor per edge); each edge's sha256 is computed from the same reads, in fil
 
 from __future__ import annotations
 
+import gc
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -178,6 +180,28 @@ def merge(
     opts = opts or MergeOptions()
     if not edge_paths:
         raise FedrcError("merge needs at least one edge checkpoint")
+    with _collector_paused():
+        return _merge_files(edge_paths, out, opts)
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cycle collector off for the merge (and back as it was after): the headers'
+    parse makes tens of thousands of objects, which set off a full collection over every
+    object the process holds (torch's among them), 0.15 s of a fresh process's merge of
+    8 edges; the merge makes no cycles that must be freed before it ends."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _merge_files(edge_paths: Sequence[str | Path], out: str | Path, opts: MergeOptions
+                 ) -> Merged:
+    """``merge`` with the collector paused."""
     inputs = [*edge_paths, *([opts.base_path] if opts.base_path is not None else [])]
     check_readable(inputs, "input")
     check_output(out, inputs, opts.force)

@@ -19,9 +19,10 @@ from typing import Any
 
 import torch
 
+from ..codecs.base import RowsDecoder
 from ..errors import ClaimError, FedrcError
 from ..formats.checkpoint import Checkpoint
-from ..formats.compressed import DecodedFile
+from ..formats.compressed import DecodedFile, rows_decoder
 from ..formats.safetensors_io import StreamWriter, TensorInfo, bytes_to_flat
 from ..formats.signing import SIGNATURE_TENSOR, check_signature, require_valid
 from ..maths.plausibility import Hold
@@ -65,7 +66,9 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     norms = SetMeasures(len(edges))
     workspace = Workspace()
     state_parts: dict[str, list[torch.Tensor]] = {}
-    with _Prefetch(_pieces(edges, base, strategy, plan, hashing), prefetch) as pieces:
+    pieces_of = _pieces(edges, base, strategy, plan, hashing,
+                        lazy=robust is None and prefetch == 0)
+    with _Prefetch(pieces_of, prefetch) as pieces:
         for piece in pieces:
             info = piece.info
             if piece.lo == 0:
@@ -88,9 +91,12 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
 
 
 def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
-            plan: Plan, hashing: Hashing) -> Iterator[_Piece]:
+            plan: Plan, hashing: Hashing, lazy: bool = False) -> Iterator[_Piece]:
     """The pieces of every model tensor in file order, each edge's bytes hashed as read,
-    with the base's piece and state beside them."""
+    with the base's piece and state beside them (compressed edges' pieces decoded
+    together: ``_Rows``; with ``lazy``, a weighted mean's, each edge's row decoded only as
+    it is added: ``_Lazy``)."""
+    rows = _Rows.of(edges, hashing.depth)
     for info in plan.order:
         param = is_parameter(info.name, info.dtype in FLOATS)
         item = info.nbytes // max(numel(info.shape), 1) if info.nbytes else 1
@@ -100,8 +106,16 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             start, state = None, {}
             if base is not None:  # first: a compressed edge's piece is the base's plus its delta
                 start = hashing.read(len(edges), base, info, a * item, b * item)
-            parts = [_edge_piece(hashing, i, e, info, a, b, item, start)
-                     for i, e in enumerate(edges)]
+            later = None
+            if rows is not None and start is not None and rows.encoded(info.name):
+                parts = []
+                if lazy:
+                    later = rows.lazy(info.name, a, b, start)
+                else:
+                    parts = rows.decode(info.name, a, b, start)
+            else:
+                parts = [_edge_piece(hashing, i, e, info, a, b, item, start)
+                         for i, e in enumerate(edges)]
             if base is not None:
                 if param:
                     state = {key: _f32_piece(base, state_name(key, info.name), a, b)
@@ -109,7 +123,8 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             hashing.bound()
             yield _Piece(info, item, a, b, b >= count, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
-                 for key in strategy.upward()} if param else {} for e in edges], start, state)
+                 for key in strategy.upward()} if param else {} for e in edges], start, state,
+                later)
 
 
 def _edge_piece(hashing: Hashing, i: int, e: Checkpoint, info: TensorInfo, a: int, b: int,
@@ -120,6 +135,55 @@ def _edge_piece(hashing: Hashing, i: int, e: Checkpoint, info: TensorInfo, a: in
     if isinstance(view, DecodedFile) and view.encoded(info.name):
         return view.piece(info.name, a, b, start)
     return hashing.read(i, e, info, a * item, b * item)
+
+
+class _Rows:
+    """Compressed edges' pieces of an encoded tensor decoded side by side, into rows of
+    one buffer (several, reused in turn as the read buffers are: ``depth``), one codec
+    operation a piece for all edges (``rows_decoder``)."""
+
+    def __init__(self, views: list[DecodedFile], depth: int) -> None:
+        self.views, self.depth = views, depth
+        self.buffers = [torch.empty(0) for _ in range(depth)]
+        self.turn = 0
+        self.workspace = Workspace()
+        self.current: tuple[str, RowsDecoder] | None = None  # the tensor being read
+        self.row = torch.empty(0)
+
+    @classmethod
+    def of(cls, edges: list[Checkpoint], depth: int) -> _Rows | None:
+        """For edges that are all compressed views, else None (pieces read an edge at a
+        time)."""
+        views = [e.file for e in edges]
+        if not all(isinstance(v, DecodedFile) for v in views):
+            return None
+        return cls([v for v in views if isinstance(v, DecodedFile)], depth)
+
+    def encoded(self, name: str) -> bool:
+        return all(v.encoded(name) for v in self.views)
+
+    def decoder(self, name: str) -> RowsDecoder:
+        """Tensor ``name``'s decoder, kept while its pieces are read."""
+        if self.current is None or self.current[0] != name:
+            self.current = None  # the last tensor's decoder, freed before the next is made
+            self.current = (name, rows_decoder(self.views, name, self.workspace))
+        return self.current[1]
+
+    def decode(self, name: str, lo: int, hi: int, start: torch.Tensor) -> list[torch.Tensor]:
+        """Every edge's value of the piece, rows of one buffer."""
+        self.turn = (self.turn + 1) % self.depth
+        n = len(self.views) * (hi - lo)
+        if self.buffers[self.turn].numel() < n:
+            self.buffers[self.turn] = torch.empty(max(n, len(self.views) * CHUNK))
+        out = self.buffers[self.turn][:n].view(len(self.views), hi - lo)
+        return list(self.decoder(name).values_into(lo, hi, start.float(), out).unbind(0))
+
+    def lazy(self, name: str, lo: int, hi: int, start: torch.Tensor) -> _Lazy:
+        """The piece's rows, each decoded when the weighted mean adds it (one buffer: the
+        main thread adds them in turn)."""
+        if self.row.numel() < hi - lo:
+            self.row = torch.empty(max(hi - lo, CHUNK))
+        return _Lazy(self.decoder(name), lo, hi, start.float(), self.row[:hi - lo])
 
 
 class _Prefetch:
@@ -355,6 +419,24 @@ class _Piece:
     ups: list[dict[str, torch.Tensor]]
     start: torch.Tensor | None  # the base's piece, with --base
     base_state: dict[str, torch.Tensor]  # the cloud's state pieces the base carries
+    lazy: _Lazy | None = None  # compressed edges' rows, decoded as added (``parts`` empty)
+
+
+@dataclass(frozen=True)
+class _Lazy:
+    """Compressed edges' values of one piece, an edge's row decoded only when it is added
+    to the weighted mean, into one buffer (hot in cache for the sum that reads it)."""
+
+    rows: RowsDecoder
+    lo: int
+    hi: int
+    start: torch.Tensor
+    out: torch.Tensor
+
+    def value(self, i: int) -> tuple[torch.Tensor, float]:
+        """Edge ``i``'s value (valid until the next call) and its update's squared norm."""
+        sq = self.rows.row(i).value_and_norm_into(self.lo, self.hi, self.start, self.out)
+        return self.out, sq
 
 
 def _f32_piece(ck: Checkpoint, name: str, lo: int, hi: int) -> torch.Tensor:
@@ -373,6 +455,8 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     (in ``workspace``: valid until the next piece), and its new state pieces. Adds each
     edge's squared update norm to ``seen``; a robust rule scales, re-weighs or replaces
     the weighted mean (``robust``)."""
+    if piece.lazy is not None:
+        return _aggregate_lazy(strategy, piece, piece.lazy, plan, edges, seen, workspace)
     info = piece.info
     group = group_of(info.name, info.dtype in FLOATS)
     rule = robust.rule if robust is not None else None
@@ -401,6 +485,26 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     fin = node.finish(start, state, {}, center)
     stored = workspace.borrow(2, fin.model.shape, piece.parts[0].dtype).copy_(fin.model)
     return stored, {key: fin.state[key] for key in plan.cloud_keys} if node.param else {}
+
+
+def _aggregate_lazy(strategy: Strategy, piece: _Piece, lazy: _Lazy, plan: Plan,
+                    edges: list[Checkpoint], seen: SetMeasures, workspace: Workspace
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``_aggregate_piece`` of a parameter's piece of compressed edges under the weighted
+    mean: each edge's row decoded, measured and added in turn, the same sums in the same
+    order as for rows decoded together."""
+    info = piece.info
+    node = NodeAggregation(strategy, "cloud", info.name, True, workspace=workspace)
+    squares = []
+    for i, (w, tau, up) in enumerate(zip(plan.weights, plan.steps, piece.ups, strict=True)):
+        value, sq = lazy.value(i)
+        squares.append(sq)
+        node.add(value, w, tau, up)
+    if not seen.add_norms("parameters", squares, piece.start) and not node.sum_is_finite():
+        _refuse_non_finite(info.name, edges)
+    fin = node.finish(piece.start, piece.base_state, {}, None)
+    stored = workspace.borrow(2, fin.model.shape, torch.float32).copy_(fin.model)
+    return stored, {key: fin.state[key] for key in plan.cloud_keys}
 
 
 def _refuse_non_finite(name: str, edges: list[Checkpoint]) -> None:

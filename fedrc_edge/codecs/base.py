@@ -13,15 +13,17 @@ round's encoding dropped is carried to the next round's delta.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 from ..errors import FedrcError, UsageError
 from ..strategies.params import Param
 
 if TYPE_CHECKING:
     import torch
+
+    from ..strategies.workspace import Workspace
 
 SIDE_PREFIX = "__fedrc_codec__/"
 Stored = dict[str, "torch.Tensor"]
@@ -56,10 +58,14 @@ class CodecError(FedrcError):
     machine-readable (``out-of-range``, ``unsorted``, ``repeated``, ``count``, ``scale``,
     ``layout``, ``dtype``, ``missing``); ``field`` names the stored tensor."""
 
-    def __init__(self, kind: str, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.kind = kind
-        self.field = field
+    def __init__(self, kind: str, field: str, message: str, where: str | None = None) -> None:
+        super().__init__(f"{field}: {message}" if where is None else
+                         f"{where}: {field}: {message}")
+        self.kind, self.field, self.detail, self.where = kind, field, message, where
+
+    def naming(self, where: str) -> CodecError:
+        """The same refusal naming the file it was read from (``FILE: FIELD: ...``)."""
+        return CodecError(self.kind, self.field, self.detail, where)
 
 
 @dataclass(frozen=True)
@@ -117,9 +123,28 @@ class Codec(ABC):
         """The stored tensors of one tensor's delta (formats/codecs.md §2)."""
 
     @abstractmethod
+    def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
+        """A decoder of one tensor's delta of shape ``shape`` from its stored tensors,
+        their layout checked (§3)."""
+
+    def rows_decoder(self, name: str, stored: Sequence[StoredForm], shape: tuple[int, ...],
+                     workspace: Workspace) -> RowsDecoder | None:
+        """The decoder of one tensor in several contributions at once (the merge's edges),
+        every check of ``decoder`` done for all of them together: one operation a piece
+        for all edges in place of one an edge (buffers borrowed from ``workspace``, slots
+        100 and up). None where the codec has no such path or any check fails: the caller
+        then makes each contribution's ``decoder``, whose refusal names its file."""
+        return None
+
     def decode(self, name: str, stored: Mapping[str, torch.Tensor],
                shape: tuple[int, ...]) -> torch.Tensor:
-        """The delta of shape ``shape``, after checking the stored form (§3)."""
+        """The delta of shape ``shape``, after checking the stored form (§3): the decoder's
+        whole range."""
+        import torch
+
+        n = numel_of(shape)
+        dec = self.decoder(name, InMemory(stored), shape)
+        return dec.delta_into(0, n, torch.empty(n)).reshape(shape)
 
     def compress(self, name: str, delta: torch.Tensor,
                  carry: torch.Tensor | None) -> tuple[Encoded, torch.Tensor | None]:
@@ -139,23 +164,106 @@ def numel_of(shape: tuple[int, ...]) -> int:
     return n
 
 
-def take(stored: Mapping[str, torch.Tensor], key: str, dtypes: tuple[torch.dtype, ...],
-         length: int | None) -> torch.Tensor:
-    """A stored tensor by name, checked for dtype and (flattened) length."""
-    t = stored.get(key)
-    if t is None:
+class StoredForm(Protocol):
+    """A tensor's stored tensors as a decoder reads them: each one's dtype and shape from
+    the file's header, and a range of its elements (a file read, or a slice of tensors in
+    memory). A read is valid until the next read of the same stored tensor: a decoder
+    copies what it keeps."""
+
+    def meta(self, key: str) -> tuple[torch.dtype, tuple[int, ...]] | None:
+        """The stored tensor's dtype and shape; None when the file has no such tensor."""
+
+    def read(self, key: str, lo: int, hi: int, into: torch.Tensor | None = None
+             ) -> torch.Tensor:
+        """Elements [lo, hi) of a one-dimensional stored tensor (into ``into``, a
+        contiguous tensor of its dtype and ``hi - lo`` values, when given)."""
+
+
+@dataclass(frozen=True)
+class InMemory:
+    """Stored tensors held in memory, as a `StoredForm`."""
+
+    tensors: Mapping[str, torch.Tensor]
+
+    def meta(self, key: str) -> tuple[torch.dtype, tuple[int, ...]] | None:
+        t = self.tensors.get(key)
+        return None if t is None else (t.dtype, tuple(t.shape))
+
+    def read(self, key: str, lo: int, hi: int, into: torch.Tensor | None = None
+             ) -> torch.Tensor:
+        part = self.tensors[key].reshape(-1)[lo:hi]
+        return part if into is None else into.copy_(part)
+
+
+class Decoder(ABC):
+    """One tensor's delta, a range of elements at a time: what the merge reads piece by
+    piece (memory: the piece and the codec's side tensors, not the tensor). Its stored
+    layout and side tensors (scales, indices) are checked when it is made, before any value
+    is decoded; values stored one an element (half precision) as a range reads them."""
+
+    @abstractmethod
+    def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
+        """Elements [lo, hi) of the decoded delta into ``out`` (float32, ``hi - lo``
+        values); returns ``out``."""
+
+    def value_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                   ) -> torch.Tensor:
+        """Elements [lo, hi) of the value, ``start`` (the base's same elements) plus the
+        delta in float32 (formats/codecs.md §4), into ``out``; returns ``out``."""
+        import torch
+
+        self.delta_into(lo, hi, out)
+        return torch.add(start, out, out=out)
+
+    def value_and_norm_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                            ) -> float:
+        """``value_into``'s value, and the squared norm of the delta's range (a float32
+        dot product): the update screen's measure of a compressed contribution, taken
+        from its decoded update rather than from the value less the base (which differs
+        from it by the float32 rounding of the sum)."""
+        import torch
+
+        d = self.delta_into(lo, hi, out)
+        sq = float(torch.dot(d, d))
+        d.add_(start)
+        return sq
+
+
+class RowsDecoder(ABC):
+    """One tensor's delta in several contributions, decoded a range at a time for all of
+    them: row ``i`` of the output contribution ``i``'s, bit for bit as its own
+    `Decoder.value_into` gives it."""
+
+    @abstractmethod
+    def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                    ) -> torch.Tensor:
+        """Elements [lo, hi) of every contribution's value into the rows of ``out``
+        (float32, a row a contribution, ``hi - lo`` columns); returns ``out``."""
+
+    @abstractmethod
+    def row(self, i: int) -> Decoder:
+        """Contribution ``i``'s decoder alone (checked with the others)."""
+
+
+def take(stored: StoredForm, key: str, dtypes: tuple[torch.dtype, ...],
+         length: int | None) -> int:
+    """A stored tensor's layout checked from the header: its dtype, one dimension and (if
+    given) its length; returns its length."""
+    m = stored.meta(key)
+    if m is None:
         raise CodecError("missing", key, "is not in the file")
-    if t.dtype not in dtypes:
+    dtype, shape = m
+    if dtype not in dtypes:
         wanted = " or ".join(_dtype_name(d) for d in dtypes)
-        raise CodecError("dtype", key, f"is {_dtype_name(t.dtype)}, where the codec stores "
+        raise CodecError("dtype", key, f"is {_dtype_name(dtype)}, where the codec stores "
                          f"{wanted}")
-    if t.dim() != 1:
-        raise CodecError("layout", key, f"has shape {tuple(t.shape)}, where the codec "
+    if len(shape) != 1:
+        raise CodecError("layout", key, f"has shape {tuple(shape)}, where the codec "
                          "stores one dimension")
-    if length is not None and t.numel() != length:
-        raise CodecError("count", key, f"holds {t.numel()} values, where the tensor's "
+    if length is not None and shape[0] != length:
+        raise CodecError("count", key, f"holds {shape[0]} values, where the tensor's "
                          f"shape needs {length}")
-    return t
+    return shape[0]
 
 
 def _dtype_name(d: torch.dtype) -> str:

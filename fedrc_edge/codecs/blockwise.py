@@ -5,16 +5,30 @@ NVIDIA FLARE's blockwise8 filter and bitsandbytes' blockwise quantization do."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import UsageError
 from ..strategies.params import Param
-from .base import Codec, CodecError, Encoded, check_finite, numel_of, side_name, take
+from .base import (
+    Codec,
+    CodecError,
+    Decoder,
+    Encoded,
+    RowsDecoder,
+    StoredForm,
+    check_finite,
+    numel_of,
+    side_name,
+    take,
+)
 
 if TYPE_CHECKING:
     import torch
+
+    from ..strategies.workspace import Workspace
 
 
 def blocks(numel: int, block: int) -> int:
@@ -53,23 +67,105 @@ class Int8(Codec):
         q = torch.round(view / scale[:, None]).clamp_(-127, 127).to(torch.int8)
         return Encoded({name: q.flatten()[:n].clone(), side_name(name, "scales"): scale})
 
-    def decode(self, name: str, stored: Mapping[str, torch.Tensor],
-               shape: tuple[int, ...]) -> torch.Tensor:
+    def _layout(self, name: str, stored: StoredForm, n: int) -> int:
+        """The payload's and the scales' layout checked from the header; the block count."""
         import torch
 
-        n, b = numel_of(shape), self.block
-        q = take(stored, name, (torch.int8,), n)
+        b = self.block
+        take(stored, name, (torch.int8,), n)
         key = side_name(name, "scales")
-        scale = take(stored, key, (torch.float32,), None)
-        if scale.numel() != blocks(n, b):
-            raise CodecError("layout", key, f"holds {scale.numel()} scales, where "
+        count = take(stored, key, (torch.float32,), None)
+        if count != blocks(n, b):
+            raise CodecError("layout", key, f"holds {count} scales, where "
                              f"{n} values in blocks of {b} need {blocks(n, b)}")
+        return count
+
+    def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
+        import torch
+
+        nb = self._layout(name, stored, numel_of(shape))
+        key = side_name(name, "scales")
+        scale = stored.read(key, 0, nb, into=torch.empty(nb))
         check_finite(scale, key)
-        if scale.numel() and not bool((scale > 0).all()):
+        if nb and not bool((scale > 0).all()):
             raise CodecError("scale", key, "holds a scale that is not positive")
-        out = q.float()  # each value times its block's scale, in place
-        full = n // b
-        out[:full * b].view(full, b).mul_(scale[:full, None])
-        if full * b < n:
-            out[full * b:].mul_(scale[full])
-        return out.reshape(shape)
+        return _Int8Decoder(name, stored, self.block, scale)
+
+    def rows_decoder(self, name: str, stored: Sequence[StoredForm], shape: tuple[int, ...],
+                     workspace: Workspace) -> RowsDecoder | None:
+        import torch
+
+        n = numel_of(shape)
+        try:
+            nb = [self._layout(name, s, n) for s in stored][0]
+        except CodecError:
+            return None
+        scales = torch.empty((len(stored), nb))
+        for s, row in zip(stored, scales, strict=True):
+            s.read(side_name(name, "scales"), 0, nb, into=row)
+        if not bool(((scales > 0) & (scales < math.inf)).all()):  # NaN is not > 0
+            return None
+        return _Int8Rows(name, list(stored), self.block, scales, workspace)
+
+
+def _times_scales(out: torch.Tensor, scale: torch.Tensor, lo: int, block: int) -> None:
+    """``out`` (rows of the values [lo, lo + columns) of a tensor, as float32) times each
+    value's block's scale, in place; ``scale``: rows of every block's scale."""
+    b, n = block, out.shape[-1]
+    if not n:
+        return
+    first = lo // b
+    head = min(n, (first + 1) * b - lo) if lo % b else 0  # the first block's rest
+    if head:
+        out[..., :head].mul_(scale[..., first:first + 1])
+    full = (n - head) // b
+    at = first + (1 if head else 0)
+    rows = out.shape[:-1]
+    out[..., head:head + full * b].view(*rows, full, b).mul_(scale[..., at:at + full, None])
+    if head + full * b < n:
+        out[..., head + full * b:].mul_(scale[..., at + full:at + full + 1])
+
+
+@dataclass(frozen=True)
+class _Int8Decoder(Decoder):
+    """Its scales read and checked whole (finite, positive; a 1/block fraction of the
+    tensor) when made; a range's bytes read as it is decoded: each value times its
+    block's scale in float32."""
+
+    name: str
+    stored: StoredForm
+    block: int
+    scale: torch.Tensor
+
+    def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
+        out = out[:max(hi - lo, 0)]
+        if hi > lo:
+            out.copy_(self.stored.read(self.name, lo, hi))
+            _times_scales(out, self.scale, lo, self.block)
+        return out
+
+
+@dataclass(frozen=True)
+class _Int8Rows(RowsDecoder):
+    """Every contribution's bytes of a range read side by side, then one operation each
+    for the widening, the scales and the base."""
+
+    name: str
+    stored: list[StoredForm]
+    block: int
+    scales: torch.Tensor  # a row a contribution
+    workspace: Workspace
+
+    def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                    ) -> torch.Tensor:
+        import torch
+
+        q = self.workspace.borrow(100, (len(self.stored), hi - lo), torch.int8)
+        for s, row in zip(self.stored, q, strict=True):
+            s.read(self.name, lo, hi, into=row)
+        out.copy_(q)
+        _times_scales(out, self.scales, lo, self.block)
+        return out.add_(start)
+
+    def row(self, i: int) -> Decoder:
+        return _Int8Decoder(self.name, self.stored[i], self.block, self.scales[i])

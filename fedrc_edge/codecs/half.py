@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import FedrcError
-from .base import Codec, Encoded, check_finite, numel_of, take
+from .base import Codec, Decoder, Encoded, StoredForm, check_finite, numel_of, take
 
 if TYPE_CHECKING:
     import torch
@@ -33,11 +32,23 @@ class _Half(Codec):
                              f"{torch.finfo(self.dtype).max:g}); choose bf16")
         return Encoded({name: t})
 
-    def decode(self, name: str, stored: Mapping[str, torch.Tensor],
-               shape: tuple[int, ...]) -> torch.Tensor:
-        t = take(stored, name, (self.dtype,), numel_of(shape))
-        check_finite(t, name)
-        return t.float().reshape(shape)
+    def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
+        take(stored, name, (self.dtype,), numel_of(shape))
+        return Widened(name, stored)
+
+
+@dataclass(frozen=True)
+class Widened(Decoder):
+    """A delta stored as values of another float dtype (checked finite as read), widened
+    to float32 exactly."""
+
+    name: str
+    stored: StoredForm
+
+    def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
+        t = self.stored.read(self.name, lo, hi)
+        check_finite(t, self.name)
+        return out[:max(hi - lo, 0)].copy_(t)
 
 
 @dataclass(frozen=True)

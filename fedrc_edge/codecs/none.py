@@ -3,11 +3,11 @@ stored: the model's own values are)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
-from .base import Codec, Encoded, check_finite, numel_of, take
+from .base import Codec, Decoder, Encoded, StoredForm, numel_of, take
+from .half import Widened
 
 if TYPE_CHECKING:
     import torch
@@ -25,10 +25,8 @@ class NoCodec(Codec):
     def encode(self, name: str, delta: torch.Tensor) -> Encoded:
         return Encoded({name: delta.detach().float().flatten().clone()})
 
-    def decode(self, name: str, stored: Mapping[str, torch.Tensor],
-               shape: tuple[int, ...]) -> torch.Tensor:
+    def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
         import torch
 
-        t = take(stored, name, (torch.float32,), numel_of(shape))
-        check_finite(t, name)
-        return t.reshape(shape)
+        take(stored, name, (torch.float32,), numel_of(shape))
+        return Widened(name, stored)

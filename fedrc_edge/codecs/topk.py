@@ -8,15 +8,28 @@ float32 scale. The rest is carried to the next round by error feedback
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 from ..strategies.params import Param
-from .base import Codec, CodecError, Encoded, check_finite, numel_of, side_name, take
+from .base import (
+    Codec,
+    CodecError,
+    Decoder,
+    Encoded,
+    RowsDecoder,
+    StoredForm,
+    check_finite,
+    numel_of,
+    side_name,
+    take,
+)
 
 if TYPE_CHECKING:
     import torch
+
+    from ..strategies.workspace import Workspace
 
 
 def kept(numel: int, k: float) -> int:
@@ -55,14 +68,24 @@ class TopK(Codec):
             out[side_name(name, "scale")] = scale
         return Encoded(out)
 
-    def decode(self, name: str, stored: Mapping[str, torch.Tensor],
-               shape: tuple[int, ...]) -> torch.Tensor:
+    def _layout(self, name: str, stored: StoredForm, m: int) -> None:
+        import torch
+
+        take(stored, side_name(name, "indices"), (torch.int32, torch.int64), m)
+        if self.values["values"] == "f16":
+            take(stored, name, (torch.float16,), m)
+        else:
+            take(stored, side_name(name, "scale"), (torch.float32,), 1)
+            take(stored, name, (torch.int8,), m)
+
+    def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
         import torch
 
         n = numel_of(shape)
         m = kept(n, float(self.values["k"]))
         ikey = side_name(name, "indices")
-        idx = take(stored, ikey, (torch.int32, torch.int64), m).long()
+        take(stored, ikey, (torch.int32, torch.int64), m)
+        idx = stored.read(ikey, 0, m).long().clone()  # .long() of int64 is no copy
         if m:
             lo, hi = int(idx.min()), int(idx.max())
             if lo < 0 or hi >= n:
@@ -74,15 +97,128 @@ class TopK(Codec):
             if bool((step < 0).any()):
                 raise CodecError("unsorted", ikey, "is not in increasing order")
         if self.values["values"] == "f16":
-            v = take(stored, name, (torch.float16,), m).float()
+            take(stored, name, (torch.float16,), m)
+            v = stored.read(name, 0, m).float()
             check_finite(v, name)
         else:
             skey = side_name(name, "scale")
-            scale = take(stored, skey, (torch.float32,), 1)
+            take(stored, skey, (torch.float32,), 1)
+            scale = stored.read(skey, 0, 1).clone()
             check_finite(scale, skey)
             if not float(scale[0]) > 0:
                 raise CodecError("scale", skey, "is not positive")
-            v = take(stored, name, (torch.int8,), m).float() * scale[0]
-        out = torch.zeros(n)
-        out[idx] = v
-        return out.reshape(shape)
+            take(stored, name, (torch.int8,), m)
+            v = stored.read(name, 0, m).float() * scale[0]
+        return _TopKDecoder(idx, v)
+
+    def rows_decoder(self, name: str, stored: Sequence[StoredForm], shape: tuple[int, ...],
+                     workspace: Workspace) -> RowsDecoder | None:
+        import torch
+
+        n = numel_of(shape)
+        m, rows = kept(n, float(self.values["k"])), len(stored)
+        try:
+            for s in stored:
+                self._layout(name, s, m)
+        except CodecError:
+            return None
+        idx = torch.empty((rows, m), dtype=torch.int64)
+        v = torch.empty((rows, m))
+        for s, i, row in zip(stored, idx, v, strict=True):
+            i.copy_(s.read(side_name(name, "indices"), 0, m))
+            row.copy_(s.read(name, 0, m))
+        if m and (int(idx.min()) < 0 or int(idx.max()) >= n
+                  or bool((idx[:, 1:] <= idx[:, :-1]).any())):
+            return None
+        if self.values["values"] == "int8":
+            scale = torch.empty((rows, 1))
+            for s, row in zip(stored, scale, strict=True):
+                s.read(side_name(name, "scale"), 0, 1, into=row)
+            if not bool(((scale > 0) & (scale < math.inf)).all()):  # NaN is not > 0
+                return None
+            v.mul_(scale)  # each value times its contribution's scale, as ``decoder``'s
+        elif m and not bool(torch.isfinite(v).all()):
+            return None
+        return _TopKRows(idx, v, n, torch.arange(rows).view(rows, 1).expand(rows, m))
+
+
+@dataclass(frozen=True)
+class _TopKRows(RowsDecoder):
+    """Every contribution's kept values and indices, read and checked whole: a range is
+    the base's values in every row at once (plus zero), then the kept values of all rows
+    added to their base values and scattered in one operation each (a row's kept values
+    in a range are one run of its sorted indices: ``searchsorted`` finds them)."""
+
+    idx: torch.Tensor  # int64, (rows, m), each row strictly increasing
+    v: torch.Tensor  # float32, (rows, m)
+    n: int
+    owner: torch.Tensor  # each entry's row
+
+    def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                    ) -> torch.Tensor:
+        import torch
+
+        width = hi - lo
+        torch.add(start.expand(out.shape), 0.0, out=out)
+        if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
+            at, v, row = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
+        else:
+            runs = torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
+                len(self.idx), 2).contiguous()).tolist()
+            at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]) - lo
+            v = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
+            row = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
+        out.view(-1).scatter_(0, row * width + at, start[at] + v)
+        return out
+
+    def row(self, i: int) -> Decoder:
+        return _TopKDecoder(self.idx[i], self.v[i])
+
+
+@dataclass(frozen=True)
+class _TopKDecoder(Decoder):
+    """The kept values and their indices, read and checked whole (a k fraction of the
+    tensor); a range is zeros with the kept values of its indices."""
+
+    idx: torch.Tensor  # int64, strictly increasing
+    v: torch.Tensor  # float32
+
+    def _within(self, lo: int, hi: int) -> tuple[int, int]:
+        import torch
+
+        bounds = torch.searchsorted(self.idx, torch.tensor([lo, hi]))
+        return int(bounds[0]), int(bounds[1])
+
+    def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
+        out = out[:max(hi - lo, 0)].zero_()
+        a, b = self._within(lo, hi)
+        out[self.idx[a:b] - lo] = self.v[a:b]
+        return out
+
+    def value_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                   ) -> torch.Tensor:
+        import torch
+
+        # start + 0.0 where the delta is zero (-0.0 + 0.0 is +0.0, as the dense sum has it)
+        out = torch.add(start, 0.0, out=out[:max(hi - lo, 0)])
+        self.scatter(lo, hi, start, out)
+        return out
+
+    def value_and_norm_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                            ) -> float:
+        import torch
+
+        torch.add(start, 0.0, out=out[:max(hi - lo, 0)])
+        a, b = self.scatter(lo, hi, start, out)
+        kept = self.v[a:b]
+        return float(torch.dot(kept, kept))
+
+    def scatter(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                ) -> tuple[int, int]:
+        """The kept values of [lo, hi) added to the base's into ``out`` (the rest of which
+        the caller has filled); returns the run of kept values they are."""
+        a, b = self._within(lo, hi)
+        if a < b:
+            at = self.idx[a:b] - lo
+            out.scatter_(0, at, start[at] + self.v[a:b])
+        return a, b

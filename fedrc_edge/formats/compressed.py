@@ -11,13 +11,14 @@ Hashes and signatures stay over the bytes as stored: ``hash_and_verify`` and
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from ..codecs import SIDE_PREFIX, Codec, CodecError, codec
-from ..codecs.base import numel_of, side_owner, sides_by_owner
+from ..codecs.base import Decoder, RowsDecoder, numel_of, side_owner, sides_by_owner
 from ..errors import FedrcError, UsageError
 from ..strategies.base import is_parameter
 from .checkpoint import STATE_PREFIX, Checkpoint
@@ -28,8 +29,12 @@ from .safetensors_io import (
     bytes_to_flat,
     dtype_name,
     tensor_bytes,
+    torch_dtype,
 )
 from .signing import SIGNATURE_TENSOR, SignatureCheck
+
+if TYPE_CHECKING:
+    from ..strategies.workspace import Workspace
 
 
 def encodes(name: str, dtype: str) -> bool:
@@ -91,6 +96,40 @@ def rebuilt(base: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return (base.float().flatten() + delta.float().flatten()).reshape(base.shape)
 
 
+class _FileForm:
+    """The real file's stored tensors as a codec's decoder reads them (``StoredForm``):
+    their header entries, and ranges read into one buffer a stored tensor, reused (a read
+    is valid until the next of the same tensor; a fresh buffer a piece cost its zeroing
+    and page faults)."""
+
+    def __init__(self, real: SafetensorsFile, keep: int = 4) -> None:
+        self.real, self.keep = real, keep  # buffers kept: the stored tensors last read
+        self._buffers: dict[str, bytearray] = {}
+
+    def meta(self, key: str) -> tuple[torch.dtype, tuple[int, ...]] | None:
+        info = self.real.by_name.get(key)
+        return None if info is None else (torch_dtype(info.dtype), info.shape)
+
+    def read(self, key: str, lo: int, hi: int, into: torch.Tensor | None = None
+             ) -> torch.Tensor:
+        info = self.real.by_name[key]
+        item = info.nbytes // max(numel_of(info.shape), 1) if info.nbytes else 1
+        size = (hi - lo) * item
+        if into is not None:
+            assert into.is_contiguous() and into.numel() * into.element_size() == size
+            if size:
+                self.real.read_into(info, lo * item, into.view(torch.uint8).numpy().data)
+            return into
+        buf = self._buffers.pop(key, None)
+        if buf is None and len(self._buffers) >= self.keep:  # the oldest one's, reused
+            buf = self._buffers.pop(next(iter(self._buffers)))
+        if buf is None or len(buf) < size:
+            buf = bytearray(size)
+        self._buffers[key] = buf
+        view = self.real.read_into(info, lo * item, memoryview(buf)[:size])
+        return bytes_to_flat(view, info.dtype)
+
+
 @dataclass(frozen=True)
 class _Slot:
     """One tensor of the view: as the base lays it out, where its bytes come from."""
@@ -117,8 +156,9 @@ class DecodedFile:
         self.tensors = [s.info for s in self._slots]
         self.by_name = {s.info.name: s.info for s in self._slots}
         self._slot = {s.info.name: s for s in self._slots}
-        self._cached: dict[str, torch.Tensor] = {}
-        # decoded tensors kept: a parameter's and each of its encoded states', read in turn
+        self.stored_form = _FileForm(real)
+        self._decoders: dict[str, Decoder] = {}
+        # decoders kept: a parameter's and each of its encoded states', read in turn
         self._keep = 1 + len({s.info.name[len(STATE_PREFIX):].split(".", 1)[0]
                               for s in self._slots
                               if s.encoded and s.info.name.startswith(STATE_PREFIX)})
@@ -144,8 +184,8 @@ class DecodedFile:
         stray = sorted(t.name for t in self.real.tensors if t.name.startswith(SIDE_PREFIX)
                        and side_owner(t.name) not in used)
         if stray:
-            raise CodecError("layout", stray[0], f"{self.where}: is a side tensor of no "
-                             "encoded tensor of the base")
+            raise CodecError("layout", stray[0], "is a side tensor of no encoded tensor of "
+                             "the base", self.where)
         return slots
 
     def _base_shape(self, name: str) -> tuple[int, ...] | None:
@@ -158,25 +198,38 @@ class DecodedFile:
             return None
         return b.shape
 
-    def _delta(self, name: str) -> torch.Tensor:
-        """Tensor ``name``'s decoded delta, flat float32, checked against the codec's spec;
-        cached until another tensor is decoded (the merge reads a tensor's pieces in
-        order, every edge's at each piece)."""
-        hit = self._cached.get(name)
+    def _decoder(self, name: str) -> Decoder:
+        """Tensor ``name``'s decoder, its stored layout checked against the codec's spec;
+        kept while the tensor's pieces are read (the merge reads a tensor's pieces in order,
+        every edge's at each piece), then dropped."""
+        hit = self._decoders.get(name)
         if hit is not None:
             return hit
         slot = self._slot[name]
-        stored = {slot.real.name: self.real.read(slot.real.name)}
-        for side in self._sides.get(name, ()):
-            stored[side] = self.real.read(side)
         try:
-            delta = self.codec.decode(name, stored, slot.info.shape).float().flatten()
+            dec = self.codec.decoder(name, self.stored_form, slot.info.shape)
         except CodecError as exc:
-            raise CodecError(exc.kind, exc.field, f"{self.where}: {exc}") from None
-        if len(self._cached) >= self._keep:  # a parameter and its state tensors, in turn
-            self._cached.pop(next(iter(self._cached)))
-        self._cached[name] = delta
-        return delta
+            raise exc.naming(self.where) from None
+        if len(self._decoders) >= self._keep:  # a parameter and its state tensors, in turn
+            self._decoders.pop(next(iter(self._decoders)))
+        self._decoders[name] = dec
+        return dec
+
+    def value_into(self, name: str, lo: int, hi: int, start: torch.Tensor | None,
+                   out: torch.Tensor) -> torch.Tensor:
+        """Elements [lo, hi) of an encoded tensor's value into ``out``: ``start`` (the
+        base's) plus the delta's, or the delta's alone (a state tensor the base lacks)."""
+        dec = self._decoder(name)
+        try:
+            if start is None:
+                return dec.delta_into(lo, hi, out)
+            return dec.value_into(lo, hi, start.float(), out)
+        except CodecError as exc:
+            raise exc.naming(self.where) from None
+
+    def decoder_of(self, name: str) -> Decoder:
+        """Encoded tensor ``name``'s decoder (formats/codecs.md), as ``piece`` uses it."""
+        return self._decoder(name)
 
     def encoded(self, name: str) -> bool:
         """Whether tensor ``name`` is stored by the codec (else whole)."""
@@ -185,14 +238,12 @@ class DecodedFile:
     def piece(self, name: str, lo: int, hi: int, start: torch.Tensor | None) -> torch.Tensor:
         """Elements [lo, hi) of an encoded tensor's value, given the base's same elements
         (``start``; None for a state tensor the base lacks, whose base is zero): the merge's
-        path, which reads the base once for every edge."""
-        d = self._delta(name)[lo:hi]
-        if start is None:
-            return d.clone()
-        self._turn = (self._turn + 1) % len(self._ring)  # buffers reused in turn
-        if self._ring[self._turn].numel() < d.numel():
-            self._ring[self._turn] = torch.empty(d.numel())
-        return torch.add(start.float(), d, out=self._ring[self._turn][:d.numel()])
+        path, which reads the base once for every edge. Decoded into buffers reused in turn
+        (valid for ``ring - 1`` more pieces)."""
+        self._turn = (self._turn + 1) % len(self._ring)
+        if self._ring[self._turn].numel() < hi - lo:
+            self._ring[self._turn] = torch.empty(hi - lo)
+        return self.value_into(name, lo, hi, start, self._ring[self._turn][:hi - lo])
 
     def read_into(self, info: TensorInfo, start: int, view: memoryview) -> memoryview:
         """Bytes [start, start + len(view)) of a tensor: an encoded one's from the elements
@@ -207,8 +258,7 @@ class DecodedFile:
         b = self.base.by_name.get(info.name)
         base = None if b is None else bytes_to_flat(self.base.read_bytes(b, 4 * lo, 4 * hi),
                                                     "F32")
-        value = self._delta(info.name)[lo:hi].clone() if base is None else \
-            rebuilt(base, self._delta(info.name)[lo:hi])
+        value = self.value_into(info.name, lo, hi, base, torch.empty(hi - lo))
         view[:] = tensor_bytes(value)[start - 4 * lo:stop - 4 * lo]
         return view
 
@@ -232,6 +282,59 @@ class DecodedFile:
 
     def close(self) -> None:
         self.real.close()
+
+
+def rows_decoder(views: Sequence[DecodedFile], name: str, workspace: Workspace
+                 ) -> RowsDecoder:
+    """Encoded tensor ``name`` in several contributions of one codec decoded together (row
+    ``i`` contribution ``i``'s value, bit for bit as its ``piece`` gives it): the codec's
+    path for all rows at once where it has one and every check passes, else row by row,
+    where a check that fails names its file."""
+    first = views[0]
+    rows = None
+    if all(v.codec == first.codec for v in views):
+        rows = first.codec.rows_decoder(name, [v.stored_form for v in views],
+                                        first.by_name[name].shape, workspace)
+    return rows if rows is not None else _EachRow(views, name)
+
+
+class _EachRow(RowsDecoder):
+    """Row by row, each contribution's own decoder (made, and checked, here)."""
+
+    def __init__(self, views: Sequence[DecodedFile], name: str) -> None:
+        self.views, self.name = views, name
+        for v in views:
+            v.decoder_of(name)
+
+    def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                    ) -> torch.Tensor:
+        for v, row in zip(self.views, out, strict=True):
+            v.value_into(self.name, lo, hi, start, row)
+        return out
+
+    def row(self, i: int) -> Decoder:
+        return _Named(self.views[i].decoder_of(self.name), self.views[i].where)
+
+
+@dataclass(frozen=True)
+class _Named(Decoder):
+    """A contribution's decoder whose refusals name its file."""
+
+    inner: Decoder
+    where: str
+
+    def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
+        try:
+            return self.inner.delta_into(lo, hi, out)
+        except CodecError as exc:
+            raise exc.naming(self.where) from None
+
+    def value_and_norm_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                            ) -> float:
+        try:
+            return self.inner.value_and_norm_into(lo, hi, start, out)
+        except CodecError as exc:
+            raise exc.naming(self.where) from None
 
 
 class DecodedCheckpoint(Checkpoint):

@@ -181,7 +181,7 @@ def _tensor(d: SafetensorsFile, b: SafetensorsFile, c: Codec, info: TensorInfo,
         try:
             delta = c.decode(info.name, stored, info.shape)
         except CodecError as exc:
-            raise CodecError(exc.kind, exc.field, f"{d.path}: {exc}") from None
+            raise exc.naming(str(d.path)) from None
         start = torch.zeros(info.shape) if zero else b.read(info.name)
         return rebuilt(start, delta)
     whole = d.by_name.get(info.name)

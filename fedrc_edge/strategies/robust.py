@@ -117,6 +117,21 @@ class SetMeasures:
                     self.pairwise[i][j] += dist[i][j]
         return finite
 
+    def add_norms(self, group: str, squares: Sequence[float], start: torch.Tensor | None
+                  ) -> bool:
+        """One piece of one tensor across the children, as ``add`` but from each child's
+        squared update norm of the piece measured already (a compressed edge's, from its
+        decoded delta); returns whether every one is finite."""
+        import torch
+
+        sq = self.norms.setdefault(group, [0.0] * self.children)
+        for i, x in enumerate(squares):
+            sq[i] += x
+        if start is not None:
+            s = start if start.dtype in (torch.float32, torch.float64) else start.float()
+            self.base[group] = self.base.get(group, 0.0) + float(torch.dot(s, s))
+        return all(math.isfinite(x) for x in squares)
+
     def _diff(self, p: torch.Tensor, start: torch.Tensor, fresh: bool) -> torch.Tensor:
         """p - start, into a buffer reused across pieces (a fresh one when kept)."""
         import torch
