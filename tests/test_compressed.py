@@ -131,39 +131,90 @@ def test_error_feedback_keeps_what_the_encoding_dropped(tmp_path: Path, example_
     assert checked > 50
 
 
-def test_merge_of_compressed_edges_is_the_merge_of_their_values(tmp_path: Path,
-                                                                example_logs: Path,
-                                                                g0: Path) -> None:
-    edges = [_edge(tmp_path, example_logs, g0, "int8", n, city)
+# every path the merge takes through compressed edges: the weighted mean decoding each edge
+# as it adds it (int8), the mean of top-k's changes without dense values, FedDyn's sums of
+# its own (top-k decoded densely), and the robust rules' rows decoded together
+MERGE_PATHS = [("int8", "fedrc", None, "lazy"), ("topk:k=0.01", "fedrc", None, "changes"),
+               ("topk:k=0.01", "feddyn", None, "lazy"), ("int8", "fedrc", "median", "rows"),
+               ("topk:k=0.01,values=int8", "fedrc", "clip", "rows")]
+
+
+@pytest.mark.parametrize(("codec", "strategy", "rule", "path"), MERGE_PATHS)
+def test_merge_of_compressed_edges_is_the_merge_of_their_values(
+        tmp_path: Path, example_logs: Path, monkeypatch: pytest.MonkeyPatch, codec: str,
+        strategy: str, rule: str | None, path: str) -> None:
+    from dataclasses import replace
+
+    from fedrc_edge.cloud import streaming
+    from fedrc_edge.strategies.base import WeightedMean
+    from fedrc_edge.strategies.robust import make_robust
+
+    taken: set[str] = set()
+    for name, cls, method in (("lazy", streaming._Lazy, "value"),
+                              ("rows", streaming._Rows, "decode"),
+                              ("changes", WeightedMean, "add_changed")):
+        def spy(*a: object, _f: object = getattr(cls, method), _n: str = name) -> object:
+            taken.add(_n)
+            return _f(*a)  # type: ignore[operator]
+        monkeypatch.setattr(cls, method, spy)
+
+    g0 = tmp_path / "g0.fedrc"
+    assert main(["init", "--model", "deeplabv3plus-tiny", "--label-space", "camvid11",
+                 "--input-size", "32x32", "--strategy", strategy, "--compress", codec,
+                 "--out", str(g0)]) == 0
+    edges = [_edge(tmp_path, example_logs, g0, codec, n, city)
              for n, city in (("a", "city-a"), ("b", "city-b"))]
     plain = []
+    c = parse_codec(codec)
     base = {k: v.numpy() for k, v in load_file(str(g0)).items()}
     for e in edges:  # each edge's decoded values from the spec, written whole
         raw = read_raw(e)
         header, _ = load_all(e)
         values = {}
-        for name, g in base.items():
-            if not spec_encoded(name, g.dtype):
+        for name in (n for n in raw if not n.startswith(SIDE)):
+            # a state tensor the base lacks is a delta from zero (§1)
+            param = name.split(".", 2)[2] if name.startswith("__fedrc__.") else name
+            g = base.get(name, np.zeros_like(base[param]))
+            if not spec_encoded(param, base[param].dtype):
                 values[name] = torch.from_numpy(raw[name].copy())
             else:
-                values[name] = torch.from_numpy(spec_value(raw, {"block": 256}, "int8", name, g))
-        for name in raw:
-            if name.startswith("__fedrc__.") and name not in values:
-                values[name] = torch.from_numpy(raw[name].copy())
-        from dataclasses import replace
-
+                values[name] = torch.from_numpy(spec_value(raw, c.record_params(), c.name,
+                                                           name, g))
         p = tmp_path / f"plain-{e.name}"
         write_checkpoint(p, replace(header, codec=None), values, force=True)
         plain.append(p)
-    a = merge(edges, tmp_path / "g1.fedrc", MergeOptions(base_path=g0))
-    b = merge(plain, tmp_path / "g1-plain.fedrc", MergeOptions(base_path=g0))
+    whole_base = tmp_path / "g0-whole.fedrc"
+    head0, t0 = load_all(g0)
+    write_checkpoint(whole_base, replace(head0, codec=None), t0, force=True)
+    robust = None if rule is None else make_robust(rule, {"clip_factor": 3.0}
+                                                   if rule == "clip" else {})
+    a = merge(edges, tmp_path / "g1.fedrc", MergeOptions(base_path=g0, robust=robust))
+    b = merge(plain, tmp_path / "g1-plain.fedrc", MergeOptions(
+        base_path=_same_bytes_but_codec(g0, whole_base, plain), robust=robust))
     ta, tb = load_file(a.path), load_file(b.path)
+    assert taken == {path}  # the compressed edges' path (the whole ones take none)
     assert ta.keys() == tb.keys()
     for k in ta:
         assert torch.equal(ta[k], tb[k]), k
-    assert a.header.codec is not None and a.header.codec.name == "int8"
+    assert a.header.codec is not None and a.header.codec.name == c.name
     # the merged global names each edge by the sha256 of its file as stored
-    assert {c.sha256 for c in a.header.children} == {_sha(e) for e in edges}
+    assert {x.sha256 for x in a.header.children} == {_sha(e) for e in edges}
+
+
+def _same_bytes_but_codec(g0: Path, whole: Path, plain: list[Path]) -> Path:
+    """The base the whole-value edges name: their headers keep the compressed edges' base
+    sha256 (g0's), so g0 itself is their base; its codec record names the edges' codec,
+    which the whole-value edges (codec none) do not have: merged against the base copy
+    that records none, whose sha256 they are re-pointed to."""
+    from dataclasses import replace
+
+    sha = _sha(whole)
+    for p in plain:
+        header, tensors = load_all(p)
+        assert header.base is not None
+        write_checkpoint(p, replace(header, base=replace(header.base, sha256=sha)), tensors,
+                         force=True)
+    return whole
 
 
 @pytest.mark.parametrize("codec", ["int8", "topk:k=0.01", "bf16"])

@@ -495,11 +495,18 @@ def _aggregate_lazy(strategy: Strategy, piece: _Piece, lazy: _Lazy, plan: Plan,
     order as for rows decoded together."""
     info = piece.info
     node = NodeAggregation(strategy, "cloud", info.name, True, workspace=workspace)
-    squares = []
-    for i, (w, tau, up) in enumerate(zip(plan.weights, plan.steps, piece.ups, strict=True)):
-        value, sq = lazy.value(i)
-        squares.append(sq)
-        node.add(value, w, tau, up)
+    sparse = lazy.rows.changes(lazy.lo, lazy.hi, lazy.start) if node.plain_mean else None
+    if sparse is not None:  # top-k: the base's piece (plus zero) and each edge's changes
+        common = torch.add(lazy.start, 0.0, out=lazy.out)  # -0.0 + 0.0 is +0.0, as dense
+        node.add_changed(common, sparse[0], plan.weights)
+        squares = sparse[1]
+    else:
+        squares = []
+        for i, (w, tau, up) in enumerate(zip(plan.weights, plan.steps, piece.ups,
+                                             strict=True)):
+            value, sq = lazy.value(i)
+            squares.append(sq)
+            node.add(value, w, tau, up)
     if not seen.add_norms("parameters", squares, piece.start) and not node.sum_is_finite():
         _refuse_non_finite(info.name, edges)
     fin = node.finish(piece.start, piece.base_state, {}, None)

@@ -244,6 +244,14 @@ class RowsDecoder(ABC):
     def row(self, i: int) -> Decoder:
         """Contribution ``i``'s decoder alone (checked with the others)."""
 
+    def changes(self, lo: int, hi: int, start: torch.Tensor
+                ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[float]] | None:
+        """For a codec whose contributions differ from the base at a few positions (top-k):
+        each contribution's positions in [lo, hi) where its delta is stored (relative to
+        ``lo``, increasing) with its values there, and its update's squared norm of the
+        range; None for a codec that changes every value (the caller decodes rows)."""
+        return None
+
 
 def take(stored: StoredForm, key: str, dtypes: tuple[torch.dtype, ...],
          length: int | None) -> int:

@@ -174,6 +174,23 @@ class _TopKRows(RowsDecoder):
     def row(self, i: int) -> Decoder:
         return _TopKDecoder(self.idx[i], self.v[i])
 
+    def changes(self, lo: int, hi: int, start: torch.Tensor
+                ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[float]]:
+        import torch
+
+        if lo == 0 and hi == self.n:  # the whole tensor in one piece: all rows at once
+            values = start[self.idx].add_(self.v)  # the value, base + delta in float32
+            squares = (self.v * self.v).sum(dim=1).tolist()
+            return list(zip(self.idx.unbind(0), values.unbind(0), strict=True)), squares
+        runs = torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
+            len(self.idx), 2).contiguous()).tolist()
+        out, squares = [], []
+        for i, v, (a, b) in zip(self.idx, self.v, runs, strict=True):
+            at, kept = i[a:b] - lo, v[a:b]
+            out.append((at, start[at] + kept))
+            squares.append(float(torch.dot(kept, kept)))
+        return out, squares
+
 
 @dataclass(frozen=True)
 class _TopKDecoder(Decoder):

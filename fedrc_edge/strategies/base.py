@@ -13,7 +13,7 @@ checkpoint (read by every edge), and `upward` ones ride in the edge checkpoint t
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal
 
@@ -137,6 +137,30 @@ class WeightedMean:
             if self._wide is None:
                 self._wide = self._float64(1, w)
             self.avg.add_(self._wide.copy_(w), alpha=child.weight)
+
+    def add_changed(self, common: torch.Tensor, changes: Sequence[tuple[torch.Tensor,
+                                                                          torch.Tensor]],
+                    weights: Sequence[float]) -> bool:
+        """``add`` of one child a weight, every child's value ``common`` but at the
+        positions and values of its change (``changes[i]``: positions, sorted and distinct,
+        and the values there): the same float64 operations element by element as adding
+        the dense values in turn, so the same sum bit for bit, without making any child's
+        dense value (top-k contributions differ from their base at a k fraction). False,
+        nothing added, where this aggregation keeps sums of its own (a subclass)."""
+        import torch
+
+        if type(self) is not WeightedMean or not self.summed or self.avg is not None \
+                or not weights:
+            return False
+        (at, value), w = changes[0], weights[0]
+        self.avg = avg = self._float64(0, common).copy_(common).mul_(w)
+        avg.index_copy_(0, at, value.double().mul_(w))
+        wide = self._float64(1, common).copy_(common)
+        for (at, value), w in zip(changes[1:], weights[1:], strict=True):
+            before = avg[at]  # this child's changed positions, as the sum has them so far
+            avg.add_(wide, alpha=w)
+            avg.index_copy_(0, at, before.add_(value.double(), alpha=w))
+        return True
 
     def _float64(self, slot: int, like: torch.Tensor) -> torch.Tensor:
         import torch

@@ -10,7 +10,7 @@ decided in one place (``is_parameter``: floating, not a BatchNorm buffer); the r
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 from .base import BufferAggregate, Child, Finished, Strategy, Tier, WeightedMean, is_parameter
@@ -46,6 +46,19 @@ class NodeAggregation:
         """One child's tensor (or piece) with its weight, its optimizer steps and (for a
         parameter) the state it hands up."""
         self._agg.add(value, Child(weight, steps, (up or {}) if self.param else {}))
+
+    @property
+    def plain_mean(self) -> bool:
+        """Whether the tensor's aggregation is the weighted mean alone (``add_changed``
+        applies)."""
+        return type(self._agg) is WeightedMean and self._agg.summed
+
+    def add_changed(self, common: torch.Tensor,
+                    changes: Sequence[tuple[torch.Tensor, torch.Tensor]],
+                    weights: Sequence[float]) -> bool:
+        """Every child at once, each one's value ``common`` but at its changes
+        (``WeightedMean.add_changed``); False where the aggregation is not the plain mean."""
+        return self._agg.add_changed(common, changes, weights)
 
     def sum_is_finite(self) -> bool:
         """Whether the float64 weighted sum is finite: a NaN or infinity in any child
