@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,7 @@ def read_raw(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def spec_decode(codec: str, params: dict[str, object], t: dict[str, np.ndarray], name: str,
+def spec_decode(codec: str, params: Mapping[str, object], t: dict[str, np.ndarray], name: str,
                 n: int) -> np.ndarray:
     """formats/codecs.md §2's decode column, in numpy."""
     side = f"__fedrc_codec__/{name}/"

@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import struct
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,7 @@ def _sha(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def spec_value(raw: dict[str, np.ndarray], params: dict[str, object], codec: str, name: str,
+def spec_value(raw: dict[str, np.ndarray], params: Mapping[str, object], codec: str, name: str,
                base: np.ndarray) -> np.ndarray:
     """formats/codecs.md: value = base + decode(stored), in float32, vectorised."""
     n = base.size
