@@ -137,7 +137,8 @@ def test_error_feedback_keeps_what_the_encoding_dropped(tmp_path: Path, example_
 # its own (top-k decoded densely), and the robust rules' rows decoded together
 MERGE_PATHS = [("int8", "fedrc", None, "lazy"), ("topk:k=0.01", "fedrc", None, "changes"),
                ("topk:k=0.01", "feddyn", None, "lazy"), ("int8", "fedrc", "median", "rows"),
-               ("topk:k=0.01,values=int8", "fedrc", "clip", "rows")]
+               ("topk:k=0.01,values=int8", "fedrc", "clip", "rows"),
+               ("int8", "fedrc", None, "ahead")]  # with a reader thread: decoded ahead
 
 
 @pytest.mark.parametrize(("codec", "strategy", "rule", "path"), MERGE_PATHS)
@@ -153,6 +154,7 @@ def test_merge_of_compressed_edges_is_the_merge_of_their_values(
     taken: set[str] = set()
     for name, cls, method in (("lazy", streaming._Lazy, "value"),
                               ("rows", streaming._Rows, "decode"),
+                              ("ahead", streaming._Rows, "decode_measured"),
                               ("changes", WeightedMean, "add_changed")):
         def spy(*a: object, _f: object = getattr(cls, method), _n: str = name) -> object:
             taken.add(_n)
@@ -189,7 +191,8 @@ def test_merge_of_compressed_edges_is_the_merge_of_their_values(
     write_checkpoint(whole_base, replace(head0, codec=None), t0, force=True)
     robust = None if rule is None else make_robust(rule, {"clip_factor": 3.0}
                                                    if rule == "clip" else {})
-    a = merge(edges, tmp_path / "g1.fedrc", MergeOptions(base_path=g0, robust=robust))
+    a = merge(edges, tmp_path / "g1.fedrc", MergeOptions(
+        base_path=g0, robust=robust, prefetch=1 if path == "ahead" else 0))
     b = merge(plain, tmp_path / "g1-plain.fedrc", MergeOptions(
         base_path=_same_bytes_but_codec(g0, whole_base, plain), robust=robust))
     ta, tb = load_file(a.path), load_file(b.path)

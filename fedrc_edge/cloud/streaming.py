@@ -67,7 +67,8 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
     workspace = Workspace()
     state_parts: dict[str, list[torch.Tensor]] = {}
     pieces_of = _pieces(edges, base, strategy, plan, hashing,
-                        lazy=robust is None and prefetch == 0)
+                        mean=None if robust is not None else "lazy" if prefetch == 0
+                        else "ahead")
     with _Prefetch(pieces_of, prefetch) as pieces:
         for piece in pieces:
             info = piece.info
@@ -91,11 +92,12 @@ def stream(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
 
 
 def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy,
-            plan: Plan, hashing: Hashing, lazy: bool = False) -> Iterator[_Piece]:
+            plan: Plan, hashing: Hashing, mean: str | None = None) -> Iterator[_Piece]:
     """The pieces of every model tensor in file order, each edge's bytes hashed as read,
     with the base's piece and state beside them (compressed edges' pieces decoded
-    together: ``_Rows``; with ``lazy``, a weighted mean's, each edge's row decoded only as
-    it is added: ``_Lazy``)."""
+    together: ``_Rows``; for a weighted mean, ``mean`` ``lazy``: each edge's row decoded
+    only as it is added (``_Lazy``), ``ahead``: decoded here, on the reader thread, with
+    each update's norm)."""
     rows = _Rows.of(edges, hashing.depth)
     for info in plan.order:
         param = is_parameter(info.name, info.dtype in FLOATS)
@@ -106,11 +108,13 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             start, state = None, {}
             if base is not None:  # first: a compressed edge's piece is the base's plus its delta
                 start = hashing.read(len(edges), base, info, a * item, b * item)
-            later = None
+            later, squares = None, None
             if rows is not None and start is not None and rows.encoded(info.name):
                 parts = []
-                if lazy:
+                if mean == "lazy":
                     later = rows.lazy(info.name, a, b, start)
+                elif mean == "ahead":
+                    parts, squares = rows.decode_measured(info.name, a, b, start)
                 else:
                     parts = rows.decode(info.name, a, b, start)
             else:
@@ -124,7 +128,7 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
             yield _Piece(info, item, a, b, b >= count, parts, [
                 {key: _f32_piece(e, state_name(key, info.name), a, b)
                  for key in strategy.upward()} if param else {} for e in edges], start, state,
-                later)
+                later, squares)
 
 
 def _edge_piece(hashing: Hashing, i: int, e: Checkpoint, info: TensorInfo, a: int, b: int,
@@ -169,14 +173,24 @@ class _Rows:
             self.current = (name, rows_decoder(self.views, name, self.workspace))
         return self.current[1]
 
-    def decode(self, name: str, lo: int, hi: int, start: torch.Tensor) -> list[torch.Tensor]:
-        """Every edge's value of the piece, rows of one buffer."""
+    def _out(self, lo: int, hi: int) -> torch.Tensor:
         self.turn = (self.turn + 1) % self.depth
         n = len(self.views) * (hi - lo)
         if self.buffers[self.turn].numel() < n:
             self.buffers[self.turn] = torch.empty(max(n, len(self.views) * CHUNK))
-        out = self.buffers[self.turn][:n].view(len(self.views), hi - lo)
+        return self.buffers[self.turn][:n].view(len(self.views), hi - lo)
+
+    def decode(self, name: str, lo: int, hi: int, start: torch.Tensor) -> list[torch.Tensor]:
+        """Every edge's value of the piece, rows of one buffer."""
+        out = self._out(lo, hi)
         return list(self.decoder(name).values_into(lo, hi, start.float(), out).unbind(0))
+
+    def decode_measured(self, name: str, lo: int, hi: int, start: torch.Tensor
+                        ) -> tuple[list[torch.Tensor], list[float]]:
+        """``decode``'s rows, and each edge's squared update norm of the piece."""
+        out = self._out(lo, hi)
+        squares = self.decoder(name).values_and_norms_into(lo, hi, start.float(), out)
+        return list(out.unbind(0)), squares
 
     def lazy(self, name: str, lo: int, hi: int, start: torch.Tensor) -> _Lazy:
         """The piece's rows, each decoded when the weighted mean adds it (one buffer: the
@@ -420,6 +434,7 @@ class _Piece:
     start: torch.Tensor | None  # the base's piece, with --base
     base_state: dict[str, torch.Tensor]  # the cloud's state pieces the base carries
     lazy: _Lazy | None = None  # compressed edges' rows, decoded as added (``parts`` empty)
+    squares: list[float] | None = None  # compressed edges' update norms, with their parts
 
 
 @dataclass(frozen=True)
@@ -455,8 +470,8 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     (in ``workspace``: valid until the next piece), and its new state pieces. Adds each
     edge's squared update norm to ``seen``; a robust rule scales, re-weighs or replaces
     the weighted mean (``robust``)."""
-    if piece.lazy is not None:
-        return _aggregate_lazy(strategy, piece, piece.lazy, plan, edges, seen, workspace)
+    if piece.lazy is not None or piece.squares is not None:
+        return _aggregate_lazy(strategy, piece, plan, edges, seen, workspace)
     info = piece.info
     group = group_of(info.name, info.dtype in FLOATS)
     rule = robust.rule if robust is not None else None
@@ -487,20 +502,29 @@ def _aggregate_piece(strategy: Strategy, piece: _Piece, plan: Plan,
     return stored, {key: fin.state[key] for key in plan.cloud_keys} if node.param else {}
 
 
-def _aggregate_lazy(strategy: Strategy, piece: _Piece, lazy: _Lazy, plan: Plan,
-                    edges: list[Checkpoint], seen: SetMeasures, workspace: Workspace
+def _aggregate_lazy(strategy: Strategy, piece: _Piece, plan: Plan, edges: list[Checkpoint],
+                    seen: SetMeasures, workspace: Workspace
                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``_aggregate_piece`` of a parameter's piece of compressed edges under the weighted
-    mean: each edge's row decoded, measured and added in turn, the same sums in the same
-    order as for rows decoded together."""
-    info = piece.info
+    mean, each edge's update norm measured from its decoded delta: rows decoded ahead
+    (``piece.squares``), or each edge's row decoded, measured and added in turn
+    (``piece.lazy``), top-k's from their changes alone; the same sums in the same order."""
+    info, lazy = piece.info, piece.lazy
     node = NodeAggregation(strategy, "cloud", info.name, True, workspace=workspace)
-    sparse = lazy.rows.changes(lazy.lo, lazy.hi, lazy.start) if node.plain_mean else None
-    if sparse is not None:  # top-k: the base's piece (plus zero) and each edge's changes
+    sparse = lazy.rows.changes(lazy.lo, lazy.hi, lazy.start) \
+        if lazy is not None and node.plain_mean else None
+    if piece.squares is not None:
+        squares = piece.squares
+        for p, w, tau, up in zip(piece.parts, plan.weights, plan.steps, piece.ups,
+                                 strict=True):
+            node.add(p, w, tau, up)
+    elif sparse is not None:  # top-k: the base's piece (plus zero) and each edge's changes
+        assert lazy is not None
         common = torch.add(lazy.start, 0.0, out=lazy.out)  # -0.0 + 0.0 is +0.0, as dense
         node.add_changed(common, sparse[0], plan.weights)
         squares = sparse[1]
     else:
+        assert lazy is not None
         squares = []
         for i, (w, tau, up) in enumerate(zip(plan.weights, plan.steps, piece.ups,
                                              strict=True)):

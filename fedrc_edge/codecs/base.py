@@ -244,6 +244,12 @@ class RowsDecoder(ABC):
     def row(self, i: int) -> Decoder:
         """Contribution ``i``'s decoder alone (checked with the others)."""
 
+    def values_and_norms_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                              ) -> list[float]:
+        """``values_into``'s rows, and each row's ``value_and_norm_into`` squared norm."""
+        return [self.row(i).value_and_norm_into(lo, hi, start, row)
+                for i, row in enumerate(out)]
+
     def changes(self, lo: int, hi: int, start: torch.Tensor
                 ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[float]] | None:
         """For a codec whose contributions differ from the base at a few positions (top-k):

@@ -158,6 +158,20 @@ class _Int8Rows(RowsDecoder):
 
     def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
                     ) -> torch.Tensor:
+
+        self._deltas_into(lo, hi, out)
+        return out.add_(start)
+
+    def values_and_norms_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                              ) -> list[float]:
+        import torch
+
+        self._deltas_into(lo, hi, out)
+        squares = [float(torch.dot(row, row)) for row in out]
+        out.add_(start)
+        return squares
+
+    def _deltas_into(self, lo: int, hi: int, out: torch.Tensor) -> None:
         import torch
 
         q = self.workspace.borrow(100, (len(self.stored), hi - lo), torch.int8)
@@ -165,7 +179,6 @@ class _Int8Rows(RowsDecoder):
             s.read(self.name, lo, hi, into=row)
         out.copy_(q)
         _times_scales(out, self.scales, lo, self.block)
-        return out.add_(start)
 
     def row(self, i: int) -> Decoder:
         return _Int8Decoder(self.name, self.stored[i], self.block, self.scales[i])
