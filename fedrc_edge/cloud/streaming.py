@@ -110,13 +110,7 @@ def _pieces(edges: list[Checkpoint], base: Checkpoint | None, strategy: Strategy
                 start = hashing.read(len(edges), base, info, a * item, b * item)
             later, squares = None, None
             if rows is not None and start is not None and rows.encoded(info.name):
-                parts = []
-                if mean == "lazy":
-                    later = rows.lazy(info.name, a, b, start)
-                elif mean == "ahead":
-                    parts, squares = rows.decode_measured(info.name, a, b, start)
-                else:
-                    parts = rows.decode(info.name, a, b, start)
+                parts, later, squares = rows.piece(info.name, a, b, start, mean)
             else:
                 parts = [_edge_piece(hashing, i, e, info, a, b, item, start)
                          for i, e in enumerate(edges)]
@@ -191,6 +185,17 @@ class _Rows:
         out = self._out(lo, hi)
         squares = self.decoder(name).values_and_norms_into(lo, hi, start.float(), out)
         return list(out.unbind(0)), squares
+
+    def piece(self, name: str, lo: int, hi: int, start: torch.Tensor, mean: str | None
+              ) -> tuple[list[torch.Tensor], _Lazy | None, list[float] | None]:
+        """The piece as ``_pieces``' ``mean`` asks: the rows to decode as added, the rows
+        with their norms, or the rows alone (a robust rule's)."""
+        if mean == "lazy":
+            return [], self.lazy(name, lo, hi, start), None
+        if mean == "ahead":
+            parts, squares = self.decode_measured(name, lo, hi, start)
+            return parts, None, squares
+        return self.decode(name, lo, hi, start), None, None
 
     def lazy(self, name: str, lo: int, hi: int, start: torch.Tensor) -> _Lazy:
         """The piece's rows, each decoded when the weighted mean adds it (one buffer: the
