@@ -6,9 +6,13 @@ plain; with --base (update screening reads the base and computes every edge's up
 norm); signed edges checked against a roster, output signed; and the robust rules (with
 --base), each also as a ratio to the plain merge of the same run: clip with no edge over
 its bound (K = 3: one pass), clip with edges over it (K = 1: the pass is redone with the
-scales), median, trimmed mean and Multi-Krum (a first pass for the distances); and
-``cli``: the plain merge through ``fedrc merge`` in a fresh process, whose difference from
-the in-process plain merge is the command's fixed cost (imports, arguments, exit).
+scales), median, trimmed mean and Multi-Krum (a first pass for the distances);
+``int8`` and ``topk`` (issue 46): edges stored by those codecs (k = 0.01), merged against
+their base, as ratios to reading and hashing them with the base, to that and an output's
+write and hash (the least such a merge does: its output is a whole float32 global), and to
+the edges alone; and ``cli``: the plain merge through ``fedrc merge`` in a fresh process,
+whose difference from the in-process plain merge is the command's fixed cost (imports,
+arguments, exit).
 
     python benchmarks/bench_merge.py [N ...] [--modes plain,clip,...] [--runs K]
     (default: 2 8, all modes, the best of 3 fresh processes each; this machine's runs vary
@@ -227,7 +231,8 @@ def main() -> None:
                     print(f"{n} edges, {mode:<10}: {sub[0].stat().st_size / 2**20:.1f} MiB an "
                           f"edge; read+hash of the edges {alone:6.2f} s, with the base they "
                           f"decode against {base:6.2f} s; merge {r['wall']:6.2f} s -> "
-                          f"{r['wall'] / base:.2f}x (paired {paired:.2f}x), "
+                          f"{r['wall'] / base:.2f}x (paired {paired:.2f}x; "
+                          f"{r['wall'] / floor:.2f}x that and an output's write+hash), "
                           f"{r['wall'] / alone:.2f}x the edges alone; memory beyond the idle "
                           f"process {grown / 2**20:7.1f} MiB = {grown / size:.2f}x one float32 "
                           "checkpoint")
