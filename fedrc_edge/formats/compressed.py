@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from ..codecs import SIDE_PREFIX, Codec, CodecError, codec
-from ..codecs.base import Decoder, RowsDecoder, numel_of, side_owner, sides_by_owner
+from ..codecs.base import Decoder, RowsDecoder, numel_of, side_owner
 from ..errors import FedrcError, UsageError
 from ..strategies.base import is_parameter
 from .checkpoint import STATE_PREFIX, Checkpoint
@@ -151,7 +151,6 @@ class DecodedFile:
         self.path, self.size = real.path, real.size
         self.header_bytes, self.metadata = real.header_bytes, real.metadata
         self.source, self.data_offset = real.source, real.data_offset
-        self._sides = sides_by_owner(t.name for t in real.tensors)
         self._slots = self._layout()
         self.tensors = [s.info for s in self._slots]
         self.by_name = {s.info.name: s.info for s in self._slots}
