@@ -523,10 +523,9 @@ def _aggregate_lazy(strategy: Strategy, piece: _Piece, plan: Plan, edges: list[C
         for p, w, tau, up in zip(piece.parts, plan.weights, plan.steps, piece.ups,
                                  strict=True):
             node.add(p, w, tau, up)
-    elif sparse is not None:  # top-k: the base's piece (plus zero) and each edge's changes
-        assert lazy is not None
-        common = torch.add(lazy.start, 0.0, out=lazy.out)  # -0.0 + 0.0 is +0.0, as dense
-        node.add_changed(common, sparse[0], plan.weights)
+    elif lazy is not None and sparse is not None and node.add_changed(  # top-k: changes
+            torch.add(lazy.start, 0.0, out=lazy.out),  # the base: -0.0 + 0.0 is +0.0
+            sparse[0], plan.weights):
         squares = sparse[1]
     else:
         assert lazy is not None

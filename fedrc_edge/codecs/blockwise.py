@@ -97,7 +97,7 @@ class Int8(Codec):
 
         n = numel_of(shape)
         try:
-            nb = [self._layout(name, s, n) for s in stored][0]
+            nb = max(self._layout(name, s, n) for s in stored)  # one count: the same n, block
         except CodecError:
             return None
         scales = torch.empty((len(stored), nb))
@@ -158,7 +158,6 @@ class _Int8Rows(RowsDecoder):
 
     def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
                     ) -> torch.Tensor:
-
         self._deltas_into(lo, hi, out)
         return out.add_(start)
 

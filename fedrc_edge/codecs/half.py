@@ -46,9 +46,9 @@ class Widened(Decoder):
     stored: StoredForm
 
     def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
-        t = self.stored.read(self.name, lo, hi)
-        check_finite(t, self.name)
-        return out[:max(hi - lo, 0)].copy_(t)
+        out = out[:max(hi - lo, 0)].copy_(self.stored.read(self.name, lo, hi))
+        check_finite(out, self.name)  # widened exactly: finite as stored iff as float32
+        return out
 
 
 @dataclass(frozen=True)

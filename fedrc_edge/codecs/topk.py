@@ -79,12 +79,11 @@ class TopK(Codec):
             take(stored, name, (torch.int8,), m)
 
     def decoder(self, name: str, stored: StoredForm, shape: tuple[int, ...]) -> Decoder:
-        import torch
 
         n = numel_of(shape)
         m = kept(n, float(self.values["k"]))
         ikey = side_name(name, "indices")
-        take(stored, ikey, (torch.int32, torch.int64), m)
+        self._layout(name, stored, m)
         idx = stored.read(ikey, 0, m).long().clone()  # .long() of int64 is no copy
         if m:
             lo, hi = int(idx.min()), int(idx.max())
@@ -97,17 +96,14 @@ class TopK(Codec):
             if bool((step < 0).any()):
                 raise CodecError("unsorted", ikey, "is not in increasing order")
         if self.values["values"] == "f16":
-            take(stored, name, (torch.float16,), m)
             v = stored.read(name, 0, m).float()
             check_finite(v, name)
         else:
             skey = side_name(name, "scale")
-            take(stored, skey, (torch.float32,), 1)
             scale = stored.read(skey, 0, 1).clone()
             check_finite(scale, skey)
             if not float(scale[0]) > 0:
                 raise CodecError("scale", skey, "is not positive")
-            take(stored, name, (torch.int8,), m)
             v = stored.read(name, 0, m).float() * scale[0]
         return _TopKDecoder(idx, v)
 
@@ -163,13 +159,19 @@ class _TopKRows(RowsDecoder):
         if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
             at, v, row = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
         else:
-            runs = torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
-                len(self.idx), 2).contiguous()).tolist()
+            runs = self._runs(lo, hi)
             at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]) - lo
             v = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
             row = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
         out.view(-1).scatter_(0, row * width + at, start[at] + v)
         return out
+
+    def _runs(self, lo: int, hi: int) -> list[list[int]]:
+        """Each row's run [a, b) of kept values whose indices fall in [lo, hi)."""
+        import torch
+
+        return torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
+            len(self.idx), 2).contiguous()).tolist()
 
     def row(self, i: int) -> Decoder:
         return _TopKDecoder(self.idx[i], self.v[i])
@@ -182,10 +184,8 @@ class _TopKRows(RowsDecoder):
             values = start[self.idx].add_(self.v)  # the value, base + delta in float32
             squares = (self.v * self.v).sum(dim=1).tolist()
             return list(zip(self.idx.unbind(0), values.unbind(0), strict=True)), squares
-        runs = torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
-            len(self.idx), 2).contiguous()).tolist()
         out, squares = [], []
-        for i, v, (a, b) in zip(self.idx, self.v, runs, strict=True):
+        for i, v, (a, b) in zip(self.idx, self.v, self._runs(lo, hi), strict=True):
             at, kept = i[a:b] - lo, v[a:b]
             out.append((at, start[at] + kept))
             squares.append(float(torch.dot(kept, kept)))
@@ -214,26 +214,26 @@ class _TopKDecoder(Decoder):
 
     def value_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
                    ) -> torch.Tensor:
-        import torch
-
-        # start + 0.0 where the delta is zero (-0.0 + 0.0 is +0.0, as the dense sum has it)
-        out = torch.add(start, 0.0, out=out[:max(hi - lo, 0)])
-        self.scatter(lo, hi, start, out)
+        out = out[:max(hi - lo, 0)]
+        self._value(lo, hi, start, out)
         return out
 
     def value_and_norm_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
                             ) -> float:
         import torch
 
-        torch.add(start, 0.0, out=out[:max(hi - lo, 0)])
-        a, b = self.scatter(lo, hi, start, out)
+        a, b = self._value(lo, hi, start, out[:max(hi - lo, 0)])
         kept = self.v[a:b]
         return float(torch.dot(kept, kept))
 
-    def scatter(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
-                ) -> tuple[int, int]:
-        """The kept values of [lo, hi) added to the base's into ``out`` (the rest of which
-        the caller has filled); returns the run of kept values they are."""
+    def _value(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+               ) -> tuple[int, int]:
+        """The value of [lo, hi) into ``out``: start + 0.0 where the delta is zero (-0.0 +
+        0.0 is +0.0, as the dense sum has it), the kept values added to the base's; returns
+        the run of kept values they are."""
+        import torch
+
+        torch.add(start, 0.0, out=out)
         a, b = self._within(lo, hi)
         if a < b:
             at = self.idx[a:b] - lo

@@ -211,20 +211,17 @@ class DecodedFile:
             raise exc.naming(self.where) from None
         if len(self._decoders) >= self._keep:  # a parameter and its state tensors, in turn
             self._decoders.pop(next(iter(self._decoders)))
-        self._decoders[name] = dec
-        return dec
+        self._decoders[name] = named = _Named(dec, self.where)
+        return named
 
     def value_into(self, name: str, lo: int, hi: int, start: torch.Tensor | None,
                    out: torch.Tensor) -> torch.Tensor:
         """Elements [lo, hi) of an encoded tensor's value into ``out``: ``start`` (the
         base's) plus the delta's, or the delta's alone (a state tensor the base lacks)."""
         dec = self._decoder(name)
-        try:
-            if start is None:
-                return dec.delta_into(lo, hi, out)
-            return dec.value_into(lo, hi, start.float(), out)
-        except CodecError as exc:
-            raise exc.naming(self.where) from None
+        if start is None:
+            return dec.delta_into(lo, hi, out)
+        return dec.value_into(lo, hi, start.float(), out)
 
     def decoder_of(self, name: str) -> Decoder:
         """Encoded tensor ``name``'s decoder (formats/codecs.md), as ``piece`` uses it."""
@@ -312,12 +309,13 @@ class _EachRow(RowsDecoder):
         return out
 
     def row(self, i: int) -> Decoder:
-        return _Named(self.views[i].decoder_of(self.name), self.views[i].where)
+        return self.views[i].decoder_of(self.name)
 
 
 @dataclass(frozen=True)
 class _Named(Decoder):
-    """A contribution's decoder whose refusals name its file."""
+    """A contribution's decoder whose refusals name its file (the one place a piece's
+    refusal gets its file's name)."""
 
     inner: Decoder
     where: str
@@ -325,6 +323,13 @@ class _Named(Decoder):
     def delta_into(self, lo: int, hi: int, out: torch.Tensor) -> torch.Tensor:
         try:
             return self.inner.delta_into(lo, hi, out)
+        except CodecError as exc:
+            raise exc.naming(self.where) from None
+
+    def value_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
+                   ) -> torch.Tensor:
+        try:
+            return self.inner.value_into(lo, hi, start, out)
         except CodecError as exc:
             raise exc.naming(self.where) from None
 

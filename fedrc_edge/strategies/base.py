@@ -147,7 +147,6 @@ class WeightedMean:
         the dense values in turn, so the same sum bit for bit, without making any child's
         dense value (top-k contributions differ from their base at a k fraction). False,
         nothing added, where this aggregation keeps sums of its own (a subclass)."""
-
         if type(self) is not WeightedMean or not self.summed or self.avg is not None \
                 or not weights:
             return False

@@ -104,9 +104,7 @@ class SetMeasures:
             finite = finite and math.isfinite(norm)
             sq[i] += norm
             diffs.append(d)
-        if start is not None:
-            s = start if start.dtype in (torch.float32, torch.float64) else start.float()
-            self.base[group] = self.base.get(group, 0.0) + float(torch.dot(s, s))
+        self._add_base(group, start)
         if self.distances and group == "parameters":
             if self.pairwise is None:
                 self.pairwise = [[0.0] * self.children for _ in range(self.children)]
@@ -122,15 +120,19 @@ class SetMeasures:
         """One piece of one tensor across the children, as ``add`` but from each child's
         squared update norm of the piece measured already (a compressed edge's, from its
         decoded delta); returns whether every one is finite."""
-        import torch
-
         sq = self.norms.setdefault(group, [0.0] * self.children)
         for i, x in enumerate(squares):
             sq[i] += x
+        self._add_base(group, start)
+        return all(math.isfinite(x) for x in squares)
+
+    def _add_base(self, group: str, start: torch.Tensor | None) -> None:
+        """The squared norm of the piece the children started from, to the group's."""
+        import torch
+
         if start is not None:
             s = start if start.dtype in (torch.float32, torch.float64) else start.float()
             self.base[group] = self.base.get(group, 0.0) + float(torch.dot(s, s))
-        return all(math.isfinite(x) for x in squares)
 
     def _diff(self, p: torch.Tensor, start: torch.Tensor, fresh: bool) -> torch.Tensor:
         """p - start, into a buffer reused across pieces (a fresh one when kept)."""
