@@ -16,6 +16,7 @@ import torch
 from fedrc_edge.codecs import CodecError, parse_codec
 from fedrc_edge.formats.compressed import DecodedFile, encode_update, rows_decoder
 from fedrc_edge.formats.safetensors_io import SafetensorsFile, write_file
+from fedrc_edge.strategies.base import Child, WeightedMean
 from fedrc_edge.strategies.workspace import Workspace
 
 from .test_codecs import read_raw, spec_decode
@@ -119,5 +120,66 @@ def test_a_bad_stored_value_among_several_is_refused_naming_its_file(
             rows_decoder(views, "l0.weight", Workspace())
     assert err.value.kind == kind and err.value.field == key
     assert str(err.value).startswith(f"{tmp_path / 'bad.safetensors'}: {key}: ")
+    for f in files:
+        f.close()
+
+
+def _dense_mean(values: list[np.ndarray], weights: list[float]) -> torch.Tensor:
+    """The weighted mean as the merge of whole checkpoints sums it: each contribution's
+    dense value added in turn (``WeightedMean.add``), rounded to float32."""
+    mean = WeightedMean()
+    for v, w in zip(values, weights, strict=True):
+        mean.add(torch.from_numpy(v), Child(w))
+    return mean.mean().float()
+
+
+@pytest.mark.parametrize("codec", ["topk:k=0.3", "topk:k=0.05", "topk:k=0.05,values=int8"])
+@pytest.mark.parametrize("rows", [1, 5])
+def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
+        tmp_path: Path, codec: str, rows: int) -> None:
+    """Top-k contributions' mean from their kept values alone (``changed``,
+    ``WeightedMean.add_changed``), which copies the base where no contribution keeps a
+    value, equals the sums of their dense spec-decoded values bit for bit (signs of zero
+    included), in every piece, with positions kept by several contributions (k = 0.3 of 5
+    keeps most twice), a weight of zero, and bases holding -0.0, subnormals and values near
+    the float32 limit; weights that do not sum to one are left to the dense sums."""
+    sizes = [1, 7, 1000, 4099]
+    base_path, paths, base = _contributions(tmp_path, codec, sizes, rows)
+    gen = np.random.default_rng(3)
+    raw = gen.dirichlet(np.ones(rows)).tolist()
+    weights = [0.0, *raw[1:]] if rows > 1 else [1.0]
+    total = math.fsum(weights)
+    weights = [w / total for w in weights]
+    c = parse_codec(codec)
+    files = [SafetensorsFile(p) for p in paths]
+    checked = 0
+    with SafetensorsFile(base_path) as b:
+        views = [DecodedFile(f, c, b, str(p)) for f, p in zip(files, paths, strict=True)]
+        for name, n in zip(base, sizes, strict=True):
+            start = base[name].numpy().copy()
+            if n > 10:
+                start[2:6] = [-0.0, 1e-45, -3e38, 3.3e38]  # the base is any float32
+            values = [(start + _spec_delta(p, codec, name, n)).astype(np.float32)
+                      for p in paths]
+            rows_of = rows_decoder(views, name, Workspace())
+            for lo, hi in [(0, n), (0, n // 2), (n // 2, n), (1, n - 1), (3, 4)]:
+                if not 0 <= lo <= hi <= n:
+                    continue
+                s = torch.from_numpy(start[lo:hi].copy())
+                changed = rows_of.changed(lo, hi, s)
+                assert changed is not None
+                mean = WeightedMean()
+                common = torch.add(s, 0.0)
+                assert mean.add_changed(common, changed.at, changed.values, changed.column,
+                                        weights)
+                want = _dense_mean([v[lo:hi] for v in values], weights)
+                assert torch.equal(mean.mean().view(torch.int32), want.view(torch.int32)), \
+                    (name, lo, hi)
+                checked += 1
+                off = WeightedMean()
+                assert not off.add_changed(torch.add(s, 0.0), changed.at, changed.values,
+                                           changed.column, [0.9 * w for w in weights])
+                assert off.avg is None
+    assert checked >= 16
     for f in files:
         f.close()

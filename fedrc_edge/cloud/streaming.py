@@ -516,17 +516,17 @@ def _aggregate_lazy(strategy: Strategy, piece: _Piece, plan: Plan, edges: list[C
     (``piece.lazy``), top-k's from their changes alone; the same sums in the same order."""
     info, lazy = piece.info, piece.lazy
     node = NodeAggregation(strategy, "cloud", info.name, True, workspace=workspace)
-    sparse = lazy.rows.changes(lazy.lo, lazy.hi, lazy.start) \
+    changed = lazy.rows.changed(lazy.lo, lazy.hi, lazy.start) \
         if lazy is not None and node.plain_mean else None
     if piece.squares is not None:
         squares = piece.squares
         for p, w, tau, up in zip(piece.parts, plan.weights, plan.steps, piece.ups,
                                  strict=True):
             node.add(p, w, tau, up)
-    elif lazy is not None and sparse is not None and node.add_changed(  # top-k: changes
+    elif lazy is not None and changed is not None and node.add_changed(  # top-k: changes
             torch.add(lazy.start, 0.0, out=lazy.out),  # the base: -0.0 + 0.0 is +0.0
-            sparse[0], plan.weights):
-        squares = sparse[1]
+            changed.at, changed.values, changed.column, plan.weights):
+        squares = changed.squares
     else:
         assert lazy is not None
         squares = []
@@ -538,7 +538,8 @@ def _aggregate_lazy(strategy: Strategy, piece: _Piece, plan: Plan, edges: list[C
     if not seen.add_norms("parameters", squares, piece.start) and not node.sum_is_finite():
         _refuse_non_finite(info.name, edges)
     fin = node.finish(piece.start, piece.base_state, {}, None)
-    stored = workspace.borrow(2, fin.model.shape, torch.float32).copy_(fin.model)
+    stored = fin.model if fin.model.dtype == torch.float32 \
+        else workspace.borrow(2, fin.model.shape, torch.float32).copy_(fin.model)
     return stored, {key: fin.state[key] for key in plan.cloud_keys}
 
 

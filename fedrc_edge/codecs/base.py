@@ -250,13 +250,24 @@ class RowsDecoder(ABC):
         return [self.row(i).value_and_norm_into(lo, hi, start, row)
                 for i, row in enumerate(out)]
 
-    def changes(self, lo: int, hi: int, start: torch.Tensor
-                ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[float]] | None:
-        """For a codec whose contributions differ from the base at a few positions (top-k):
-        each contribution's positions in [lo, hi) where its delta is stored (relative to
-        ``lo``, increasing) with its values there, and its update's squared norm of the
-        range; None for a codec that changes every value (the caller decodes rows)."""
+    def changed(self, lo: int, hi: int, start: torch.Tensor) -> Changed | None:
+        """For a codec whose contributions differ from the base at a few positions
+        (top-k): the positions in [lo, hi) where any contribution's delta is stored, with
+        every contribution's value there; None for a codec that changes every value (the
+        caller decodes rows)."""
         return None
+
+
+@dataclass(frozen=True)
+class Changed:
+    """Several contributions' values of a range [lo, hi) at the positions where any of
+    them stores a delta; at every other position each one's value is the base's plus
+    zero (``-0.0`` made ``+0.0``, as ``Decoder.value_into`` gives it)."""
+
+    at: torch.Tensor  # int64, relative to lo; a position may appear more than once
+    values: torch.Tensor  # float32, a row a contribution: column ``column[e]`` at ``at[e]``
+    squares: list[float]  # each contribution's squared update norm of the range
+    column: torch.Tensor  # int64, for each appearance in ``at``, its values' column
 
 
 def take(stored: StoredForm, key: str, dtypes: tuple[torch.dtype, ...],

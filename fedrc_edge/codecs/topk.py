@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 from ..strategies.params import Param
 from .base import (
+    Changed,
     Codec,
     CodecError,
     Decoder,
@@ -135,7 +136,8 @@ class TopK(Codec):
             v.mul_(scale)  # each value times its contribution's scale, as ``decoder``'s
         elif m and not bool(torch.isfinite(v).all()):
             return None
-        return _TopKRows(idx, v, n, torch.arange(rows).view(rows, 1).expand(rows, m))
+        return _TopKRows(idx, v, n, torch.arange(rows).view(rows, 1).expand(rows, m),
+                         workspace)
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,7 @@ class _TopKRows(RowsDecoder):
     v: torch.Tensor  # float32, (rows, m)
     n: int
     owner: torch.Tensor  # each entry's row
+    workspace: Workspace  # the map of a range's positions to their column (``changed``)
 
     def values_into(self, lo: int, hi: int, start: torch.Tensor, out: torch.Tensor
                     ) -> torch.Tensor:
@@ -176,20 +179,34 @@ class _TopKRows(RowsDecoder):
     def row(self, i: int) -> Decoder:
         return _TopKDecoder(self.idx[i], self.v[i])
 
-    def changes(self, lo: int, hi: int, start: torch.Tensor
-                ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[float]]:
+    def changed(self, lo: int, hi: int, start: torch.Tensor) -> Changed:
+        """Every row's kept positions in the range, side by side (a position two rows
+        keep appears twice), and a row a contribution of its values there: the base's
+        plus zero, and at each position it keeps its base's plus its delta. A position's
+        values are gathered in the column of one of its appearances (a map of the range
+        to an appearance, the last one written: whichever it is), and the other
+        appearances are given that column."""
         import torch
 
-        if lo == 0 and hi == self.n:  # the whole tensor in one piece: all rows at once
-            values = start[self.idx].add_(self.v)  # the value, base + delta in float32
+        rows, width = len(self.idx), hi - lo
+        if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
+            at, kept, owner = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
             squares = (self.v * self.v).sum(dim=1).tolist()
-            return list(zip(self.idx.unbind(0), values.unbind(0), strict=True)), squares
-        out, squares = [], []
-        for i, v, (a, b) in zip(self.idx, self.v, self._runs(lo, hi), strict=True):
-            at, kept = i[a:b] - lo, v[a:b]
-            out.append((at, start[at] + kept))
-            squares.append(float(torch.dot(kept, kept)))
-        return out, squares
+        else:
+            runs = self._runs(lo, hi)
+            at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]).sub_(lo)
+            kept = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
+            owner = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
+            squares = [float(torch.dot(x[a:b], x[a:b]))
+                       for x, (a, b) in zip(self.v, runs, strict=True)]
+        n = len(at)
+        column = self.workspace.borrow(101, (width,), torch.int64)
+        column.index_copy_(0, at, torch.arange(n))
+        column = column.index_select(0, at)  # each appearance's column: its position's
+        base = start.index_select(0, at)
+        values = base.add(0.0).expand(rows, n).contiguous()
+        values.view(-1).index_copy_(0, owner * n + column, base.add_(kept))
+        return Changed(at, values, squares, column)
 
 
 @dataclass(frozen=True)

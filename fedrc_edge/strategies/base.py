@@ -13,6 +13,7 @@ checkpoint (read by every edge), and `upward` ones ride in the edge checkpoint t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal
@@ -138,26 +139,34 @@ class WeightedMean:
                 self._wide = self._float64(1, w)
             self.avg.add_(self._wide.copy_(w), alpha=child.weight)
 
-    def add_changed(self, common: torch.Tensor, changes: Sequence[tuple[torch.Tensor,
-                                                                          torch.Tensor]],
-                    weights: Sequence[float]) -> bool:
-        """``add`` of one child a weight, every child's value ``common`` but at the
-        positions and values of its change (``changes[i]``: positions, sorted and distinct,
-        and the values there): the same float64 operations element by element as adding
-        the dense values in turn, so the same sum bit for bit, without making any child's
-        dense value (top-k contributions differ from their base at a k fraction). False,
-        nothing added, where this aggregation keeps sums of its own (a subclass)."""
+    def add_changed(self, common: torch.Tensor, at: torch.Tensor, values: torch.Tensor,
+                    column: torch.Tensor, weights: Sequence[float]) -> bool:
+        """``add`` of every child at once, each one's value ``common`` (float32, flat) but
+        at the positions ``at``, where child ``i``'s value at ``at[e]`` is
+        ``values[i, column[e]]`` (a position appearing twice has one column): the float32
+        mean, in ``common`` (patched in place), without any child's dense value (top-k
+        contributions differ from their base at a k fraction).
+
+        It is the dense sums' mean bit for bit. At ``at``, the same float64 operations
+        element by element as adding the dense values in turn. At any other position every
+        child's value is the same float32 b; with weights non-negative and summing to one
+        (within ``WEIGHTS_SUM_SLACK``) the dense float64 sum of K products is within
+        (K + 1) 2^-53 + 2^-40 of b relatively, far inside half the float32 spacing about b
+        (2^-25 of it), so it rounds to b itself: ``common`` there. ``mean()`` is then that
+        float32 mean, not a float64 sum. False, nothing added, where this aggregation
+        keeps sums of its own (a subclass) or the weights are not such."""
+        import torch
+
         if type(self) is not WeightedMean or not self.summed or self.avg is not None \
-                or not weights:
+                or not weights or common.dtype != torch.float32 or common.dim() != 1 \
+                or not all(0.0 <= w < math.inf for w in weights) \
+                or abs(math.fsum(weights) - 1.0) > WEIGHTS_SUM_SLACK:
             return False
-        (at, value), w = changes[0], weights[0]
-        self.avg = avg = self._float64(0, common).copy_(common).mul_(w)
-        avg.index_copy_(0, at, value.double().mul_(w))
-        wide = self._float64(1, common).copy_(common)
-        for (at, value), w in zip(changes[1:], weights[1:], strict=True):
-            before = avg[at]  # this child's changed positions, as the sum has them so far
-            avg.add_(wide, alpha=w)
-            avg.index_copy_(0, at, before.add_(value.double(), alpha=w))
+        wide = values.double()  # each row widened, then the first times its weight,
+        total = wide[0].mul_(weights[0])  # each next one added with its weight: ``add``'s
+        for row, w in zip(wide[1:], weights[1:], strict=True):
+            total.add_(row, alpha=w)
+        self.avg = common.index_copy_(0, at, total.index_select(0, column).float())
         return True
 
     def _float64(self, slot: int, like: torch.Tensor) -> torch.Tensor:
@@ -195,6 +204,11 @@ class BufferAggregate(WeightedMean):
             super().add(w, child)
         else:
             self.avg = w.clone() if self.avg is None else torch.maximum(self.avg, w)
+
+
+# `WeightedMean.add_changed`: how far from one the weights' sum may be for the mean at the
+# positions no child changes to be their common value
+WEIGHTS_SUM_SLACK = 2.0 ** -40
 
 
 def wide(t: torch.Tensor) -> torch.Tensor:

@@ -53,18 +53,24 @@ class NodeAggregation:
         applies)."""
         return type(self._agg) is WeightedMean and self._agg.summed
 
-    def add_changed(self, common: torch.Tensor,
-                    changes: Sequence[tuple[torch.Tensor, torch.Tensor]],
-                    weights: Sequence[float]) -> bool:
-        """Every child at once, each one's value ``common`` but at its changes
-        (``WeightedMean.add_changed``); False where the aggregation is not the plain mean."""
-        return self._agg.add_changed(common, changes, weights)
+    def add_changed(self, common: torch.Tensor, at: torch.Tensor, values: torch.Tensor,
+                    column: torch.Tensor, weights: Sequence[float]) -> bool:
+        """Every child at once, each one's value ``common`` but at the positions ``at``
+        (``WeightedMean.add_changed``); False where the aggregation is not the plain
+        mean."""
+        return self._agg.add_changed(common, at, values, column, weights)
 
     def sum_is_finite(self) -> bool:
         """Whether the float64 weighted sum is finite: a NaN or infinity in any child
         propagates into it (even at weight 0), so one check covers them all."""
+        import torch
+
         avg = self._agg.avg
-        return avg is None or not avg.is_floating_point() or math.isfinite(float(avg.sum()))
+        if avg is None or not avg.is_floating_point():
+            return True
+        if avg.dtype != torch.float64:  # a float32 mean (``add_changed``): its sum may overflow
+            return bool(torch.isfinite(avg).all())
+        return math.isfinite(float(avg.sum()))
 
     def finish(self, start: torch.Tensor | None, state: Mapping[str, torch.Tensor],
                carried: Mapping[str, torch.Tensor], center: torch.Tensor | None = None
