@@ -183,3 +183,25 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
     assert checked >= 16
     for f in files:
         f.close()
+
+
+def test_indices_stored_int64_beside_int32_ones_decode_together(tmp_path: Path) -> None:
+    """formats/codecs.md lets a contribution store a small tensor's indices as int64: read
+    beside int32 ones (widened), the rows are each its own spec decode."""
+    codec, n = "topk:k=0.3", 50
+    base_path, paths, base = _contributions(tmp_path, codec, [n], 3)
+    key = "__fedrc_codec__/l0.weight/indices"
+    assert read_raw(paths[1])[key].dtype == np.int32
+    paths[1] = _rewritten(paths[1], tmp_path / "wide.safetensors", key, lambda t: t.long())
+    c = parse_codec(codec)
+    files = [SafetensorsFile(p) for p in paths]
+    with SafetensorsFile(base_path) as b:
+        views = [DecodedFile(f, c, b, str(p)) for f, p in zip(files, paths, strict=True)]
+        rows = rows_decoder(views, "l0.weight", Workspace())
+        start = base["l0.weight"]
+        got = rows.values_into(0, n, start, torch.empty(3, n))
+        for i, p in enumerate(paths):
+            want = (start.numpy() + _spec_delta(p, codec, "l0.weight", n)).astype(np.float32)
+            assert np.array_equal(got[i].numpy(), want), i
+    for f in files:
+        f.close()

@@ -119,11 +119,8 @@ class TopK(Codec):
                 self._layout(name, s, m)
         except CodecError:
             return None
-        idx = torch.empty((rows, m), dtype=torch.int64)
-        v = torch.empty((rows, m))
-        for s, i, row in zip(stored, idx, v, strict=True):
-            i.copy_(s.read(side_name(name, "indices"), 0, m))
-            row.copy_(s.read(name, 0, m))
+        idx = _side_by_side(stored, side_name(name, "indices"), m).long()
+        v = _side_by_side(stored, name, m).float()
         if m and (int(idx.min()) < 0 or int(idx.max()) >= n
                   or bool((idx[:, 1:] <= idx[:, :-1]).any())):
             return None
@@ -138,6 +135,27 @@ class TopK(Codec):
             return None
         return _TopKRows(idx, v, n, torch.arange(rows).view(rows, 1).expand(rows, m),
                          workspace)
+
+
+def _side_by_side(stored: Sequence[StoredForm], key: str, m: int) -> torch.Tensor:
+    """Stored tensor ``key`` (``m`` values, its layout checked) of every contribution, a
+    row each, read straight into one tensor where they share a dtype (indices may be
+    int32 in one and int64 in another: then each is widened to int64)."""
+    import torch
+
+    dtypes = []
+    for s in stored:
+        meta = s.meta(key)
+        assert meta is not None  # ``_layout`` checked it
+        dtypes.append(meta[0])
+    dtype = dtypes[0] if len(set(dtypes)) == 1 else torch.int64
+    out = torch.empty((len(stored), m), dtype=dtype)
+    for s, row, own in zip(stored, out, dtypes, strict=True):
+        if own == dtype:
+            s.read(key, 0, m, into=row)
+        else:
+            row.copy_(s.read(key, 0, m))
+    return out
 
 
 @dataclass(frozen=True)
