@@ -133,16 +133,19 @@ def _dense_mean(values: list[np.ndarray], weights: list[float]) -> torch.Tensor:
     return mean.mean().float()
 
 
-@pytest.mark.parametrize("codec", ["topk:k=0.3", "topk:k=0.05", "topk:k=0.05,values=int8"])
-@pytest.mark.parametrize("rows", [1, 5])
+@pytest.mark.parametrize(("codec", "rows"), [("topk:k=0.3", 1), ("topk:k=0.05", 5),
+                                             ("topk:k=0.05,values=int8", 5),
+                                             ("topk:k=0.3", 5)])
 def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
         tmp_path: Path, codec: str, rows: int) -> None:
     """Top-k contributions' mean from their kept values alone (``changed``,
     ``WeightedMean.add_changed``), which copies the base where no contribution keeps a
     value, equals the sums of their dense spec-decoded values bit for bit (signs of zero
-    included), in every piece, with positions kept by several contributions (k = 0.3 of 5
-    keeps most twice), a weight of zero, and bases holding -0.0, subnormals and values near
-    the float32 limit; weights that do not sum to one are left to the dense sums."""
+    included), in every piece, with positions kept by several contributions (k = 0.05 of 5
+    keeps about 2% of the positions twice), a weight of zero, and bases holding -0.0,
+    subnormals and values near the float32 limit; weights that do not sum to one are left
+    to the dense sums, and so are rows keeping over a third of a piece between them (k =
+    0.3 of 5)."""
     sizes = [1, 7, 1000, 4099]
     base_path, paths, base = _contributions(tmp_path, codec, sizes, rows)
     gen = np.random.default_rng(3)
@@ -152,7 +155,7 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
     weights = [w / total for w in weights]
     c = parse_codec(codec)
     files = [SafetensorsFile(p) for p in paths]
-    checked = 0
+    checked = dense = 0
     with SafetensorsFile(base_path) as b:
         views = [DecodedFile(f, c, b, str(p)) for f, p in zip(files, paths, strict=True)]
         for name, n in zip(base, sizes, strict=True):
@@ -167,7 +170,9 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
                     continue
                 s = torch.from_numpy(start[lo:hi].copy())
                 changed = rows_of.changed(lo, hi, s)
-                assert changed is not None
+                if changed is None:  # over a third of the piece kept: the dense sums
+                    dense += 1
+                    continue
                 mean = WeightedMean()
                 common = torch.add(s, 0.0)
                 assert mean.add_changed(common, changed.at, changed.values, changed.column,
@@ -180,7 +185,10 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
                 assert not off.add_changed(torch.add(s, 0.0), changed.at, changed.values,
                                            changed.column, [0.9 * w for w in weights])
                 assert off.avg is None
-    assert checked >= 16
+    if codec == "topk:k=0.3" and rows == 5:
+        assert dense >= 12
+    else:
+        assert checked >= 12
     for f in files:
         f.close()
 

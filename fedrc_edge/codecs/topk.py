@@ -197,21 +197,27 @@ class _TopKRows(RowsDecoder):
     def row(self, i: int) -> Decoder:
         return _TopKDecoder(self.idx[i], self.v[i])
 
-    def changed(self, lo: int, hi: int, start: torch.Tensor) -> Changed:
+    def changed(self, lo: int, hi: int, start: torch.Tensor) -> Changed | None:
         """Every row's kept positions in the range, side by side (a position two rows
         keep appears twice), and a row a contribution of its values there: the base's
         plus zero, and at each position it keeps its base's plus its delta. A position's
         values are gathered in the column of one of its appearances (a map of the range
         to an appearance, the last one written: whichever it is), and the other
-        appearances are given that column."""
+        appearances are given that column. None where the rows keep more than a third of
+        the range between them (a large k): the values, a row a contribution, would
+        outgrow the rows of dense values they stand for."""
         import torch
 
         rows, width = len(self.idx), hi - lo
         if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
+            if 3 * self.idx.numel() > width:
+                return None
             at, kept, owner = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
             squares = (self.v * self.v).sum(dim=1).tolist()
         else:
             runs = self._runs(lo, hi)
+            if 3 * sum(b - a for a, b in runs) > width:
+                return None
             at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]).sub_(lo)
             kept = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
             owner = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])

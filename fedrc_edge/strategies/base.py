@@ -162,10 +162,9 @@ class WeightedMean:
                 or not all(0.0 <= w < math.inf for w in weights) \
                 or abs(math.fsum(weights) - 1.0) > WEIGHTS_SUM_SLACK:
             return False
-        wide = values.double()  # each row widened, then the first times its weight,
-        total = wide[0].mul_(weights[0])  # each next one added with its weight: ``add``'s
-        for row, w in zip(wide[1:], weights[1:], strict=True):
-            total.add_(row, alpha=w)
+        total = values[0].double().mul_(weights[0])  # the first widened, times its weight,
+        for row, w in zip(values[1:], weights[1:], strict=True):  # each next one widened
+            total.add_(row.double(), alpha=w)  # and added with its weight: ``add``'s
         self.avg = common.index_copy_(0, at, total.index_select(0, column).float())
         return True
 
