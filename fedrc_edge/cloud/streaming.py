@@ -513,7 +513,8 @@ def _aggregate_lazy(strategy: Strategy, piece: _Piece, plan: Plan, edges: list[C
     """``_aggregate_piece`` of a parameter's piece of compressed edges under the weighted
     mean, each edge's update norm measured from its decoded delta: rows decoded ahead
     (``piece.squares``), or each edge's row decoded, measured and added in turn
-    (``piece.lazy``), top-k's from their changes alone; the same sums in the same order."""
+    (``piece.lazy``), top-k's mean at their kept positions alone, the base copied elsewhere
+    (``WeightedMean.add_changed``: the dense sums' float32 mean bit for bit)."""
     info, lazy = piece.info, piece.lazy
     node = NodeAggregation(strategy, "cloud", info.name, True, workspace=workspace)
     changed = lazy.rows.changed(lazy.lo, lazy.hi, lazy.start) \
