@@ -164,6 +164,9 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
                 start[2:6] = [-0.0, 1e-45, -3e38, 3.3e38]  # the base is any float32
             values = [(start + _spec_delta(p, codec, name, n)).astype(np.float32)
                       for p in paths]
+            kept = np.zeros(n, dtype=bool)  # the positions some file stores, from its bytes
+            for p in paths:
+                kept[read_raw(p)[f"__fedrc_codec__/{name}/indices"]] = True
             rows_of = rows_decoder(views, name, Workspace())
             for lo, hi in [(0, n), (0, n // 2), (n // 2, n), (1, n - 1), (3, 4)]:
                 if not 0 <= lo <= hi <= n:
@@ -177,9 +180,19 @@ def test_the_mean_of_changes_alone_is_the_dense_mean_bit_for_bit(
                 common = torch.add(s, 0.0)
                 assert mean.add_changed(common, changed.at, changed.values, changed.column,
                                         weights)
+                got = mean.mean()
                 want = _dense_mean([v[lo:hi] for v in values], weights)
-                assert torch.equal(mean.mean().view(torch.int32), want.view(torch.int32)), \
+                assert torch.equal(got.view(torch.int32), want.view(torch.int32)), \
                     (name, lo, hi)
+                # by hand: where no file stores a value, the mean is the base plus zero
+                alone = ~kept[lo:hi]
+                assert np.array_equal(got.numpy()[alone].view(np.int32),
+                                      (start[lo:hi][alone] + np.float32(0)).view(np.int32))
+                # numpy's float64 sum of the products, within one float32 spacing
+                exact = sum(w * v[lo:hi].astype(np.float64) for w, v in zip(
+                    weights, values, strict=True))
+                assert np.all(np.abs(got.numpy() - exact) <= np.spacing(
+                    np.abs(exact).astype(np.float32))), (name, lo, hi)
                 checked += 1
                 off = WeightedMean()
                 assert not off.add_changed(torch.add(s, 0.0), changed.at, changed.values,

@@ -177,22 +177,25 @@ class _TopKRows(RowsDecoder):
 
         width = hi - lo
         torch.add(start.expand(out.shape), 0.0, out=out)
-        if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
-            at, v, row = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
-        else:
-            runs = self._runs(lo, hi)
-            at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]) - lo
-            v = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
-            row = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
+        at, v, row, _ = self._kept(lo, hi)
         out.view(-1).scatter_(0, row * width + at, start[at] + v)
         return out
 
-    def _runs(self, lo: int, hi: int) -> list[list[int]]:
-        """Each row's run [a, b) of kept values whose indices fall in [lo, hi)."""
+    def _kept(self, lo: int, hi: int
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[list[int]] | None]:
+        """Every row's kept values in [lo, hi), the rows one after another: their positions
+        (relative to ``lo``), the values, their rows; and each row's run [a, b) of kept
+        values (None for the whole tensor: every one)."""
         import torch
 
-        return torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
+        if lo == 0 and hi == self.n:  # the whole tensor in one piece
+            return self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1), None
+        runs = torch.searchsorted(self.idx, torch.tensor([[lo, hi]]).expand(
             len(self.idx), 2).contiguous()).tolist()
+        at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]).sub_(lo)
+        v = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
+        row = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
+        return at, v, row, runs
 
     def row(self, i: int) -> Decoder:
         return _TopKDecoder(self.idx[i], self.v[i])
@@ -209,21 +212,12 @@ class _TopKRows(RowsDecoder):
         import torch
 
         rows, width = len(self.idx), hi - lo
-        if lo == 0 and hi == self.n:  # the whole tensor in one piece: every kept value
-            if 3 * self.idx.numel() > width:
-                return None
-            at, kept, owner = self.idx.reshape(-1), self.v.reshape(-1), self.owner.reshape(-1)
-            squares = (self.v * self.v).sum(dim=1).tolist()
-        else:
-            runs = self._runs(lo, hi)
-            if 3 * sum(b - a for a, b in runs) > width:
-                return None
-            at = torch.cat([i[a:b] for i, (a, b) in zip(self.idx, runs, strict=True)]).sub_(lo)
-            kept = torch.cat([x[a:b] for x, (a, b) in zip(self.v, runs, strict=True)])
-            owner = torch.cat([r[a:b] for r, (a, b) in zip(self.owner, runs, strict=True)])
-            squares = [float(torch.dot(x[a:b], x[a:b]))
-                       for x, (a, b) in zip(self.v, runs, strict=True)]
+        at, kept, owner, runs = self._kept(lo, hi)
         n = len(at)
+        if 3 * n > width:
+            return None
+        squares = (self.v * self.v).sum(dim=1).tolist() if runs is None else [
+            float(torch.dot(x[a:b], x[a:b])) for x, (a, b) in zip(self.v, runs, strict=True)]
         column = self.workspace.borrow(101, (width,), torch.int64)
         column.index_copy_(0, at, torch.arange(n))
         column = column.index_select(0, at)  # each appearance's column: its position's
