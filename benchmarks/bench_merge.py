@@ -10,7 +10,9 @@ scales), median, trimmed mean and Multi-Krum (a first pass for the distances);
 ``int8`` and ``topk`` (issue 46): edges stored by those codecs (k = 0.01), merged against
 their base, as ratios to reading and hashing them with the base, to that and an output's
 write and hash (the least such a merge does: its output is a whole float32 global), and to
-the edges alone; and ``cli``: the plain merge through ``fedrc merge`` in a fresh process,
+the edges alone, and beside them a bare loop that does only their file work and sums, no
+checks (``bare_merge.py``), its output hashed after the pass (as the format has it) and as
+written; and ``cli``: the plain merge through ``fedrc merge`` in a fresh process,
 whose difference from the in-process plain merge is the command's fixed cost (imports,
 arguments, exit).
 
@@ -36,6 +38,7 @@ import time
 from pathlib import Path
 
 import torch
+from bare_merge import bare_merge
 from common import machine
 
 from fedrc_edge.codecs import parse_codec
@@ -159,6 +162,16 @@ def write_and_hash(data: bytes, path: Path) -> float:
     return wall
 
 
+def _bare(mode: str, edges: list[Path], base: Path, out: Path) -> tuple[float, float]:
+    """The bare loop's seconds, its output hashed after the pass and as written; its
+    output removed (its dirty pages are not the next merge's to write back)."""
+    walls = []
+    for output_hash in ("after", "during"):
+        walls.append(bare_merge(mode, edges, base, out, output_hash))
+        out.unlink()
+    return walls[0], walls[1]
+
+
 def main() -> None:
     args = sys.argv[1:]
     modes = ("plain", "screen", "signed", *ROBUST_MODES, *CODEC_MODES, "cli")
@@ -201,7 +214,7 @@ def main() -> None:
                               else [])
                 read_and_hash(read)  # warm the page cache for both sides alike
                 out = Path(tmp) / f"global-{n}-{mode}.fedrc"
-                runs, reads, outputs = [], [], []
+                runs, reads, outputs, bare = [], [], [], []
                 for _ in range(runs_each):  # each merge right after its own read+hash
                     out.unlink(missing_ok=True)
                     reads.append(read_and_hash(read))
@@ -218,6 +231,8 @@ def main() -> None:
                                           *map(str, sub)],
                                          check=True, capture_output=True, text=True)
                     runs.append(json.loads(res.stdout))
+                    if mode in CODEC_MODES:  # after the merge: its writes not the merge's
+                        bare.append(_bare(mode, sub, read[-1], Path(tmp) / "bare.bin"))
                 base = min(reads)
                 floor = base + min(outputs)
                 paired = statistics.median(x["wall"] / y for x, y in zip(runs, reads,
@@ -235,7 +250,10 @@ def main() -> None:
                           f"{r['wall'] / floor:.2f}x that and an output's write+hash), "
                           f"{r['wall'] / alone:.2f}x the edges alone; memory beyond the idle "
                           f"process {grown / 2**20:7.1f} MiB = {grown / size:.2f}x one float32 "
-                          "checkpoint")
+                          f"checkpoint; a bare loop (no checks) {min(bare)[0]:6.2f} s -> "
+                          f"{min(bare)[0] / base:.2f}x, its output hashed as written "
+                          f"{min(x[1] for x in bare):6.2f} s -> "
+                          f"{min(x[1] for x in bare) / base:.2f}x")
                     continue
                 if mode == "cli":
                     print(f"{n} edges, {mode:<10}: read+hash {base:6.2f} s, `fedrc merge` "
