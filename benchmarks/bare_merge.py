@@ -48,7 +48,9 @@ class _File:
         with open(path, "rb") as fh:
             size = struct.unpack("<Q", fh.read(8))[0]
             self.head = json.loads(fh.read(size))
-            self.head.pop("__metadata__", None)
+            meta = self.head.pop("__metadata__", None) or {}
+            record = json.loads(meta.get("fedrc", "{}")).get("codec") or {}
+            self.params = record.get("params", {})  # the codec's parameters (its header)
             self.map = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)  # private: never written
         self.start = 8 + size
 
@@ -120,7 +122,7 @@ def _int8(files: list[_File], b: _File, weights: list[float]
           ) -> Callable[[str, int, int, torch.Tensor], torch.Tensor]:
     """A piece's weighted mean of int8 edges: each one's q times its block's scale plus
     the base, widened, times its weight, added (float64), then float32."""
-    block = 256
+    block = int(files[0].params.get("block", 256))
     wide, acc = torch.empty(PIECE, dtype=torch.float64), torch.empty(PIECE, dtype=torch.float64)
     value = torch.empty(PIECE)
 
@@ -130,13 +132,14 @@ def _int8(files: list[_File], b: _File, weights: list[float]
             q = f.tensor(name, lo, hi)
             scales = f.tensor(f"{SIDE}{name}/scales", lo // block, -(-hi // block))
             v = value[:n].view(-1)
-            if n % block == 0:
+            at = lo % block  # where the piece starts in its first block
+            if at == 0 and n % block == 0:
                 torch.mul(q.view(-1, block), scales.view(-1, 1), out=v.view(-1, block))
             else:
-                torch.mul(q, scales.repeat_interleave(block)[:n], out=v)
+                torch.mul(q, scales.repeat_interleave(block)[at:at + n], out=v)
             v.add_(start)
             if i == 0:
-                torch.mul(v, w, out=acc[:n])
+                acc[:n].copy_(v).mul_(w)
             else:
                 acc[:n].add_(wide[:n].copy_(v), alpha=w)
         return acc[:n].float()
@@ -153,7 +156,7 @@ def _topk(files: list[_File], b: _File, weights: list[float]
     def piece(name: str, lo: int, hi: int, start: torch.Tensor) -> torch.Tensor:
         if name not in rows:  # a tensor's kept values, read whole, a row an edge
             rows[name] = (torch.stack([f.tensor(f"{SIDE}{name}/indices").long() for f in files]),
-                          torch.stack([f.tensor(name).float() * w
+                          torch.stack([_kept_values(f, name) * w
                                        for f, w in zip(files, weights, strict=True)]))
         idx, v = rows[name]
         runs = torch.searchsorted(idx, torch.tensor([[lo, hi]]).expand(len(idx), 2)
@@ -163,3 +166,10 @@ def _topk(files: list[_File], b: _File, weights: list[float]
         return torch.add(start, 0.0).index_put_((at,), vals, accumulate=True)
 
     return piece
+
+
+def _kept_values(f: _File, name: str) -> torch.Tensor:
+    """A top-k tensor's kept values as float32 (int8 ones times their scale)."""
+    v = f.tensor(name).float()
+    scale = f"{SIDE}{name}/scale"
+    return v * f.tensor(scale)[0] if scale in f.head else v
