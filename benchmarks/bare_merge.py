@@ -34,6 +34,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from common import read_and_hash
 
 PIECE = 1 << 18  # elements, as the merge's pieces
 SIDE = "__fedrc_codec__/"  # the codec's side tensors' prefix (formats/codecs.md)
@@ -66,18 +67,8 @@ class _File:
                                 count=hi - lo)
 
     def encoded(self, name: str) -> bool:
-        return any(k.startswith(f"{SIDE}{name}/") for k in (f"{SIDE}{name}/indices",
-                                                           f"{SIDE}{name}/scales")
-                   if k in self.head)
-
-
-def _hash_files(paths: list[Path]) -> None:
-    """The baseline's work: each file read in 1 MiB reads and sha256-hashed."""
-    for p in paths:
-        digest = hashlib.sha256()
-        with open(p, "rb") as fh:
-            while chunk := fh.read(1 << 20):
-                digest.update(chunk)
+        """Whether tensor ``name`` is stored by a codec (it has side tensors)."""
+        return f"{SIDE}{name}/indices" in self.head or f"{SIDE}{name}/scales" in self.head
 
 
 def bare_merge(codec: str, edges: list[Path], base: Path, out: Path, output_hash: str
@@ -86,12 +77,12 @@ def bare_merge(codec: str, edges: list[Path], base: Path, out: Path, output_hash
     ``topk``) against ``base`` into ``out`` (made anew)."""
     t = time.perf_counter()
     out.unlink(missing_ok=True)
-    inputs = threading.Thread(target=_hash_files, args=([*edges, base],))
+    inputs = threading.Thread(target=read_and_hash, args=([*edges, base],))
     inputs.start()
     files, b = [_File(p) for p in edges], _File(base)
     weights = [1.0 / len(edges)] * len(edges)
     piece: Callable[[str, int, int, torch.Tensor], torch.Tensor] = \
-        _int8(files, b, weights) if codec == "int8" else _topk(files, b, weights)
+        _int8(files, weights) if codec == "int8" else _topk(files, weights)
     digest = hashlib.sha256()
     fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
     try:
@@ -114,11 +105,11 @@ def bare_merge(codec: str, edges: list[Path], base: Path, out: Path, output_hash
         os.close(fd)
         inputs.join()
     if output_hash == "after":
-        _hash_files([out])
+        read_and_hash([out])
     return time.perf_counter() - t
 
 
-def _int8(files: list[_File], b: _File, weights: list[float]
+def _int8(files: list[_File], weights: list[float]
           ) -> Callable[[str, int, int, torch.Tensor], torch.Tensor]:
     """A piece's weighted mean of int8 edges: each one's q times its block's scale plus
     the base, widened, times its weight, added (float64), then float32."""
@@ -147,7 +138,7 @@ def _int8(files: list[_File], b: _File, weights: list[float]
     return piece
 
 
-def _topk(files: list[_File], b: _File, weights: list[float]
+def _topk(files: list[_File], weights: list[float]
           ) -> Callable[[str, int, int, torch.Tensor], torch.Tensor]:
     """A piece of top-k edges: the base plus zero, every edge's kept values there added
     with its weight in one scatter."""

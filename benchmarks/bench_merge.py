@@ -27,7 +27,6 @@ arguments, exit).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import statistics
@@ -39,7 +38,7 @@ from pathlib import Path
 
 import torch
 from bare_merge import bare_merge
-from common import machine
+from common import machine, read_and_hash
 
 from fedrc_edge.codecs import parse_codec
 from fedrc_edge.formats.checkpoint import FORMAT, VERSION, write_checkpoint
@@ -136,16 +135,6 @@ def make_edges(root: Path, n: int, signed: bool, codec: str | None = None) -> li
         write_checkpoint(p, header, tensors, force=True, sign_key=key)
         paths.append(p)
     return paths
-
-
-def read_and_hash(paths: list[Path]) -> float:
-    t = time.perf_counter()
-    for p in paths:
-        h = hashlib.sha256()
-        with open(p, "rb") as fh:
-            while chunk := fh.read(1 << 20):
-                h.update(chunk)
-    return time.perf_counter() - t
 
 
 def write_and_hash(data: bytes, path: Path) -> float:

@@ -72,7 +72,8 @@ def test_the_bare_loop_writes_the_edges_mean(tmp_path: Path, text: str, output_h
     bare_merge(text.split(":")[0], edges, base, out, output_hash)
     b = read_raw(base)
     rows = [read_raw(p) for p in edges]
-    head = json.loads(base.read_bytes()[8:8 + int.from_bytes(base.read_bytes()[:8], "little")])
+    blob = base.read_bytes()
+    head = json.loads(blob[8:8 + int.from_bytes(blob[:8], "little")])
     order = sorted((k for k in head if k != "__metadata__"),
                    key=lambda k: head[k]["data_offsets"][0])
     got, at = out.read_bytes(), 0
